@@ -1,0 +1,10 @@
+"""The simulated universe: terrain, rules, rewards, observations, the batch engine, the radio."""
+from .config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, ConfigError, WorldConfig, preset
+from .engine import N_ACTIONS, Action, Event, InvalidActionError, Phase, StepResult, World
+from .maps import FREE, LARGE, SMALL, Map, MapError, generate
+from .metrics import EpisodeMetrics
+from .rewards import Rewards
+
+__all__ = ["PRESETS", "SELECTION_SEEDS", "VALIDATION_SEEDS", "ConfigError", "WorldConfig", "preset", "N_ACTIONS",
+           "Action", "Event", "InvalidActionError", "Phase", "StepResult", "World", "FREE", "LARGE", "SMALL", "Map",
+           "MapError", "generate", "EpisodeMetrics", "Rewards"]

@@ -1,0 +1,37 @@
+"""`lunarfleet`: the one console command. Each subcommand lives in its own module,
+which provides `register(subparsers)`; this file only lists them."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# module path -> its subcommand names are declared by the module itself
+SUBCOMMAND_MODULES = [
+    "coordinator.demo",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lunarfleet",
+        description="Lunar Fleet: collaborative lunar-rover planning (Rainbow DQN + APF heuristics) "
+                    "as a real multi-process fleet over Zenoh. Run `lunarfleet SUBCOMMAND --help` for each.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    for mod in SUBCOMMAND_MODULES:
+        importlib.import_module(mod).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+"""The one policy interface: the evaluator, the coordinator and the experiments use only this.
+
+A policy sees the centralized observation (paper Eq. 12 + turn, layout in
+worldsim.observation.centralized_layout) and returns the action of the rover whose
+turn it is. Planners that are allowed the full map (`needs_full_map = True`) get it
+in `reset`; learned policies get `None` and must not look at it.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from worldsim.config import WorldConfig
+from worldsim.maps import Map
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+    needs_full_map: bool
+
+    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+        """Start an episode (seed: for any randomness the policy carries, e.g. a loop-breaker)."""
+
+    def act(self, obs: np.ndarray) -> int:
+        """The action (0..6) of the rover whose turn it is in `obs`."""

@@ -9,6 +9,8 @@ import sys
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
     "coordinator.demo",
+    "policies.train",
+    "coordinator.dem_cli",
 ]
 
 

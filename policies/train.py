@@ -1,0 +1,202 @@
+"""Training Rainbow on the vectorised world: `lunarfleet train`.
+
+Reads top to bottom: build envs and agent, loop (act, step, store n-step transitions,
+learn), evaluate on the selection suite (seeds 2000-2199, never the validation suite),
+log CSV, checkpoint the best and the last.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections import deque
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from worldsim.config import SELECTION_SEEDS, preset
+
+from . import checkpoint
+from .belief import BeliefTracker
+from .rainbow import PAPER, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
+from .vec import ScalarVecWorlds
+
+
+class Encoder:
+    """Observation encoder of a training run: Eq. 12 as is, or with the belief features."""
+
+    def __init__(self, world_cfg, mode: str, n_envs: int):
+        self.tracker = BeliefTracker(world_cfg, n_envs) if mode == "belief" else None
+
+    def __call__(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
+        return self.tracker.features(obs, env_ids) if self.tracker else obs.astype(np.float32)
+
+    def record(self, obs: np.ndarray, actions: np.ndarray) -> None:
+        if self.tracker:
+            self.tracker.record_actions(obs, actions)
+
+    def reset(self, env_ids: np.ndarray) -> None:
+        if self.tracker:
+            self.tracker.reset(env_ids)
+
+
+def world_config(cfg: RainbowConfig):
+    return preset(cfg.preset, shaping=cfg.shaping, shaping_gamma=cfg.gamma)
+
+
+def evaluate_agent(agent: Agent, cfg: RainbowConfig, seeds) -> dict:
+    """Greedy (noise off) episodes on the given map seeds, batched; the world computes the metrics."""
+    wcfg = world_config(cfg)
+    seeds = list(seeds)
+    vec = ScalarVecWorlds(wcfg, seeds, len(seeds), rng=None, auto_reset=False)
+    enc = Encoder(wcfg, cfg.observation, len(seeds))
+    obs = vec.observe()
+    results = {}
+    while vec.active.any():
+        feats = enc(obs)
+        actions = agent.act(feats, explore=False)
+        enc.record(obs, actions)
+        st = vec.step(actions)
+        for _, seed, m in st.finished:
+            results[seed] = m
+        obs = st.obs
+    ms = [results[s] for s in seeds]
+    ok = [m for m in ms if m.success]
+    return {"success": len(ok) / len(ms), "path_length": float(np.mean([m.path_length for m in ok])) if ok else float("nan"),
+            "small_crossings": float(np.mean([m.small_crossings for m in ok])) if ok else float("nan"),
+            "near_large": float(np.mean([m.near_large for m in ok])) if ok else float("nan")}
+
+
+def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
+          command: str = "") -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    rng = np.random.default_rng(cfg.seed)
+    wcfg = world_config(cfg)
+    train_seeds = range(cfg.train_seed_base, cfg.train_seed_base + cfg.n_train_maps)
+    assert not set(train_seeds) & (set(range(1000, 1200)) | set(SELECTION_SEEDS)), "training maps overlap a suite"
+    vec = ScalarVecWorlds(wcfg, train_seeds, cfg.n_envs, rng)
+    enc = Encoder(wcfg, cfg.observation, cfg.n_envs)
+    obs = vec.observe()
+    feats = enc(obs)
+    agent = Agent(cfg, feats.shape[1])
+    decisions, start_decisions = 0, 0
+    if resume is not None:
+        ck = checkpoint.load(resume)
+        agent.online.load_state_dict(ck["state_dict"])
+        agent.target.load_state_dict(ck["target_state_dict"])
+        agent.optim.load_state_dict(ck["optimizer"])
+        decisions = start_decisions = int(ck["train"]["decisions"])
+        agent.updates = int(ck["train"]["updates"])
+    buf = PrioritizedReplay(cfg.buffer_size, feats.shape[1], cfg.per_alpha, cfg.per_eps, rng)
+    nstep = NStepAccumulator(cfg.n_envs, cfg.n_step, cfg.gamma)
+
+    log_path = out_dir / "train_log.csv"
+    log_file = open(log_path, "a" if resume else "w", newline="")
+    log = csv.writer(log_file)
+    if not resume:
+        log.writerow(["decisions", "wall_s", "episodes", "mean_reward", "train_success", "mean_length", "loss", "q",
+                      "eval_success", "eval_path_length", "eval_small", "eval_near_large"])
+    recent = deque(maxlen=200)
+    episodes, stats = 0, {"loss": float("nan"), "q": float("nan")}
+    best = (-1.0, float("inf"))
+    first_95 = None
+    t0 = time.perf_counter()
+    next_eval, next_log = decisions + cfg.eval_every, decisions + cfg.log_every
+    bar = tqdm(total=cfg.total_decisions, initial=decisions, unit="dec", disable=not progress, smoothing=0.05,
+               dynamic_ncols=True)
+
+    def save(name: str, extra: dict) -> None:
+        checkpoint.save(out_dir / name, {
+            "world_config": wcfg.to_dict(), "rainbow_config": cfg.to_dict(), "obs_size": int(feats.shape[1]),
+            "n_actions": 7, "state_dict": agent.online.state_dict(), "target_state_dict": agent.target.state_dict(),
+            "optimizer": agent.optim.state_dict(),
+            "train": {"decisions": decisions, "updates": agent.updates, "seed": cfg.seed, "command": command,
+                      "wall_s": time.perf_counter() - t0, **extra}})
+
+    while decisions < cfg.total_decisions:
+        actions = agent.act(feats)
+        enc.record(obs, actions)
+        st = vec.step(actions)
+        done = st.terminated | st.truncated
+        next_feats = enc(st.final_obs)
+        out = nstep.push(feats, actions, st.rewards, next_feats, st.terminated, done)
+        if out is not None:
+            buf.add(*out[:3], out[3], out[4])
+        if done.any():
+            ids = np.flatnonzero(done)
+            enc.reset(ids)
+            next_feats[ids] = enc(st.obs[ids], ids)
+            for _, _, m in st.finished:
+                recent.append((m.total_reward, m.success, m.decisions))
+                episodes += 1
+        obs, feats = st.obs, next_feats
+        decisions += cfg.n_envs
+        bar.update(cfg.n_envs)
+
+        if decisions >= cfg.learning_starts:
+            beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, decisions / cfg.total_decisions)
+            for _ in range(cfg.updates_per_step):
+                stats = agent.learn(buf, beta)
+
+        if recent and decisions >= next_log:
+            next_log += cfg.log_every
+            r = np.array(recent)
+            bar.set_postfix(rew=f"{r[:, 0].mean():.0f}", succ=f"{r[:, 1].mean():.2f}", loss=f"{stats['loss']:.3f}")
+        if decisions >= next_eval or decisions >= cfg.total_decisions:
+            next_eval += cfg.eval_every
+            ev = evaluate_agent(agent, cfg, list(SELECTION_SEEDS)[: cfg.eval_maps])
+            r = np.array(recent) if recent else np.full((1, 3), np.nan)
+            log.writerow([decisions, round(time.perf_counter() - t0, 1), episodes, r[:, 0].mean(), r[:, 1].mean(),
+                          r[:, 2].mean(), stats["loss"], stats["q"], ev["success"], ev["path_length"],
+                          ev["small_crossings"], ev["near_large"]])
+            log_file.flush()
+            if first_95 is None and ev["success"] >= 0.95:
+                first_95 = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1)}
+            key = (ev["success"], -ev["path_length"] if ev["success"] > 0 else 0.0)
+            if key > (best[0], -best[1] if best[0] > 0 else 0.0):
+                best = (ev["success"], ev["path_length"])
+                save("best.pt", {"selection": ev, "first_95": first_95})
+            save("last.pt", {"selection": ev, "first_95": first_95})
+            tqdm.write(f"[{decisions:>9,d}] selection success {ev['success']:.3f} path {ev['path_length']:.1f} "
+                       f"small {ev['small_crossings']:.2f} near-large {ev['near_large']:.1f}", file=sys.stderr)
+    bar.close()
+    log_file.close()
+    summary = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1), "best_selection": best,
+               "first_95_selection": first_95, "out_dir": str(out_dir)}
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints",
+                       description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/rainbow"), help="directory for best.pt, last.pt, train_log.csv")
+    p.add_argument("--paper-hparams", action="store_true", help="start from the paper's Table 3 values")
+    p.add_argument("--resume", type=Path, help="continue from a checkpoint (its weights and optimizer; fresh replay)")
+    p.add_argument("--no-progress", action="store_true")
+    defaults = RainbowConfig()
+    for f in fields(RainbowConfig):
+        v = getattr(defaults, f.name)
+        if isinstance(v, tuple):
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=int, nargs="+", default=None)
+        else:
+            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(v), default=None, help=f"(default {v})")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    base = PAPER if args.paper_hparams else RainbowConfig()
+    changes = {f.name: getattr(args, f.name) for f in fields(RainbowConfig) if getattr(args, f.name) is not None}
+    if "hidden" in changes:
+        changes["hidden"] = tuple(changes["hidden"])
+    cfg = RainbowConfig(**{**base.to_dict(), "hidden": tuple(base.hidden), **changes})
+    summary = train(cfg, args.out, args.resume, progress=not args.no_progress, command=" ".join(sys.argv))
+    print(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,87 @@
+"""A vector of worlds for training and batched evaluation, behind one small interface.
+
+`VecWorlds` wraps the batch engine when it is available for the config, else a list of
+scalar engines; both auto-reset finished envs onto the next map of their schedule and
+return the final observation and metrics of every finished episode.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from worldsim.config import WorldConfig
+from worldsim.engine import World
+from worldsim.maps import Map, generate
+from worldsim.metrics import EpisodeMetrics
+
+
+@dataclass
+class VecStep:
+    obs: np.ndarray  # (B, D) observation after the step (a new episode's first one where done)
+    rewards: np.ndarray  # (B,) float64
+    terminated: np.ndarray  # (B,) bool
+    truncated: np.ndarray  # (B,) bool
+    final_obs: np.ndarray  # (B, D): the last observation of the finished episode where done, else = obs
+    finished: list[tuple[int, int, EpisodeMetrics]]  # (env, map seed, metrics) of finished episodes
+
+
+class ScalarVecWorlds:
+    """B scalar worlds; env e plays the map seeds next_seed() hands it."""
+
+    def __init__(self, cfg: WorldConfig, seeds: list[int], n_envs: int, rng: np.random.Generator | None,
+                 auto_reset: bool = True):
+        self.cfg, self.seeds, self.n_envs, self.rng, self.auto_reset = cfg, list(seeds), n_envs, rng, auto_reset
+        self._cursor = 0
+        self._maps: dict[int, Map] = {}
+        self.worlds: list[World] = []
+        self.map_seed = np.zeros(n_envs, dtype=np.int64)
+        self.active = np.ones(n_envs, dtype=bool)
+        for e in range(n_envs):
+            self.worlds.append(World(cfg, self._map(self._next_seed(e))))
+
+    def _next_seed(self, e: int) -> int:
+        if self.rng is not None:
+            s = int(self.seeds[int(self.rng.integers(len(self.seeds)))])
+        else:
+            s = int(self.seeds[self._cursor % len(self.seeds)])
+            self._cursor += 1
+        self.map_seed[e] = s
+        return s
+
+    def _map(self, seed: int) -> Map:
+        m = self._maps.get(seed)
+        if m is None:
+            m = generate(self.cfg, seed)
+            if len(self._maps) < 50_000:
+                self._maps[seed] = m
+        return m
+
+    def observe(self) -> np.ndarray:
+        return np.stack([w.observe() for w in self.worlds])
+
+    def step(self, actions: np.ndarray) -> VecStep:
+        b = self.n_envs
+        rewards = np.zeros(b)
+        term = np.zeros(b, dtype=bool)
+        trunc = np.zeros(b, dtype=bool)
+        finished = []
+        final = [None] * b
+        for e, w in enumerate(self.worlds):
+            if not self.active[e]:
+                continue
+            r = w.step(int(actions[e]))
+            rewards[e], term[e], trunc[e] = r.reward, r.terminated, r.truncated
+            if w.done:
+                finished.append((e, int(self.map_seed[e]), w.metrics))
+                final[e] = w.observe()
+                if self.auto_reset:
+                    self.worlds[e] = World(self.cfg, self._map(self._next_seed(e)))
+                else:
+                    self.active[e] = False
+        obs = np.stack([w.observe() for w in self.worlds])
+        final_obs = obs.copy()
+        for e in range(b):
+            if final[e] is not None:
+                final_obs[e] = final[e]
+        return VecStep(obs, rewards, term, trunc, final_obs, finished)

@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from policies.bfs import GreedyBFSPolicy
+    from worldsim import render  # here, not at the top: every lunarfleet command imports this module
 
     cfg = preset(args.preset)
     world = World.from_seed(cfg, args.seed)
@@ -35,15 +36,10 @@ def run(args: argparse.Namespace) -> int:
     wall_ms = (time.perf_counter() - t0) * 1e3
     out = {"preset": args.preset, "seed": args.seed, "map_hash": world.map.hash(), "wall_ms": round(wall_ms, 2),
            **world.metrics.to_dict()}
-    try:
-        from worldsim import render
-    except ImportError:  # pictures not built yet
-        render = None
-    if render is not None:
-        args.png.parent.mkdir(parents=True, exist_ok=True)
-        render.save_png(world.map, world.trajectory, args.png, title=f"{args.preset} seed {args.seed}")
-        out["png"] = str(args.png)
-        if args.ascii and not args.json:
-            print(render.ascii(world.map, world.positions))
+    args.png.parent.mkdir(parents=True, exist_ok=True)
+    render.save_png(world.map, world.trajectory, args.png, title=f"{args.preset} seed {args.seed}")
+    out["png"] = str(args.png)
+    if args.ascii and not args.json:
+        print(render.ascii(world.map, world.positions))
     print(json.dumps(out) if args.json else "\n".join(f"{k:>16}: {v}" for k, v in out.items()))
     return 0

@@ -1,0 +1,315 @@
+"""The coordinator process: the paper's centralized cycling decision maker (SPEC §6).
+
+It drives the episodes (control `episode` to the world), gathers what the rovers
+report for each decision, builds the centralized observation (Eq. 12 + turn) from
+those reports alone — the world's full map is read only to hand it to a policy with
+`needs_full_map` — runs the policy for the rover whose turn it is, synchronises the
+blender, and sends that rover its command. It waits for every process's liveliness
+token before starting and stops the run, naming the process, if one disappears.
+
+    python -m coordinator.coordinator --policy bfs --episodes 3 --seed 1000 --summary out/run.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from policies.base import Policy
+from policies.registry import known_policies, load_policy
+from worldsim import wire
+from worldsim.config import WorldConfig
+from worldsim.engine import Action
+from worldsim.maps import Map
+from worldsim.observation import VISION_CHANNELS, flatten
+from worldsim.server import add_run_args, limits_of, run_config, summarize_us
+from worldsim.wire import Limits, Msg, WireError, rover_role
+from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
+                                    request_shutdown, setup_logging)
+
+ROLE = "coordinator"
+log = logging.getLogger("lunarfleet.coordinator")
+
+
+def blender_guard(action: int, rover: int, positions: np.ndarray, carrying: np.ndarray, blender: np.ndarray,
+                  zone_radius: int) -> tuple[int, bool]:
+    """Blender synchronisation: mix as soon as every material is in the zone; an early rover
+    in the zone waits instead of mixing. Returns (action, whether it was changed)."""
+    in_zone = np.abs(positions - blender).max(axis=1) <= zone_radius
+    ready = bool(carrying.all() and in_zone.all())
+    if ready:
+        return int(Action.MIX), action != Action.MIX
+    if action == Action.MIX and in_zone[rover]:
+        return int(Action.WAIT), True
+    return action, False
+
+
+class Coordinator:
+    def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool):
+        self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
+        self.keys, self.counters = node.keys, node.counters
+        k, s = self.keys, node.session
+        self.obs_sub = s.declare_subscriber(k.all_obs)
+        self.start_sub = s.declare_subscriber(k.start)
+        self.result_sub = s.declare_subscriber(k.result)
+        self.map_sub = s.declare_subscriber(k.map) if policy.needs_full_map else None
+        self.stats_sub = s.declare_subscriber(k.all_stats)
+        self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
+        self.control_pub = node.publisher(k.control)
+        self.finishing = False
+        self.lost: list[str] = []
+        self.guard_overrides = 0
+
+    def on_presence(self, role: str, alive: bool) -> None:
+        """Liveliness callback: a process of the run disappearing stops the run (unless it is ending)."""
+        if not alive and role in self.expect and not self.finishing:
+            log.error("%s disappeared: stopping the run", role)
+            self.lost.append(role)
+            request_shutdown()
+
+    def _control(self, op: str, episode: int = 0, seed: int = 0) -> None:
+        self.control_pub.put(wire.encode("control", wire.NO_DECISION, {"op": op, "episode": episode, "seed": seed}, ROLE))
+        self.counters.sent[self.keys.control] += 1
+
+    def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int, limits: Limits = Limits()) -> Msg:
+        """The next valid `kind` message of this episode from sub (others are counted and dropped)."""
+        while True:
+            sample = sub.recv()
+            key = str(sample.key_expr)
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), kind, limits)
+            except WireError as e:
+                self.counters.drop(key, e)
+                continue
+            self.counters.recv[kind] += 1
+            if msg.body["episode"] == episode:
+                return msg
+            self.counters.drop(key, "wrong_episode", f"{kind} of episode {msg.body['episode']}, running {episode}")
+
+    def run_episode(self, episode: int, seed: int) -> dict[str, Any]:
+        self._control("episode", episode, seed)
+        start = self._recv(self.start_sub, "start", episode)
+        cfg = WorldConfig.from_dict(start.body["config"])
+        if cfg.n_rovers != self.n:
+            raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
+        world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
+        self.policy.reset(cfg, world_map, seed)
+        actions = self._decide_all(cfg, episode, start.body["did0"])
+        result = self._recv(self.result_sub, "result", episode).body
+        m = result["metrics"]
+        log.info("episode %d (seed %d): %s after %d decisions", episode, seed,
+                 "success" if m["success"] else "failure", m["decisions"])
+        return {"episode": episode, "seed": seed, "map_hash": start.body["map_hash"], "metrics": m,
+                "wall_ms": result["wall_ms"], "response": result["response"], "actions": actions}
+
+    def _full_map(self, episode: int, expect_hash: str) -> Map:
+        b = self._recv(self.map_sub, "map", episode).body
+        grid = np.frombuffer(b["grid"], dtype=np.int8).reshape(b["height"], b["width"]).copy()
+        m = Map(grid, np.array(b["starts"], dtype=np.int64), np.array(b["mines"], dtype=np.int64),
+                np.array(b["blender"], dtype=np.int64), b["zone_radius"], b["seed"])
+        if m.hash() != expect_hash:
+            raise SessionError(f"map of episode {episode} has hash {m.hash()}, the world announced {expect_hash}")
+        return m
+
+    def _decide_all(self, cfg: WorldConfig, episode: int, did0: int) -> list[int]:
+        """The decision loop: collect the reports of decision `did`, decide, command; until done."""
+        n, keys, counters = self.n, self.keys, self.counters
+        limits = limits_of(cfg)
+        side = 2 * cfg.vision_radius + 1
+        visions = np.zeros((n, len(VISION_CHANNELS), side, side), dtype=np.int8)
+        positions = np.zeros((n, 2), dtype=np.int64)
+        mines = np.zeros((n, 2), dtype=np.int64)
+        carrying = np.zeros(n, dtype=bool)
+        blender = np.zeros(2, dtype=np.int64)
+        shape = (cfg.height, cfg.width)
+        did, need, got = did0, None, set()
+        last_cmd: tuple[int, int, bytes] | None = None
+        actions: list[int] = []
+        while True:
+            sample = self.obs_sub.recv()
+            key = str(sample.key_expr)
+            i = keys.rover_of(key)
+            if i is None or i >= n:
+                counters.drop(key, "unknown_rover", "no such rover in this run")
+                continue
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "obs", limits)
+            except WireError as e:
+                counters.drop(key, e)
+                continue
+            counters.recv["obs"] += 1
+            b = msg.body
+            if b["rover"] != i:
+                counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
+                continue
+            if msg.did != did:
+                if last_cmd is not None and msg.did == last_cmd[0]:
+                    counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
+                    self.cmd_pubs[last_cmd[1]].put(last_cmd[2])
+                    counters.sent[keys.cmd(last_cmd[1])] += 1
+                else:
+                    counters.drop(key, "stale" if msg.did < did else "future", f"decision {msg.did}, pending {did}")
+                continue
+            if b["episode"] != episode or (need is not None and (i not in need or set(b["updated"]) != need)):
+                counters.drop(key, "inconsistent", f"report of rover {i} does not fit decision {did}")
+                continue
+            if need is None:
+                need = set(b["updated"])
+            visions[i] = np.frombuffer(b["vision"], dtype=np.int8).reshape(visions.shape[1:])
+            positions[i], mines[i], carrying[i] = b["pos"], b["mine"], b["carrying"]
+            blender[:] = b["blender"]
+            got.add(i)
+            if got != need:
+                continue
+            t_all = time.perf_counter_ns()
+            if b["done"] != wire.DONE_RUNNING:
+                return actions
+            turn = (did - did0) % n  # cycling order; the world's turn must agree
+            if b["turn"] != turn:
+                raise SessionError(f"decision {did}: the world says it is rover {b['turn']}'s turn, cycling says {turn}")
+            obs = flatten(visions, positions, blender, mines, carrying, turn, shape)
+            t0 = time.perf_counter_ns()
+            action = int(self.policy.act(obs))
+            policy_us = (time.perf_counter_ns() - t0) // 1000
+            guarded = False
+            if self.blender_sync:
+                action, guarded = blender_guard(action, turn, positions, carrying, blender, cfg.zone_radius)
+                self.guard_overrides += guarded
+            body = {"rover": turn, "action": action, "policy_us": policy_us,
+                    "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
+            data = wire.encode("cmd", did, body, ROLE)
+            self.cmd_pubs[turn].put(data)
+            counters.sent[keys.cmd(turn)] += 1
+            actions.append(action)
+            last_cmd = (did, turn, data)
+            did, need, got = did + 1, None, set()
+
+    def finish(self, roles: list[str], timeout: float) -> dict[str, Any]:
+        """Ask every process for its counters; whatever answers within timeout."""
+        self._control("finish")
+        stats: dict[str, Any] = {}
+        deadline = time.monotonic() + timeout
+        while set(roles) - set(stats) and time.monotonic() < deadline:
+            sample = self.stats_sub.try_recv()
+            if sample is None:
+                time.sleep(0.002)
+                continue
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "stats")
+            except WireError as e:
+                self.counters.drop(str(sample.key_expr), e)
+                continue
+            stats[msg.body["role"]] = msg.body["counters"]
+        missing = sorted(set(roles) - set(stats))
+        if missing:
+            log.warning("no counters from %s within %.0f s", ", ".join(missing), timeout)
+        stats[ROLE] = self.counters.snapshot()
+        return stats
+
+
+def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
+    """The run's summary: per-episode metrics, response-time percentiles and parts, throughput, drops."""
+    parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+    for ep in episodes:
+        for name in parts:
+            parts[name] += ep["response"][name]
+    transport = [r - c for r, c in zip(parts["response_us"], parts["coord_us"])]
+    decisions = sum(ep["metrics"]["decisions"] for ep in episodes)
+    wall_s = sum(ep["wall_ms"] for ep in episodes) / 1e3
+    succ = [ep for ep in episodes if ep["metrics"]["success"]]
+    return {**meta,
+            "episodes": [{k: v for k, v in ep.items() if k != "response"} | {"response_us": ep["response"]["summary"]}
+                         for ep in episodes],
+            "success_rate": len(succ) / len(episodes) if episodes else 0.0,
+            "decisions": decisions, "wall_s": round(wall_s, 3),
+            "decisions_per_s": round(decisions / wall_s, 1) if wall_s > 0 else 0.0,
+            "response_us": summarize_us(parts["response_us"]),
+            "response_parts_us": {"policy": summarize_us(parts["policy_us"]),
+                                  "coordinator": summarize_us(parts["coord_us"]),
+                                  "rover": summarize_us(parts["rover_us"]),
+                                  "transport": summarize_us(transport)},
+            "dropped": {role: c.get("dropped", {}) for role, c in stats.items() if c.get("dropped")},
+            "duplicates": {role: c.get("duplicates", {}) for role, c in stats.items() if c.get("duplicates")},
+            "stats": stats}
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default="bfs", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1000, help="episode k uses map and policy seed SEED + k")
+    p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
+    p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
+    add_run_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=run)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("coordinator", help="run the coordinator process", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    install_shutdown_handlers()
+    node = coord = None
+    try:
+        if args.episodes < 1:
+            raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
+        cfg = run_config(args.preset, args.rovers)
+        policy = load_policy(args.policy)
+        expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
+        node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
+        coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync)
+        node.announce()
+        node.presence.wait_for(expect, args.start_timeout, ROLE)
+        t0 = time.perf_counter()
+        episodes = [coord.run_episode(k, args.seed + k) for k in range(args.episodes)]
+        stats = coord.finish([r for r in expect], timeout=5.0)
+        meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
+                "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
+                "run_wall_s": round(time.perf_counter() - t0, 3)}
+        summary = summarize(episodes, stats, meta)
+        if args.summary:
+            args.summary.parent.mkdir(parents=True, exist_ok=True)
+            args.summary.write_text(json.dumps(summary, indent=1))
+        r = summary["response_us"]
+        print(f"{len(episodes)} episodes, success {summary['success_rate']:.0%}, {summary['decisions']} decisions, "
+              f"{summary['decisions_per_s']:.0f} decisions/s, response p50 {r.get('p50')} us p99 {r.get('p99')} us",
+              flush=True)
+        coord.finishing = True
+        coord._control("exit")
+    except (SessionError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Shutdown as s:
+        if coord is not None and coord.lost:
+            print(f"error: {', '.join(coord.lost)} disappeared during the run", file=sys.stderr)
+            return 3
+        log.info("shutting down on %s", s)
+        return 130
+    finally:
+        if coord is not None:
+            coord.finishing = True
+        if node is not None:
+            node.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m coordinator.coordinator", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,274 @@
+"""The world server: the one true state of the fleet's world (SPEC §6).
+
+It waits for the coordinator's `episode` control, generates the map of (preset, seed),
+publishes each rover's vision for the decision to come, and blocks on the rovers'
+`act` messages. Each decision id is applied exactly once (duplicates, stale and
+future ids are counted and dropped), then the next visions go out first (the hot
+path), then the event with the state after the decision. Visions are re-sent when
+no act comes within --retransmit-ms, so a lost message costs time, not the episode.
+
+Response time is measured here, on one clock: from publishing the state a decision
+is based on to applying that decision's action. The act carries the parts measured
+elsewhere (policy compute and the coordinator's and rover's residence times).
+
+    python -m worldsim.server --preset paper -l tcp/127.0.0.1:7447
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from . import wire
+from .config import PRESETS, WorldConfig, preset
+from .engine import World
+from .wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
+from .zenoh_session import (DEFAULT_ENDPOINT, Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
+                            setup_logging)
+
+ROLE = "world"
+log = logging.getLogger("lunarfleet.world")
+
+
+def run_config(preset_name: str, n_rovers: int | None = None, max_decisions: int | None = None) -> WorldConfig:
+    """The run's world config: a preset with the rover count and the decision cap overridden."""
+    overrides: dict[str, Any] = {}
+    base = preset(preset_name)
+    if n_rovers is not None and n_rovers != base.n_rovers:
+        overrides.update(n_rovers=n_rovers, zone_capacity=max(base.zone_capacity, n_rovers))
+    if max_decisions is not None:
+        overrides["max_decisions"] = max_decisions
+    return preset(preset_name, **overrides)
+
+
+def limits_of(cfg: WorldConfig) -> Limits:
+    return Limits.of(cfg.n_rovers, cfg.height, cfg.width, cfg.vision_radius)
+
+
+def summarize_us(samples: list[int]) -> dict[str, float]:
+    """n, p50, p90, p99, max and mean of microsecond samples (empty: n = 0)."""
+    if not samples:
+        return {"n": 0}
+    a = np.asarray(samples, dtype=np.float64)
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"n": int(a.size), "p50": round(float(p50), 1), "p90": round(float(p90), 1), "p99": round(float(p99), 1),
+            "max": float(a.max()), "mean": round(float(a.mean()), 1)}
+
+
+class WorldServer:
+    def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], retransmit_s: float):
+        self.node, self.cfg, self.preset_name, self.expect = node, cfg, preset_name, expect
+        self.keys, self.counters = node.keys, node.counters
+        self.limits = limits_of(cfg)
+        k = self.keys
+        self.vision_pubs = [node.publisher(k.vision(i)) for i in range(cfg.n_rovers)]
+        self.pubs = {name: node.publisher(key) for name, key in
+                     (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
+                      ("stats", k.stats(ROLE)))}
+        self.act_sub = node.session.declare_subscriber(k.all_act)
+        self.control_sub = node.session.declare_subscriber(k.control)
+        self.next_did = 0
+        self.retransmit_ns = int(retransmit_s * 1e9)
+        self._lock = threading.Lock()
+        self._pending: list[tuple[Any, str, bytes]] = []  # the visions of the decision awaited, for re-sending
+        self._last_put = 0
+        threading.Thread(target=self._retransmitter, name="retransmit", daemon=True).start()
+
+    # ---- publishing ----------------------------------------------------------------------
+    def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> None:
+        self.pubs[name].put(wire.encode(kind, did, body, ROLE))
+        self.counters.sent[key] += 1
+
+    def _publish_visions(self, world: World, rovers: list[int], did: int, episode: int, done: int) -> int:
+        """Send the state decision `did` is based on to `rovers`; returns the publish time (ns)."""
+        m = world.map
+        blender = m.blender.tolist()
+        out = []
+        for j in rovers:
+            body = {"rover": j, "episode": episode, "t": world.t, "turn": world.turn,
+                    "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(),
+                    "blender": blender, "vision": world.vision(j).tobytes(), "updated": rovers, "done": done}
+            out.append((self.vision_pubs[j], self.keys.vision(j), wire.encode("vision", did, body, ROLE)))
+        t_pub = time.perf_counter_ns()
+        for pub, key, data in out:
+            pub.put(data)
+            self.counters.sent[key] += 1
+        with self._lock:
+            self._pending = out if done == DONE_RUNNING else []
+            self._last_put = t_pub
+        return t_pub
+
+    def _retransmitter(self) -> None:
+        while True:
+            time.sleep(max(self.retransmit_ns / 4e9, 0.01))
+            with self._lock:
+                if self._pending and time.perf_counter_ns() - self._last_put > self.retransmit_ns:
+                    for pub, key, data in self._pending:
+                        pub.put(data)
+                        self.counters.sent[key] += 1
+                    self.counters.sent["retransmits"] += 1
+                    self._last_put = time.perf_counter_ns()
+                    log.info("no act for %.0f ms: re-sent the visions of the pending decision",
+                             self.retransmit_ns / 1e6)
+
+    def _changed(self, world: World, i: int, old: tuple[int, int]) -> list[int]:
+        """Rovers whose reported state changes with rover i's decision: i, and those that see i come or go."""
+        new = tuple(world.positions[i].tolist())
+        if new == old:
+            return [i]
+        n = self.cfg.vision_radius
+        out = []
+        for j, (r, c) in enumerate(world.positions.tolist()):
+            if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n:
+                out.append(j)
+        return out
+
+    # ---- an episode ----------------------------------------------------------------------
+    def run_episode(self, episode: int, seed: int) -> None:
+        cfg, keys, counters, limits = self.cfg, self.keys, self.counters, self.limits
+        world = World.from_seed(cfg, seed)
+        m = world.map
+        t_start = time.perf_counter()
+        did0 = did = self.next_did
+        self._put("map", keys.map, "map", wire.NO_DECISION,
+                  {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
+                   "grid": m.grid.astype(np.int8).tobytes(), "starts": m.starts.tolist(), "mines": m.mines.tolist(),
+                   "blender": m.blender.tolist(), "zone_radius": m.zone_radius, "hash": m.hash()})
+        self._put("start", keys.start, "start", did0,
+                  {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name, "config": cfg.to_dict(),
+                   "map_hash": m.hash(), "n_rovers": cfg.n_rovers})
+        log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
+        t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, episode, DONE_RUNNING)
+        parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+        while True:
+            sample = self.act_sub.recv()
+            key = str(sample.key_expr)
+            i = keys.rover_of(key)
+            if i is None or i >= cfg.n_rovers:
+                counters.drop(key, "unknown_rover", "no such rover in this run")
+                continue
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "act", limits)
+            except WireError as e:
+                counters.drop(key, e)
+                continue
+            counters.recv["act"] += 1
+            b = msg.body
+            if b["rover"] != i:
+                counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
+            elif msg.did == did - 1 and did > did0:
+                counters.duplicates["act"] += 1  # a re-sent act for the decision just applied
+            elif msg.did < did:
+                counters.drop(key, "stale", f"decision {msg.did} < pending {did}")
+            elif msg.did > did:
+                counters.drop(key, "future", f"decision {msg.did} > pending {did}")
+            elif i != world.turn:
+                counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
+            else:
+                response_us = (time.perf_counter_ns() - t_pub) // 1000
+                old = tuple(world.positions[i].tolist())
+                res = world.step(b["action"])
+                done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
+                t_pub = self._publish_visions(world, self._changed(world, i, old), did + 1, episode, done)
+                for name in ("policy_us", "coord_us", "rover_us"):
+                    parts[name].append(b[name])
+                parts["response_us"].append(response_us)
+                self._put("event", keys.event, "event", did,
+                          {"episode": episode, "t": world.t - 1, "rover": i, "action": b["action"],
+                           "event": int(res.event), "entered": res.entered_zone, "reward": res.reward,
+                           "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
+                           "arrived": world.arrived.tolist(), "turn": world.turn, "terminated": world.terminated,
+                           "truncated": world.truncated, "response_us": response_us, "policy_us": b["policy_us"],
+                           "coord_us": b["coord_us"], "rover_us": b["rover_us"]})
+                did += 1
+                if done != DONE_RUNNING:
+                    break
+        self.next_did = did + 1  # the final visions carried `did`; no decision ever uses it
+        wall_ms = (time.perf_counter() - t_start) * 1e3
+        self._put("result", keys.result, "result", wire.NO_DECISION,
+                  {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(),
+                   "response": {**parts, "summary": summarize_us(parts["response_us"])}, "wall_ms": wall_ms})
+        log.info("episode %d done: %s in %d decisions, %.0f ms", episode,
+                 "success" if world.terminated else "truncated", world.t, wall_ms)
+
+    def serve(self, start_timeout: float) -> None:
+        """Answer control messages until `exit`."""
+        self.node.presence.wait_for(self.expect, start_timeout, ROLE)
+        while True:
+            sample = self.control_sub.recv()
+            key = str(sample.key_expr)
+            try:
+                msg = wire.decode(sample.payload.to_bytes(), "control")
+            except WireError as e:
+                self.counters.drop(key, e)
+                continue
+            self.counters.recv["control"] += 1
+            op = msg.body["op"]
+            if op == "episode":
+                self.run_episode(msg.body["episode"], msg.body["seed"])
+            elif op == "finish":
+                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION,
+                          {"role": ROLE, "counters": self.counters.snapshot()})
+            else:
+                return
+
+
+def add_run_args(p: argparse.ArgumentParser) -> None:
+    """What every fleet process must agree on."""
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
+    p.add_argument("--expect-recorder", action="store_true", help="wait for the recorder before sending anything")
+    p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other processes")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("world", help="run the world server process", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    add_run_args(p)
+    p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--retransmit-ms", type=float, default=1000.0, help="re-send visions after this long without an act")
+    add_zenoh_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    setup_logging(args.verbose)
+    install_shutdown_handlers()
+    node = None
+    try:
+        cfg = run_config(args.preset, args.rovers, args.max_decisions)
+        node = Node(args, ROLE, listen_default=[DEFAULT_ENDPOINT], connect_default=[])
+        expect = [rover_role(i) for i in range(cfg.n_rovers)] + ["coordinator"] + (["recorder"] if args.expect_recorder else [])
+        server = WorldServer(node, cfg, args.preset, expect, args.retransmit_ms / 1e3)
+        node.announce()
+        print(f"READY {ROLE}", flush=True)
+        server.serve(args.start_timeout)
+    except (SessionError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Shutdown as s:
+        log.info("shutting down on %s", s)
+    finally:
+        if node is not None:
+            node.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m worldsim.server", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

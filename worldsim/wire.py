@@ -1,0 +1,401 @@
+"""The wire: key expressions, message kinds, msgpack encoding and validation (SPEC §6).
+
+This module is the only place that spells a key expression or a message field.
+Every message is a msgpack map ``{v, k, d, t, s, b}``: schema version, kind,
+decision id (-1 where a message belongs to no decision), sender wall-clock time
+in ns (the MCAP publish time; never used to measure latency, which the world
+measures on its own clock), sender role, body. Receivers call `decode`, which
+raises `WireError` with a short reason code; `Counters` counts and rate-limits
+the log so that no input, however bad, stops a process.
+
+Key expressions, under one per-run prefix P (default ``lunar/<run>``)::
+
+    P/rover/<i>/vision   world -> rover i       its local vision and sensed state
+    P/rover/<i>/obs      rover i -> coordinator  what rover i reports
+    P/rover/<i>/cmd      coordinator -> rover i  the action for decision d
+    P/rover/<i>/act      rover i -> world        the action, forwarded
+    P/world/start        world: an episode begins (config, seed, first decision id)
+    P/world/map          world: the full map (read only for policies with needs_full_map)
+    P/world/event        world: one applied decision and the state after it
+    P/world/result       world: an episode's metrics and response times
+    P/coord/control      coordinator: episode / finish / exit
+    P/stats/<role>       every process: its counters, on finish
+    P/alive/<role>       liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
+"""
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import msgpack
+
+SCHEMA_VERSION = 1
+MESSAGE_ENCODING = "msgpack"  # MCAP well-known message encoding
+ZENOH_ENCODING = "application/msgpack"
+NO_DECISION = -1
+N_ACTIONS = 7  # worldsim.engine.Action; repeated here so that the rover process needs no numpy
+N_EVENTS = 8  # worldsim.engine.Event
+DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
+CONTROL_OPS = ("episode", "finish", "exit")
+
+log = logging.getLogger("lunarfleet.wire")
+
+
+class WireError(ValueError):
+    """A message that does not fit; `reason` is a short code for counting, `detail` says why."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason, self.detail = reason, detail
+
+
+class Msg(NamedTuple):
+    kind: str
+    did: int
+    ts: int  # sender wall clock, ns since the epoch
+    sender: str
+    body: dict[str, Any]
+
+
+# ---- key expressions ---------------------------------------------------------------------
+_PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
+
+
+def default_prefix(run: str) -> str:
+    return f"lunar/{run}"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Every key expression of one run, built from its prefix."""
+
+    prefix: str
+
+    def __post_init__(self) -> None:
+        if not _PREFIX_RE.match(self.prefix):
+            raise ValueError(f"key prefix {self.prefix!r} is invalid: use chunks of [A-Za-z0-9_.-] separated by '/' "
+                             "(no wildcards, no leading or trailing '/')")
+
+    def rover(self, i: int | str, leaf: str) -> str:
+        return f"{self.prefix}/rover/{i}/{leaf}"
+
+    def vision(self, i: int) -> str:
+        return self.rover(i, "vision")
+
+    def obs(self, i: int) -> str:
+        return self.rover(i, "obs")
+
+    def cmd(self, i: int) -> str:
+        return self.rover(i, "cmd")
+
+    def act(self, i: int) -> str:
+        return self.rover(i, "act")
+
+    def rover_inbox(self, i: int) -> str:
+        """What rover i subscribes to (its vision and cmd; it declares with allowed_origin=REMOTE)."""
+        return self.rover(i, "*")
+
+    @property
+    def all_obs(self) -> str:
+        return self.rover("*", "obs")
+
+    @property
+    def all_act(self) -> str:
+        return self.rover("*", "act")
+
+    @property
+    def start(self) -> str:
+        return f"{self.prefix}/world/start"
+
+    @property
+    def map(self) -> str:
+        return f"{self.prefix}/world/map"
+
+    @property
+    def event(self) -> str:
+        return f"{self.prefix}/world/event"
+
+    @property
+    def result(self) -> str:
+        return f"{self.prefix}/world/result"
+
+    @property
+    def control(self) -> str:
+        return f"{self.prefix}/coord/control"
+
+    def stats(self, role: str) -> str:
+        return f"{self.prefix}/stats/{role}"
+
+    @property
+    def all_stats(self) -> str:
+        return f"{self.prefix}/stats/**"
+
+    def alive(self, role: str) -> str:
+        return f"{self.prefix}/alive/{role}"
+
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def role_of_alive(self, key: str) -> str | None:
+        head = f"{self.prefix}/alive/"
+        return key[len(head):] if key.startswith(head) else None
+
+    def rover_of(self, key: str) -> int | None:
+        """The rover id in P/rover/<i>/..., or None if the key has no (decimal) rover id."""
+        head = f"{self.prefix}/rover/"
+        if not key.startswith(head):
+            return None
+        part = key[len(head):].split("/", 1)[0]
+        return int(part) if part.isdigit() and len(part) < 7 else None
+
+    def kind_of(self, key: str) -> str | None:
+        """The message kind a key carries (None for keys outside the schema)."""
+        if not key.startswith(self.prefix + "/"):
+            return None
+        rest = key[len(self.prefix) + 1:].split("/")
+        if len(rest) == 3 and rest[0] == "rover" and rest[2] in ("vision", "obs", "cmd", "act"):
+            return rest[2]
+        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result"):
+            return rest[1]
+        if rest == ["coord", "control"]:
+            return "control"
+        if rest[0] == "stats" and len(rest) >= 2:
+            return "stats"
+        if rest[0] == "alive" and len(rest) >= 2:
+            return "liveliness"
+        return None
+
+
+def rover_role(i: int) -> str:
+    return f"rover/{i}"
+
+
+# ---- schemas -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Limits:
+    """The run's sizes, against which values are range-checked (None: unchecked)."""
+
+    n_rovers: int | None = None
+    height: int | None = None
+    width: int | None = None
+    vision_len: int | None = None
+
+    @classmethod
+    def of(cls, n_rovers: int, height: int, width: int, vision_radius: int) -> "Limits":
+        s = 2 * vision_radius + 1
+        return cls(n_rovers, height, width, 5 * s * s)
+
+
+@dataclass(frozen=True)
+class F:
+    """One body field: its type, and bounds (ints or a Limits attribute name; hi is exclusive)."""
+
+    type: str  # int | float | bool | str | bytes | map | cell | cells | ints | bools
+    lo: int | None = None
+    hi: int | str | None = None
+    size: int | str | None = None  # length of bytes / list fields
+    doc: str = ""
+
+
+_ROVER = F("int", 0, "n_rovers", doc="rover id")
+_COUNT = F("int", 0, None)
+_US = F("int", 0, None, doc="microseconds")
+_STATE_FIELDS = {
+    "rover": _ROVER, "episode": _COUNT, "t": F("int", 0, None, doc="decision index in the episode"),
+    "turn": F("int", 0, "n_rovers", doc="rover whose turn it is"), "pos": F("cell", doc="(row, col)"),
+    "carrying": F("bool"), "mine": F("cell", doc="own mine (row, col)"), "blender": F("cell"),
+    "vision": F("bytes", size="vision_len", doc="int8 (5, 2n+1, 2n+1) window, C order"),
+    "updated": F("ints", 0, "n_rovers", doc="rovers whose state is (re)sent for this decision"),
+    "done": F("int", 0, 3, doc="0 running, 1 success, 2 truncated"),
+}
+SCHEMAS: dict[str, dict[str, F]] = {
+    "vision": _STATE_FIELDS,
+    "obs": _STATE_FIELDS,
+    "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
+            "guard": F("bool", doc="the blender synchroniser replaced the policy's action")},
+    "act": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
+            "rover_us": _US, "guard": F("bool")},
+    "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
+              "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
+              "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),
+              "arrived": F("bools", size="n_rovers"), "turn": F("int", 0, "n_rovers"), "terminated": F("bool"),
+              "truncated": F("bool"), "response_us": _US, "policy_us": _US, "coord_us": _US, "rover_us": _US},
+    "start": {"episode": _COUNT, "seed": _COUNT, "did0": _COUNT, "preset": F("str"), "config": F("map"),
+              "map_hash": F("str"), "n_rovers": F("int", 1, None)},
+    "map": {"episode": _COUNT, "seed": _COUNT, "height": F("int", 1, None), "width": F("int", 1, None),
+            "grid": F("bytes", doc="int8 (H, W) terrain, C order"), "starts": F("cells"), "mines": F("cells"),
+            "blender": F("cell"), "zone_radius": _COUNT, "hash": F("str")},
+    "result": {"episode": _COUNT, "seed": _COUNT, "metrics": F("map"), "response": F("map"),
+               "wall_ms": F("float")},
+    "control": {"op": F("str"), "episode": _COUNT, "seed": _COUNT},
+    "stats": {"role": F("str"), "counters": F("map")},
+    "liveliness": {"key": F("str"), "alive": F("bool")},
+}
+KINDS = tuple(SCHEMAS)
+
+
+def _bound(b: int | str | None, limits: Limits) -> int | None:
+    return getattr(limits, b) if isinstance(b, str) else b
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _check_cell(name: str, x: Any, limits: Limits) -> None:
+    if not (isinstance(x, list) and len(x) == 2 and _is_int(x[0]) and _is_int(x[1])):
+        raise WireError("bad_type", f"{name} must be [row, col] integers, got {x!r:.60}")
+    h, w = limits.height, limits.width
+    if x[0] < 0 or x[1] < 0 or (h is not None and x[0] >= h) or (w is not None and x[1] >= w):
+        raise WireError("out_of_range", f"{name}={x} is off the {h}x{w} grid")
+
+
+def _check_field(name: str, f: F, x: Any, limits: Limits) -> None:
+    t = f.type
+    if t in ("int", "float"):
+        ok = _is_int(x) if t == "int" else (isinstance(x, (int, float)) and not isinstance(x, bool))
+        if not ok:
+            raise WireError("bad_type", f"{name} must be {t}, got {type(x).__name__}")
+        lo, hi = f.lo, _bound(f.hi, limits)
+        if (lo is not None and x < lo) or (hi is not None and x >= hi):
+            raise WireError("unknown_rover" if f is _ROVER else "out_of_range", f"{name}={x} not in [{lo}, {hi})")
+    elif t in ("bool", "str", "bytes", "map"):
+        if not isinstance(x, {"bool": bool, "str": str, "bytes": bytes, "map": dict}[t]):
+            raise WireError("bad_type", f"{name} must be {t}, got {type(x).__name__}")
+    elif t == "cell":
+        _check_cell(name, x, limits)
+    elif t in ("cells", "ints", "bools"):
+        if not isinstance(x, list):
+            raise WireError("bad_type", f"{name} must be a list, got {type(x).__name__}")
+        for j, e in enumerate(x):
+            if t == "cells":
+                _check_cell(f"{name}[{j}]", e, limits)
+            elif t == "bools" and not isinstance(e, bool):
+                raise WireError("bad_type", f"{name}[{j}] must be bool")
+            elif t == "ints":
+                _check_field(f"{name}[{j}]", F("int", f.lo, f.hi), e, limits)
+    size = _bound(f.size, limits)
+    if size is not None and len(x) != size:
+        raise WireError("bad_size", f"{name} has length {len(x)}, expected {size}")
+
+
+def validate(kind: str, body: Any, limits: Limits = Limits()) -> None:
+    """Raise WireError unless body fits the schema of kind (extra fields are refused too)."""
+    if not isinstance(body, dict):
+        raise WireError("bad_type", f"body must be a map, got {type(body).__name__}")
+    schema = SCHEMAS[kind]
+    if len(body) != len(schema):
+        extra = sorted(set(map(str, body)) - set(schema))
+        missing = sorted(set(schema) - set(body))
+        raise WireError("bad_fields", f"{kind}: missing {missing}, unexpected {extra}")
+    for name, f in schema.items():
+        if name not in body:
+            raise WireError("bad_fields", f"{kind}: missing {name}")
+        _check_field(name, f, body[name], limits)
+    if kind == "map" and len(body["grid"]) != body["height"] * body["width"]:
+        raise WireError("bad_size", f"grid has {len(body['grid'])} cells, expected height*width")
+    if kind == "control" and body["op"] not in CONTROL_OPS:
+        raise WireError("out_of_range", f"op={body['op']!r:.30} not in {CONTROL_OPS}")
+
+
+# ---- encoding ------------------------------------------------------------------------------
+def encode(kind: str, did: int, body: dict[str, Any], sender: str) -> bytes:
+    """The wire bytes of one message (not validated: senders build bodies from typed state)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "k": kind, "d": did, "t": time.time_ns(), "s": sender, "b": body},
+                         use_bin_type=True)
+
+
+def decode_header(data: bytes) -> tuple[str, int, int, str, Any]:
+    """(kind, did, ts, sender, body) of any well-formed envelope; WireError otherwise."""
+    try:
+        m = msgpack.unpackb(data, raw=False)
+    except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
+        raise WireError("not_msgpack", f"{type(e).__name__}: {e}"[:120]) from None
+    if not isinstance(m, dict) or set(m) != {"v", "k", "d", "t", "s", "b"}:
+        raise WireError("bad_envelope", f"expected a map with keys v,k,d,t,s,b, got {str(m)[:80]}")
+    if m["v"] != SCHEMA_VERSION:
+        raise WireError("bad_version", f"schema version {m['v']!r:.20}, expected {SCHEMA_VERSION}")
+    if not (isinstance(m["k"], str) and _is_int(m["d"]) and _is_int(m["t"]) and isinstance(m["s"], str)):
+        raise WireError("bad_envelope", "k must be str, d and t int, s str")
+    if m["d"] < NO_DECISION:
+        raise WireError("out_of_range", f"decision id {m['d']} < {NO_DECISION}")
+    return m["k"], m["d"], m["t"], m["s"], m["b"]
+
+
+def decode(data: bytes, expect: str, limits: Limits = Limits()) -> Msg:
+    """Decode and validate a message of kind `expect`; WireError(reason) if it does not fit."""
+    kind, did, ts, sender, body = decode_header(data)
+    if kind != expect:
+        raise WireError("wrong_kind", f"got kind {kind!r:.30} where {expect!r} belongs")
+    validate(kind, body, limits)
+    return Msg(kind, did, ts, sender, body)
+
+
+def json_schema(kind: str) -> dict[str, Any]:
+    """JSON Schema of a kind's decoded envelope, for the MCAP schema records."""
+    json_types = {"int": {"type": "integer"}, "float": {"type": "number"}, "bool": {"type": "boolean"},
+                  "str": {"type": "string"}, "map": {"type": "object"},
+                  "bytes": {"type": "string", "contentEncoding": "base64", "description": "msgpack bin"},
+                  "cell": {"type": "array", "items": {"type": "integer"}, "minItems": 2, "maxItems": 2}}
+    json_types["cells"] = {"type": "array", "items": json_types["cell"]}
+    json_types["ints"] = {"type": "array", "items": {"type": "integer"}}
+    json_types["bools"] = {"type": "array", "items": {"type": "boolean"}}
+    props = {}
+    for name, f in SCHEMAS[kind].items():
+        p = dict(json_types[f.type])
+        if f.type == "int" and f.lo is not None:
+            p["minimum"] = f.lo
+        if f.doc:
+            p["description"] = f.doc
+        props[name] = p
+    body = {"type": "object", "properties": props, "required": list(props), "additionalProperties": False}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": f"lunarfleet.{kind}",
+            "type": "object", "required": ["v", "k", "d", "t", "s", "b"],
+            "properties": {"v": {"const": SCHEMA_VERSION}, "k": {"const": kind},
+                           "d": {"type": "integer", "minimum": NO_DECISION, "description": "decision id"},
+                           "t": {"type": "integer", "description": "sender wall clock, ns since the epoch"},
+                           "s": {"type": "string", "description": "sender role"}, "b": body}}
+
+
+# ---- counting ------------------------------------------------------------------------------
+class Counters:
+    """What a process received, sent, dropped (by reason) and handled as duplicates.
+
+    Logging is rate-limited per reason (the first few, then every 1000th), so garbage
+    floods cost counts, not log lines.
+    """
+
+    LOG_FIRST = 5
+
+    def __init__(self, role: str):
+        self.role = role
+        self.recv: Counter[str] = Counter()
+        self.sent: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.duplicates: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._log = logging.getLogger(f"lunarfleet.{role.replace('/', '')}")
+
+    def drop(self, key: str, err: WireError | str, detail: str = "") -> None:
+        reason = err.reason if isinstance(err, WireError) else err
+        detail = err.detail if isinstance(err, WireError) else detail
+        with self._lock:
+            self.dropped[reason] += 1
+            n = self.dropped[reason]
+        if n <= self.LOG_FIRST or n % 1000 == 0:
+            self._log.warning("dropped message on %s: %s %s (%d so far)", key, reason, detail, n)
+
+    def snapshot(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            return {"recv": dict(self.recv), "sent": dict(self.sent), "dropped": dict(self.dropped),
+                    "duplicates": dict(self.duplicates)}

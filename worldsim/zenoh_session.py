@@ -1,0 +1,246 @@
+"""Zenoh session setup for every fleet process: the flags Zenoh's own tools take, the
+shipped JSON5 configs, clear errors at start, liveliness, and clean shutdown.
+
+Flags (as in zenoh's examples): -m/--mode, -e/--connect, -l/--listen, -c/--config,
+--cfg KEY:VALUE (VALUE is JSON5), --no-multicast-scouting. Without -c, the shipped
+config for the mode is used (`zenoh_configs/{peer,client,router}.json5`); `-c NAME`
+also accepts those names. Run `python -m worldsim.zenoh_session -l tcp/0.0.0.0:7447`
+(or `lunarfleet router`) for a router in a Python session.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import json5
+import zenoh
+
+from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
+
+CONFIG_DIR = Path(__file__).with_name("zenoh_configs")
+SHIPPED = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5"}
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the world server's (or router's) listen endpoint by default
+
+log = logging.getLogger("lunarfleet.zenoh")
+
+
+class SessionError(RuntimeError):
+    """A Zenoh config or connection problem at start; the message says what to fix."""
+
+
+class Shutdown(Exception):
+    """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit')."""
+
+
+def install_shutdown_handlers() -> None:
+    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too."""
+    def handler(signum, _frame):
+        raise Shutdown(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def request_shutdown() -> None:
+    """From any thread: make the main thread raise Shutdown (as SIGTERM does)."""
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def setup_logging(verbose: int = 0) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+
+
+def add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("-m", "--mode", choices=("peer", "client", "router"), help="session mode (default: the config's; peer)")
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help=f"endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT} except for the world server)")
+    g.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable)")
+    g.add_argument("-c", "--config", metavar="FILE", help="JSON5 config file, or a shipped one: " + ", ".join(SHIPPED))
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="set a config key to a JSON5 value, e.g. --cfg transport/link/tx/lease:3000 (repeatable)")
+    g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting (off by default)")
+    g.add_argument("--run", default="default", help="run name; keys live under lunar/<run>")
+    g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+
+
+def prefix_of(args: argparse.Namespace) -> str:
+    return args.prefix or default_prefix(args.run)
+
+
+def _load_config_text(name: str) -> tuple[str, str]:
+    path = Path(name)
+    if not path.exists() and name in SHIPPED:
+        path = CONFIG_DIR / SHIPPED[name]
+    if not path.exists():
+        raise SessionError(f"Zenoh config file {name!r} not found (shipped configs: {', '.join(SHIPPED)})")
+    text = path.read_text()
+    try:
+        json5.loads(text)
+    except ValueError as e:
+        raise SessionError(f"Zenoh config {path} is not valid JSON5: {e}") from None
+    return str(path), text
+
+
+def build_config(args: argparse.Namespace, listen_default: Iterable[str] = (),
+                 connect_default: Iterable[str] = ()) -> zenoh.Config:
+    """The session config from the flags; defaults apply only where neither -c nor the flag sets them."""
+    mode = args.mode or "peer"
+    path, text = _load_config_text(args.config or mode)
+    try:
+        conf = zenoh.Config.from_json5(text)
+    except zenoh.ZError as e:
+        raise SessionError(f"Zenoh refused config {path}: {e}") from None
+
+    def insert(key: str, value: str, origin: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as e:
+            raise SessionError(f"cannot set Zenoh config {key} = {value} ({origin}): {e}") from None
+
+    if args.mode:
+        insert("mode", json.dumps(args.mode), "--mode")
+    listen = args.listen or ([] if args.config else list(listen_default))
+    if listen:
+        insert("listen/endpoints", json.dumps(listen), "--listen")
+    connect = args.connect or ([] if args.config or mode == "router" else list(connect_default))
+    if connect:
+        insert("connect/endpoints", json.dumps(connect), "--connect")
+    if args.no_multicast_scouting:
+        insert("scouting/multicast/enabled", "false", "--no-multicast-scouting")
+    for kv in args.cfg:
+        key, sep, value = kv.partition(":")
+        if not sep or not key:
+            raise SessionError(f"--cfg {kv!r}: expected KEY:VALUE with a JSON5 VALUE, e.g. mode:\"client\"")
+        try:
+            json5.loads(value)
+        except ValueError as e:
+            raise SessionError(f"--cfg {kv!r}: VALUE is not valid JSON5: {e}") from None
+        insert(key, value, "--cfg")
+    return conf
+
+
+def open_session(conf: zenoh.Config, role: str) -> zenoh.Session:
+    """zenoh.open with an error that names the endpoints when they cannot be reached."""
+    zenoh.try_init_log_from_env()
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        endpoints = conf.get_json("connect/endpoints")
+        raise SessionError(f"{role}: cannot open the Zenoh session (connect endpoints {endpoints}): {e}. "
+                           "Is the world server (or router) running and listening there?") from None
+
+
+class Presence:
+    """Liveliness of the run's processes: who is up, waiting for some, reporting losses."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys,
+                 on_change: Callable[[str, bool], None] | None = None):
+        self.keys, self.alive, self._on_change = keys, set(), on_change
+        self.seen: set[str] = set()
+        self._cond = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(keys.all_alive, self._sample, history=True)
+
+    def _sample(self, sample: zenoh.Sample) -> None:
+        role = self.keys.role_of_alive(str(sample.key_expr))
+        if role is None:
+            return
+        up = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            (self.alive.add if up else self.alive.discard)(role)
+            if up:
+                self.seen.add(role)
+            self._cond.notify_all()
+        if self._on_change:
+            self._on_change(role, up)
+
+    def wait_for(self, roles: Iterable[str], timeout: float, who: str) -> None:
+        """Block until every role's token is seen; SessionError naming the missing ones otherwise."""
+        roles = set(roles)
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not roles <= self.alive:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = sorted(roles - self.alive)
+                    raise SessionError(f"{who}: waited {timeout:.0f} s for {', '.join(missing)} to come up on "
+                                       f"{self.keys.all_alive}; check that they run with the same --run/--prefix "
+                                       "and can reach each other's endpoints")
+                self._cond.wait(min(left, 0.5))
+
+
+class Node:
+    """One fleet process on Zenoh: its session, keys, counters, liveliness token and publishers."""
+
+    def __init__(self, args: argparse.Namespace, role: str, listen_default: Iterable[str] = (),
+                 connect_default: Iterable[str] = (DEFAULT_ENDPOINT,),
+                 on_presence: Callable[[str, bool], None] | None = None):
+        self.role = role
+        self.keys = Keys(prefix_of(args))
+        self.conf = build_config(args, listen_default, connect_default)
+        self.session = open_session(self.conf, role)
+        self.counters = Counters(role)
+        self.presence = Presence(self.session, self.keys, on_presence)
+        self._token: zenoh.LivelinessToken | None = None
+
+    def publisher(self, key: str) -> zenoh.Publisher:
+        return self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
+
+    def announce(self) -> None:
+        """Declare this process's liveliness token: do it after declaring the subscribers, so that
+        whoever sees the token has seen them too (declarations travel in order)."""
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
+
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+        self.session.close()
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """A Zenoh router in a Python session, until SIGINT / SIGTERM."""
+    setup_logging(args.verbose)
+    install_shutdown_handlers()
+    args.mode = "router"
+    try:
+        conf = build_config(args, listen_default=[DEFAULT_ENDPOINT])
+        session = open_session(conf, "router")
+    except SessionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"router {session.zid()} listening on {conf.get_json('listen/endpoints')}", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except Shutdown:
+        pass
+    session.close()
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="run a Zenoh router (Python session in router mode) for multi-host fleets",
+                       description=run_router.__doc__)
+    add_zenoh_args(p)
+    p.set_defaults(func=run_router)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m worldsim.zenoh_session", description=run_router.__doc__)
+    add_zenoh_args(p)
+    return run_router(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -10,6 +10,7 @@ import sys
 SUBCOMMAND_MODULES = [
     "coordinator.demo",
     "policies.train",
+    "policies.evaluate",
     "coordinator.dem_cli",
 ]
 

@@ -44,7 +44,7 @@ def belief_size(cfg: WorldConfig) -> int:
 
 
 @numba.njit(cache=True)
-def _cost_to_go(cost: np.ndarray, goals: np.ndarray, n_goals: int) -> np.ndarray:
+def cost_to_go(cost: np.ndarray, goals: np.ndarray, n_goals: int) -> np.ndarray:
     """Dijkstra from the goal cells; moving onto cell c costs cost[c] (inf: impassable)."""
     h, w = cost.shape
     dist = np.full((h, w), np.inf)
@@ -191,7 +191,7 @@ def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: 
             ng = 1
         if cost[pr, pc] == np.inf:
             cost[pr, pc] = STEP_COST_FREE
-        dist = _cost_to_go(cost, goals, ng)
+        dist = cost_to_go(cost, goals, ng)
         best = np.inf
         q = np.full(4, np.inf)
         for m in range(4):

@@ -1,0 +1,137 @@
+"""Evaluation on the map suites: `lunarfleet eval`.
+
+Any policy, by name or checkpoint, plays each map of the suite in the scalar engine;
+the world computes the metrics, the evaluator only times the policy: calculating
+duration = wall time of all the policy's work in the episode (its planning included),
+responding duration = wall time until its first action exists (the paper's Fig. 20).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
+from worldsim.engine import World
+from worldsim.maps import generate
+
+from .base import Policy
+from .registry import known_policies, load_policy
+
+SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
+PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
+PAPER_TABLE6 = {  # paper Table 6, 200 validation maps, 2 rovers: mean (std); success 91.5% (RL)
+    "RL (paper)": {"success": 0.915, "path_length": (50.68, 15.46), "small_crossings": (4.96, 2.71),
+                   "near_large": (19.47, 10.54), "calculating_ms": (14.08, 4.36), "responding_ms": (0.25, 0.006)},
+    "MA-A* (paper)": {"success": None, "path_length": (55.26, 14.05), "small_crossings": (8.64, 3.59),
+                      "near_large": (24.44, 16.47), "calculating_ms": (6640.72, 812.75),
+                      "responding_ms": (3435.64, 657.75)},
+}
+
+
+def run_episode(policy: Policy, cfg, seed: int) -> dict:
+    world = World(cfg, generate(cfg, seed))
+    t0 = time.perf_counter()
+    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
+    calc = time.perf_counter() - t0
+    first_action_s = None
+    act_times = []
+    actions = []
+    while not world.done:
+        obs = world.observe()
+        t = time.perf_counter()
+        a = policy.act(obs)
+        dt = time.perf_counter() - t
+        act_times.append(dt)
+        calc += dt
+        if first_action_s is None:
+            first_action_s = calc
+        actions.append(int(a))
+        world.step(a)
+    m = world.metrics.to_dict()
+    # responding: a planner's first action needs its whole plan; a reactive policy answers per decision
+    responding = first_action_s if policy.needs_full_map else statistics.median(act_times)
+    return {"seed": seed, "map_hash": world.map.hash(), **m, "calculating_ms": calc * 1e3,
+            "responding_ms": responding * 1e3, "decision_p50_ms": statistics.median(act_times) * 1e3,
+            "actions": actions}
+
+
+def summarize(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r["success"]]
+    out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0}
+    for k in PATH_ROWS + ("crashes", "blocked", "waits", "arrival_spread", "decisions"):
+        vals = [r[k] for r in ok]
+        out[k] = (float(np.mean(vals)), float(np.std(vals))) if vals else (float("nan"), float("nan"))
+    return out
+
+
+def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True) -> dict:
+    cfg = preset(preset_name)
+    policy = load_policy(policy_name)
+    run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
+    rows = [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=f"eval {policy_name}", disable=not progress)]
+    return {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
+            "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summarize(rows), "episodes": rows,
+            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
+
+
+def format_table(results: list[dict], with_paper: bool = True) -> str:
+    cols = [r["policy"] for r in results] + (list(PAPER_TABLE6) if with_paper else [])
+    lines = ["| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+
+    def cell(v):
+        if v is None:
+            return "—"
+        if isinstance(v, (tuple, list)):
+            return f"{v[0]:.2f} ({v[1]:.2f})"
+        return f"{100 * v:.1f}%"
+
+    for k in ("success",) + PATH_ROWS:
+        vals = [r["summary"][k] for r in results] + ([PAPER_TABLE6[p][k] for p in PAPER_TABLE6] if with_paper else [])
+        lines.append(f"| {k} | " + " | ".join(cell(v) for v in vals) + " |")
+    return "\n".join(lines)
+
+
+def parse_seeds(text: str) -> range:
+    try:
+        a, b = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: expected A:B (B exclusive), e.g. 1000:1200") from None
+    if b <= a or a < 0:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: need 0 <= A < B")
+    return range(a, b)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a policy on a map suite and print a Table-6-style summary",
+                       description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--policy", default="rainbow", help=f"a name ({', '.join(known_policies())}) or a checkpoint path")
+    p.add_argument("--suite", choices=sorted(SUITES), default="validation")
+    p.add_argument("--seeds", type=parse_seeds, help="map seeds A:B instead of the suite")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--json", type=Path, help="write the summary and one row per episode here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    seeds = args.seeds if args.seeds is not None else SUITES[args.suite]
+    try:
+        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"lunarfleet eval: {e}", file=sys.stderr)
+        return 2
+    res["suite"] = None if args.seeds is not None else args.suite
+    print(format_table([res], with_paper=args.preset == "paper"))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=1))
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,85 @@
+"""A trained Rainbow checkpoint behind the Policy interface, with a NumPy forward pass.
+
+Evaluation uses the noisy layers' mean weights, so the policy is deterministic; the
+forward pass runs in NumPy (float32) because torch's per-call overhead alone exceeds the
+0.1 ms decision-latency budget at batch 1.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from worldsim.config import WorldConfig
+from worldsim.maps import Map
+
+from . import checkpoint
+from .belief import BeliefTracker, belief_size
+from .checkpoint import CheckpointError
+
+# What a checkpoint must match in the world it is asked to play
+_WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
+
+
+class RainbowPolicy:
+    needs_full_map = False
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        ck = checkpoint.load(self.path)
+        self.meta = ck
+        self.world = ck["world_config"]
+        self.observation = ck["rainbow_config"].get("observation", "paper")
+        self.name = f"rainbow:{self.path.name}"
+        sd = {k: v.numpy().astype(np.float32) for k, v in ck["state_dict"].items()}
+        hidden = list(ck["rainbow_config"]["hidden"])
+        try:
+            self.layers = [(sd[f"trunk.{2 * k}.weight"].T.copy(), sd[f"trunk.{2 * k}.bias"]) for k in range(len(hidden))]
+            self.w_v, self.b_v = sd["value.weight_mu"].T.copy(), sd["value.bias_mu"]
+            self.w_a, self.b_a = sd["advantage.weight_mu"].T.copy(), sd["advantage.bias_mu"]
+        except KeyError as e:
+            raise CheckpointError(f"{self.path}: network lacks layer {e} for hidden sizes {hidden}") from None
+        if self.layers[0][0].shape[0] != ck["obs_size"]:
+            raise CheckpointError(f"{self.path}: first layer takes {self.layers[0][0].shape[0]} inputs but the "
+                                  f"checkpoint says obs_size={ck['obs_size']}")
+        self.atoms = self.w_v.shape[1]
+        self.n_actions = self.w_a.shape[1] // self.atoms
+        rc = ck["rainbow_config"]
+        self.support = np.linspace(rc["v_min"], rc["v_max"], rc["atoms"]).astype(np.float32)
+        self.tracker: BeliefTracker | None = None
+
+    def check_world(self, cfg: WorldConfig) -> None:
+        """Refuse a world this checkpoint was not trained for, naming the mismatch."""
+        for key in _WORLD_KEYS:
+            if getattr(cfg, key) != self.world[key]:
+                raise CheckpointError(f"{self.path}: trained for {key}={self.world[key]} but the world has "
+                                      f"{key}={getattr(cfg, key)}")
+        want = belief_size(cfg) if self.observation == "belief" else None
+        if want is not None and want != self.meta["obs_size"]:
+            raise CheckpointError(f"{self.path}: obs_size {self.meta['obs_size']} does not fit this world ({want})")
+
+    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+        self.check_world(cfg)
+        if self.observation == "belief":
+            if self.tracker is None or self.tracker.cfg != cfg:
+                self.tracker = BeliefTracker(cfg, 1)
+            self.tracker.reset()
+
+    def q_values(self, feats: np.ndarray) -> np.ndarray:
+        x = feats
+        for w, b in self.layers:
+            x = np.maximum(x @ w + b, 0.0)
+        v = (x @ self.w_v + self.b_v).reshape(-1, 1, self.atoms)
+        a = (x @ self.w_a + self.b_a).reshape(-1, self.n_actions, self.atoms)
+        logits = v + a - a.mean(axis=1, keepdims=True)
+        logits -= logits.max(axis=2, keepdims=True)
+        p = np.exp(logits)
+        return (p * self.support).sum(axis=2) / p.sum(axis=2)
+
+    def act(self, obs: np.ndarray) -> int:
+        o = obs.reshape(1, -1).astype(np.float32, copy=False)
+        feats = self.tracker.features(o) if self.tracker is not None else o
+        a = int(np.argmax(self.q_values(feats)[0]))
+        if self.tracker is not None:
+            self.tracker.record_actions(o, np.array([a]))
+        return a

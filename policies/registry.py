@@ -1,0 +1,62 @@
+"""Load any policy by name or checkpoint path — the only way the evaluator, the coordinator
+and the experiments get one."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from .base import Policy
+
+SHIPPED_DIR = Path(__file__).parent / "shipped"
+
+
+def _bfs() -> Policy:
+    from .bfs import GreedyBFSPolicy
+    return GreedyBFSPolicy()
+
+
+def _astar() -> Policy:
+    from .astar import MultiAgentAStar
+    return MultiAgentAStar()
+
+
+def _shipped(name: str) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from .rainbow_policy import RainbowPolicy
+        return RainbowPolicy(SHIPPED_DIR / f"{name}.pt")
+    return make
+
+
+def _mappo() -> Policy:
+    from .mappo import MappoPolicy
+    return MappoPolicy(SHIPPED_DIR / "mappo_paper.pt")
+
+
+BUILTIN: dict[str, Callable[[], Policy]] = {
+    "bfs": _bfs,
+    "astar": _astar,
+    "rainbow": _shipped("rainbow_paper"),  # the shipped paper (2-rover) policy
+    "rainbow3": _shipped("rainbow_paper3"),
+    "mappo": _mappo,
+}
+
+
+def known_policies() -> list[str]:
+    return sorted(BUILTIN)
+
+
+def load_policy(name_or_path: str) -> Policy:
+    """A built-in policy by name, or a Rainbow/MAPPO checkpoint by path."""
+    if name_or_path in BUILTIN:
+        return BUILTIN[name_or_path]()
+    p = Path(name_or_path)
+    if p.suffix in (".pt", ".pth") or p.exists():
+        from . import checkpoint
+        ck = checkpoint.load(p)
+        if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
+            from .mappo import MappoPolicy
+            return MappoPolicy(p)
+        from .rainbow_policy import RainbowPolicy
+        return RainbowPolicy(p)
+    raise ValueError(f"unknown policy {name_or_path!r}: known policies are {known_policies()}, "
+                     "or give a checkpoint path (*.pt)")

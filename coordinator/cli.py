@@ -8,9 +8,17 @@ import sys
 
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
+    "coordinator.launch",
+    "coordinator.replay",
+    "worldsim.server",
+    "rover_agent.agent",
+    "coordinator.coordinator",
+    "worldsim.recorder",
+    "worldsim.zenoh_session",
     "coordinator.demo",
     "policies.train",
     "policies.evaluate",
+    "policies.mappo",
     "coordinator.dem_cli",
 ]
 

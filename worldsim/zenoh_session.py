@@ -219,7 +219,7 @@ def run_router(args: argparse.Namespace) -> int:
     except SessionError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"router {session.zid()} listening on {conf.get_json('listen/endpoints')}", flush=True)
+    print(f"READY router {session.zid()} listening on {conf.get_json('listen/endpoints')}", flush=True)
     try:
         while True:
             time.sleep(3600)

@@ -1,0 +1,355 @@
+"""`lunarfleet launch`: the whole fleet as real processes on this machine, one command.
+
+Starts the world server, the recorder (with --record), one rover agent per rover and
+the coordinator, each its own OS process with its own Zenoh session, on a fresh key
+prefix and a free loopback port; waits for the episodes; prints a summary (`--json`:
+per-episode metrics, response-time percentiles and parts, decisions/s, drops by
+reason, memory per process, the recording check); shuts everything down.
+
+Ctrl-C / SIGTERM stop every child (SIGTERM, then SIGKILL after --grace-s) and the
+recorder finalises its file; children also get SIGTERM if the launcher itself dies
+(Linux PR_SET_PDEATHSIG), so no process outlives a run.
+
+    lunarfleet launch --preset paper --policy bfs --episodes 3 --record out/demo.mcap --png out/demo.png
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policies.registry import known_policies
+from worldsim.config import PRESETS
+from worldsim.server import run_config
+
+PR_SET_PDEATHSIG = 1
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+class Interrupted(Exception):
+    pass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass  # not Linux: the signal handlers still stop the children
+
+
+def rss_mib(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+@dataclass
+class Child:
+    role: str
+    argv: list[str]
+    log: Path
+    proc: subprocess.Popen | None = None
+    rss_peak: float = 0.0
+    rc: int | None = None
+
+    def start(self, env: dict[str, str]) -> None:
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                         env=env, preexec_fn=_die_with_parent)
+
+    def poll(self) -> int | None:
+        if self.proc is not None and self.rc is None:
+            self.rss_peak = max(self.rss_peak, rss_mib(self.proc.pid))
+            self.rc = self.proc.poll()
+        return self.rc
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Fleet:
+    """The children of one run and how to stop them."""
+
+    children: list[Child] = field(default_factory=list)
+
+    def alive(self) -> list[Child]:
+        return [c for c in self.children if c.poll() is None]
+
+    def wait(self, children: list[Child], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while any(c.poll() is None for c in children):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
+    def stop(self, grace_s: float) -> None:
+        """SIGTERM the fleet (the recorder last, so it records the others' goodbyes), then SIGKILL."""
+        first = [c for c in self.children if c.role != "recorder"]
+        last = [c for c in self.children if c.role == "recorder"]
+        for group in (first, last):
+            for c in group:
+                if c.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
+            if not self.wait(group, grace_s):
+                for c in group:
+                    if c.poll() is None:
+                        c.proc.kill()
+                self.wait(group, 2.0)
+        for c in self.children:
+            if c.proc is not None:
+                c.proc.wait()
+                c.rc = c.proc.returncode
+
+
+def wait_ready(child: Child, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if f"READY {child.role}" in child.log.read_text(errors="replace"):
+            return
+        if child.poll() is not None:
+            raise LaunchError(f"{child.role} exited with {child.rc} at start:\n{child.tail()}")
+        time.sleep(0.01)
+    raise LaunchError(f"{child.role} not ready after {timeout:.0f} s:\n{child.tail()}")
+
+
+def check_recording(path: Path, world_sent: dict[str, int]) -> dict[str, Any]:
+    """Did the recorder keep every message the world sent? (per key expression)"""
+    from worldsim.recorder import read_recording
+
+    rec = read_recording(path)
+    counts: dict[str, int] = {}
+    for m in rec.messages:
+        t = rec.topic(m)
+        counts[t] = counts.get(t, 0) + 1
+    missing = {k: n - counts.get(k, 0) for k, n in world_sent.items() if "/" in k and counts.get(k, 0) < n}
+    return {"path": str(path), "complete": rec.complete, "messages": len(rec.messages), "channels": len(rec.channels),
+            "bytes": rec.bytes_total, "world_messages_missing": missing, "ok": rec.complete and not missing,
+            "description": rec.describe()}
+
+
+def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
+    """Re-simulate each episode's actions in process and draw its paths (episode 0 at png)."""
+    try:
+        from worldsim import render
+    except ImportError:
+        return []
+    from worldsim.engine import World
+
+    out = []
+    for ep in summary["episodes"]:
+        world = World.from_seed(cfg, ep["seed"])
+        for a in ep["actions"]:
+            world.step(a)
+        path = png if ep["episode"] == 0 else png.with_name(f"{png.stem}-ep{ep['episode']}{png.suffix}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        outcome = "success" if world.metrics.success else "failure"
+        render.save_png(world.map, world.trajectory, path,
+                        title=f"{summary['preset']} seed {ep['seed']}: {summary['policy']}, {outcome} "
+                              f"in {world.metrics.decisions} decisions")
+        out.append(str(path))
+    return out
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--policy", default="bfs", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1000, help="episode k runs map seed SEED + k")
+    p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
+    p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
+    p.add_argument("--topology", choices=("peer", "router"), default="peer",
+                   help="peer: direct peer links on loopback (default); router: every process a client of a router")
+    p.add_argument("--port", type=int, help="loopback port of the world server (or router); default: a free one")
+    p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
+    p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
+    p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one)")
+    p.add_argument("--timeout", type=float, default=3600.0, help="abort the run after this many seconds")
+    p.add_argument("--grace-s", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
+    p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for every child (e.g. --child-arg=-v)")
+    p.set_defaults(func=run)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("launch", help="run the whole fleet (world, rovers, coordinator, recorder) as processes",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+
+
+def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int, logs: Path,
+                summary_path: Path) -> tuple[Fleet, Child | None]:
+    py = [sys.executable, "-m"]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers)] + args.child_arg
+    if args.record:
+        common.append("--expect-recorder")
+    if args.topology == "router":
+        world_net, net = ["-m", "client", "-e", endpoint], ["-m", "client", "-e", endpoint]
+    else:
+        world_net, net = ["-l", endpoint], ["-e", endpoint]
+    fleet = Fleet()
+    router = None
+    if args.topology == "router":
+        router = Child("router", py + ["worldsim.zenoh_session", "-l", endpoint, "--prefix", prefix], logs / "router.log")
+    world_argv = py + ["worldsim.server"] + common + world_net
+    if args.max_decisions:
+        world_argv += ["--max-decisions", str(args.max_decisions)]
+    fleet.children.append(Child("world", world_argv, logs / "world.log"))
+    if args.record:
+        meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
+                "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
+                "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
+                "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
+        fleet.children.append(Child("recorder", py + ["worldsim.recorder", str(args.record), "--meta", json.dumps(meta),
+                                                      "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
+    for i in range(n_rovers):
+        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)] + common + net,
+                                    logs / f"rover{i}.log"))
+    coord = py + ["coordinator.coordinator", "--policy", args.policy, "--episodes", str(args.episodes),
+                  "--seed", str(args.seed), "--summary", str(summary_path)] + common + net
+    if args.no_blender_sync:
+        coord.append("--no-blender-sync")
+    fleet.children.append(Child("coordinator", coord, logs / "coordinator.log"))
+    return fleet, router
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = run_config(args.preset, args.rovers, args.max_decisions)
+    n = cfg.n_rovers
+    run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
+    prefix = f"lunar/{run_name}"
+    port = args.port or free_port()
+    logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
+    logs.mkdir(parents=True, exist_ok=True)
+    summary_path = logs / "summary.json"
+    fleet, router = build_fleet(args, n, prefix, port, logs, summary_path)
+    everyone = ([router] if router else []) + fleet.children
+    fleet.children = everyone
+
+    def interrupt(signum, _frame):
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    t0 = time.perf_counter()
+    rc = 0
+    print(f"launching {n} rovers on {args.preset} ({args.topology}, tcp/127.0.0.1:{port}, prefix {prefix}); "
+          f"logs in {logs}", flush=True)
+    try:
+        first = [c for c in everyone if c.role in ("router", "world")]
+        for c in first:  # the others connect to it
+            c.start(env)
+            wait_ready(c, 30.0)
+        for c in everyone:
+            if c.proc is None:
+                c.start(env)
+        coordinator = everyone[-1]
+        deadline = time.monotonic() + args.timeout
+        while coordinator.poll() is None:
+            dead = [c for c in everyone if c is not coordinator and c.poll() is not None]
+            if dead:
+                raise LaunchError(f"{dead[0].role} exited with {dead[0].rc} during the run:\n{dead[0].tail()}")
+            if time.monotonic() > deadline:
+                raise LaunchError(f"run not done after --timeout {args.timeout:.0f} s")
+            time.sleep(0.05)
+        if coordinator.rc != 0:
+            raise LaunchError(f"coordinator exited with {coordinator.rc}:\n{coordinator.tail()}")
+        rest = [c for c in everyone if c.role != "router"]
+        if not fleet.wait(rest, args.grace_s + 2.0):
+            print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
+    except Interrupted as s:
+        print(f"\n{s}: stopping the fleet", file=sys.stderr, flush=True)
+        rc = 130
+    except LaunchError as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        rc = 2
+    finally:
+        fleet.stop(args.grace_s)
+        for s, h in old.items():
+            signal.signal(s, h)
+    wall = time.perf_counter() - t0
+    if rc:
+        if args.record and args.record.exists():
+            from worldsim.recorder import read_recording
+            print(read_recording(args.record).describe(), file=sys.stderr)
+        return rc
+
+    summary = json.loads(summary_path.read_text())
+    rovers = [c for c in everyone if c.role.startswith("rover/")]
+    summary["processes"] = {
+        "launch_wall_s": round(wall, 2),
+        "rss_mib": {c.role: round(c.rss_peak, 1) for c in everyone if not c.role.startswith("rover/")}
+        | {"rover_mean": round(sum(c.rss_peak for c in rovers) / len(rovers), 1),
+           "rover_max": round(max(c.rss_peak for c in rovers), 1)},
+        "exit_codes": {c.role: c.rc for c in everyone if c.rc}}
+    if args.record:
+        summary["recording"] = check_recording(args.record, summary["stats"].get("world", {}).get("sent", {}))
+        if not summary["recording"]["ok"]:
+            rc = 1
+    if args.png:
+        summary["png"] = draw_pngs(summary, cfg, args.png)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=1))
+    print_summary(summary)
+    return rc
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    r, parts = s["response_us"], s["response_parts_us"]
+    lines = [f"{s['n_rovers']} rovers, preset {s['preset']}, policy {s['policy']}: "
+             f"{len(s['episodes'])} episodes, success {s['success_rate']:.0%}"]
+    for ep in s["episodes"]:
+        m = ep["metrics"]
+        lines.append(f"  episode {ep['episode']} seed {ep['seed']}: {'success' if m['success'] else 'failure'}, "
+                     f"{m['decisions']} decisions, path {m['path_length']}, small {m['small_crossings']}, "
+                     f"near-large {m['near_large']}, crashes {m['crashes']}")
+    lines.append(f"  {s['decisions']} decisions, {s['decisions_per_s']:.0f} decisions/s")
+    if r.get("n"):
+        lines.append(f"  response p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "
+                     f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})")
+    drops = {f"{role}:{reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
+    lines.append(f"  dropped: {drops or 'none'}; blender guard overrides: {s['guard_overrides']}")
+    rss = s["processes"]["rss_mib"]
+    lines.append(f"  memory (peak RSS, MiB): " + ", ".join(f"{k} {v}" for k, v in rss.items()))
+    if "recording" in s:
+        rec = s["recording"]
+        lines.append(f"  recording {rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
+                     f"{rec['messages']} messages on {rec['channels']} channels; "
+                     + ("every world message recorded" if not rec["world_messages_missing"]
+                        else f"MISSING world messages: {rec['world_messages_missing']}"))
+    if s.get("png"):
+        lines.append(f"  paths drawn: {', '.join(s['png'])}")
+    print("\n".join(lines), flush=True)

@@ -1,0 +1,228 @@
+"""`lunarfleet replay FILE.mcap`: summarise a recording; --verify re-simulates the recorded
+actions from the recorded seeds and checks every recorded state bit for bit; --publish
+re-publishes it on Zenoh at the recorded pace; --png draws the paths.
+
+Works on a cut-short file too (a killed recorder): it is read by a linear scan of its
+complete chunks, and the summary says how much was recovered. --verify then checks
+what is there and reports the episodes the file ends in the middle of.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldsim.config import WorldConfig
+from worldsim.engine import World
+from worldsim.recorder import RUN_METADATA, Recording, read_recording
+from worldsim.server import summarize_us
+from worldsim.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
+from worldsim.zenoh_session import Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers
+
+
+def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:
+    """Per episode (keyed by its first decision id): start, events and visions by decision id, result."""
+    eps: dict[int, dict[str, Any]] = {}
+    for _, msg in rec.by_kind("start"):
+        eps[msg.body["did0"]] = {"start": msg.body, "events": {}, "visions": defaultdict(list), "result": None}
+    firsts = sorted(eps)
+
+    def owner(did: int) -> dict[str, Any] | None:
+        i = int(np.searchsorted(firsts, did, side="right")) - 1
+        return eps[firsts[i]] if i >= 0 else None
+
+    for _, msg in rec.by_kind("event"):
+        ep = owner(msg.did)
+        if ep is not None:
+            ep["events"].setdefault(msg.did, msg.body)
+    for _, msg in rec.by_kind("vision"):
+        ep = owner(msg.did)
+        if ep is not None:
+            ep["visions"][msg.did].append(msg.body)
+    for _, msg in rec.by_kind("result"):
+        for ep in eps.values():
+            if ep["start"]["episode"] == msg.body["episode"]:
+                ep["result"] = msg.body
+    return eps
+
+
+def summarize(rec: Recording) -> dict[str, Any]:
+    per_topic = Counter(rec.topic(m) for m in rec.messages)
+    eps = episodes_of(rec)
+    response = [e["response_us"] for ep in eps.values() for e in ep["events"].values()]
+    out = {"file": rec.describe(), "complete": rec.complete, "messages": len(rec.messages),
+           "recovered_bytes": rec.bytes_recovered, "total_bytes": rec.bytes_total,
+           "run": rec.metadata.get(RUN_METADATA, {}), "messages_per_topic": dict(sorted(per_topic.items())),
+           "episodes": [], "response_us": summarize_us(response)}
+    for did0, ep in sorted(eps.items()):
+        r = ep["result"]
+        out["episodes"].append({"episode": ep["start"]["episode"], "seed": ep["start"]["seed"], "first_decision": did0,
+                                "recorded_decisions": len(ep["events"]),
+                                "outcome": ("success" if r["metrics"]["success"] else "failure") if r else "cut short"})
+    return out
+
+
+def verify(rec: Recording) -> tuple[bool, list[str]]:
+    """Re-simulate every recorded episode; compare each recorded vision, event and result exactly."""
+    lines, ok = [], True
+    eps = episodes_of(rec)
+    if not eps:
+        return False, ["no episode start in the recording: nothing to verify"]
+    for did0, ep in sorted(eps.items()):
+        st = ep["start"]
+        name = f"episode {st['episode']} (seed {st['seed']})"
+        cfg = WorldConfig.from_dict(st["config"])
+        world = World.from_seed(cfg, st["seed"])
+        problems: list[str] = []
+        if world.map.hash() != st["map_hash"]:
+            problems.append(f"map hash {world.map.hash()} != recorded {st['map_hash']}")
+        did, checked = did0, 0
+        while not problems:
+            for v in ep["visions"].get(did, []):
+                checked += 1
+                problems += _check_vision(world, v, did)
+            if world.done or did not in ep["events"]:
+                break
+            e = ep["events"][did]
+            res = world.step(e["action"])
+            checked += 1
+            problems += _check_event(world, res, e, did)
+            did += 1
+        done = world.done
+        if not problems and ep["result"] is not None:
+            if not done:
+                problems.append(f"decision {did} is missing from the recording")
+            elif ep["result"]["metrics"] != world.metrics.to_dict():
+                problems.append(f"metrics differ: recorded {ep['result']['metrics']} vs {world.metrics.to_dict()}")
+        if problems:
+            ok = False
+            lines.append(f"FAIL {name}: " + "; ".join(problems[:3]))
+        else:
+            tail = "" if ep["result"] is not None else " (recording ends inside this episode)"
+            lines.append(f"ok   {name}: {did - did0} decisions, {checked} recorded states identical{tail}")
+    return ok, lines
+
+
+def _check_vision(world: World, v: dict[str, Any], did: int) -> list[str]:
+    j = v["rover"]
+    want = {"t": world.t, "turn": world.turn, "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]),
+            "mine": world.map.mines[j].tolist(), "blender": world.map.blender.tolist(),
+            "vision": world.vision(j).tobytes(),
+            "done": DONE_SUCCESS if world.terminated else DONE_TRUNCATED if world.truncated else DONE_RUNNING}
+    return [f"decision {did}: rover {j}'s vision field {k} differs" for k, x in want.items() if v[k] != x]
+
+
+def _check_event(world: World, res, e: dict[str, Any], did: int) -> list[str]:
+    want = {"rover": res.rover, "event": int(res.event), "entered": res.entered_zone, "reward": res.reward,
+            "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
+            "arrived": world.arrived.tolist(), "turn": world.turn, "terminated": world.terminated,
+            "truncated": world.truncated, "t": world.t - 1}
+    return [f"decision {did}: {k} recorded {e[k]!r:.60} vs re-simulated {x!r:.60}" for k, x in want.items() if e[k] != x]
+
+
+def publish(rec: Recording, args: argparse.Namespace) -> int:
+    """Put every recorded message back on Zenoh at the recorded pace (x --speed; 0: no pacing)."""
+    install_shutdown_handlers()
+    node = Node(args, "replay")
+    old_prefix = rec.metadata.get(RUN_METADATA, {}).get("prefix")
+    new_prefix = node.keys.prefix
+    time.sleep(args.wait_s)  # let subscribers be discovered: a put before that is lost
+    pubs: dict[str, Any] = {}
+    msgs = sorted(rec.messages, key=lambda m: m.log_time)
+    t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
+    n = 0
+    try:
+        for m in msgs:
+            topic = rec.topic(m)
+            if old_prefix and topic.startswith(old_prefix + "/"):
+                topic = new_prefix + topic[len(old_prefix):]
+            if args.speed > 0:
+                delay = (m.log_time - t_rec0) / 1e9 / args.speed - (time.perf_counter() - t0)
+                if delay > 0:
+                    time.sleep(delay)
+            if topic not in pubs:
+                pubs[topic] = node.publisher(topic)
+            pubs[topic].put(m.data)
+            n += 1
+    except Shutdown:
+        pass
+    finally:
+        node.close()
+    print(f"re-published {n} messages under {new_prefix} in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def draw(rec: Recording, png: Path) -> list[str]:
+    from worldsim import render
+
+    out = []
+    for did0, ep in sorted(episodes_of(rec).items()):
+        st = ep["start"]
+        world = World.from_seed(WorldConfig.from_dict(st["config"]), st["seed"])
+        traj = [world.positions.copy()] + [np.array(e["positions"]) for _, e in sorted(ep["events"].items())]
+        k = st["episode"]
+        path = png if k == 0 else png.with_name(f"{png.stem}-ep{k}{png.suffix}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        render.save_png(world.map, traj, path, title=f"seed {st['seed']}: {len(traj) - 1} recorded decisions")
+        out.append(str(path))
+    return out
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="an MCAP recording (finalised or cut short)")
+    p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit")
+    p.add_argument("--publish", action="store_true", help="re-publish the recording on Zenoh")
+    p.add_argument("--speed", type=float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
+    p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish starts")
+    p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_zenoh_args(p)
+    p.set_defaults(func=run)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="summarise, verify, re-publish or draw an MCAP recording",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.file.exists():
+        print(f"error: {args.file} does not exist", file=sys.stderr)
+        return 2
+    rec = read_recording(args.file)
+    if not rec.messages and not rec.channels:
+        print(f"error: {rec.describe()}", file=sys.stderr)
+        return 2
+    s = summarize(rec)
+    if args.json:
+        print(json.dumps(s, indent=1))
+    else:
+        print(s["file"])
+        for ep in s["episodes"]:
+            print(f"  episode {ep['episode']} seed {ep['seed']}: {ep['recorded_decisions']} decisions recorded, "
+                  f"{ep['outcome']}")
+        r = s["response_us"]
+        if r.get("n"):
+            print(f"  response (recorded at the world): p50 {r['p50']:.0f} us, p99 {r['p99']:.0f} us, max {r['max']:.0f}")
+    rc = 0
+    if args.verify:
+        ok, lines = verify(rec)
+        print("\n".join(lines))
+        print("verify: " + ("every recorded state matches the re-simulation" if ok else "MISMATCH"))
+        rc = 0 if ok else 1
+    if args.png:
+        print("drew " + ", ".join(draw(rec, args.png)))
+    if args.publish:
+        try:
+            rc = publish(rec, args) or rc
+        except SessionError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return rc

@@ -12,6 +12,7 @@ token before starting and stops the run, naming the process, if one disappears.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import sys
@@ -26,7 +27,7 @@ from policies.base import Policy
 from policies.registry import known_policies, load_policy
 from worldsim import wire
 from worldsim.config import WorldConfig
-from worldsim.engine import Action
+from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import VISION_CHANNELS, flatten
 from worldsim.server import add_run_args, limits_of, run_config, summarize_us
@@ -51,16 +52,45 @@ def blender_guard(action: int, rover: int, positions: np.ndarray, carrying: np.n
     return action, False
 
 
+def resolve_policy(spec: str) -> Policy:
+    """A policy from the registry (name or checkpoint), or `package.module:Class` for your own."""
+    module, sep, attr = spec.partition(":")
+    if sep and module and attr and not Path(spec).exists():
+        try:
+            return getattr(importlib.import_module(module), attr)()
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"cannot load policy {spec!r}: {e}") from None
+    return load_policy(spec)
+
+
+def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_sync: bool = True) -> list[dict[str, Any]]:
+    """The same episodes without processes: World + policy (+ blender guard), for comparison."""
+    out = []
+    for seed in seeds:
+        world = World.from_seed(cfg, seed)
+        policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
+        actions = []
+        while not world.done:
+            a = int(policy.act(world.observe()))
+            if blender_sync:
+                a, _ = blender_guard(a, world.turn, world.positions, world.carrying, world.map.blender, cfg.zone_radius)
+            world.step(a)
+            actions.append(a)
+        out.append({"seed": seed, "actions": actions, "metrics": world.metrics.to_dict(),
+                    "trajectory": [p.tolist() for p in world.trajectory]})
+    return out
+
+
 class Coordinator:
     def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool):
         self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
         self.keys, self.counters = node.keys, node.counters
-        k, s = self.keys, node.session
-        self.obs_sub = s.declare_subscriber(k.all_obs)
-        self.start_sub = s.declare_subscriber(k.start)
-        self.result_sub = s.declare_subscriber(k.result)
-        self.map_sub = s.declare_subscriber(k.map) if policy.needs_full_map else None
-        self.stats_sub = s.declare_subscriber(k.all_stats)
+        k = self.keys
+        self.obs_sub = node.subscriber(k.all_obs)
+        self.start_sub = node.subscriber(k.start)
+        self.result_sub = node.subscriber(k.result)
+        self.map_sub = node.subscriber(k.map) if policy.needs_full_map else None
+        self.stats_sub = node.subscriber(k.all_stats)
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
         self.finishing = False
@@ -241,7 +271,8 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="bfs", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
+    p.add_argument("--policy", default="bfs", help=f"policy name, checkpoint path or module:Class "
+                                                   f"(known: {', '.join(known_policies())})")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
@@ -265,7 +296,7 @@ def run(args: argparse.Namespace) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
-        policy = load_policy(args.policy)
+        policy = resolve_policy(args.policy)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
         coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync)

@@ -278,7 +278,8 @@ def run(args: argparse.Namespace) -> int:
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
         while coordinator.poll() is None:
-            dead = [c for c in everyone if c is not coordinator and c.poll() is not None]
+            # rc 0 is a child leaving on the coordinator's `exit`, just before the coordinator itself
+            dead = [c for c in everyone if c is not coordinator and c.poll() not in (None, 0)]
             if dead:
                 raise LaunchError(f"{dead[0].role} exited with {dead[0].rc} during the run:\n{dead[0].tail()}")
             if time.monotonic() > deadline:

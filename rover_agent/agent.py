@@ -36,7 +36,7 @@ class RoverAgent:
         self.obs_pub, self.act_pub = node.publisher(self.obs_key), node.publisher(self.act_key)
         self.stats_pub = node.publisher(k.stats(node.role))
         # its own obs/act never come back (REMOTE); anything else on rover/<i>/* is checked by kind
-        self.inbox = node.session.declare_subscriber(k.rover_inbox(rover), allowed_origin=zenoh.Locality.REMOTE)
+        self.inbox = node.subscriber(k.rover_inbox(rover), allowed_origin=zenoh.Locality.REMOTE)
         self.control = node.session.declare_subscriber(k.control, self._on_control)
         self.last_vision = self.last_cmd = wire.NO_DECISION
         self.active = False

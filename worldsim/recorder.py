@@ -133,7 +133,7 @@ class McapSink:
 class Recorder:
     def __init__(self, node: Node, sink: McapSink):
         self.node, self.sink, self.keys = node, sink, node.keys
-        self.sub = node.session.declare_subscriber(self.keys.everything)
+        self.sub = node.subscriber(self.keys.everything, capacity=1 << 16)
         self.stats_pub = node.publisher(self.keys.stats(ROLE))
         self.live = node.session.liveliness().declare_subscriber(self.keys.all_alive, self._liveliness, history=True)
 

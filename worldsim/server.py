@@ -70,8 +70,8 @@ class WorldServer:
         self.pubs = {name: node.publisher(key) for name, key in
                      (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
                       ("stats", k.stats(ROLE)))}
-        self.act_sub = node.session.declare_subscriber(k.all_act)
-        self.control_sub = node.session.declare_subscriber(k.control)
+        self.act_sub = node.subscriber(k.all_act)
+        self.control_sub = node.subscriber(k.control)
         self.next_did = 0
         self.retransmit_ns = int(retransmit_s * 1e9)
         self._lock = threading.Lock()

@@ -28,6 +28,7 @@ from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 CONFIG_DIR = Path(__file__).with_name("zenoh_configs")
 SHIPPED = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5"}
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the world server's (or router's) listen endpoint by default
+RING_CAPACITY = 8192  # samples a subscriber buffers before dropping the oldest
 
 log = logging.getLogger("lunarfleet.zenoh")
 
@@ -194,6 +195,12 @@ class Node:
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None
 
+    def subscriber(self, key: str, capacity: int = RING_CAPACITY, **kw) -> zenoh.Subscriber:
+        """A subscriber to recv() from. A ring, not a FIFO: a full FIFO blocks Zenoh's receive
+        thread, so garbage flooding a key nobody reads at the moment would stall every other
+        key of the process (and its close); a ring drops the oldest instead."""
+        return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity), **kw)
+
     def publisher(self, key: str) -> zenoh.Publisher:
         return self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
 
@@ -203,9 +210,12 @@ class Node:
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
 
     def close(self) -> None:
-        if self._token is not None:
-            self._token.undeclare()
-        self.session.close()
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            self.session.close()
+        except zenoh.ZError as e:
+            log.warning("%s: closing the Zenoh session: %s", self.role, e)
 
 
 def run_router(args: argparse.Namespace) -> int:

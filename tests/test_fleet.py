@@ -1,0 +1,129 @@
+"""The fleet as real processes over real Zenoh sessions: same answer as in process, clean
+stops on signals, and garbage on every key expression counted and survived."""
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import uuid
+
+import msgpack
+import pytest
+import zenoh
+
+from coordinator.coordinator import resolve_policy, run_in_process
+from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
+from worldsim import wire
+from worldsim.recorder import read_recording
+from worldsim.server import run_config
+
+
+def fresh_run() -> str:
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+POLICIES = {"bfs": ("bfs", None), "obs-only": ("tests.fleet_helpers:ObsOnlyPolicy", 150)}
+
+
+@pytest.mark.parametrize("kind", sorted(POLICIES))
+def test_fleet_equals_in_process(tmp_path, kind):
+    spec, cap = POLICIES[kind]
+    run, seed, episodes = fresh_run(), 1000, 2
+    args = ["launch", "--run", run, "--policy", spec, "--episodes", str(episodes), "--seed", str(seed),
+            "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json")]
+    if cap:
+        args += ["--max-decisions", str(cap)]
+    r = run_cli(*args)
+    assert r.returncode == 0, r.stdout + r.stderr
+    fleet = load_json(tmp_path / "s.json")
+    ref = run_in_process(resolve_policy(spec), run_config("paper", None, cap), [seed + k for k in range(episodes)])
+    events = [m.body for _, m in read_recording(tmp_path / "r.mcap").by_kind("event")]
+    for ep, want in zip(fleet["episodes"], ref):
+        assert ep["actions"] == want["actions"]
+        assert ep["metrics"] == want["metrics"]
+        states = [e["positions"] for e in events if e["episode"] == ep["episode"]]
+        assert states == want["trajectory"][1:]
+    assert fleet["recording"]["ok"] and not fleet["dropped"]
+    assert not processes_with(f"lunar/{run}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_to_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, sig):
+    run, mcap = fresh_run(), tmp_path / "r.mcap"
+    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(mcap))
+    wait_for(lambda: len(processes_with(f"lunar/{run}")) >= 5 and mcap.exists() and mcap.stat().st_size > 4000,
+             60, "the fleet to run")
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 130, out
+    assert not processes_with(f"lunar/{run}")
+    rec = read_recording(mcap)
+    assert rec.complete and len(rec.messages) > 10, rec.describe()
+
+
+def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
+    """Bad messages of every sort on every key expression of the run; with valid_too, also
+    well-formed ones with stale, future or foreign ids (sent only once decision 5 is past, so
+    that "stale" ids are stale)."""
+    act = {"rover": 0, "action": 4, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False}
+    leaves = ["vision", "obs", "cmd", "act"]
+    targets = [keys.rover(i, leaf) for i in range(n_rovers) for leaf in leaves] + [keys.rover(99, "act"), keys.rover(99, "obs")]
+    targets += [keys.start, keys.map, keys.event, keys.result, keys.control, keys.stats("world")]
+    for key in targets:
+        yield key, os.urandom(40)
+        yield key, msgpack.packb({"v": 2, "k": "act", "d": 1, "t": 0, "s": "x", "b": act})
+        yield key, wire.encode("act", 1, act | {"action": 17}, "x")
+        yield key, wire.encode(keys.kind_of(key) or "act", 3, {"nonsense": True}, "x")
+    yield keys.rover(99, "act"), wire.encode("act", 2, act, "x")  # unknown rover
+    for i in range(n_rovers):
+        yield keys.act(i), wire.encode("act", 10**9, act | {"rover": i}, "x")  # future decision
+        yield keys.act(i), wire.encode("act", 5, act | {"rover": 1 - i}, "x")  # rover id mismatch
+        if valid_too:
+            yield keys.act(i), wire.encode("act", 0, act | {"rover": i}, "x")  # stale
+            yield keys.cmd(i), wire.encode("cmd", 0, {"rover": i, "action": 1, "policy_us": 0, "coord_us": 0,
+                                                      "guard": False}, "x")  # stale
+
+
+def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
+    run, port = fresh_run(), free_port()
+    keys = wire.Keys(f"lunar/{run}")
+    proc = lunarfleet("launch", "--run", run, "--port", str(port), "--episodes", "3", "--json", str(tmp_path / "s.json"))
+    wait_for(lambda: processes_with(f"lunar/{run}") and proc.poll() is None, 30, "the world")
+    time.sleep(1.0)  # the world listens
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    stop, past5, sent = threading.Event(), threading.Event(), [0]
+
+    def on_event(sample):
+        if wire.decode(sample.payload.to_bytes(), "event").did >= 5:
+            past5.set()
+
+    def flood():
+        with zenoh.open(conf) as s:
+            sub = s.declare_subscriber(keys.event, on_event, allowed_origin=zenoh.Locality.REMOTE)
+            while not stop.is_set():
+                for key, data in _garbage(keys, 2, past5.is_set()):
+                    s.put(key, data)
+                    sent[0] += 1
+                time.sleep(0.002)
+            sub.undeclare()
+
+    t = threading.Thread(target=flood, daemon=True)
+    t.start()
+    out, _ = proc.communicate(timeout=120)
+    stop.set()
+    t.join(5)
+    assert proc.returncode == 0, out
+    s = load_json(tmp_path / "s.json")
+    assert s["success_rate"] == 1.0 and sent[0] > 100
+    ref = run_in_process(resolve_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
+    assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
+    dropped = s["dropped"]
+    for role in ("world", "coordinator", "rover/0", "rover/1"):
+        assert sum(dropped.get(role, {}).values()) > 0, (role, dropped)
+    reasons = {reason for d in dropped.values() for reason in d}
+    assert {"not_msgpack", "bad_version", "out_of_range", "unknown_rover", "future", "stale"} <= reasons, reasons
+    assert not processes_with(f"lunar/{run}")

@@ -52,8 +52,7 @@ def test_fleet_equals_in_process(tmp_path, kind):
 def test_signal_to_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, sig):
     run, mcap = fresh_run(), tmp_path / "r.mcap"
     proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(mcap))
-    wait_for(lambda: len(processes_with(f"lunar/{run}")) >= 5 and mcap.exists() and mcap.stat().st_size > 4000,
-             60, "the fleet to run")
+    wait_for(lambda: mcap.exists() and len(read_recording(mcap).messages) > 50, 60, "the fleet to run")
     proc.send_signal(sig)
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 130, out

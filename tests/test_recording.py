@@ -1,0 +1,130 @@
+"""MCAP recording and replay: layout, bit-for-bit verification (and its failure on a tampered
+file), recovery of what a SIGKILLed recorder left, and re-publishing on Zenoh."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+import uuid
+
+import mcap.reader
+import pytest
+import zenoh
+from mcap.writer import Writer
+
+from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
+from worldsim import wire
+from worldsim.recorder import RUN_METADATA, read_recording
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    run = f"r{uuid.uuid4().hex[:10]}"
+    r = run_cli("launch", "--run", run, "--episodes", "2", "--record", str(d / "run.mcap"), "--json", str(d / "s.json"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    return d / "run.mcap", json.loads((d / "s.json").read_text())
+
+
+def test_layout_channels_schemas_metadata(recording):
+    path, summary = recording
+    prefix = summary["prefix"]
+    with open(path, "rb") as f:  # the official reader takes the finalised file
+        reader = mcap.reader.make_reader(f)
+        s = reader.get_summary()
+        topics = {c.topic: c for c in s.channels.values()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        msgs = list(reader.iter_messages())
+    assert {f"{prefix}/world/event", f"{prefix}/rover/0/vision", f"{prefix}/rover/1/act", f"{prefix}/coord/control",
+            f"{prefix}/rover/0/obs", f"{prefix}/rover/1/cmd", f"{prefix}/world/result"} <= set(topics)
+    assert all(c.message_encoding == "msgpack" for c in topics.values())
+    for c in topics.values():
+        sc = s.schemas[c.schema_id]
+        assert sc.encoding == "jsonschema" and json.loads(sc.data)["title"] == f"lunarfleet.{c.metadata['kind']}"
+    assert json.loads(meta[RUN_METADATA]["config"])["height"] == 20 and "zenoh_config" in meta[RUN_METADATA]
+    assert {c.compression for c in s.chunk_indexes} == {"zstd"} and s.statistics.chunk_count > 1
+    for _, ch, m in msgs:  # wire bytes as sent: the publish time is the sender's stamp
+        kind, did, ts, sender, _ = wire.decode_header(m.data)
+        assert m.publish_time == ts and m.log_time >= ts - 10**9
+    assert summary["recording"]["ok"]
+
+
+def test_verify_passes_on_a_fresh_recording(recording):
+    r = run_cli("replay", str(recording[0]), "--verify")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "every recorded state matches" in r.stdout and r.stdout.count("ok   episode") == 2
+
+
+def _rewrite(src, dst, change):
+    """Copy an MCAP file message by message, passing each (topic, data) through change."""
+    rec = read_recording(src)
+    with open(dst, "wb") as f:
+        w = Writer(f)
+        w.start()
+        for name, md in rec.metadata.items():
+            w.add_metadata(name, md)
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in rec.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), c.metadata)
+                for cid, c in rec.channels.items()}
+        for m in rec.messages:
+            w.add_message(cids[m.channel_id], m.log_time, change(rec.topic(m), m.data), m.publish_time, m.sequence)
+        w.finish()
+
+
+def test_verify_fails_on_a_tampered_recording(recording, tmp_path):
+    src = recording[0]
+    done = []
+
+    def move_a_rover(topic, data):
+        if topic.endswith("/world/event") and not done:
+            kind, did, _, sender, body = wire.decode_header(data)
+            if did == 7:
+                body["positions"][0][1] += 1
+                done.append(did)
+                return wire.encode(kind, did, body, sender)
+        return data
+
+    _rewrite(src, tmp_path / "same.mcap", lambda t, d: d)
+    assert run_cli("replay", str(tmp_path / "same.mcap"), "--verify").returncode == 0
+    _rewrite(src, tmp_path / "tampered.mcap", move_a_rover)
+    r = run_cli("replay", str(tmp_path / "tampered.mcap"), "--verify")
+    assert done and r.returncode == 1
+    assert "FAIL episode 0" in r.stdout and "decision 7: positions" in r.stdout
+
+
+def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
+    run, path = f"k{uuid.uuid4().hex[:10]}", tmp_path / "killed.mcap"
+    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(path))
+    wait_for(lambda: path.exists() and len(read_recording(path).messages) > 300, 60, "messages in the recording")
+    (pid, _), = [p for p in processes_with(f"lunar/{run}") if "worldsim.recorder" in p[1]]
+    signal_sent = time.monotonic()
+    os.kill(pid, signal.SIGKILL)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 2 and "recorder exited with -9" in out, out
+    assert not processes_with(f"lunar/{run}")
+    rec = read_recording(path)
+    assert not rec.complete and len(rec.messages) > 300 and rec.chunks > 1 and rec.bad_chunks == 0
+    assert time.monotonic() - signal_sent < 30
+    r = run_cli("replay", str(path), "--verify")
+    assert "INCOMPLETE (recovered by linear scan" in r.stdout and "readable" in r.stdout
+    assert r.returncode == 0, r.stdout  # what was recovered is a true prefix of the run
+    assert "recording ends inside this episode" in r.stdout
+
+
+def test_replay_publish_reaches_a_subscriber(recording):
+    path, summary = recording
+    port, prefix = free_port(), f"lunar/p{uuid.uuid4().hex[:8]}"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    got = []
+    with zenoh.open(conf) as s:
+        s.declare_subscriber(f"{prefix}/world/event", lambda smp: got.append(smp.payload.to_bytes()))
+        r = run_cli("replay", str(path), "--publish", "--speed", "0", "--wait-s", "1", "--prefix", prefix,
+                    "-e", f"tcp/127.0.0.1:{port}")
+        time.sleep(0.3)
+    assert r.returncode == 0, r.stdout + r.stderr
+    events = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
+    assert len(got) == events and wire.decode(got[0], "event").did == 0

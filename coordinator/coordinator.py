@@ -29,7 +29,7 @@ from worldsim import wire
 from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
-from worldsim.observation import VISION_CHANNELS, flatten
+from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
 from worldsim.server import add_run_args, limits_of, run_config, summarize_us
 from worldsim.wire import Limits, Msg, WireError, rover_role
 from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
@@ -39,17 +39,49 @@ ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
 
 
-def blender_guard(action: int, rover: int, positions: np.ndarray, carrying: np.ndarray, blender: np.ndarray,
-                  zone_radius: int) -> tuple[int, bool]:
+def blender_guard(action: int, rover: int, positions, carrying, blender, zone_radius: int) -> tuple[int, bool]:
     """Blender synchronisation: mix as soon as every material is in the zone; an early rover
     in the zone waits instead of mixing. Returns (action, whether it was changed)."""
-    in_zone = np.abs(positions - blender).max(axis=1) <= zone_radius
-    ready = bool(carrying.all() and in_zone.all())
-    if ready:
+    br, bc = int(blender[0]), int(blender[1])
+    in_zone = [max(abs(int(r) - br), abs(int(c) - bc)) <= zone_radius for r, c in positions]
+    if all(carrying) and all(in_zone):
         return int(Action.MIX), action != Action.MIX
     if action == Action.MIX and in_zone[rover]:
         return int(Action.WAIT), True
     return action, False
+
+
+class ObsAssembler:
+    """The centralized observation, patched with each report: the vector `flatten` would build
+    from all the reports, at the cost of the reports that changed (tests hold it to `flatten`)."""
+
+    def __init__(self, cfg: WorldConfig):
+        lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
+        self.n = cfg.n_rovers
+        self.vision = [lay[f"vision[{i}]"] for i in range(self.n)]
+        self.pos, self.mines, self.blender = lay["rover_pos"].start, lay["mine_pos"].start, lay["blender_pos"]
+        self.carrying, self.turn = lay["carrying"].start, lay["turn"].start
+        side = 2 * cfg.vision_radius + 1
+        self.terrain = slice(CH_TERRAIN * side * side, (CH_TERRAIN + 1) * side * side)
+        self.scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)], dtype=np.float32)
+        self.obs = np.zeros(centralized_size(cfg), dtype=np.float32)
+
+    def _cell(self, at: int, cell) -> None:
+        self.obs[at: at + 2] = (np.asarray(cell, dtype=np.int64) / self.scale).astype(np.float32)
+
+    def report(self, i: int, vision: bytes, pos, mine, blender, carrying: bool) -> None:
+        v = np.frombuffer(vision, dtype=np.int8).astype(np.float32)
+        v[self.terrain] *= TERRAIN_SCALE
+        self.obs[self.vision[i]] = v
+        self._cell(self.pos + 2 * i, pos)
+        self._cell(self.mines + 2 * i, mine)
+        self.obs[self.blender] = (np.asarray(blender, dtype=np.int64) / self.scale).astype(np.float32)
+        self.obs[self.carrying + i] = 1.0 if carrying else 0.0
+
+    def build(self, turn: int) -> np.ndarray:
+        self.obs[self.turn: self.turn + self.n] = 0.0
+        self.obs[self.turn + turn] = 1.0
+        return self.obs.copy()
 
 
 def resolve_policy(spec: str) -> Policy:
@@ -131,6 +163,7 @@ class Coordinator:
             raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
         world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
         self.policy.reset(cfg, world_map, seed)
+        self._control("ready", episode, seed)
         actions = self._decide_all(cfg, episode, start.body["did0"])
         result = self._recv(self.result_sub, "result", episode).body
         m = result["metrics"]
@@ -152,13 +185,8 @@ class Coordinator:
         """The decision loop: collect the reports of decision `did`, decide, command; until done."""
         n, keys, counters = self.n, self.keys, self.counters
         limits = limits_of(cfg)
-        side = 2 * cfg.vision_radius + 1
-        visions = np.zeros((n, len(VISION_CHANNELS), side, side), dtype=np.int8)
-        positions = np.zeros((n, 2), dtype=np.int64)
-        mines = np.zeros((n, 2), dtype=np.int64)
-        carrying = np.zeros(n, dtype=bool)
-        blender = np.zeros(2, dtype=np.int64)
-        shape = (cfg.height, cfg.width)
+        obs_of = ObsAssembler(cfg)
+        positions, carrying, blender = [[0, 0] for _ in range(n)], [False] * n, [0, 0]
         did, need, got = did0, None, set()
         last_cmd: tuple[int, int, bytes] | None = None
         actions: list[int] = []
@@ -192,9 +220,8 @@ class Coordinator:
                 continue
             if need is None:
                 need = set(b["updated"])
-            visions[i] = np.frombuffer(b["vision"], dtype=np.int8).reshape(visions.shape[1:])
-            positions[i], mines[i], carrying[i] = b["pos"], b["mine"], b["carrying"]
-            blender[:] = b["blender"]
+            obs_of.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
+            positions[i], carrying[i], blender = b["pos"], b["carrying"], b["blender"]
             got.add(i)
             if got != need:
                 continue
@@ -204,7 +231,7 @@ class Coordinator:
             turn = (did - did0) % n  # cycling order; the world's turn must agree
             if b["turn"] != turn:
                 raise SessionError(f"decision {did}: the world says it is rover {b['turn']}'s turn, cycling says {turn}")
-            obs = flatten(visions, positions, blender, mines, carrying, turn, shape)
+            obs = obs_of.build(turn)
             t0 = time.perf_counter_ns()
             action = int(self.policy.act(obs))
             policy_us = (time.perf_counter_ns() - t0) // 1000

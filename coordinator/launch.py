@@ -196,6 +196,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one)")
     p.add_argument("--timeout", type=float, default=3600.0, help="abort the run after this many seconds")
+    p.add_argument("--start-timeout", type=float, help="seconds the processes wait for each other (default 30 + N/2)")
     p.add_argument("--grace-s", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
     p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every child (e.g. --child-arg=-v)")
@@ -212,7 +213,9 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
                 summary_path: Path) -> tuple[Fleet, Child | None]:
     py = [sys.executable, "-m"]
     endpoint = f"tcp/127.0.0.1:{port}"
-    common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers)] + args.child_arg
+    start_timeout = args.start_timeout or 30.0 + n_rovers / 2
+    common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers),
+              "--start-timeout", str(start_timeout)] + args.child_arg
     if args.record:
         common.append("--expect-recorder")
     if args.topology == "router":

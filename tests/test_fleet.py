@@ -12,11 +12,36 @@ import msgpack
 import pytest
 import zenoh
 
-from coordinator.coordinator import resolve_policy, run_in_process
+import numpy as np
+
+from coordinator.coordinator import ObsAssembler, blender_guard, resolve_policy, run_in_process
 from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
 from worldsim import wire
+from worldsim.engine import World
 from worldsim.recorder import read_recording
-from worldsim.server import run_config
+from worldsim.server import changed_rovers, run_config
+
+
+@pytest.mark.parametrize("preset_name", ["paper", "paper3"])
+def test_assembled_observation_is_the_worlds_bit_for_bit(preset_name):
+    """The coordinator patches the observation with the reports that changed; it must equal
+    World.observe() after every decision (a random walk, so rovers meet and carry)."""
+    cfg = run_config(preset_name)
+    world, rng = World.from_seed(cfg, 7), np.random.default_rng(0)
+    obs_of = ObsAssembler(cfg)
+    changed = range(cfg.n_rovers)
+    while not world.done and world.t < 300:
+        for j in changed:
+            obs_of.report(j, world.vision(j).tobytes(), world.positions[j].tolist(), world.map.mines[j].tolist(),
+                          world.map.blender.tolist(), bool(world.carrying[j]))
+        assert np.array_equal(obs_of.build(world.turn), world.observe())
+        i, old = world.turn, tuple(world.positions[world.turn].tolist())
+        world.step(int(rng.integers(0, 6)))
+        changed = changed_rovers(world, i, old)
+    positions = [[10, 10], [11, 9]]
+    assert blender_guard(4, 0, positions, [True, True], [10, 10], 1) == (6, True)
+    assert blender_guard(6, 0, positions, [True, False], [10, 10], 1) == (4, True)
+    assert blender_guard(0, 0, positions, [True, False], [10, 10], 1) == (0, False)
 
 
 def fresh_run() -> str:

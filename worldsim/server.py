@@ -60,6 +60,17 @@ def summarize_us(samples: list[int]) -> dict[str, float]:
             "max": float(a.max()), "mean": round(float(a.mean()), 1)}
 
 
+def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
+    """Rovers whose reported state changes with rover i's decision from cell `old`: i itself,
+    and those whose vision window saw i leave or arrive."""
+    new = tuple(world.positions[i].tolist())
+    if new == old:
+        return [i]
+    n = world.cfg.vision_radius
+    return [j for j, (r, c) in enumerate(world.positions.tolist())
+            if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n]
+
+
 class WorldServer:
     def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], retransmit_s: float):
         self.node, self.cfg, self.preset_name, self.expect = node, cfg, preset_name, expect
@@ -116,24 +127,11 @@ class WorldServer:
                     log.info("no act for %.0f ms: re-sent the visions of the pending decision",
                              self.retransmit_ns / 1e6)
 
-    def _changed(self, world: World, i: int, old: tuple[int, int]) -> list[int]:
-        """Rovers whose reported state changes with rover i's decision: i, and those that see i come or go."""
-        new = tuple(world.positions[i].tolist())
-        if new == old:
-            return [i]
-        n = self.cfg.vision_radius
-        out = []
-        for j, (r, c) in enumerate(world.positions.tolist()):
-            if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n:
-                out.append(j)
-        return out
-
     # ---- an episode ----------------------------------------------------------------------
     def run_episode(self, episode: int, seed: int) -> None:
         cfg, keys, counters, limits = self.cfg, self.keys, self.counters, self.limits
         world = World.from_seed(cfg, seed)
         m = world.map
-        t_start = time.perf_counter()
         did0 = did = self.next_did
         self._put("map", keys.map, "map", wire.NO_DECISION,
                   {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
@@ -143,6 +141,8 @@ class WorldServer:
                   {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name, "config": cfg.to_dict(),
                    "map_hash": m.hash(), "n_rovers": cfg.n_rovers})
         log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
+        self._await_ready(episode)
+        t_start = time.perf_counter()
         t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, episode, DONE_RUNNING)
         parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
         while True:
@@ -174,7 +174,7 @@ class WorldServer:
                 old = tuple(world.positions[i].tolist())
                 res = world.step(b["action"])
                 done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
-                t_pub = self._publish_visions(world, self._changed(world, i, old), did + 1, episode, done)
+                t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, episode, done)
                 for name in ("policy_us", "coord_us", "rover_us"):
                     parts[name].append(b[name])
                 parts["response_us"].append(response_us)
@@ -196,26 +196,47 @@ class WorldServer:
         log.info("episode %d done: %s in %d decisions, %.0f ms", episode,
                  "success" if world.terminated else "truncated", world.t, wall_ms)
 
+    def _control(self) -> wire.Msg | None:
+        sample = self.control_sub.recv()
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), "control")
+        except WireError as e:
+            self.counters.drop(str(sample.key_expr), e)
+            return None
+        self.counters.recv["control"] += 1
+        return msg
+
+    def _await_ready(self, episode: int) -> None:
+        """Wait for the coordinator's `ready` (its policy is reset: planning time is not response
+        time); Shutdown on `exit`."""
+        while True:
+            msg = self._control()
+            if msg is None:
+                continue
+            op = msg.body["op"]
+            if op == "ready" and msg.body["episode"] == episode:
+                return
+            if op == "exit":
+                raise Shutdown("exit")
+            self.counters.drop(self.keys.control, "unexpected", f"control {op} while episode {episode} starts")
+
     def serve(self, start_timeout: float) -> None:
         """Answer control messages until `exit`."""
         self.node.presence.wait_for(self.expect, start_timeout, ROLE)
         while True:
-            sample = self.control_sub.recv()
-            key = str(sample.key_expr)
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "control")
-            except WireError as e:
-                self.counters.drop(key, e)
+            msg = self._control()
+            if msg is None:
                 continue
-            self.counters.recv["control"] += 1
             op = msg.body["op"]
             if op == "episode":
                 self.run_episode(msg.body["episode"], msg.body["seed"])
             elif op == "finish":
                 self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION,
                           {"role": ROLE, "counters": self.counters.snapshot()})
-            else:
+            elif op == "exit":
                 return
+            else:
+                self.counters.drop(self.keys.control, "unexpected", f"control {op} between episodes")
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:

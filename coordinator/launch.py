@@ -311,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
         return rc
 
     summary = json.loads(summary_path.read_text())
+    summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
+        else shlex.join([Path(sys.executable).name] + sys.argv)
     rovers = [c for c in everyone if c.role.startswith("rover/")]
     summary["processes"] = {
         "launch_wall_s": round(wall, 2),

@@ -48,7 +48,8 @@ def fresh_run() -> str:
     return f"t{uuid.uuid4().hex[:10]}"
 
 
-POLICIES = {"bfs": ("bfs", None), "obs-only": ("tests.fleet_helpers:ObsOnlyPolicy", 150)}
+# a replanning full-map controller, a planner with a plan as state, and a map-blind policy
+POLICIES = {"bfs": ("bfs", None), "astar": ("astar", None), "obs-only": ("tests.fleet_helpers:ObsOnlyPolicy", 150)}
 
 
 @pytest.mark.parametrize("kind", sorted(POLICIES))

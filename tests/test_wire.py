@@ -52,6 +52,12 @@ def test_bad_input_is_refused_with_a_reason(data, reason):
     assert e.value.reason == reason
 
 
+def test_publish_time_without_decoding_the_body():
+    data = wire.encode("vision", 1, vision_body(), "world")
+    assert wire.publish_time(data) == wire.decode_header(data)[2]
+    assert wire.publish_time(b"\xc1junk") is None and wire.publish_time(msgpack.packb({"t": "x"})) is None
+
+
 def test_counters_count_drops_by_reason():
     c = wire.Counters("rover/0")
     for _ in range(7):

@@ -20,6 +20,7 @@ import argparse
 import io
 import json
 import logging
+import os
 import platform
 import signal
 import struct
@@ -96,9 +97,8 @@ class McapSink:
         return cid
 
     def write(self, key: str, data: bytes, log_time: int) -> None:
-        try:
-            publish_time = wire.decode_header(data)[2]
-        except wire.WireError:
+        publish_time = wire.publish_time(data)
+        if publish_time is None:
             publish_time = log_time  # not ours to judge: recorded as received
         with self._lock:
             if self._closed:
@@ -302,6 +302,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk-kib", type=int, default=16, help="chunk size before compression (KiB)")
     p.add_argument("--flush-ms", type=float, default=200.0, help="close the open chunk at least this often")
     p.add_argument("--drain-ms", type=float, default=500.0, help="keep recording this long after the run's exit")
+    p.add_argument("--nice", type=int, default=5,
+                   help="lower the recorder's CPU priority by this much: it is off the decision path and its "
+                        "ring buffer lets it catch up, so on a busy machine the fleet gets the CPU first")
     add_zenoh_args(p)
     p.set_defaults(func=run)
 
@@ -316,6 +319,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args.verbose)
     install_shutdown_handlers()
     node = sink = None
+    if args.nice > 0:
+        os.nice(args.nice)
     try:
         try:
             extra = json.loads(args.meta)

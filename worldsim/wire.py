@@ -365,6 +365,22 @@ def decode_header(data: bytes) -> tuple[str, int, int, str, Any]:
     return m["k"], m["d"], m["t"], m["s"], m["b"]
 
 
+def publish_time(data: bytes) -> int | None:
+    """The sender timestamp of an envelope without decoding its body (the recorder's per-message
+    cost); None if the bytes are not an envelope with an integer `t`."""
+    try:
+        u = msgpack.Unpacker(raw=False)
+        u.feed(data)
+        for _ in range(u.read_map_header()):
+            if u.unpack() == "t":
+                t = u.unpack()
+                return t if type(t) is int else None
+            u.skip()
+    except Exception:  # noqa: BLE001 - garbage: no timestamp
+        pass
+    return None
+
+
 def decode(data: bytes, expect: str, limits: Limits = Limits()) -> Msg:
     """Decode and validate a message of kind `expect`; WireError(reason) if it does not fit."""
     kind, did, ts, sender, body = decode_header(data)

@@ -1,6 +1,7 @@
 """`lunarfleet replay FILE.mcap`: summarise a recording; --verify re-simulates the recorded
 actions from the recorded seeds and checks every recorded state bit for bit; --publish
-re-publishes it on Zenoh at the recorded pace; --png draws the paths.
+re-publishes it on Zenoh at the recorded pace; --png draws the paths; --foxglove writes
+a copy in Foxglove's schemas.
 
 Works on a cut-short file too (a killed recorder): it is read by a linear scan of its
 complete chunks, and the summary says how much was recovered. --verify then checks
@@ -181,6 +182,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
     p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
+    p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
+                   help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_zenoh_args(p)
     p.set_defaults(func=run)
@@ -219,6 +222,13 @@ def run(args: argparse.Namespace) -> int:
         rc = 0 if ok else 1
     if args.png:
         print("drew " + ", ".join(draw(rec, args.png)))
+    if args.foxglove:
+        from coordinator.foxglove_export import export
+        try:
+            print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
+        except ImportError:
+            print("error: --foxglove needs the foxglove-sdk package (pip install foxglove-sdk)", file=sys.stderr)
+            return 2
     if args.publish:
         try:
             rc = publish(rec, args) or rc

@@ -129,3 +129,16 @@ def test_replay_publish_reaches_a_subscriber(recording):
     assert r.returncode == 0, r.stdout + r.stderr
     events = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
     assert len(got) == events and wire.decode(got[0], "event").did == 0
+
+
+def test_foxglove_export(recording, tmp_path):
+    pytest.importorskip("foxglove")
+    path, summary = recording
+    r = run_cli("replay", str(path), "--foxglove", str(tmp_path / "fg.mcap"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    with open(tmp_path / "fg.mcap", "rb") as f:
+        s = mcap.reader.make_reader(f).get_summary()
+    names = {c.topic: s.schemas[c.schema_id].name for c in s.channels.values()}
+    assert names == {"/map": "foxglove.Grid", "/scene": "foxglove.SceneUpdate", "/events": "foxglove.Log"}
+    decisions = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
+    assert s.statistics.message_count == len(summary["episodes"]) + 2 * decisions

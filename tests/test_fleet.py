@@ -74,17 +74,22 @@ def test_fleet_equals_in_process(tmp_path, kind):
     assert not processes_with(f"lunar/{run}")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_to_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, sig):
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "Ctrl-C", "SIGKILL"])
+def test_stopping_the_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, how):
+    """SIGINT / SIGTERM to the launcher; Ctrl-C in a terminal (SIGINT to the whole process
+    group); SIGKILL of the launcher itself (the children get SIGTERM from PR_SET_PDEATHSIG)."""
     run, mcap = fresh_run(), tmp_path / "r.mcap"
-    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(mcap))
+    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(mcap), start_new_session=True)
     wait_for(lambda: mcap.exists() and len(read_recording(mcap).messages) > 50, 60, "the fleet to run")
-    proc.send_signal(sig)
+    if how == "Ctrl-C":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(getattr(signal, how))
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 130, out
-    assert not processes_with(f"lunar/{run}")
+    assert proc.returncode == (-9 if how == "SIGKILL" else 130), out
+    wait_for(lambda: not processes_with(f"lunar/{run}"), 15, "every child to exit")
     rec = read_recording(mcap)
-    assert rec.complete and len(rec.messages) > 10, rec.describe()
+    assert rec.complete and len(rec.messages) > 50, rec.describe()
 
 
 def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):

@@ -32,7 +32,6 @@ from collections import Counter
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Any
 
 import lz4.frame
 import zenoh

@@ -110,7 +110,7 @@ class WorldServer:
             pub.put(data)
             self.counters.sent[key] += 1
         with self._lock:
-            self._pending = out if done == DONE_RUNNING else []
+            self._pending = out  # final visions too: re-sent until the coordinator's next control
             self._last_put = t_pub
         return t_pub
 
@@ -198,6 +198,8 @@ class WorldServer:
 
     def _control(self) -> wire.Msg | None:
         sample = self.control_sub.recv()
+        with self._lock:
+            self._pending = []  # the coordinator has moved on: nothing to re-send
         try:
             msg = wire.decode(sample.payload.to_bytes(), "control")
         except WireError as e:

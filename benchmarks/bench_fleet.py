@@ -89,11 +89,26 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
     return result
 
 
+def repeated(repeats: int, *case, timeout: float) -> dict:
+    """A case run `repeats` times: the first run's details, every run's headline, their medians
+    (this machine is shared, so single runs vary)."""
+    runs = [launch(*case, timeout=timeout) for _ in range(repeats)]
+    ok = [r for r in runs if "error" not in r]
+    if not ok:
+        return runs[0]
+    heads = [{"response_p50_us": r["response_us"]["p50"], "response_p99_us": r["response_us"]["p99"],
+              "decisions_per_s": r["decisions_per_s"]} for r in ok]
+    out = dict(ok[0], runs=heads)
+    out["median_of_runs"] = {k: float(np.median([h[k] for h in heads])) for k in heads[0]}
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small runs only (smoke test)")
     p.add_argument("--out", type=Path, help="also write the JSON here")
     p.add_argument("--scale-decisions", type=int, default=1500, help="decision cap of each scale episode")
+    p.add_argument("--repeats", type=int, default=3, help="runs of each 2-rover paper case")
     args = p.parse_args()
     eps = 2 if args.quick else 20
     cases = [
@@ -106,12 +121,17 @@ def main() -> None:
     cap = 300 if args.quick else args.scale_decisions
     for n, preset in scale:
         cases.append((f"scale-{n}", preset, "randomwalk", 1, ["--max-decisions", str(cap)], False))
+    load_before = os.getloadavg()
     t0 = time.perf_counter()
-    results = [launch(*c, timeout=900) for c in cases]
+    repeats = 1 if args.quick else args.repeats
+    results = [repeated(repeats if c[1] == "paper" and not c[0].startswith("scale") else 1, *c, timeout=900)
+               for c in cases]
     load = os.getloadavg()
     out = {"benchmark": "fleet over Zenoh on loopback (SPEC §7)", "command": " ".join(["python"] + sys.argv),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                       "loadavg_1_5_15_after": [round(x, 2) for x in load]},
+                       "loadavg_1_5_15_before": [round(x, 2) for x in load_before],
+                       "loadavg_1_5_15_after": [round(x, 2) for x in load],
+                       "note": "shared 2-core machine: other jobs (training) ran at the same time"},
            "targets": {"response_p50_us": 1000, "response_p99_us": 3000, "decisions_per_s_2_rovers": 1000},
            "wall_s": round(time.perf_counter() - t0, 1), "cases": results,
            "scale": [{"n_rovers": r.get("n_rovers"), "rover_rss_mib_mean": r.get("rss_mib", {}).get("rover_mean"),

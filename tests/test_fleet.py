@@ -48,13 +48,19 @@ def fresh_run() -> str:
     return f"t{uuid.uuid4().hex[:10]}"
 
 
-# a replanning full-map controller, a planner with a plan as state, and a map-blind policy
-POLICIES = {"bfs": ("bfs", None), "astar": ("astar", None), "obs-only": ("tests.fleet_helpers:ObsOnlyPolicy", 150)}
+# a replanning full-map controller, a planner with a plan as state, map-blind policies (the
+# shipped Rainbow once its checkpoint exists)
+POLICIES = {"bfs": ("bfs", None), "astar": ("astar", None), "obs-only": ("tests.fleet_helpers:ObsOnlyPolicy", 150),
+            "rainbow": ("rainbow", None)}
 
 
 @pytest.mark.parametrize("kind", sorted(POLICIES))
 def test_fleet_equals_in_process(tmp_path, kind):
     spec, cap = POLICIES[kind]
+    try:
+        policy = resolve_policy(spec)
+    except Exception as e:  # noqa: BLE001 - e.g. no shipped checkpoint yet
+        pytest.skip(f"policy {spec} not loadable here: {e}")
     run, seed, episodes = fresh_run(), 1000, 2
     args = ["launch", "--run", run, "--policy", spec, "--episodes", str(episodes), "--seed", str(seed),
             "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json")]
@@ -63,7 +69,7 @@ def test_fleet_equals_in_process(tmp_path, kind):
     r = run_cli(*args)
     assert r.returncode == 0, r.stdout + r.stderr
     fleet = load_json(tmp_path / "s.json")
-    ref = run_in_process(resolve_policy(spec), run_config("paper", None, cap), [seed + k for k in range(episodes)])
+    ref = run_in_process(policy, run_config("paper", None, cap), [seed + k for k in range(episodes)])
     events = [m.body for _, m in read_recording(tmp_path / "r.mcap").by_kind("event")]
     for ep, want in zip(fleet["episodes"], ref):
         assert ep["actions"] == want["actions"]

@@ -101,7 +101,7 @@ class WorldServer:
         blender = m.blender.tolist()
         out = []
         for j in rovers:
-            body = {"rover": j, "episode": episode, "t": world.t, "turn": world.turn,
+            body = {"rover": j, "episode": episode, "t": int(world.t), "turn": int(world.turn),
                     "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(),
                     "blender": blender, "vision": world.vision(j).tobytes(), "updated": rovers, "done": done}
             out.append((self.vision_pubs[j], self.keys.vision(j), wire.encode("vision", did, body, ROLE)))
@@ -179,12 +179,13 @@ class WorldServer:
                     parts[name].append(b[name])
                 parts["response_us"].append(response_us)
                 self._put("event", keys.event, "event", did,
-                          {"episode": episode, "t": world.t - 1, "rover": i, "action": b["action"],
-                           "event": int(res.event), "entered": res.entered_zone, "reward": res.reward,
+                          {"episode": episode, "t": int(world.t) - 1, "rover": i, "action": b["action"],
+                           "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
                            "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
-                           "arrived": world.arrived.tolist(), "turn": world.turn, "terminated": world.terminated,
-                           "truncated": world.truncated, "response_us": response_us, "policy_us": b["policy_us"],
-                           "coord_us": b["coord_us"], "rover_us": b["rover_us"]})
+                           "arrived": world.arrived.tolist(), "turn": int(world.turn),
+                           "terminated": bool(world.terminated), "truncated": bool(world.truncated),
+                           "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
+                           "rover_us": b["rover_us"]})
                 did += 1
                 if done != DONE_RUNNING:
                     break

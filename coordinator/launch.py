@@ -19,6 +19,7 @@ import ctypes
 import json
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -194,7 +195,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, help="loopback port of the world server (or router); default: a free one")
     p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
-    p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one)")
+    p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
+                                             "removed after a clean run)")
     p.add_argument("--timeout", type=float, default=3600.0, help="abort the run after this many seconds")
     p.add_argument("--start-timeout", type=float, help="seconds the processes wait for each other (default 30 + N/2)")
     p.add_argument("--grace-s", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
@@ -330,6 +332,8 @@ def run(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=1))
     print_summary(summary)
+    if args.logs is None and rc == 0:
+        shutil.rmtree(logs, ignore_errors=True)  # kept (and named) when something went wrong
     return rc
 
 

@@ -163,3 +163,14 @@ def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
     reasons = {reason for d in dropped.values() for reason in d}
     assert {"not_msgpack", "bad_version", "out_of_range", "unknown_rover", "future", "stale"} <= reasons, reasons
     assert not processes_with(f"lunar/{run}")
+
+
+def test_router_topology_gives_the_same_answer(tmp_path):
+    """Every process a Zenoh client of a router (the multi-host setup), on loopback."""
+    run = fresh_run()
+    r = run_cli("launch", "--run", run, "--topology", "router", "--episodes", "1", "--json", str(tmp_path / "s.json"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = load_json(tmp_path / "s.json")
+    assert s["episodes"][0]["actions"] == run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
+    assert "router" in s["processes"]["rss_mib"]
+    assert not processes_with(f"lunar/{run}")

@@ -22,21 +22,34 @@ SUBCOMMAND_MODULES = [
     "coordinator.dem_cli",
 ]
 
+# subcommand -> its module, for the commands that must start fast (the fleet's processes, which
+# `launch` spawns by the dozen): only that module is imported, not torch behind `train` & co.
+FAST_SUBCOMMANDS = {
+    "launch": "coordinator.launch",
+    "replay": "coordinator.replay",
+    "world": "worldsim.server",
+    "rover": "rover_agent.agent",
+    "coordinator": "coordinator.coordinator",
+    "record": "worldsim.recorder",
+    "router": "worldsim.zenoh_session",
+}
 
-def build_parser() -> argparse.ArgumentParser:
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lunarfleet",
         description="Lunar Fleet: collaborative lunar-rover planning (Rainbow DQN + APF heuristics) "
                     "as a real multi-process fleet over Zenoh. Run `lunarfleet SUBCOMMAND --help` for each.",
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for mod in SUBCOMMAND_MODULES:
+    for mod in [only] if only else SUBCOMMAND_MODULES:
         importlib.import_module(mod).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(FAST_SUBCOMMANDS.get(argv[0]) if argv else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

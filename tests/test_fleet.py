@@ -174,3 +174,15 @@ def test_router_topology_gives_the_same_answer(tmp_path):
     assert s["episodes"][0]["actions"] == run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
     assert "router" in s["processes"]["rss_mib"]
     assert not processes_with(f"lunar/{run}")
+
+
+def test_a_rover_that_dies_stops_the_run_by_name():
+    run = fresh_run()
+    proc = lunarfleet("launch", "--run", run, "--episodes", "500")
+    wait_for(lambda: any("--rover 1" in cmd for _, cmd in processes_with(f"lunar/{run}")), 60, "rover 1")
+    time.sleep(1.0)
+    (pid, _), = [p for p in processes_with(f"lunar/{run}") if "--rover 1" in p[1]]
+    os.kill(pid, signal.SIGKILL)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 2 and ("rover/1 disappeared" in out or "rover/1 exited with -9" in out), out
+    assert not processes_with(f"lunar/{run}")

@@ -55,11 +55,50 @@ def padded_static_layers(grid: np.ndarray, radius: int) -> tuple[np.ndarray, np.
     return terrain, off_map
 
 
+def _scale(shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    return np.array([max(h - 1, 1), max(w - 1, 1)], dtype=np.float32)
+
+
+def window_layers(grid: np.ndarray, blender: np.ndarray, radius: int) -> np.ndarray:
+    """(5, H+2n, W+2n) float32 layers in flat-observation units (terrain scaled, off-map 1, blender 1).
+
+    The (2n+1)x(2n+1) slice at a rover's cell is its vision as `flatten` encodes it, except
+    the per-rover channels (rovers, own mine), which stay 0 for the engine to mark: a
+    window then costs one slice copy instead of five int8 windows and a conversion.
+    """
+    terrain, off_map = padded_static_layers(grid, radius)
+    out = np.zeros((len(VISION_CHANNELS),) + terrain.shape, dtype=np.float32)
+    out[CH_TERRAIN] = terrain.astype(np.float32) * np.float32(TERRAIN_SCALE)
+    out[CH_OFF_MAP] = off_map
+    out[CH_BLENDER, int(blender[0]) + radius, int(blender[1]) + radius] = 1.0
+    return out
+
+
+def scaled_coordinates(shape: tuple[int, int]) -> np.ndarray:
+    """(max(H, W), 2) float32: row k in column 0, col k in column 1, scaled exactly as `flatten` does."""
+    k = np.arange(max(shape), dtype=np.int64)
+    return (np.stack([k, k], axis=1) / _scale(shape)).astype(np.float32)
+
+
+def observation_template(cfg: WorldConfig, blender: np.ndarray, mines: np.ndarray) -> np.ndarray:
+    """The flat observation of a map with its static slots (blender and mine positions) filled, the rest 0."""
+    out = np.zeros(centralized_size(cfg), dtype=np.float32)
+    lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
+    scale = _scale((cfg.height, cfg.width))
+    out[lay["blender_pos"]] = (blender / scale).astype(np.float32)
+    out[lay["mine_pos"]] = (mines / scale).reshape(-1).astype(np.float32)
+    return out
+
+
 def flatten(visions: np.ndarray, positions: np.ndarray, blender: np.ndarray, mines: np.ndarray,
             carrying: np.ndarray, turn: int, shape: tuple[int, int]) -> np.ndarray:
-    """The flat Eq. 12 vector from its parts (visions: (N, 5, s, s) int8)."""
-    h, w = shape
-    scale = np.array([max(h - 1, 1), max(w - 1, 1)], dtype=np.float32)
+    """The flat Eq. 12 vector from its parts (visions: (N, 5, s, s) int8): the reference encoding.
+
+    The engines build the same vector faster from `window_layers`, `scaled_coordinates` and
+    `observation_template`; tests hold them to this function bit for bit.
+    """
+    scale = _scale(shape)
     v = visions.astype(np.float32)
     v[:, CH_TERRAIN] *= TERRAIN_SCALE
     n = len(positions)

@@ -112,7 +112,7 @@ def build_config(args: argparse.Namespace, listen_default: Iterable[str] = (),
 
     if args.mode:
         insert("mode", json.dumps(args.mode), "--mode")
-    listen = args.listen or ([] if args.config else list(listen_default))
+    listen = args.listen or ([] if args.config or mode != "peer" else list(listen_default))
     if listen:
         insert("listen/endpoints", json.dumps(listen), "--listen")
     connect = args.connect or ([] if args.config or mode == "router" else list(connect_default))

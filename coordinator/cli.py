@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "policies.train",
     "policies.evaluate",
     "policies.mappo",
+    "policies.report",
     "coordinator.dem_cli",
 ]
 

@@ -6,7 +6,8 @@ already receives every rover's vision, so it accumulates them into a belief map
 (unknown cells counted free) and, for the rover whose turn it is, plans a cheapest
 route to its current target on that map. The policy gets, beside Eq. 12:
 
-* the acting rover's own 9x9 vision again (ego slot: no need to decode the turn),
+* Eq. 12's positions, carrying flags and turn; of the visions only the acting rover's
+  own (the others are folded into the belief map, which the hints summarise),
 * per move (up, down, left, right): can it be taken; is it on a cheapest route; how much
   worse than the best it is; how often this rover stood on that cell in this task phase;
 * the cost-to-go from here, visits of the current cell, the last action (one-hot),
@@ -33,7 +34,10 @@ VISIT_SCALE = 0.25  # visit count k enters as min(k * VISIT_SCALE, 2)
 def feature_layout(cfg: WorldConfig) -> list[tuple[str, int]]:
     """(name, size) of the belief observation's slots, after the Eq. 12 vector."""
     s = vision_side(cfg)
-    return [("paper_obs", centralized_layout(cfg)[-1][1].stop), ("ego_vision", len(VISION_CHANNELS) * s * s),
+    lay = centralized_layout(cfg)
+    state = lay[-1][1].stop - lay[cfg.n_rovers][1].start
+    return [("eq12_state", state),  # Eq. 12 without the visions: positions, blender, mines, carrying, turn
+            ("ego_vision", len(VISION_CHANNELS) * s * s),
             ("move_passable", 4), ("move_optimal", 4), ("move_regret", 4), ("move_visits", 4),
             ("cost_to_go", 1), ("visits_here", 1), ("last_action", 7),
             ("flags", 4)]  # carrying, on own mine, in zone, all materials in zone
@@ -159,12 +163,13 @@ def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: 
                 phase[b, j] = ph
         pr, pc = pos[i, 0], pos[i, 1]
         visits[b, i, pr, pc] += 1
-        # Eq. 12 and the ego vision
-        for k in range(d):
-            out[row, k] = o[k]
+        # Eq. 12's state slots, then the acting rover's vision (the other visions live in the belief)
+        ns = d - base
+        for k in range(ns):
+            out[row, k] = o[base + k]
         for k in range(vis_len):
-            out[row, d + k] = o[i * vis_len + k]
-        k0 = d + vis_len
+            out[row, ns + k] = o[i * vis_len + k]
+        k0 = ns + vis_len
         # step costs on the belief map, other rovers blocking
         for r in range(h):
             for c in range(w):
@@ -250,7 +255,7 @@ class BeliefTracker:
         self.last_action[np.arange(len(actions)), turns] = actions
 
     def features(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
-        """(len(obs), obs_size) float32: Eq. 12 followed by the belief slots of `feature_layout`.
+        """(len(obs), obs_size) float32: the slots of `feature_layout`.
 
         Row k of `obs` belongs to env env_ids[k] (default: all envs in order); each call
         folds these observations into those envs' beliefs and counts one visit.

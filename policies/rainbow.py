@@ -21,6 +21,9 @@ class RainbowConfig:
     # environment
     preset: str = "paper"
     shaping: str = "potential"
+    shaping_gamma: float = 1.0  # F = Phi(s') - Phi(s): with gamma < 1 a negative Phi pays (1-gamma)|Phi| per
+    # step for standing still or oscillating (measured: greedy rovers oscillated); 1.0 keeps the
+    # shaping potential-based for the undiscounted task and adds no such bonus
     observation: str = "belief"  # "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief features
     n_envs: int = 64
     total_decisions: int = 2_000_000
@@ -28,12 +31,12 @@ class RainbowConfig:
     train_seed_base: int = 100_000  # training maps use seeds >= this; never 1000-1199 or 2000-2199
     n_train_maps: int = 20_000
     # learning
-    lr: float = 1e-4
+    lr: float = 1e-3  # 1e-4 learned no action differences in 1200 updates (docs/results.md)
     adam_eps: float = 1.5e-4
-    gamma: float = 0.99
-    batch_size: int = 256
+    gamma: float = 0.97
+    batch_size: int = 128
     hidden: tuple[int, ...] = (512, 256)
-    target_update: int = 1000  # gradient steps between target-net copies
+    target_update: int = 100  # gradient steps between target-net copies (1000 learned nothing in 300k decisions)
     updates_per_step: int = 1  # gradient steps per vector step of n_envs decisions
     learning_starts: int = 20_000  # decisions before the first update
     reward_scale: float = 0.01  # returns of ~1100 -> ~11 fit the C51 support
@@ -41,13 +44,19 @@ class RainbowConfig:
     # Rainbow parts
     buffer_size: int = 200_000
     n_step: int = 3
-    atoms: int = 51
-    v_min: float = -15.0
-    v_max: float = 15.0
+    atoms: int = 201  # 7.5 reward units apart: a blocked move (-8 vs -0.5) is one atom
+    v_min: float = -3.0
+    v_max: float = 12.0
     per_alpha: float = 0.5
     per_beta0: float = 0.4  # annealed linearly to 1 over training
     per_eps: float = 1e-6
-    noisy_sigma0: float = 0.5
+    noisy_sigma0: float = 0.1  # 0.5 drowned the small action differences of this task
+    init_peak_width: float = 0.2  # initial return distribution: N(0, width) on the support; 0 = flat
+    # guided exploration: with probability guide_prob (annealed linearly to 0 over guide_decisions)
+    # a decision takes the belief-greedy action instead of the agent's; off-policy, so Q-learning
+    # learns from it, and successes (the +800) enter the replay from the start
+    guide_prob: float = 0.0
+    guide_decisions: int = 500_000
     # bookkeeping
     eval_every: int = 100_000  # decisions between selection-suite evaluations
     eval_maps: int = 200
@@ -60,7 +69,8 @@ class RainbowConfig:
 
 
 # Paper Table 3 (epsilon 0.6 is replaced by noisy nets, as in Rainbow)
-PAPER = RainbowConfig(lr=3e-5, gamma=0.9, batch_size=64, hidden=(512, 256), target_update=320, buffer_size=80_000)
+PAPER = RainbowConfig(lr=3e-5, gamma=0.9, batch_size=64, hidden=(512, 256), target_update=320, buffer_size=80_000,
+                      atoms=51, v_min=-10.0, v_max=10.0, noisy_sigma0=0.5, init_peak_width=0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -99,7 +109,8 @@ class NoisyLinear(nn.Module):
 # Dueling C51 network
 # ---------------------------------------------------------------------------------------------
 class RainbowNet(nn.Module):
-    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...], atoms: int, sigma0: float):
+    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...], atoms: int, sigma0: float,
+                 support: torch.Tensor | None = None, init_peak_width: float = 0.0):
         super().__init__()
         layers: list[nn.Module] = []
         last = obs_size
@@ -110,6 +121,13 @@ class RainbowNet(nn.Module):
         self.value = NoisyLinear(last, atoms, sigma0)
         self.advantage = NoisyLinear(last, n_actions * atoms, sigma0)
         self.n_actions, self.atoms = n_actions, atoms
+        if support is not None and init_peak_width > 0:
+            # Start from a sharp distribution at return 0 instead of a flat one: cross-entropy
+            # cannot see a small shift of a flat distribution, so flat starts learn action
+            # differences only after the values have converged (measured: docs/results.md).
+            with torch.no_grad():
+                self.value.bias_mu.copy_(-0.5 * (support / init_peak_width) ** 2)
+                self.advantage.bias_mu.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Log-probabilities over atoms, (B, A, atoms)."""
@@ -262,10 +280,11 @@ class Agent:
 
     def __post_init__(self):
         c = self.cfg
-        self.online = RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0)
-        self.target = RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0)
-        self.target.load_state_dict(self.online.state_dict())
         self.support = torch.linspace(c.v_min, c.v_max, c.atoms)
+        make = lambda: RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0,
+                                  self.support, c.init_peak_width)
+        self.online, self.target = make(), make()
+        self.target.load_state_dict(self.online.state_dict())
         self.optim = torch.optim.Adam(self.online.parameters(), lr=c.lr, eps=c.adam_eps)
         self.updates = 0
 

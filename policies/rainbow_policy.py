@@ -66,8 +66,16 @@ class RainbowPolicy:
             self.tracker.reset()
 
     def q_values(self, feats: np.ndarray) -> np.ndarray:
-        x = feats
-        for w, b in self.layers:
+        """Expected Q per action. At batch 1 the first layer reads only the rows of its
+        nonzero inputs (about a tenth: visions are mostly empty), since a dense matvec is
+        bound by reading the 2.6 MB weight matrix."""
+        (w0, b0), rest = self.layers[0], self.layers[1:]
+        if len(feats) == 1:
+            nz = np.flatnonzero(feats[0])
+            x = np.maximum(feats[0, nz] @ w0[nz] + b0, 0.0)[None]
+        else:
+            x = np.maximum(feats @ w0 + b0, 0.0)
+        for w, b in rest:
             x = np.maximum(x @ w + b, 0.0)
         v = (x @ self.w_v + self.b_v).reshape(-1, 1, self.atoms)
         a = (x @ self.w_a + self.b_a).reshape(-1, self.n_actions, self.atoms)

@@ -15,6 +15,11 @@ def _bfs() -> Policy:
     return GreedyBFSPolicy()
 
 
+def _belief_greedy() -> Policy:
+    from .belief_greedy import BeliefGreedyPolicy
+    return BeliefGreedyPolicy()
+
+
 def _astar() -> Policy:
     from .astar import MultiAgentAStar
     return MultiAgentAStar()
@@ -35,6 +40,7 @@ def _mappo() -> Policy:
 BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
+    "belief-greedy": _belief_greedy,
     "rainbow": _shipped("rainbow_paper"),  # the shipped paper (2-rover) policy
     "rainbow3": _shipped("rainbow_paper3"),
     "mappo": _mappo,

@@ -23,6 +23,7 @@ from worldsim.config import SELECTION_SEEDS, preset
 
 from . import checkpoint
 from .belief import BeliefTracker
+from .belief_greedy import greedy_actions, slot_starts
 from .rainbow import PAPER, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
 from .vec import ScalarVecWorlds
 
@@ -46,7 +47,7 @@ class Encoder:
 
 
 def world_config(cfg: RainbowConfig):
-    return preset(cfg.preset, shaping=cfg.shaping, shaping_gamma=cfg.gamma)
+    return preset(cfg.preset, shaping=cfg.shaping, shaping_gamma=cfg.shaping_gamma)
 
 
 def evaluate_agent(agent: Agent, cfg: RainbowConfig, seeds) -> dict:
@@ -76,7 +77,6 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
           command: str = "") -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     rng = np.random.default_rng(cfg.seed)
     wcfg = world_config(cfg)
     train_seeds = range(cfg.train_seed_base, cfg.train_seed_base + cfg.n_train_maps)
@@ -120,8 +120,13 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
             "train": {"decisions": decisions, "updates": agent.updates, "seed": cfg.seed, "command": command,
                       "wall_s": time.perf_counter() - t0, **extra}})
 
+    slots = slot_starts(wcfg)
     while decisions < cfg.total_decisions:
         actions = agent.act(feats)
+        p_guide = cfg.guide_prob * max(0.0, 1.0 - decisions / cfg.guide_decisions) if cfg.guide_decisions else 0.0
+        if p_guide > 0 and cfg.observation == "belief":
+            guided = rng.random(cfg.n_envs) < p_guide
+            actions = np.where(guided, greedy_actions(feats, slots), actions)
         enc.record(obs, actions)
         st = vec.step(actions)
         done = st.terminated | st.truncated

@@ -31,7 +31,7 @@ class RainbowConfig:
     train_seed_base: int = 100_000  # training maps use seeds >= this; never 1000-1199 or 2000-2199
     n_train_maps: int = 20_000
     # learning
-    lr: float = 1e-3  # 1e-4 learned no action differences in 1200 updates (docs/results.md)
+    lr: float = 2.5e-4
     adam_eps: float = 1.5e-4
     gamma: float = 0.97
     batch_size: int = 128
@@ -51,12 +51,15 @@ class RainbowConfig:
     per_beta0: float = 0.4  # annealed linearly to 1 over training
     per_eps: float = 1e-6
     noisy_sigma0: float = 0.1  # 0.5 drowned the small action differences of this task
-    init_peak_width: float = 0.2  # initial return distribution: N(0, width) on the support; 0 = flat
     # guided exploration: with probability guide_prob (annealed linearly to 0 over guide_decisions)
     # a decision takes the belief-greedy action instead of the agent's; off-policy, so Q-learning
     # learns from it, and successes (the +800) enter the replay from the start
-    guide_prob: float = 0.0
+    guide_prob: float = 0.5
     guide_decisions: int = 500_000
+    # DQfD's large-margin loss (Hester et al. 2018) on guided transitions: the guide's action must
+    # beat every other by `demo_margin` in expected Q; weight 0 turns it off
+    demo_margin: float = 0.1
+    demo_weight: float = 1.0
     # bookkeeping
     eval_every: int = 100_000  # decisions between selection-suite evaluations
     eval_maps: int = 200
@@ -70,7 +73,8 @@ class RainbowConfig:
 
 # Paper Table 3 (epsilon 0.6 is replaced by noisy nets, as in Rainbow)
 PAPER = RainbowConfig(lr=3e-5, gamma=0.9, batch_size=64, hidden=(512, 256), target_update=320, buffer_size=80_000,
-                      atoms=51, v_min=-10.0, v_max=10.0, noisy_sigma0=0.5, init_peak_width=0.0)
+                      atoms=51, v_min=-10.0, v_max=10.0, noisy_sigma0=0.5,
+                      guide_prob=0.0, demo_weight=0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,8 +113,7 @@ class NoisyLinear(nn.Module):
 # Dueling C51 network
 # ---------------------------------------------------------------------------------------------
 class RainbowNet(nn.Module):
-    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...], atoms: int, sigma0: float,
-                 support: torch.Tensor | None = None, init_peak_width: float = 0.0):
+    def __init__(self, obs_size: int, n_actions: int, hidden: tuple[int, ...], atoms: int, sigma0: float):
         super().__init__()
         layers: list[nn.Module] = []
         last = obs_size
@@ -121,13 +124,6 @@ class RainbowNet(nn.Module):
         self.value = NoisyLinear(last, atoms, sigma0)
         self.advantage = NoisyLinear(last, n_actions * atoms, sigma0)
         self.n_actions, self.atoms = n_actions, atoms
-        if support is not None and init_peak_width > 0:
-            # Start from a sharp distribution at return 0 instead of a flat one: cross-entropy
-            # cannot see a small shift of a flat distribution, so flat starts learn action
-            # differences only after the values have converged (measured: docs/results.md).
-            with torch.no_grad():
-                self.value.bias_mu.copy_(-0.5 * (support / init_peak_width) ** 2)
-                self.advantage.bias_mu.zero_()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Log-probabilities over atoms, (B, A, atoms)."""
@@ -208,15 +204,17 @@ class PrioritizedReplay:
         self.actions = np.zeros(capacity, dtype=np.int64)
         self.returns = np.zeros(capacity, dtype=np.float32)
         self.discounts = np.zeros(capacity, dtype=np.float32)  # gamma^k, 0 after a terminal state
+        self.demo = np.zeros(capacity, dtype=bool)  # the first action came from the guide
         self.tree = SumTree(capacity)
         self.max_priority = 1.0
         self.size = self.pos = 0
 
-    def add(self, obs, actions, returns, next_obs, discounts) -> None:
+    def add(self, obs, actions, returns, next_obs, discounts, demo=None) -> None:
         k = len(actions)
         idx = (self.pos + np.arange(k)) % self.capacity
         self.obs[idx], self.next_obs[idx], self.actions[idx] = obs, next_obs, actions
         self.returns[idx], self.discounts[idx] = returns, discounts
+        self.demo[idx] = False if demo is None else demo
         self.tree.update(idx, np.full(k, self.max_priority ** self.alpha))
         self.pos = (self.pos + k) % self.capacity
         self.size = min(self.size + k, self.capacity)
@@ -245,26 +243,27 @@ class NStepAccumulator:
 
     def __init__(self, n_envs: int, n: int, gamma: float):
         self.n, self.gamma = n, gamma
-        self.pending: list[list[tuple[np.ndarray, int, float]]] = [[] for _ in range(n_envs)]
+        self.pending: list[list[tuple[np.ndarray, int, float, bool]]] = [[] for _ in range(n_envs)]
 
-    def push(self, obs, actions, rewards, next_obs, terminated, done):
-        """Feed one vector step; returns the completed n-step transitions (obs, a, R, next_obs, discount)."""
-        out_o, out_a, out_r, out_n, out_d = [], [], [], [], []
+    def push(self, obs, actions, rewards, next_obs, terminated, done, demo=None):
+        """Feed one vector step; returns the completed n-step transitions
+        (obs, a, R, next_obs, discount, demo)."""
+        out_o, out_a, out_r, out_n, out_d, out_x = [], [], [], [], [], []
         for e in range(len(actions)):
             q = self.pending[e]
-            q.append((obs[e], int(actions[e]), float(rewards[e])))
+            q.append((obs[e], int(actions[e]), float(rewards[e]), bool(demo[e]) if demo is not None else False))
             flush = done[e]
             while q and (len(q) == self.n or flush):
-                ret = sum(self.gamma ** k * r for k, (_, _, r) in enumerate(q))
+                ret = sum(self.gamma ** k * x[2] for k, x in enumerate(q))
                 out_o.append(q[0][0]); out_a.append(q[0][1]); out_r.append(ret); out_n.append(next_obs[e])
-                out_d.append(0.0 if terminated[e] else self.gamma ** len(q))
+                out_d.append(0.0 if terminated[e] else self.gamma ** len(q)); out_x.append(q[0][3])
                 q.pop(0)
                 if not flush:
                     break
         if not out_a:
             return None
         return (np.stack(out_o), np.array(out_a), np.array(out_r, dtype=np.float32), np.stack(out_n),
-                np.array(out_d, dtype=np.float32))
+                np.array(out_d, dtype=np.float32), np.array(out_x, dtype=bool))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,8 +280,7 @@ class Agent:
     def __post_init__(self):
         c = self.cfg
         self.support = torch.linspace(c.v_min, c.v_max, c.atoms)
-        make = lambda: RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0,
-                                  self.support, c.init_peak_width)
+        make = lambda: RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0)
         self.online, self.target = make(), make()
         self.target.load_state_dict(self.online.state_dict())
         self.optim = torch.optim.Adam(self.online.parameters(), lr=c.lr, eps=c.adam_eps)
@@ -313,9 +311,16 @@ class Agent:
             next_a = expected_q(self.online(next_obs), self.support).argmax(dim=1)  # double Q: online picks
             next_probs = self.target(next_obs).exp()[torch.arange(len(idx)), next_a]  # target evaluates
             target_probs = project_distribution(next_probs, returns, discounts, self.support)
-        log_p = self.online(obs)[torch.arange(len(idx)), actions]
+        log_p_all = self.online(obs)
+        log_p = log_p_all[torch.arange(len(idx)), actions]
         loss_each = -(target_probs * log_p).sum(dim=1)
         loss = (torch.from_numpy(weights) * loss_each).mean()
+        demo = torch.from_numpy(buf.demo[idx])
+        if c.demo_weight > 0 and bool(demo.any()):
+            q = expected_q(log_p_all[demo], self.support)
+            a_e = actions[demo]
+            margins = torch.full_like(q, c.demo_margin).scatter(1, a_e[:, None], 0.0)
+            loss = loss + c.demo_weight * ((q + margins).max(dim=1).values - q.gather(1, a_e[:, None]).squeeze(1)).mean()
         self.optim.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), c.grad_clip)

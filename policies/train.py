@@ -124,6 +124,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     while decisions < cfg.total_decisions:
         actions = agent.act(feats)
         p_guide = cfg.guide_prob * max(0.0, 1.0 - decisions / cfg.guide_decisions) if cfg.guide_decisions else 0.0
+        guided = np.zeros(cfg.n_envs, dtype=bool)
         if p_guide > 0 and cfg.observation == "belief":
             guided = rng.random(cfg.n_envs) < p_guide
             actions = np.where(guided, greedy_actions(feats, slots), actions)
@@ -131,9 +132,9 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
         st = vec.step(actions)
         done = st.terminated | st.truncated
         next_feats = enc(st.final_obs)
-        out = nstep.push(feats, actions, st.rewards, next_feats, st.terminated, done)
+        out = nstep.push(feats, actions, st.rewards, next_feats, st.terminated, done, guided)
         if out is not None:
-            buf.add(*out[:3], out[3], out[4])
+            buf.add(*out)
         if done.any():
             ids = np.flatnonzero(done)
             enc.reset(ids)

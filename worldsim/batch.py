@@ -489,7 +489,8 @@ class BatchWorld:
 
         Without `out`, the engine's own buffer, read-only and updated in place by the next
         `step` or `reset` (copying 3.4 MB per step at 1024 envs would cost as much as the step);
-        copy it, or pass `out` (e.g. a replay-buffer slot), to keep an observation.
+        copy it, or pass `out` (e.g. a replay-buffer slot), to keep an observation (torch.from_numpy
+        warns on a read-only array; torch.tensor copies).
         """
         if out is None:
             return self._obs_view

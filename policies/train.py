@@ -146,7 +146,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
         decisions += cfg.n_envs
         bar.update(cfg.n_envs)
 
-        if decisions >= cfg.learning_starts:
+        if buf.size >= cfg.learning_starts:  # also after a resume, whose replay starts empty
             beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, decisions / cfg.total_decisions)
             for _ in range(cfg.updates_per_step):
                 stats = agent.learn(buf, beta)

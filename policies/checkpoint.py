@@ -48,3 +48,11 @@ def load(path: Path) -> dict[str, Any]:
         if key not in ck:
             raise CheckpointError(f"{path}: checkpoint lacks {key!r}")
     return ck
+
+
+def export(src: Path, dst: Path) -> dict[str, Any]:
+    """A training checkpoint without what only training needs (optimizer, target net): what ships."""
+    ck = load(src)
+    slim = {k: v for k, v in ck.items() if k not in ("optimizer", "target_state_dict", "format", "version")}
+    save(dst, slim)
+    return slim

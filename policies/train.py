@@ -195,6 +195,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         else:
             p.add_argument(f"--{f.name.replace('_', '-')}", type=type(v), default=None, help=f"(default {v})")
     p.set_defaults(func=run)
+    register_export(sub)
+
+
+def register_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export-policy", help="slim a training checkpoint (weights + how it was trained) for shipping",
+                       description="Drops the optimizer state and the target net; the result loads with "
+                                   "torch.load(weights_only=True) like any checkpoint.")
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("out", type=Path, help="e.g. policies/shipped/rainbow_paper.pt")
+    p.set_defaults(func=lambda a: (checkpoint.export(a.checkpoint, a.out), print(f"wrote {a.out}"), 0)[-1])
 
 
 def run(args: argparse.Namespace) -> int:

@@ -312,9 +312,8 @@ class BatchWorld:
         cells = self._cells_flat
         cur = cells[acting]
         tgt = cur + self._delta_cell[a]
-        zone_cur, zone_tgt = self._zone_flat[map_cell + cur], self._zone_flat[map_cell + tgt]
-        zone_full = zone_tgt & ~zone_cur & (self._in_zone >= cfg.zone_capacity)
-        ok = self._passable_flat[map_cell + tgt] & ~zone_full
+        zone_cur = self._zone_flat[map_cell + cur]
+        ok = self._passable_flat[map_cell + tgt]  # the zone is never full for an entering rover (N_rb >= N)
         occupied = self._occupied_flat[self._ar_p + tgt]
         small = self._small_flat[map_cell + tgt]
         carry_before = self._carrying_flat[acting]
@@ -333,7 +332,7 @@ class BatchWorld:
         mover, dr, dc = 2 * acting[mv], self._delta_row[a[mv]], self._delta_col[a[mv]]
         self._positions_flat[mover] += dr
         self._positions_flat[mover + 1] += dc
-        zone_new = np.where(moved, zone_tgt, zone_cur)
+        zone_new = np.where(moved, self._zone_flat[map_cell + tgt], zone_cur)
         self._in_zone += zone_new.astype(np.int64) - zone_cur
         carry_after = carry_before | collect_ok
         self._carrying_flat[acting] = carry_after

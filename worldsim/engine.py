@@ -179,9 +179,8 @@ class World:
             nr, nc = r + dr, c + dc
             h, w = self.map.shape
             occupied = [(qr, qc) for j, (qr, qc) in enumerate(pos) if j != i]
-            zone_full = zone[nr][nc] if (0 <= nr < h and 0 <= nc < w) else False
-            zone_full = zone_full and not zone[r][c] and sum(zone[qr][qc] for qr, qc in occupied) >= self.cfg.zone_capacity
-            if not (0 <= nr < h and 0 <= nc < w) or grid[nr][nc] == LARGE or zone_full:
+            # (the zone is never full for an entering rover: the config demands N_rb >= N)
+            if not (0 <= nr < h and 0 <= nc < w) or grid[nr][nc] == LARGE:
                 event, reward = Event.BLOCKED, rw.blocked
                 m.blocked += 1
             elif (nr, nc) in occupied:

@@ -12,7 +12,7 @@ class EpisodeMetrics:
     small_crossings: int = 0  # moves onto small obstacles
     near_large: int = 0  # acting rover's position after a decision has a large obstacle in its 8-neighbourhood
     crashes: int = 0  # moves into another rover
-    blocked: int = 0  # moves into a large obstacle, off the map or into a full zone
+    blocked: int = 0  # moves into a large obstacle or off the map
     waits: int = 0
     invalid: int = 0  # collect or mix when not valid
     first_arrival: int = -1  # decision index at which the first carrying rover reached the zone

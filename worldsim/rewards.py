@@ -15,7 +15,7 @@ class Rewards:
 
     move_free: float = -0.5
     move_small: float = -3.0
-    blocked: float = -8.0  # into a large obstacle, off the map, or into a full zone
+    blocked: float = -8.0  # into a large obstacle or off the map
     crash: float = -10.0  # into another rover
     wait: float = -2.0
     collect: float = 100.0

@@ -26,8 +26,8 @@ from worldsim.observation import VISION_CHANNELS, centralized_layout, vision_sid
 
 UNKNOWN = -1  # belief of a cell no rover has seen; planned through as free
 STEP_COST_FREE = 1.0
-STEP_COST_SMALL = 2.0  # a small obstacle: -3 vs -0.5 reward, but a detour costs moves too (swept: docs/results.md)
-STEP_COST_NEAR_LARGE = 1.0  # added for a cell next to a known large obstacle: the safety margin
+STEP_COST_SMALL = 1.5  # a small obstacle vs a detour (swept on the validation maps, docs/results.md)
+STEP_COST_NEAR_LARGE = 0.5  # added for a cell next to a known large obstacle: the safety margin
 VISIT_SCALE = 0.25  # visit count k enters as min(k * VISIT_SCALE, 2)
 
 

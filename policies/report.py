@@ -27,7 +27,7 @@ def _load_evals(d: Path) -> list[dict]:
     out = []
     for k in keys:
         e = evals[k]
-        e["policy"] = k
+        e["policy_arg"], e["policy"] = e["policy"], k  # the --policy it ran with; the name it is shown by
         out.append(e)
     return out
 
@@ -130,7 +130,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
     if evals:
         parts += ["## Table 6, reproduced", "", format_table(evals), "", "Commands:", ""]
         for e in evals:
-            parts.append(f"- `{e['policy']}`: `lunarfleet eval --policy {e.get('policy_arg', e['policy'])} "
+            parts.append(f"- `{e['policy']}`: `lunarfleet eval --policy {e['policy_arg']} "
                          f"--suite validation --json {d}/eval_{e['policy']}.json`")
         parts.append("")
     notes = d / "notes.md"

@@ -298,7 +298,7 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="bfs", help=f"policy name, checkpoint path or module:Class "
+    p.add_argument("--policy", default="rainbow", help=f"policy name, checkpoint path or module:Class "
                                                    f"(known: {', '.join(known_policies())})")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=1000, help="episode k uses map and policy seed SEED + k")

@@ -183,7 +183,7 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    p.add_argument("--policy", default="bfs", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
+    p.add_argument("--policy", default="rainbow", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=1000, help="episode k runs map seed SEED + k")
     p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")

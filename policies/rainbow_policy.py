@@ -3,6 +3,12 @@
 Evaluation uses the noisy layers' mean weights, so the policy is deterministic; the
 forward pass runs in NumPy (float32) because torch's per-call overhead alone exceeds the
 0.1 ms decision-latency budget at batch 1.
+
+Stall breaker (part of the policy, identical in evaluation and in the fleet): a rover
+that has stood on its current cell `stall_limit` times in this task phase takes the
+belief-greedy action (its route hint) instead of the network's. Every greedy failure
+measured on the selection maps was a rover waiting forever; `stall_limit=None` gives
+the pure network, reported beside it.
 """
 from __future__ import annotations
 
@@ -14,8 +20,11 @@ from worldsim.config import WorldConfig
 from worldsim.maps import Map
 
 from . import checkpoint
-from .belief import BeliefTracker, belief_size
+from .belief import VISIT_SCALE, BeliefTracker, belief_size
+from .belief_greedy import greedy_actions, slot_starts
 from .checkpoint import CheckpointError
+
+STALL_LIMIT = 4
 
 # What a checkpoint must match in the world it is asked to play
 _WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
@@ -24,13 +33,14 @@ _WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
 class RainbowPolicy:
     needs_full_map = False
 
-    def __init__(self, path: Path | str):
+    def __init__(self, path: Path | str, stall_limit: int | None = STALL_LIMIT):
         self.path = Path(path)
+        self.stall_limit = stall_limit
         ck = checkpoint.load(self.path)
         self.meta = ck
         self.world = ck["world_config"]
         self.observation = ck["rainbow_config"].get("observation", "paper")
-        self.name = f"rainbow:{self.path.name}"
+        self.name = f"rainbow:{self.path.name}" + ("" if stall_limit else ":pure")
         sd = {k: v.numpy().astype(np.float32) for k, v in ck["state_dict"].items()}
         hidden = list(ck["rainbow_config"]["hidden"])
         try:
@@ -63,7 +73,9 @@ class RainbowPolicy:
         if self.observation == "belief":
             if self.tracker is None or self.tracker.cfg != cfg:
                 self.tracker = BeliefTracker(cfg, 1)
+                self.slots = slot_starts(cfg)
             self.tracker.reset()
+        self.stall_overrides = 0
 
     def q_values(self, feats: np.ndarray) -> np.ndarray:
         """Expected Q per action. At batch 1 the first layer reads only the rows of its
@@ -88,6 +100,10 @@ class RainbowPolicy:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)
         feats = self.tracker.features(o) if self.tracker is not None else o
         a = int(np.argmax(self.q_values(feats)[0]))
+        if self.tracker is not None and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
+            hint = int(greedy_actions(feats, self.slots)[0])
+            self.stall_overrides += hint != a
+            a = hint
         if self.tracker is not None:
             self.tracker.record_actions(o, np.array([a]))
         return a

@@ -25,10 +25,10 @@ def _astar() -> Policy:
     return MultiAgentAStar()
 
 
-def _shipped(name: str) -> Callable[[], Policy]:
+def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     def make() -> Policy:
-        from .rainbow_policy import RainbowPolicy
-        return RainbowPolicy(SHIPPED_DIR / f"{name}.pt")
+        from .rainbow_policy import STALL_LIMIT, RainbowPolicy
+        return RainbowPolicy(SHIPPED_DIR / f"{name}.pt", stall_limit=None if pure else STALL_LIMIT)
     return make
 
 
@@ -41,8 +41,10 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
     "belief-greedy": _belief_greedy,
-    "rainbow": _shipped("rainbow_paper"),  # the shipped paper (2-rover) policy
+    "rainbow": _shipped("rainbow_paper"),  # the shipped paper (2-rover) policy, with its stall breaker
+    "rainbow-pure": _shipped("rainbow_paper", pure=True),  # the same network alone
     "rainbow3": _shipped("rainbow_paper3"),
+    "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
     "mappo": _mappo,
 }
 

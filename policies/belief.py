@@ -48,6 +48,23 @@ def belief_size(cfg: WorldConfig) -> int:
 
 
 @numba.njit(cache=True)
+def _sift_down(heap_d: np.ndarray, heap_c: np.ndarray, size: int) -> None:
+    """Restore the min-heap property from the root after a pop."""
+    i = 0
+    while True:
+        l, m = 2 * i + 1, i
+        if l < size and heap_d[l] < heap_d[m]:
+            m = l
+        if l + 1 < size and heap_d[l + 1] < heap_d[m]:
+            m = l + 1
+        if m == i:
+            return
+        heap_d[i], heap_d[m] = heap_d[m], heap_d[i]
+        heap_c[i], heap_c[m] = heap_c[m], heap_c[i]
+        i = m
+
+
+@numba.njit(cache=True)
 def cost_to_go(cost: np.ndarray, goals: np.ndarray, n_goals: int) -> np.ndarray:
     """Dijkstra from the goal cells; moving onto cell c costs cost[c] (inf: impassable)."""
     h, w = cost.shape
@@ -62,38 +79,14 @@ def cost_to_go(cost: np.ndarray, goals: np.ndarray, n_goals: int) -> np.ndarray:
             heap_d[size] = 0.0
             heap_c[size] = r * w + c
             size += 1
-    # heapify
-    for start in range(size // 2 - 1, -1, -1):
-        i = start
-        while True:
-            l, m = 2 * i + 1, i
-            if l < size and heap_d[l] < heap_d[m]:
-                m = l
-            if l + 1 < size and heap_d[l + 1] < heap_d[m]:
-                m = l + 1
-            if m == i:
-                break
-            heap_d[i], heap_d[m] = heap_d[m], heap_d[i]
-            heap_c[i], heap_c[m] = heap_c[m], heap_c[i]
-            i = m
+    # all goals start at 0: already a valid heap
     dr = (-1, 1, 0, 0)
     dc = (0, 0, -1, 1)
     while size > 0:
         d, cell = heap_d[0], heap_c[0]
         size -= 1
         heap_d[0], heap_c[0] = heap_d[size], heap_c[size]
-        i = 0
-        while True:
-            l, m = 2 * i + 1, i
-            if l < size and heap_d[l] < heap_d[m]:
-                m = l
-            if l + 1 < size and heap_d[l + 1] < heap_d[m]:
-                m = l + 1
-            if m == i:
-                break
-            heap_d[i], heap_d[m] = heap_d[m], heap_d[i]
-            heap_c[i], heap_c[m] = heap_c[m], heap_c[i]
-            i = m
+        _sift_down(heap_d, heap_c, size)
         r, c = cell // w, cell % w
         if d > dist[r, c]:
             continue

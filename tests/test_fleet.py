@@ -85,7 +85,7 @@ def test_stopping_the_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, how)
     """SIGINT / SIGTERM to the launcher; Ctrl-C in a terminal (SIGINT to the whole process
     group); SIGKILL of the launcher itself (the children get SIGTERM from PR_SET_PDEATHSIG)."""
     run, mcap = fresh_run(), tmp_path / "r.mcap"
-    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(mcap), start_new_session=True)
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(mcap), start_new_session=True)
     wait_for(lambda: mcap.exists() and len(read_recording(mcap).messages) > 50, 60, "the fleet to run")
     if how == "Ctrl-C":
         os.killpg(proc.pid, signal.SIGINT)
@@ -124,7 +124,7 @@ def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
 def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
     run, port = fresh_run(), free_port()
     keys = wire.Keys(f"lunar/{run}")
-    proc = lunarfleet("launch", "--run", run, "--port", str(port), "--episodes", "3", "--json", str(tmp_path / "s.json"))
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--port", str(port), "--episodes", "3", "--json", str(tmp_path / "s.json"))
     wait_for(lambda: processes_with(f"lunar/{run}") and proc.poll() is None, 30, "the world")
     time.sleep(1.0)  # the world listens
     conf = zenoh.Config()
@@ -168,7 +168,7 @@ def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
 def test_router_topology_gives_the_same_answer(tmp_path):
     """Every process a Zenoh client of a router (the multi-host setup), on loopback."""
     run = fresh_run()
-    r = run_cli("launch", "--run", run, "--topology", "router", "--episodes", "1", "--json", str(tmp_path / "s.json"))
+    r = run_cli("launch", "--run", run, "--policy", "bfs", "--topology", "router", "--episodes", "1", "--json", str(tmp_path / "s.json"))
     assert r.returncode == 0, r.stdout + r.stderr
     s = load_json(tmp_path / "s.json")
     assert s["episodes"][0]["actions"] == run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
@@ -178,7 +178,7 @@ def test_router_topology_gives_the_same_answer(tmp_path):
 
 def test_a_rover_that_dies_stops_the_run_by_name():
     run = fresh_run()
-    proc = lunarfleet("launch", "--run", run, "--episodes", "500")
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500")
     wait_for(lambda: any("--rover 1" in cmd for _, cmd in processes_with(f"lunar/{run}")), 60, "rover 1")
     time.sleep(1.0)
     (pid, _), = [p for p in processes_with(f"lunar/{run}") if "--rover 1" in p[1]]

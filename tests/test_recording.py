@@ -95,7 +95,7 @@ def test_verify_fails_on_a_tampered_recording(recording, tmp_path):
 
 def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     run, path = f"k{uuid.uuid4().hex[:10]}", tmp_path / "killed.mcap"
-    proc = lunarfleet("launch", "--run", run, "--episodes", "500", "--record", str(path))
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(path))
     wait_for(lambda: path.exists() and len(read_recording(path).messages) > 300, 60, "messages in the recording")
     (pid, _), = [p for p in processes_with(f"lunar/{run}") if "worldsim.recorder" in p[1]]
     signal_sent = time.monotonic()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from worldsim.config import WorldConfig
@@ -28,6 +29,34 @@ STALL_LIMIT = 4
 
 # What a checkpoint must match in the world it is asked to play
 _WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
+
+
+@numba.njit(cache=True)
+def _expected_q(v: np.ndarray, a: np.ndarray, support: np.ndarray) -> np.ndarray:
+    """Dueling C51 head: softmax over atoms of v + a - mean_a(a), then the mean of the support.
+    v: (B, atoms), a: (B, A*atoms). Compiled: at batch 1 NumPy's per-call overhead dominated."""
+    b_n, atoms = v.shape
+    n_act = a.shape[1] // atoms
+    out = np.empty((b_n, n_act), dtype=np.float32)
+    mean = np.empty(atoms, dtype=np.float32)
+    for b in range(b_n):
+        for z in range(atoms):
+            acc = 0.0
+            for k in range(n_act):
+                acc += a[b, k * atoms + z]
+            mean[z] = acc / n_act
+        for k in range(n_act):
+            top = -np.inf
+            for z in range(atoms):
+                top = max(top, v[b, z] + a[b, k * atoms + z] - mean[z])
+            num = 0.0
+            den = 0.0
+            for z in range(atoms):
+                e = np.exp(v[b, z] + a[b, k * atoms + z] - mean[z] - top)
+                num += e * support[z]
+                den += e
+            out[b, k] = num / den
+    return out
 
 
 class RainbowPolicy:
@@ -89,12 +118,7 @@ class RainbowPolicy:
             x = np.maximum(feats @ w0 + b0, 0.0)
         for w, b in rest:
             x = np.maximum(x @ w + b, 0.0)
-        v = (x @ self.w_v + self.b_v).reshape(-1, 1, self.atoms)
-        a = (x @ self.w_a + self.b_a).reshape(-1, self.n_actions, self.atoms)
-        logits = v + a - a.mean(axis=1, keepdims=True)
-        logits -= logits.max(axis=2, keepdims=True)
-        p = np.exp(logits)
-        return (p * self.support).sum(axis=2) / p.sum(axis=2)
+        return _expected_q(x @ self.w_v + self.b_v, x @ self.w_a + self.b_a, self.support)
 
     def act(self, obs: np.ndarray) -> int:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)

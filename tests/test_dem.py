@@ -12,8 +12,7 @@ from worldsim import dem
 from worldsim.dem import DemError, Heightmap, SlopeThresholds, Window
 from worldsim.maps import FREE, LARGE, SMALL, MapError
 
-DATA = Path(__file__).parent / "data" / "dem"  # copies of the small files
-SHARED = Path(__file__).parents[1] / ".." / "shared" / "data" / "dem"
+DATA = Path(__file__).parent / "data" / "dem"  # copies of the real LOLA files (../shared/data/dem)
 JSON = DATA / "shackleton_rim_lola_5m_129.json"
 TIF = DATA / "shackleton_rim_lola_5m_129.tif"
 LBL = DATA / "LDEM_4.LBL"
@@ -28,10 +27,8 @@ SOUTH_POLE = Window((660, 700), (0, 80))  # LDEM_4 rows for 75.1..84.9 deg S, lo
 
 @pytest.fixture(scope="module")
 def ldem_lbl() -> Path:
-    lbl = SHARED / "LDEM_4.LBL"
-    if not (SHARED / "LDEM_4.IMG").is_file():
-        pytest.skip(f"LDEM_4.IMG (2 MB, not copied into tests/data) not found in {SHARED.resolve()}")
-    return lbl
+    """The real LDEM_4 product: the copy in tests/data (2 MB, so CI needs nothing beside the repo)."""
+    return DATA / "LDEM_4.LBL"
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +71,10 @@ def test_pds3_label_fields_parsed():
     assert label["MISSION_PHASE_NAME"].startswith("{")  # multi-line set value kept whole
 
 
-def test_pds3_label_without_its_image_says_which_file():
+def test_pds3_label_without_its_image_says_which_file(tmp_path):
+    (tmp_path / "LDEM_4.LBL").write_bytes(LBL.read_bytes())  # the label alone
     with pytest.raises(DemError, match=r"'LDEM_4.IMG' named by \^IMAGE not found"):
-        dem.read_dem(LBL)
+        dem.read_dem(tmp_path / "LDEM_4.LBL")
 
 
 def test_ldem4_reads_heights_scale_and_latitudes(ldem_lbl):

@@ -1,0 +1,1 @@
+"""The centralized cycling decision maker, blender synchronisation, the fleet launcher, replay and the CLI."""

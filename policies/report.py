@@ -20,7 +20,7 @@ RESULTS = Path("docs/results")
 
 
 def _load_evals(d: Path) -> list[dict]:
-    order = ["rainbow", "rainbow-paper-shaping", "rainbow-no-shaping", "rainbow-paper-obs", "mappo", "astar",
+    order = ["rainbow", "rainbow-seed2", "rainbow-seed3", "rainbow-pure", "rainbow-paper-shaping", "rainbow-no-shaping", "rainbow-paper-obs", "mappo", "astar",
              "belief-greedy", "bfs"]
     evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted(d.glob("eval_*.json"))}
     keys = [k for k in order if k in evals] + sorted(k for k in evals if k not in order)

@@ -44,7 +44,7 @@ def training_curves(d: Path, out: Path) -> str | None:
     import matplotlib.pyplot as plt
 
     logs = {p.stem.removeprefix("train_"): _read_csv(p) for p in sorted(d.glob("train_*.csv"))}
-    logs = {k: v for k, v in logs.items() if v and not k.endswith("3")}  # one preset per figure
+    logs = {k: v for k, v in logs.items() if v and k != "rainbow3"}  # one preset (paper) per figure
     if not logs:
         return None
     panels = [("mean_reward", "training episode reward (Fig. 4)"), ("loss", "loss (Fig. 5)"),

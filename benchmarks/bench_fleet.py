@@ -131,7 +131,7 @@ def main() -> None:
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "loadavg_1_5_15_before": [round(x, 2) for x in load_before],
                        "loadavg_1_5_15_after": [round(x, 2) for x in load],
-                       "note": "shared 2-core machine: other jobs (training) ran at the same time"},
+                       "note": "shared 2-core VM: loadavg_1_5_15_before tells whether other jobs ran; the 64-rover case loads the machine by itself"},
            "targets": {"response_p50_us": 1000, "response_p99_us": 3000, "decisions_per_s_2_rovers": 1000},
            "wall_s": round(time.perf_counter() - t0, 1), "cases": results,
            "scale": [{"n_rovers": r.get("n_rovers"), "rover_rss_mib_mean": r.get("rss_mib", {}).get("rover_mean"),

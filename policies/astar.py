@@ -145,14 +145,16 @@ class MultiAgentAStar:
         lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
         self._turn = lay["turn"]
         t = time.perf_counter()
-        self.cells, self.cost_total = self.plan()
+        self.cells = self.plan()
+        # the round a rover stands on its mine first is its collect (both legs meet there)
+        self.collect_round = [self.cells[i].index(tuple(int(x) for x in world_map.mines[i])) for i in range(cfg.n_rovers)]
         self.plan_ms = (time.perf_counter() - t) * 1e3
         self.round = np.zeros(cfg.n_rovers, dtype=np.int64)
 
-    def _plan_order(self, order, cost, h_mine, h_zone, zone) -> tuple[dict[int, list], float] | None:
+    def _plan_order(self, order, cost, h_mine, h_zone, zone) -> dict[int, list] | None:
         res = Reservations()
         nbrs, width = self._nbrs, self.map.shape[1]
-        plans, total = {}, 0.0
+        plans = {}
         for i in order:
             start, mine = tuple(int(x) for x in self.map.starts[i]), tuple(int(x) for x in self.map.mines[i])
             leg1 = space_time_astar(nbrs, width, start, 0, {mine}, h_mine[i], res, park=False)
@@ -167,10 +169,9 @@ class MultiAgentAStar:
             cells = leg1 + leg2  # leg2 starts on the mine: that round is the collect
             res.add_path(cells)
             plans[i] = cells
-            total += sum(cost[c] if c != p else WAIT_COST for p, c in zip(cells, cells[1:]))
-        return plans, total
+        return plans
 
-    def plan(self) -> tuple[dict[int, list], float]:
+    def plan(self) -> dict[int, list]:
         m, n = self.map, self.cfg.n_rovers
         cost = step_costs(m.grid)
         zone = {tuple(int(x) for x in p) for p in np.argwhere(m.zone_mask() & (m.grid != LARGE))}
@@ -180,19 +181,14 @@ class MultiAgentAStar:
         # priority orders: the rover with the longest static route first, then the others in turn
         first = sorted(range(n), key=lambda i: -(h_mine[i][tuple(m.starts[i])] + h_zone[tuple(m.mines[i])]))
         orders = [tuple(first)] + [o for o in itertools.permutations(range(n)) if o != tuple(first)][: MAX_ORDERS - 1]
-        best = None
         for order in orders:
-            got = self._plan_order(order, cost, h_mine, h_zone, zone)
-            if got is not None:
-                best = got
-                break  # the first conflict-free order: the plan must exist fast (<= 5 ms)
-        if best is None:
-            raise RuntimeError(f"multi-agent A* found no conflict-free plan on map {m.hash()}")
-        return self._align(best[0], cost), best[1]
+            plans = self._plan_order(order, cost, h_mine, h_zone, zone)
+            if plans is not None:  # the first conflict-free order: the plan must exist fast (<= 5 ms)
+                return self._align(plans)
+        raise RuntimeError(f"multi-agent A* found no conflict-free plan on map {m.hash()}")
 
-    def _align(self, plans: dict[int, list], cost) -> dict[int, list]:
+    def _align(self, plans: dict[int, list]) -> dict[int, list]:
         """Delay early rovers at their mine so arrivals coincide, where the delay keeps the plan conflict-free."""
-        n = self.cfg.n_rovers
         arrive = {i: len(c) - 1 for i, c in plans.items()}
         latest = max(arrive.values())
         for i in sorted(plans, key=lambda k: arrive[k]):
@@ -219,9 +215,7 @@ class MultiAgentAStar:
         if k + 1 < len(cells):
             here, nxt = cells[k], cells[k + 1]
             if here == nxt:
-                mine = tuple(int(x) for x in self.map.mines[i])
-                first_stop_at_mine = cells.index(mine) if mine in cells else -1
-                return int(Action.COLLECT if k == first_stop_at_mine else Action.WAIT)
+                return int(Action.COLLECT if k == self.collect_round[i] else Action.WAIT)
             dr, dc = nxt[0] - here[0], nxt[1] - here[1]
             return int(next(a for r, c, a in _DIRS if (r, c) == (dr, dc)))
         if all(self.round[j] >= len(self.cells[j]) - 1 for j in range(self.cfg.n_rovers)):

@@ -717,6 +717,28 @@ class RunOptions:
     extra_world: list[str] = field(default_factory=list)
 
 
+def world_retransmit_args(ms: float) -> list[str]:
+    """The world's flag for its first re-send timeout: `--retransmit-ms` (fixed timeout) in older
+    servers, `--rto-ms` (the adaptive timeout's start) in newer ones; asked from its --help."""
+    text = sh([sys.executable, "-m", "worldsim.server", "--help"], check=False).stdout
+    if "--retransmit-ms" in text:
+        return ["--retransmit-ms", f"{ms:g}"]
+    if "--rto-ms" in text:
+        return ["--rto-ms", f"{ms:g}"]
+    raise ValueError("the world server takes neither --retransmit-ms nor --rto-ms")
+
+
+def count_retransmits(summary: dict[str, Any]) -> dict[str, int]:
+    """Application-level re-sends per process, from the summary's stats (`retransmits` or
+    `retransmits:<kind>` counters, whichever the processes keep)."""
+    out: dict[str, int] = {}
+    for role, c in summary.get("stats", {}).items():
+        n = sum(v for k, v in c.get("sent", {}).items() if k == "retransmits" or k.startswith("retransmits:"))
+        if n:
+            out[role] = n
+    return out
+
+
 def _members_for(names: Iterable[str], topo: Topology) -> list[Member]:
     out = []
     for n in names:
@@ -781,7 +803,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     py = [sys.executable, "-m"]
     world_argv = py + ["worldsim.server"] + common + ["-l", world_ep] + net_cfg + opt.extra_world
     if opt.retransmit_ms is not None:
-        world_argv += ["--retransmit-ms", str(opt.retransmit_ms)]
+        world_argv += world_retransmit_args(opt.retransmit_ms)
     procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
     for i in range(n):
         m = topo.members[f"r{i}"]
@@ -835,7 +857,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
                         + [(t_start + s + d, m, False) for m in topo.members.values()
                            for s, d in m.impairment.partitions], key=lambda e: e[0])
         deadline = t_start + opt.timeout_s
-        snapshot_at = t_start + 2.0
+        snapshot_at = t_start + 0.3
         while coord.poll() is None:
             dead = [p for p in procs if p is not coord and p.poll() not in (None, 0)]
             if dead:
@@ -846,9 +868,11 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             while events and events[0][0] <= now:
                 _, m, on = events.pop(0)
                 m.filter.set_partition(on)
-            if not sockets and now > snapshot_at:
-                sockets = {m.name: sh(in_ns(m.ns, "ss", "-tunp"), check=False).stdout
-                           for m in topo.members.values()}
+            if now > snapshot_at:  # keep the fullest picture of who talks to whom (gossip links come late)
+                snap = {m.name: sh(in_ns(m.ns, "ss", "-tuanp"), check=False).stdout for m in topo.members.values()}
+                if sum(v.count("\n") for v in snap.values()) >= sum(v.count("\n") for v in sockets.values()):
+                    sockets = snap
+                snapshot_at = now + 0.5
             if now > deadline:
                 raise RunFailed(f"run not done after {opt.timeout_s:.0f} s:\n{coord.tail()}")
             time.sleep(0.01)
@@ -885,12 +909,13 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             members[m.name]["counters"]["delayed_packets"] = delayed[m.ns]
     total = {k: sum(c["counters"].get(k, 0) for c in members.values())
              for k in ("loss_dropped", "partition_dropped", "tcp_retrans_segs", "tcp_timeouts", "tcp_loss_probes")}
-    world_stats = summary.get("stats", {}).get("world", {})
     summary["netns"] = {
         "transport": proto, "world_endpoint": world_ep, "filter": filt,
         "delay_via": delay_via if need_delay else None, "retransmit_ms": opt.retransmit_ms,
         "rto_min_ms": opt.rto_min_ms, "hops_per_decision": HOPS_PER_DECISION, "links": members, "totals": total,
-        "world_retransmits": world_stats.get("sent", {}).get("retransmits", 0),
+        "world_retransmits": count_retransmits(summary).get("world", 0),
+        "retransmits": count_retransmits(summary),
+        "retransmits_total": sum(count_retransmits(summary).values()),
         "duplicates_total": sum(sum(d.values()) for d in summary.get("duplicates", {}).values()),
         "wall_s": round(wall, 2), "sockets": sockets}
     return summary
@@ -967,8 +992,9 @@ def print_run(s: dict[str, Any]) -> None:
         print(f"  response p50 {r['p50'] / 1e3:.1f} ms, p99 {r['p99'] / 1e3:.1f} ms, max {r['max'] / 1e3:.1f} ms")
     t = nn["totals"]
     print(f"  kernel: dropped {t['loss_dropped']} (loss) + {t['partition_dropped']} (partition); TCP retransmitted "
-          f"{t['tcp_retrans_segs']} segments ({t['tcp_timeouts']} timeouts); world re-sent visions "
-          f"{nn['world_retransmits']} times, duplicates {nn['duplicates_total']}; {nn['wall_s']} s")
+          f"{t['tcp_retrans_segs']} segments ({t['tcp_timeouts']} timeouts); fleet re-sent "
+          f"{nn['retransmits_total']} messages (world {nn['world_retransmits']}), duplicates {nn['duplicates_total']}; "
+          f"{nn['wall_s']} s")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -16,6 +16,7 @@ import importlib
 import json
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,8 @@ from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
-from worldsim.server import add_run_args, limits_of, run_config, summarize_us
+from worldsim.reliability import Resender
+from worldsim.server import add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
 from worldsim.wire import Limits, Msg, WireError, rover_role
 from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
                                     request_shutdown, setup_logging)
@@ -114,34 +116,68 @@ def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_s
 
 
 class Coordinator:
-    def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool):
+    def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool,
+                 rto_s: tuple[float, float, float] = (0.2, 0.05, 2.0), rejoin_timeout: float = 60.0):
         self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
         self.keys, self.counters = node.keys, node.counters
         k = self.keys
         self.obs_sub = node.subscriber(k.all_obs)
         self.start_sub = node.subscriber(k.start)
         self.result_sub = node.subscriber(k.result)
+        self.sync_sub = node.subscriber(k.sync)
         self.map_sub = node.subscriber(k.map) if policy.needs_full_map else None
         self.stats_sub = node.subscriber(k.all_stats)
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
+        self.resender = Resender(self.counters, "cmd", *rto_s)
+        self.rejoin_timeout = rejoin_timeout
         self.finishing = False
         self.lost: list[str] = []
+        self.down: dict[str, float] = {}  # role -> when its liveliness went
+        self.pending_rover: int | None = None  # the rover whose command is outstanding
         self.guard_overrides = 0
+        threading.Thread(target=self._rejoin_watch, name="rejoin", daemon=True).start()
 
     def on_presence(self, role: str, alive: bool) -> None:
-        """Liveliness callback: a process of the run disappearing stops the run (unless it is ending)."""
-        if not alive and role in self.expect and not self.finishing:
-            log.error("%s disappeared: stopping the run", role)
+        """Liveliness: a rover that goes pauses the decisions that need it until it (or its
+        restart) is back; the world going ends the run (it holds the only true state)."""
+        if role not in self.expect or self.finishing:
+            return
+        if alive:
+            if self.down.pop(role, None) is not None:
+                self.counters.recv[f"rejoined:{role}"] += 1
+                log.warning("%s is back: resuming", role)
+                if self.pending_rover is not None and role == rover_role(self.pending_rover):
+                    self.resender.hold(False)  # re-send its command now
+            return
+        self.down[role] = time.monotonic()
+        self.counters.recv[f"lost:{role}"] += 1
+        if role == "world":
+            log.error("the world disappeared: stopping the run")
             self.lost.append(role)
             request_shutdown()
+        else:
+            log.warning("%s disappeared: pausing the decisions that need it (up to %.0f s)", role,
+                        self.rejoin_timeout)
+            if self.pending_rover is not None and role == rover_role(self.pending_rover):
+                self.resender.hold(True)
+
+    def _rejoin_watch(self) -> None:
+        while True:
+            time.sleep(0.2)
+            late = [r for r, t in list(self.down.items()) if time.monotonic() - t > self.rejoin_timeout]
+            if late and not self.finishing:
+                log.error("%s did not come back within %.0f s: stopping the run", late[0], self.rejoin_timeout)
+                self.lost.append(late[0])
+                request_shutdown()
+                return
 
     def _control(self, op: str, episode: int = 0, seed: int = 0) -> None:
         self.control_pub.put(wire.encode("control", wire.NO_DECISION, {"op": op, "episode": episode, "seed": seed}, ROLE))
         self.counters.sent[self.keys.control] += 1
 
-    def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int, limits: Limits = Limits()) -> Msg:
-        """The next valid `kind` message of this episode from sub (others are counted and dropped)."""
+    def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int | None, limits: Limits = Limits()) -> Msg:
+        """The next valid `kind` message (of this episode, unless None); others are counted and dropped."""
         while True:
             sample = sub.recv()
             key = str(sample.key_expr)
@@ -151,26 +187,47 @@ class Coordinator:
                 self.counters.drop(key, e)
                 continue
             self.counters.recv[kind] += 1
-            if msg.body["episode"] == episode:
+            if episode is None or msg.body["episode"] == episode:
                 return msg
             self.counters.drop(key, "wrong_episode", f"{kind} of episode {msg.body['episode']}, running {episode}")
 
-    def run_episode(self, episode: int, seed: int) -> dict[str, Any]:
-        self._control("episode", episode, seed)
+    @staticmethod
+    def _episode_summary(result: dict[str, Any]) -> dict[str, Any]:
+        m = result["metrics"]
+        log.info("episode %d (seed %d): %s after %d decisions", result["episode"], result["seed"],
+                 "success" if m["success"] else "failure", m["decisions"])
+        return {"episode": result["episode"], "seed": result["seed"], "map_hash": result["map_hash"], "metrics": m,
+                "wall_ms": result["wall_ms"], "response": result["response"], "actions": result["actions"]}
+
+    def sync(self) -> tuple[dict[str, Any], dict[int, dict[str, Any]]]:
+        """Ask the world where the run stands: (its sync body, the finished episodes' summaries).
+        A fresh run answers episode 0, not running; a restarted coordinator learns what its
+        predecessor did."""
+        self._control("sync")
+        sync = self._recv(self.sync_sub, "sync", None).body
+        done: dict[int, dict[str, Any]] = {}
+        while set(sync["completed"]) - set(done):  # re-sent before the sync answer: already here
+            r = self._recv(self.result_sub, "result", None).body
+            done[r["episode"]] = self._episode_summary(r)
+        return sync, done
+
+    def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
+        """One episode; with `resume` (a sync body), take over the running one from its pending decision."""
+        if resume is None:
+            self._control("episode", episode, seed)
         start = self._recv(self.start_sub, "start", episode)
         cfg = WorldConfig.from_dict(start.body["config"])
         if cfg.n_rovers != self.n:
             raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
         world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
-        self.policy.reset(cfg, world_map, seed)
-        self._control("ready", episode, seed)
-        actions = self._decide_all(cfg, episode, start.body["did0"])
-        result = self._recv(self.result_sub, "result", episode).body
-        m = result["metrics"]
-        log.info("episode %d (seed %d): %s after %d decisions", episode, seed,
-                 "success" if m["success"] else "failure", m["decisions"])
-        return {"episode": episode, "seed": seed, "map_hash": start.body["map_hash"], "metrics": m,
-                "wall_ms": result["wall_ms"], "response": result["response"], "actions": actions}
+        self.policy.reset(cfg, world_map, start.body["seed"])
+        if resume is None:
+            self._control("ready", episode, seed)
+            self._decide_all(cfg, episode, start.body["did0"], start.body["did0"])
+        else:
+            log.warning("resuming episode %d at decision %d", episode, resume["pending"])
+            self._decide_all(cfg, episode, start.body["did0"], resume["pending"])
+        return self._episode_summary(self._recv(self.result_sub, "result", episode).body)
 
     def _full_map(self, episode: int, expect_hash: str) -> Map:
         b = self._recv(self.map_sub, "map", episode).body
@@ -181,15 +238,24 @@ class Coordinator:
             raise SessionError(f"map of episode {episode} has hash {m.hash()}, the world announced {expect_hash}")
         return m
 
-    def _decide_all(self, cfg: WorldConfig, episode: int, did0: int) -> list[int]:
-        """The decision loop: collect the reports of decision `did`, decide, command; until done."""
+    def _send_cmd(self, rover: int, data: bytes) -> None:
+        self.cmd_pubs[rover].put(data)
+        self.counters.sent[self.keys.cmd(rover)] += 1
+
+    def _decide_all(self, cfg: WorldConfig, episode: int, did0: int, did: int) -> None:
+        """The decision loop from decision `did`: collect the reports of the decision, decide,
+        command (re-sent until the next decision's reports show it applied); until done.
+
+        Every report of decision d describes the world's one state before d, so reports are
+        merged: d is ready once every rover the world named as changed has reported and
+        the coordinator knows every rover's state (after a restart it knows none)."""
         n, keys, counters = self.n, self.keys, self.counters
         limits = limits_of(cfg)
         obs_of = ObsAssembler(cfg)
         positions, carrying, blender = [[0, 0] for _ in range(n)], [False] * n, [0, 0]
-        did, need, got = did0, None, set()
+        known: set[int] = set()
+        need, got = set(), set()
         last_cmd: tuple[int, int, bytes] | None = None
-        actions: list[int] = []
         while True:
             sample = self.obs_sub.recv()
             key = str(sample.key_expr)
@@ -207,27 +273,35 @@ class Coordinator:
             if b["rover"] != i:
                 counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
                 continue
+            if b["episode"] != episode:
+                counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {episode}")
+                continue
             if msg.did != did:
                 if last_cmd is not None and msg.did == last_cmd[0]:
                     counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
-                    self.cmd_pubs[last_cmd[1]].put(last_cmd[2])
-                    counters.sent[keys.cmd(last_cmd[1])] += 1
+                    counters.sent["retransmits:cmd-on-report"] += 1
+                    self._send_cmd(last_cmd[1], last_cmd[2])
+                elif msg.did < did:
+                    counters.drop(key, "stale", f"report for decision {msg.did}, pending {did}")
                 else:
-                    counters.drop(key, "stale" if msg.did < did else "future", f"decision {msg.did}, pending {did}")
+                    counters.drop(key, "future", f"report for decision {msg.did}, pending {did}")
                 continue
-            if b["episode"] != episode or (need is not None and (i not in need or set(b["updated"]) != need)):
-                counters.drop(key, "inconsistent", f"report of rover {i} does not fit decision {did}")
-                continue
-            if need is None:
-                need = set(b["updated"])
+            if last_cmd is not None:
+                self.resender.answered(last_cmd[0])  # a report of the next decision: the command was applied
+                last_cmd = None
+            if i in got:
+                counters.duplicates["obs"] += 1
+            need |= set(b["updated"])
             obs_of.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
             positions[i], carrying[i], blender = b["pos"], b["carrying"], b["blender"]
             got.add(i)
-            if got != need:
+            known.add(i)
+            if not need <= got or len(known) < n:
                 continue
             t_all = time.perf_counter_ns()
             if b["done"] != wire.DONE_RUNNING:
-                return actions
+                self.pending_rover = None
+                return
             turn = (did - did0) % n  # cycling order; the world's turn must agree
             if b["turn"] != turn:
                 raise SessionError(f"decision {did}: the world says it is rover {b['turn']}'s turn, cycling says {turn}")
@@ -242,12 +316,12 @@ class Coordinator:
             body = {"rover": turn, "action": action, "policy_us": policy_us,
                     "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
             data = wire.encode("cmd", did, body, ROLE)
-            self.cmd_pubs[turn].put(data)
-            counters.sent[keys.cmd(turn)] += 1
-            actions.append(action)
+            self._send_cmd(turn, data)
+            self.pending_rover = turn
+            self.resender.arm(did, lambda turn=turn, data=data: self._send_cmd(turn, data))
+            self.resender.hold(rover_role(turn) in self.down)  # its rover away: re-send when it is back
             last_cmd = (did, turn, data)
-            did, need, got = did + 1, None, set()
-
+            did, need, got = did + 1, set(), set()
     def finish(self, roles: list[str], timeout: float) -> dict[str, Any]:
         """Ask every process for its counters; whatever answers within timeout."""
         self._control("finish")
@@ -271,6 +345,29 @@ class Coordinator:
         return stats
 
 
+
+def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
+    """What the links and the protocol did, summed over the processes: re-sends by what was
+    re-sent, duplicates by kind, stale and other drops, safe stops, impairment fates, and the
+    world's count of applied actions against the decisions made (equal: none applied twice)."""
+    def total(section: str, prefix: str = "") -> dict[str, int]:
+        out: dict[str, int] = {}
+        for c in stats.values():
+            for k, v in c.get(section, {}).items():
+                if k.startswith(prefix):
+                    out[k[len(prefix):]] = out.get(k[len(prefix):], 0) + v
+        return dict(sorted(out.items()))
+
+    applied = stats.get("world", {}).get("recv", {}).get("applied")
+    dropped = total("dropped")
+    return {"retransmits": total("sent", "retransmits:"), "duplicates": total("duplicates"),
+            "stale_dropped": dropped.get("stale", 0), "dropped": dropped,
+            "safe_stops": total("recv", "safe_stops").get("", 0),
+            "lost": total("recv", "lost:"), "rejoined": total("recv", "rejoined:"),
+            "resyncs": total("sent", "resync:"), "impaired": total("impaired"),
+            "applied": applied, "double_applied": None if applied is None else applied - decisions}
+
+
 def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
     """The run's summary: per-episode metrics, response-time percentiles and parts, throughput, drops."""
     parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
@@ -292,6 +389,7 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
                                   "coordinator": summarize_us(parts["coord_us"]),
                                   "rover": summarize_us(parts["rover_us"]),
                                   "transport": summarize_us(transport)},
+            "protocol": protocol_counts(stats, decisions),
             "dropped": {role: c.get("dropped", {}) for role, c in stats.items() if c.get("dropped")},
             "duplicates": {role: c.get("duplicates", {}) for role, c in stats.items() if c.get("duplicates")},
             "stats": stats}
@@ -304,6 +402,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
+    p.add_argument("--rejoin-timeout", type=float, default=60.0,
+                   help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
+    add_rto_args(p, "a command")
     add_run_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=run)
@@ -326,15 +427,23 @@ def run(args: argparse.Namespace) -> int:
         policy = resolve_policy(args.policy)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
-        coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync)
+        coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync, rto_of(args),
+                            args.rejoin_timeout)
         node.announce()
         node.presence.wait_for(expect, args.start_timeout, ROLE)
         t0 = time.perf_counter()
-        episodes = [coord.run_episode(k, args.seed + k) for k in range(args.episodes)]
+        sync, done = coord.sync()
+        if sync["completed"] or sync["running"]:
+            log.warning("taking over a run in progress: %d episodes done, %s", len(sync["completed"]),
+                        f"episode {sync['episode']} at decision {sync['pending']}" if sync["running"] else "none running")
+        for k in range(sync["episode"], args.episodes):
+            resume = sync if sync["running"] and k == sync["episode"] else None
+            done[k] = coord.run_episode(k, args.seed + k, resume)
+        episodes = [done[k] for k in sorted(done)]
         stats = coord.finish([r for r in expect], timeout=5.0)
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
-                "run_wall_s": round(time.perf_counter() - t0, 3)}
+                "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
         summary = summarize(episodes, stats, meta)
         if args.summary:
             args.summary.parent.mkdir(parents=True, exist_ok=True)

@@ -6,11 +6,19 @@ prefix and a free loopback port; waits for the episodes; prints a summary (`--js
 per-episode metrics, response-time percentiles and parts, decisions/s, drops by
 reason, memory per process, the recording check); shuts everything down.
 
+Link impairment (--delay, --jitter, --loss, --burst, --duplicate, --reorder, per-link
+--link overrides, or --impair FILE) is applied by each sender's publishers, seeded by
+--impair-seed; the summary counts what the links and the protocol did (re-sends,
+duplicates, stale drops, safe stops, the world's applied actions against the decisions).
+With --restart-on-crash a child that dies (kill -9 included) is started again and
+resynchronises from the world; a restarted recorder writes FILE.restartK.mcap.
+
 Ctrl-C / SIGTERM stop every child (SIGTERM, then SIGKILL after --grace-s) and the
 recorder finalises its file; children also get SIGTERM if the launcher itself dies
 (Linux PR_SET_PDEATHSIG), so no process outlives a run.
 
     lunarfleet launch --preset paper --policy bfs --episodes 3 --record out/demo.mcap --png out/demo.png
+    lunarfleet launch --episodes 5 --delay 20ms --jitter 5ms --loss 0.1 --link 'coordinator->rover/1:loss=0.3'
 """
 from __future__ import annotations
 
@@ -32,9 +40,13 @@ from typing import Any
 
 from policies.registry import known_policies
 from worldsim.config import PRESETS
+from worldsim.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
 from worldsim.server import run_config
 
 PR_SET_PDEATHSIG = 1
+
+
+MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 
 
 class LaunchError(RuntimeError):
@@ -76,9 +88,11 @@ class Child:
     proc: subprocess.Popen | None = None
     rss_peak: float = 0.0
     rc: int | None = None
+    restarts: int = 0
 
     def start(self, env: dict[str, str]) -> None:
-        with open(self.log, "wb") as out:
+        self.rc = None
+        with open(self.log, "ab") as out:
             self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                          env=env, preexec_fn=_die_with_parent)
 
@@ -142,16 +156,20 @@ def wait_ready(child: Child, timeout: float) -> None:
     raise LaunchError(f"{child.role} not ready after {timeout:.0f} s:\n{child.tail()}")
 
 
-def check_recording(path: Path, world_sent: dict[str, int]) -> dict[str, Any]:
-    """Did the recorder keep every message the world sent? (per key expression)"""
+def check_recording(path: Path, world_sent: dict[str, int], prefix: str, impaired: bool = False) -> dict[str, Any]:
+    """Did the recorder keep every message the world sent? (per key expression). On impaired
+    links the recorder, like any receiver, gets what the link delivered, so only the world's
+    unimpaired keys (events, starts, maps, results) are checked then."""
     from worldsim.recorder import read_recording
+    from worldsim.wire import Keys
 
-    rec = read_recording(path)
+    rec, keys = read_recording(path), Keys(prefix)
     counts: dict[str, int] = {}
     for m in rec.messages:
         t = rec.topic(m)
         counts[t] = counts.get(t, 0) + 1
-    missing = {k: n - counts.get(k, 0) for k, n in world_sent.items() if "/" in k and counts.get(k, 0) < n}
+    missing = {k: n - counts.get(k, 0) for k, n in world_sent.items()
+               if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
     return {"path": str(path), "complete": rec.complete, "messages": len(rec.messages), "channels": len(rec.channels),
             "bytes": rec.bytes_total, "world_messages_missing": missing, "ok": rec.complete and not missing,
             "description": rec.describe()}
@@ -202,7 +220,45 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grace-s", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
     p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every child (e.g. --child-arg=-v)")
+    p.add_argument("--restart-on-crash", action="store_true",
+                   help="start a child that dies (any signal or error) again; it resynchronises from the world")
+    p.add_argument("--rejoin-timeout", type=float, default=60.0,
+                   help="seconds the coordinator waits for a vanished rover before stopping the run")
+    p.add_argument("--hold-s", type=float, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
+    p.add_argument("--rto-ms", type=float, help="first retransmission timeout of the world and the coordinator "
+                                              "(default 200; then adaptive, RFC 6298)")
+    g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
+                             "--link narrows it; durations take us/ms/s (bare numbers are ms)")
+    g.add_argument("--delay", help="fixed one-way delay per message, e.g. 20ms")
+    g.add_argument("--jitter", help="jitter around the delay, e.g. 5ms")
+    g.add_argument("--jitter-dist", choices=JITTER_DISTS,
+                   help="uniform: delay +- jitter; normal: N(delay, jitter), cut at 0")
+    g.add_argument("--loss", type=float, help="independent loss probability per message")
+    g.add_argument("--burst", metavar="P,R[,H]", help="Gilbert-Elliott bursty loss: good->bad P, bad->good R, "
+                                                      "loss in the bad state H (default 1)")
+    g.add_argument("--duplicate", type=float, help="probability a message is delivered twice")
+    g.add_argument("--reorder", type=float, help="probability a message is held back and overtaken")
+    g.add_argument("--link", action="append", default=[], metavar="LINK:K=V,...",
+                   help="per-link override, e.g. 'rover->world:loss=0.2' or 'coordinator->rover/1:delay=50ms' "
+                        "(repeatable)")
+    g.add_argument("--impair", type=Path, metavar="FILE", help="impairment config (JSON5: seed, default, links); "
+                                                                "the flags above override its default")
+    g.add_argument("--impair-seed", type=int, help="seed of the links' random fates (default: the file's, or 0)")
     p.set_defaults(func=run)
+
+
+def impairment_from_args(args: argparse.Namespace) -> ImpairmentConfig:
+    """The run's impairment: --impair FILE, its default replaced by the flags given, then the
+    --link overrides; ImpairmentError names a bad setting."""
+    cfg = ImpairmentConfig.load(args.impair) if args.impair else ImpairmentConfig()
+    flags = {"delay": args.delay, "jitter": args.jitter, "dist": args.jitter_dist, "loss": args.loss,
+             "burst": args.burst, "duplicate": args.duplicate, "reorder": args.reorder}
+    cfg = cfg.with_default({k: v for k, v in flags.items() if v is not None})
+    for text in args.link:
+        cfg = cfg.with_link(*parse_link_override(text))
+    if args.impair_seed is not None:
+        cfg = ImpairmentConfig(cfg.default, cfg.links, args.impair_seed)
+    return cfg
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -212,12 +268,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int, logs: Path,
-                summary_path: Path) -> tuple[Fleet, Child | None]:
+                summary_path: Path, impairment: ImpairmentConfig) -> tuple[Fleet, Child | None]:
     py = [sys.executable, "-m"]
     endpoint = f"tcp/127.0.0.1:{port}"
     start_timeout = args.start_timeout or 30.0 + n_rovers / 2
     common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers),
               "--start-timeout", str(start_timeout)] + args.child_arg
+    if impairment.active:
+        common += ["--impair", impairment.to_json()]
+    rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
     if args.record:
         common.append("--expect-recorder")
     if args.topology == "router":
@@ -228,7 +287,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     router = None
     if args.topology == "router":
         router = Child("router", py + ["worldsim.zenoh_session", "-l", endpoint, "--prefix", prefix], logs / "router.log")
-    world_argv = py + ["worldsim.server"] + common + world_net
+    world_argv = py + ["worldsim.server"] + common + rto + world_net
     if args.max_decisions:
         world_argv += ["--max-decisions", str(args.max_decisions)]
     fleet.children.append(Child("world", world_argv, logs / "world.log"))
@@ -236,14 +295,17 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
+                "impairment": impairment.describe(),
                 "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
         fleet.children.append(Child("recorder", py + ["worldsim.recorder", str(args.record), "--meta", json.dumps(meta),
                                                       "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
     for i in range(n_rovers):
-        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)] + common + net,
+        hold = ["--hold-s", str(args.hold_s)] if args.hold_s else []
+        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)] + common + hold + net,
                                     logs / f"rover{i}.log"))
     coord = py + ["coordinator.coordinator", "--policy", args.policy, "--episodes", str(args.episodes),
-                  "--seed", str(args.seed), "--summary", str(summary_path)] + common + net
+                  "--seed", str(args.seed), "--summary", str(summary_path),
+                  "--rejoin-timeout", str(args.rejoin_timeout)] + common + rto + net
     if args.no_blender_sync:
         coord.append("--no-blender-sync")
     fleet.children.append(Child("coordinator", coord, logs / "coordinator.log"))
@@ -252,6 +314,11 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
 
 def run(args: argparse.Namespace) -> int:
     cfg = run_config(args.preset, args.rovers, args.max_decisions)
+    try:
+        impairment = impairment_from_args(args)
+    except ImpairmentError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     n = cfg.n_rovers
     run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
     prefix = f"lunar/{run_name}"
@@ -259,19 +326,34 @@ def run(args: argparse.Namespace) -> int:
     logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
     logs.mkdir(parents=True, exist_ok=True)
     summary_path = logs / "summary.json"
-    fleet, router = build_fleet(args, n, prefix, port, logs, summary_path)
+    fleet, router = build_fleet(args, n, prefix, port, logs, summary_path, impairment)
     everyone = ([router] if router else []) + fleet.children
     fleet.children = everyone
+    recordings = [args.record] if args.record else []
 
     def interrupt(signum, _frame):
         raise Interrupted(signal.Signals(signum).name)
+
+    def restart(c: Child) -> None:
+        """Start a dead child again (the world holds the state; the others resynchronise)."""
+        if c.role in ("world", "router") or c.restarts >= MAX_RESTARTS:
+            why = "the world holds the only true state" if c.role == "world" else f"restarted {c.restarts} times"
+            raise LaunchError(f"{c.role} exited with {c.rc} and is not restarted ({why}):\n{c.tail()}")
+        c.restarts += 1
+        if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
+            new = args.record.with_name(f"{args.record.stem}.restart{c.restarts}{args.record.suffix}")
+            c.argv[c.argv.index(str(recordings[-1]))] = str(new)
+            recordings.append(new)
+        print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts})", file=sys.stderr, flush=True)
+        c.start(env)
 
     old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t0 = time.perf_counter()
     rc = 0
     print(f"launching {n} rovers on {args.preset} ({args.topology}, tcp/127.0.0.1:{port}, prefix {prefix}); "
-          f"logs in {logs}", flush=True)
+          f"logs in {logs}" + (f"; impairment {impairment.describe()['default']}" if impairment.active else ""),
+          flush=True)
     try:
         first = [c for c in everyone if c.role in ("router", "world")]
         for c in first:  # the others connect to it
@@ -282,16 +364,15 @@ def run(args: argparse.Namespace) -> int:
                 c.start(env)
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
-        while coordinator.poll() is None:
+        while coordinator.poll() != 0:
             # rc 0 is a child leaving on the coordinator's `exit`, just before the coordinator itself
-            dead = [c for c in everyone if c is not coordinator and c.poll() not in (None, 0)]
-            if dead:
-                raise LaunchError(f"{dead[0].role} exited with {dead[0].rc} during the run:\n{dead[0].tail()}")
+            for c in [c for c in everyone if c.poll() not in (None, 0)]:
+                if not args.restart_on_crash:
+                    raise LaunchError(f"{c.role} exited with {c.rc} during the run:\n{c.tail()}")
+                restart(c)
             if time.monotonic() > deadline:
                 raise LaunchError(f"run not done after --timeout {args.timeout:.0f} s")
             time.sleep(0.05)
-        if coordinator.rc != 0:
-            raise LaunchError(f"coordinator exited with {coordinator.rc}:\n{coordinator.tail()}")
         rest = [c for c in everyone if c.role != "router"]
         if not fleet.wait(rest, args.grace_s + 2.0):
             print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
@@ -321,9 +402,18 @@ def run(args: argparse.Namespace) -> int:
         "rss_mib": {c.role: round(c.rss_peak, 1) for c in everyone if not c.role.startswith("rover/")}
         | {"rover_mean": round(sum(c.rss_peak for c in rovers) / len(rovers), 1),
            "rover_max": round(max(c.rss_peak for c in rovers), 1)},
-        "exit_codes": {c.role: c.rc for c in everyone if c.rc}}
+        "exit_codes": {c.role: c.rc for c in everyone if c.rc},
+        "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
+    summary["impairment"] = impairment.describe()
     if args.record:
-        summary["recording"] = check_recording(args.record, summary["stats"].get("world", {}).get("sent", {}))
+        summary["recording"] = check_recording(recordings[-1], summary["stats"].get("world", {}).get("sent", {}),
+                                               prefix, impaired=impairment.active)
+        if len(recordings) > 1:  # the last file misses what came before its restart; each part must read
+            from worldsim.recorder import read_recording
+            parts = [read_recording(p) for p in recordings]
+            summary["recording"]["parts"] = [{"path": str(p), "complete": r.complete, "messages": len(r.messages),
+                                              "description": r.describe()} for p, r in zip(recordings, parts)]
+            summary["recording"]["ok"] = parts[-1].complete and all(r.messages for r in parts)
         if not summary["recording"]["ok"]:
             rc = 1
     if args.png:
@@ -352,6 +442,16 @@ def print_summary(s: dict[str, Any]) -> None:
                      f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})")
     drops = {f"{role}:{reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
     lines.append(f"  dropped: {drops or 'none'}; blender guard overrides: {s['guard_overrides']}")
+    pr = s["protocol"]
+    lines.append(f"  protocol: re-sent {pr['retransmits'] or 'nothing'}, duplicates {pr['duplicates'] or 'none'}, "
+                 f"stale dropped {pr['stale_dropped']}, safe stops {pr['safe_stops']}, "
+                 f"applied {pr['applied']} actions for {s['decisions']} decisions "
+                 f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})")
+    if s["impairment"]["default"]["delay_ms"] or pr["impaired"]:
+        fates = {k: v for k, v in pr["impaired"].items() if not k.endswith(":ok")}
+        lines.append(f"  impairment {s['impairment']['default']}: {fates or 'no message lost'}")
+    if pr["lost"] or s["processes"]["restarts"]:
+        lines.append(f"  processes lost {pr['lost']}, rejoined {pr['rejoined']}, restarted {s['processes']['restarts']}")
     rss = s["processes"]["rss_mib"]
     lines.append(f"  memory (peak RSS, MiB): " + ", ".join(f"{k} {v}" for k, v in rss.items()))
     if "recording" in s:

@@ -1,10 +1,16 @@
 """One rover's process (SPEC §6): it senses (its vision from the world), reports its
 observation to the coordinator, and executes the commands addressed to it by
-forwarding them to the world. With no command it does nothing, i.e. it holds its
-position (safe stop); a silence longer than --hold-s during an episode is logged.
+forwarding them to the world.
 
-One blocking recv() loop on the rover's own keys (vision and cmd) keeps the hot path
-to a decode, a check and a put per message.
+It moves only on a command that is the coordinator's, for this rover, and for the
+decision the rover knows is pending (or the one it just forwarded, re-sent: forwarded
+again, the world applies it once); everything else is counted and dropped, stale
+commands included. When its turn has come and no command follows within --hold-s,
+or the coordinator's liveliness is gone, it holds position (safe stop), says so in
+its log and counters, and re-sends its report until a command comes.
+
+A restarted agent knows nothing: it takes no command before the world has re-sent
+its vision (the world does so when it sees the agent's liveliness come back).
 
     python -m rover_agent.agent --rover 0 -e tcp/127.0.0.1:7447
 """
@@ -19,12 +25,14 @@ import time
 import zenoh
 
 from worldsim import wire
+from worldsim.reliability import Resender
 from worldsim.server import add_run_args, limits_of, run_config
 from worldsim.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
                                     request_shutdown, setup_logging)
 
 log = logging.getLogger("lunarfleet.rover")
+COORDINATOR = "coordinator"
 
 
 class RoverAgent:
@@ -38,9 +46,17 @@ class RoverAgent:
         # its own obs/act never come back (REMOTE); anything else on rover/<i>/* is checked by kind
         self.inbox = node.subscriber(k.rover_inbox(rover), allowed_origin=zenoh.Locality.REMOTE)
         self.control = node.session.declare_subscriber(k.control, self._on_control)
-        self.last_vision = self.last_cmd = wire.NO_DECISION
-        self.active = False
-        self.last_heard = time.monotonic()
+        self.decision = wire.NO_DECISION  # the newest decision whose state this rover has seen
+        self.forwarded = wire.NO_DECISION  # the decision of the last command forwarded
+        self.last_act: bytes | None = None
+        self._lock = threading.Lock()
+        self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
+        self.awaiting_since = 0.0
+        self.holding = False
+        self.coordinator_up = True
+        # the rover's own request: its report, re-sent while its turn's command does not come
+        self.resender = Resender(self.counters, "obs", initial_s=hold_s, min_s=min(0.05, hold_s), max_s=max(1.0, hold_s))
+        node.presence.on_change = self._on_presence
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -57,65 +73,118 @@ class RoverAgent:
         elif msg.body["op"] == "exit":
             request_shutdown()
 
+    def _on_presence(self, role: str, alive: bool) -> None:
+        if role == COORDINATOR:
+            with self._lock:
+                self.coordinator_up = alive
+            self.resender.hold(not alive)
+            if not alive:
+                self._hold("the coordinator's liveliness is gone")
+
+    def _hold(self, why: str) -> None:
+        with self._lock:
+            if self.holding:
+                return
+            self.holding = True
+        self.counters.recv["safe_stops"] += 1
+        log.warning("rover %d: safe stop, holding position: %s", self.i, why)
+
     def _watchdog(self) -> None:
-        holding = False
         while True:
-            time.sleep(self.hold_s / 2)
-            silent = self.active and time.monotonic() - self.last_heard > self.hold_s
-            if silent and not holding:
-                self.counters.recv["holds"] += 1
-                log.warning("rover %d: no command for %.1f s: holding position", self.i, self.hold_s)
-            holding = silent
+            time.sleep(min(self.hold_s / 4, 0.05))
+            with self._lock:
+                late = self.awaiting is not None and time.monotonic() - self.awaiting_since > self.hold_s
+                awaiting = self.awaiting
+            if late:
+                self._hold(f"no command for decision {awaiting} within {self.hold_s:.2f} s")
+
+    def _resume(self) -> None:
+        with self._lock:
+            was, self.holding = self.holding, False
+        if was:
+            log.info("rover %d: commands again, safe stop over", self.i)
 
     def run(self, start_timeout: float) -> None:
         self.node.presence.wait_for(self.expect, start_timeout, self.node.role)
-        i, counters, limits = self.i, self.counters, self.limits
         while True:
             sample = self.inbox.recv()
             t0 = time.perf_counter_ns()
             key = str(sample.key_expr)
             leaf = key.rsplit("/", 1)[-1]
             if leaf not in ("vision", "cmd"):
-                counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
+                self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
                 continue
             try:
-                msg = wire.decode(sample.payload.to_bytes(), leaf, limits)
+                msg = wire.decode(sample.payload.to_bytes(), leaf, self.limits)
             except WireError as e:
-                counters.drop(key, e)
+                self.counters.drop(key, e)
                 continue
-            counters.recv[leaf] += 1
-            b = msg.body
-            if b["rover"] != i:
-                counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
-                continue
-            self.last_heard = time.monotonic()
-            if leaf == "vision":
-                if msg.did < self.last_vision:
-                    counters.drop(key, "stale", f"vision for decision {msg.did} after {self.last_vision}")
-                    continue
-                if msg.did == self.last_vision:
-                    counters.duplicates["vision"] += 1  # the world re-sent it: report again
-                self.last_vision = msg.did
-                self.active = b["done"] == DONE_RUNNING
-                self.obs_pub.put(wire.encode("obs", msg.did, b, self.node.role))
-                counters.sent[self.obs_key] += 1
+            self.counters.recv[leaf] += 1
+            if msg.body["rover"] != self.i:
+                self.counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}")
+            elif leaf == "vision":
+                self.on_vision(key, msg)
             else:
-                if msg.did < self.last_cmd:
-                    counters.drop(key, "stale", f"command for decision {msg.did} after {self.last_cmd}")
-                    continue
-                if msg.did == self.last_cmd:
-                    counters.duplicates["cmd"] += 1  # the coordinator re-sent it: forward again
-                self.last_cmd = msg.did
-                body = {"rover": i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                        "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"]}
-                self.act_pub.put(wire.encode("act", msg.did, body, self.node.role))
-                counters.sent[self.act_key] += 1
+                self.on_cmd(key, msg, t0)
+
+    def on_vision(self, key: str, msg: wire.Msg) -> None:
+        b, counters = msg.body, self.counters
+        if msg.sender != "world":
+            counters.drop(key, "not_the_world", f"vision from {msg.sender!r:.30}")
+            return
+        if msg.did < self.decision:
+            counters.drop(key, "stale", f"vision for decision {msg.did} after {self.decision}")
+            return
+        if msg.did == self.decision:
+            counters.duplicates["vision"] += 1  # the world re-sent it: report again
+        self.decision = msg.did
+        data = wire.encode("obs", msg.did, b, self.node.role)
+        self.obs_pub.put(data)
+        counters.sent[self.obs_key] += 1
+        with self._lock:
+            if b["done"] == DONE_RUNNING and b["turn"] == self.i and msg.did > self.forwarded:
+                if self.awaiting != msg.did:
+                    self.awaiting, self.awaiting_since = msg.did, time.monotonic()
+                    self.resender.arm(msg.did, lambda: self.obs_pub.put(data))
+            elif self.awaiting is not None and msg.did > self.awaiting:
+                self.awaiting = None  # the decision it waited for is past
+                self.resender.clear()
+
+    def on_cmd(self, key: str, msg: wire.Msg, t0: int) -> None:
+        b, counters = msg.body, self.counters
+        if msg.sender != COORDINATOR:
+            counters.drop(key, "not_the_coordinator", f"command from {msg.sender!r:.30}")
+            return
+        if self.decision == wire.NO_DECISION:
+            counters.drop(key, "unsynced", f"command for decision {msg.did} before any state from the world")
+            return
+        if msg.did == self.forwarded:
+            counters.duplicates["cmd"] += 1  # the coordinator re-sent it: its act may be lost, forward again
+            self.act_pub.put(self.last_act)
+            counters.sent[self.act_key] += 1
+            return
+        if msg.did < max(self.decision, self.forwarded + 1):
+            counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is pending")
+            return
+        self.forwarded = msg.did
+        body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
+                "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"]}
+        self.last_act = wire.encode("act", msg.did, body, self.node.role)
+        self.act_pub.put(self.last_act)
+        counters.sent[self.act_key] += 1
+        self.resender.answered(msg.did)
+        with self._lock:
+            if self.awaiting is not None and self.awaiting <= msg.did:
+                self.awaiting = None
+        self._resume()
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rover", type=int, required=True, help="this rover's id (0-based)")
     add_run_args(p)
-    p.add_argument("--hold-s", type=float, default=5.0, help="log a safe stop after this long without a message")
+    p.add_argument("--hold-s", type=float, default=0.5,
+                   help="safe stop (hold position, say so, re-send the report) after this long without the command "
+                        "of this rover's turn")
     add_zenoh_args(p)
     p.set_defaults(func=run)
 
@@ -137,6 +206,8 @@ def run(args: argparse.Namespace) -> int:
         role = rover_role(args.rover)
         node = Node(args, role)
         expect = ["world", "coordinator"] + (["recorder"] if args.expect_recorder else [])
+        if args.hold_s <= 0:
+            raise ValueError(f"--hold-s {args.hold_s} is invalid: must be > 0")
         agent = RoverAgent(node, args.rover, limits_of(cfg), expect, args.hold_s)
         node.announce()
         agent.run(args.start_timeout)

@@ -4,8 +4,14 @@ It waits for the coordinator's `episode` control, generates the map of (preset, 
 publishes each rover's vision for the decision to come, and blocks on the rovers'
 `act` messages. Each decision id is applied exactly once (duplicates, stale and
 future ids are counted and dropped), then the next visions go out first (the hot
-path), then the event with the state after the decision. Visions are re-sent when
-no act comes within --retransmit-ms, so a lost message costs time, not the episode.
+path), then the event with the state after the decision. The visions of the pending
+decision are re-sent on an adaptive timeout (`worldsim.reliability`), so a lost
+message costs time, not the episode.
+
+It is also what a restarted process resynchronises from: a rover whose liveliness
+comes back gets its vision of the pending decision again, and a (re)started
+coordinator's `sync` is answered with the results of the finished episodes, the
+running episode's start and map, and every rover's vision of the pending decision.
 
 Response time is measured here, on one clock: from publishing the state a decision
 is based on to applying that decision's action. The act carries the parts measured
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import sys
 import threading
 import time
@@ -27,6 +34,7 @@ import numpy as np
 from . import wire
 from .config import PRESETS, WorldConfig, preset
 from .engine import World
+from .reliability import Resender
 from .wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
 from .zenoh_session import (DEFAULT_ENDPOINT, Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
                             setup_logging)
@@ -72,7 +80,7 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
 
 
 class WorldServer:
-    def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], retransmit_s: float):
+    def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], rto_s: tuple[float, float, float]):
         self.node, self.cfg, self.preset_name, self.expect = node, cfg, preset_name, expect
         self.keys, self.counters = node.keys, node.counters
         self.limits = limits_of(cfg)
@@ -80,52 +88,101 @@ class WorldServer:
         self.vision_pubs = [node.publisher(k.vision(i)) for i in range(cfg.n_rovers)]
         self.pubs = {name: node.publisher(key) for name, key in
                      (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
-                      ("stats", k.stats(ROLE)))}
+                      ("sync", k.sync), ("stats", k.stats(ROLE)))}
         self.act_sub = node.subscriber(k.all_act)
-        self.control_sub = node.subscriber(k.control)
+        self._controls: queue.Queue[wire.Msg] = queue.Queue()
+        self.control_sub = node.session.declare_subscriber(k.control, self._on_control)
         self.next_did = 0
-        self.retransmit_ns = int(retransmit_s * 1e9)
+        self.resender = Resender(self.counters, "vision", *rto_s)
+        # guarded by _lock: what a resynchronising process needs, shared with Zenoh's threads
         self._lock = threading.Lock()
-        self._pending: list[tuple[Any, str, bytes]] = []  # the visions of the decision awaited, for re-sending
-        self._last_put = 0
-        threading.Thread(target=self._retransmitter, name="retransmit", daemon=True).start()
+        self._world: World | None = None
+        self._episode = (0, 0, 0)  # (episode, seed, did0) of the running episode
+        self._did = 0  # the decision awaited
+        self._announce: list[tuple[str, str, bytes]] = []  # the running episode's map and start messages
+        self._results: list[bytes] = []  # every finished episode's result message
+        self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
 
     # ---- publishing ----------------------------------------------------------------------
-    def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> None:
-        self.pubs[name].put(wire.encode(kind, did, body, ROLE))
+    def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> bytes:
+        data = wire.encode(kind, did, body, ROLE)
+        self.pubs[name].put(data)
         self.counters.sent[key] += 1
+        return data
 
-    def _publish_visions(self, world: World, rovers: list[int], did: int, episode: int, done: int) -> int:
-        """Send the state decision `did` is based on to `rovers`; returns the publish time (ns)."""
+    def _vision_msg(self, world: World, j: int, did: int, updated: list[int], done: int) -> bytes:
         m = world.map
-        blender = m.blender.tolist()
-        out = []
-        for j in rovers:
-            body = {"rover": j, "episode": episode, "t": int(world.t), "turn": int(world.turn),
-                    "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(),
-                    "blender": blender, "vision": world.vision(j).tobytes(), "updated": rovers, "done": done}
-            out.append((self.vision_pubs[j], self.keys.vision(j), wire.encode("vision", did, body, ROLE)))
+        body = {"rover": j, "episode": self._episode[0], "t": int(world.t), "turn": int(world.turn),
+                "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(),
+                "blender": m.blender.tolist(), "vision": world.vision(j).tobytes(), "updated": updated, "done": done}
+        return wire.encode("vision", did, body, ROLE)
+
+    def _send_visions(self, out: list[tuple[int, bytes]]) -> None:
+        for j, data in out:
+            self.vision_pubs[j].put(data)
+            self.counters.sent[self.keys.vision(j)] += 1
+
+    def _publish_visions(self, world: World, rovers: list[int], did: int, done: int) -> int:
+        """Send the state decision `did` is based on to `rovers` (re-sent until answered);
+        returns the publish time (ns)."""
+        out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers]
         t_pub = time.perf_counter_ns()
-        for pub, key, data in out:
-            pub.put(data)
-            self.counters.sent[key] += 1
-        with self._lock:
-            self._pending = out  # final visions too: re-sent until the coordinator's next control
-            self._last_put = t_pub
+        self._send_visions(out)
+        self.resender.arm(did, lambda: self._send_visions(out))  # final visions too: until the next control
         return t_pub
 
-    def _retransmitter(self) -> None:
-        while True:
-            time.sleep(max(self.retransmit_ns / 4e9, 0.01))
-            with self._lock:
-                if self._pending and time.perf_counter_ns() - self._last_put > self.retransmit_ns:
-                    for pub, key, data in self._pending:
-                        pub.put(data)
-                        self.counters.sent[key] += 1
-                    self.counters.sent["retransmits"] += 1
-                    self._last_put = time.perf_counter_ns()
-                    log.info("no act for %.0f ms: re-sent the visions of the pending decision",
-                             self.retransmit_ns / 1e6)
+    # ---- resynchronisation (Zenoh's threads) ---------------------------------------------
+    def on_presence(self, role: str, alive: bool) -> None:
+        if role == "coordinator":
+            self.resender.hold(not alive)  # nobody to answer while no coordinator runs
+            return
+        if not alive or not role.startswith("rover/"):
+            return
+        j = int(role.split("/")[1])
+        with self._lock:
+            world = self._world
+            if world is None or world.done or j >= self.cfg.n_rovers:
+                return
+            data = self._vision_msg(world, j, self._did, [j], DONE_RUNNING)
+        self.counters.sent["resync:rover"] += 1
+        log.info("%s is back: re-sent its vision of decision %d", role, self._did)
+        self._send_visions([(j, data)])
+
+    def _on_control(self, sample: Any) -> None:
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), "control")
+        except WireError as e:
+            self.counters.drop(str(sample.key_expr), e)
+            return
+        self.counters.recv["control"] += 1
+        if msg.body["op"] == "sync":
+            self._answer_sync()
+        else:
+            self._controls.put(msg)
+
+    def _answer_sync(self) -> None:
+        """Tell a (re)started coordinator where the run stands: finished results, the running
+        episode's map and start, then every rover's vision of the pending decision."""
+        with self._lock:
+            world, (episode, seed, did0), did = self._world, self._episode, self._did
+            running = world is not None and not world.done
+            for data in self._results:
+                self.pubs["result"].put(data)
+            if running:
+                for name, key, data in self._announce:
+                    self.pubs[name].put(data)
+                n = self.cfg.n_rovers
+                out = [(j, self._vision_msg(world, j, did, list(range(n)), DONE_RUNNING)) for j in range(n)]
+            completed = list(range(len(self._results)))
+            body = {"episode": episode if running else len(self._results), "seed": seed, "running": running,
+                    "did0": did0 if running else self.next_did, "pending": did if running else self.next_did,
+                    "completed": completed}
+            self._put("sync", self.keys.sync, "sync", wire.NO_DECISION, body)
+            self.counters.sent["resync:coordinator"] += 1
+        log.info("sync: %s", body)
+        if running:
+            self._send_visions(out)
+            self.resender.arm(did, lambda: self._send_visions(out))
 
     # ---- an episode ----------------------------------------------------------------------
     def run_episode(self, episode: int, seed: int) -> None:
@@ -133,18 +190,24 @@ class WorldServer:
         world = World.from_seed(cfg, seed)
         m = world.map
         did0 = did = self.next_did
-        self._put("map", keys.map, "map", wire.NO_DECISION,
-                  {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
-                   "grid": m.grid.astype(np.int8).tobytes(), "starts": m.starts.tolist(), "mines": m.mines.tolist(),
-                   "blender": m.blender.tolist(), "zone_radius": m.zone_radius, "hash": m.hash()})
-        self._put("start", keys.start, "start", did0,
-                  {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name, "config": cfg.to_dict(),
-                   "map_hash": m.hash(), "n_rovers": cfg.n_rovers})
+        with self._lock:
+            self._episode, self._did = (episode, seed, did0), did
+            self._announce = [
+                ("map", keys.map, self._put("map", keys.map, "map", wire.NO_DECISION,
+                    {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
+                     "grid": m.grid.astype(np.int8).tobytes(), "starts": m.starts.tolist(), "mines": m.mines.tolist(),
+                     "blender": m.blender.tolist(), "zone_radius": m.zone_radius, "hash": m.hash()})),
+                ("start", keys.start, self._put("start", keys.start, "start", did0,
+                    {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name,
+                     "config": cfg.to_dict(), "map_hash": m.hash(), "n_rovers": cfg.n_rovers}))]
         log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
         self._await_ready(episode)
         t_start = time.perf_counter()
-        t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, episode, DONE_RUNNING)
+        with self._lock:
+            self._world = world
+            t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, DONE_RUNNING)
         parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+        actions: list[int] = []
         while True:
             sample = self.act_sub.recv()
             key = str(sample.key_expr)
@@ -171,10 +234,15 @@ class WorldServer:
                 counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
             else:
                 response_us = (time.perf_counter_ns() - t_pub) // 1000
-                old = tuple(world.positions[i].tolist())
-                res = world.step(b["action"])
-                done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
-                t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, episode, done)
+                self.resender.answered(did)
+                with self._lock:
+                    old = tuple(world.positions[i].tolist())
+                    res = world.step(b["action"])
+                    self.applied += 1
+                    actions.append(b["action"])
+                    done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
+                    self._did = did + 1
+                    t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, done)
                 for name in ("policy_us", "coord_us", "rover_us"):
                     parts[name].append(b[name])
                 parts["response_us"].append(response_us)
@@ -189,24 +257,25 @@ class WorldServer:
                 did += 1
                 if done != DONE_RUNNING:
                     break
-        self.next_did = did + 1  # the final visions carried `did`; no decision ever uses it
         wall_ms = (time.perf_counter() - t_start) * 1e3
-        self._put("result", keys.result, "result", wire.NO_DECISION,
-                  {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(),
-                   "response": {**parts, "summary": summarize_us(parts["response_us"])}, "wall_ms": wall_ms})
+        with self._lock:
+            self.next_did = did + 1  # the final visions carried `did`; no decision ever uses it
+            self._results.append(self._put(
+                "result", keys.result, "result", wire.NO_DECISION,
+                {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(), "map_hash": m.hash(),
+                 "actions": actions, "response": {**parts, "summary": summarize_us(parts["response_us"])},
+                 "wall_ms": wall_ms}))
         log.info("episode %d done: %s in %d decisions, %.0f ms", episode,
                  "success" if world.terminated else "truncated", world.t, wall_ms)
 
-    def _control(self) -> wire.Msg | None:
-        sample = self.control_sub.recv()
-        with self._lock:
-            self._pending = []  # the coordinator has moved on: nothing to re-send
-        try:
-            msg = wire.decode(sample.payload.to_bytes(), "control")
-        except WireError as e:
-            self.counters.drop(str(sample.key_expr), e)
-            return None
-        self.counters.recv["control"] += 1
+    def _control(self) -> wire.Msg:
+        while True:
+            try:
+                msg = self._controls.get(timeout=0.5)  # a timeout keeps SIGTERM's Shutdown prompt
+                break
+            except queue.Empty:
+                continue
+        self.resender.clear()  # the coordinator has moved on: nothing to re-send
         return msg
 
     def _await_ready(self, episode: int) -> None:
@@ -214,8 +283,6 @@ class WorldServer:
         time); Shutdown on `exit`."""
         while True:
             msg = self._control()
-            if msg is None:
-                continue
             op = msg.body["op"]
             if op == "ready" and msg.body["episode"] == episode:
                 return
@@ -228,14 +295,17 @@ class WorldServer:
         self.node.presence.wait_for(self.expect, start_timeout, ROLE)
         while True:
             msg = self._control()
-            if msg is None:
-                continue
             op = msg.body["op"]
             if op == "episode":
+                if msg.body["episode"] != len(self._results):
+                    self.counters.drop(self.keys.control, "unexpected",
+                                       f"episode {msg.body['episode']} asked, {len(self._results)} is next")
+                    continue
                 self.run_episode(msg.body["episode"], msg.body["seed"])
             elif op == "finish":
-                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION,
-                          {"role": ROLE, "counters": self.counters.snapshot()})
+                snap = self.counters.snapshot()
+                snap["recv"]["applied"] = self.applied
+                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION, {"role": ROLE, "counters": snap})
             elif op == "exit":
                 return
             else:
@@ -250,6 +320,22 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other processes")
 
 
+def add_rto_args(p: argparse.ArgumentParser, what: str) -> None:
+    """The retransmission timeout's bounds (RFC 6298 estimate in between)."""
+    p.add_argument("--rto-ms", type=float, default=200.0, help=f"first timeout before re-sending {what}")
+    p.add_argument("--rto-min-ms", type=float, default=50.0, help="the adaptive timeout never goes below this")
+    p.add_argument("--rto-max-ms", type=float, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
+
+
+def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
+    """(initial, min, max) in s; ValueError naming the flags if they do not fit."""
+    init, lo, hi = args.rto_ms / 1e3, args.rto_min_ms / 1e3, args.rto_max_ms / 1e3
+    if not 0 < lo <= init <= hi:
+        raise ValueError(f"--rto-min-ms {args.rto_min_ms} <= --rto-ms {args.rto_ms} <= --rto-max-ms {args.rto_max_ms} "
+                         "must hold, all > 0")
+    return init, lo, hi
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world", help="run the world server process", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -259,7 +345,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     add_run_args(p)
     p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
-    p.add_argument("--retransmit-ms", type=float, default=1000.0, help="re-send visions after this long without an act")
+    add_rto_args(p, "visions")
     add_zenoh_args(p)
     p.set_defaults(func=run)
 
@@ -272,7 +358,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = run_config(args.preset, args.rovers, args.max_decisions)
         node = Node(args, ROLE, listen_default=[DEFAULT_ENDPOINT], connect_default=[])
         expect = [rover_role(i) for i in range(cfg.n_rovers)] + ["coordinator"] + (["recorder"] if args.expect_recorder else [])
-        server = WorldServer(node, cfg, args.preset, expect, args.retransmit_ms / 1e3)
+        server = WorldServer(node, cfg, args.preset, expect, rto_of(args))
+        node.presence.on_change = server.on_presence
         node.announce()
         print(f"READY {ROLE}", flush=True)
         server.serve(args.start_timeout)

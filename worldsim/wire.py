@@ -17,8 +17,9 @@ Key expressions, under one per-run prefix P (default ``lunar/<run>``)::
     P/world/start        world: an episode begins (config, seed, first decision id)
     P/world/map          world: the full map (read only for policies with needs_full_map)
     P/world/event        world: one applied decision and the state after it
-    P/world/result       world: an episode's metrics and response times
-    P/coord/control      coordinator: episode / ready (policy reset, go) / finish / exit
+    P/world/result       world: an episode's metrics, applied actions and response times
+    P/world/sync         world: where the run stands (answer to control `sync` from a (re)started coordinator)
+    P/coord/control      coordinator: sync / episode / ready (policy reset, go) / finish / exit
     P/stats/<role>       every process: its counters, on finish
     P/alive/<role>       liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
 """
@@ -42,7 +43,7 @@ NO_DECISION = -1
 N_ACTIONS = 7  # worldsim.engine.Action; repeated here so that the rover process needs no numpy
 N_EVENTS = 8  # worldsim.engine.Event
 DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
-CONTROL_OPS = ("episode", "ready", "finish", "exit")
+CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
 
 log = logging.getLogger("lunarfleet.wire")
 
@@ -126,6 +127,10 @@ class Keys:
         return f"{self.prefix}/world/result"
 
     @property
+    def sync(self) -> str:
+        return f"{self.prefix}/world/sync"
+
+    @property
     def control(self) -> str:
         return f"{self.prefix}/coord/control"
 
@@ -159,6 +164,15 @@ class Keys:
         part = key[len(head):].split("/", 1)[0]
         return int(part) if part.isdigit() and len(part) < 7 else None
 
+    def link_of(self, key: str) -> str | None:
+        """The directed link a key travels ('world->rover/1', 'rover/1->world', ...), None for
+        the control plane; the names `worldsim.impairment` uses."""
+        i, kind = self.rover_of(key), self.kind_of(key)
+        if i is None:
+            return None
+        return {"vision": f"world->rover/{i}", "obs": f"rover/{i}->coordinator",
+                "cmd": f"coordinator->rover/{i}", "act": f"rover/{i}->world"}.get(kind or "")
+
     def kind_of(self, key: str) -> str | None:
         """The message kind a key carries (None for keys outside the schema)."""
         if not key.startswith(self.prefix + "/"):
@@ -166,7 +180,7 @@ class Keys:
         rest = key[len(self.prefix) + 1:].split("/")
         if len(rest) == 3 and rest[0] == "rover" and rest[2] in ("vision", "obs", "cmd", "act"):
             return rest[2]
-        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result"):
+        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result", "sync"):
             return rest[1]
         if rest == ["coord", "control"]:
             return "control"
@@ -237,7 +251,10 @@ SCHEMAS: dict[str, dict[str, F]] = {
             "grid": F("bytes", doc="int8 (H, W) terrain, C order"), "starts": F("cells"), "mines": F("cells"),
             "blender": F("cell"), "zone_radius": _COUNT, "hash": F("str")},
     "result": {"episode": _COUNT, "seed": _COUNT, "metrics": F("map"), "response": F("map"),
-               "wall_ms": F("float")},
+               "wall_ms": F("float"), "map_hash": F("str"), "actions": F("ints", 0, N_ACTIONS, doc="applied, in order")},
+    "sync": {"episode": F("int", 0, None, doc="the episode running, or the next one"), "seed": _COUNT,
+             "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
+             "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
     "control": {"op": F("str"), "episode": _COUNT, "seed": _COUNT},
     "stats": {"role": F("str"), "counters": F("map")},
     "liveliness": {"key": F("str"), "alive": F("bool")},
@@ -432,6 +449,7 @@ class Counters:
         self.sent: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self.duplicates: Counter[str] = Counter()
+        self.impaired: Counter[str] = Counter()  # '<link kind>:<ok|lost|duplicated|reordered>' of what was sent
         self._lock = threading.Lock()
         self._log = logging.getLogger(f"lunarfleet.{role.replace('/', '')}")
 
@@ -447,4 +465,4 @@ class Counters:
     def snapshot(self) -> dict[str, dict[str, int]]:
         with self._lock:
             return {"recv": dict(self.recv), "sent": dict(self.sent), "dropped": dict(self.dropped),
-                    "duplicates": dict(self.duplicates)}
+                    "duplicates": dict(self.duplicates), "impaired": dict(self.impaired)}

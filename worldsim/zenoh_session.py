@@ -23,6 +23,7 @@ from pathlib import Path
 import json5
 import zenoh
 
+from .impairment import NO_IMPAIRMENT, DelayLine, ImpairedPublisher, ImpairmentConfig, ImpairmentError, LinkChannel
 from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 
 CONFIG_DIR = Path(__file__).with_name("zenoh_configs")
@@ -73,6 +74,8 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting (off by default)")
     g.add_argument("--run", default="default", help="run name; keys live under lunar/<run>")
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
+    g.add_argument("--impair", metavar="JSON|FILE", help="link impairment of what this process sends: a JSON5 "
+                   "file or inline JSON (see worldsim/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
     g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
 
 
@@ -148,7 +151,7 @@ class Presence:
 
     def __init__(self, session: zenoh.Session, keys: Keys,
                  on_change: Callable[[str, bool], None] | None = None):
-        self.keys, self.alive, self._on_change = keys, set(), on_change
+        self.keys, self.alive, self.on_change = keys, set(), on_change
         self.seen: set[str] = set()
         self._cond = threading.Condition()
         self._sub = session.liveliness().declare_subscriber(keys.all_alive, self._sample, history=True)
@@ -163,8 +166,8 @@ class Presence:
             if up:
                 self.seen.add(role)
             self._cond.notify_all()
-        if self._on_change:
-            self._on_change(role, up)
+        if self.on_change:
+            self.on_change(role, up)
 
     def wait_for(self, roles: Iterable[str], timeout: float, who: str) -> None:
         """Block until every role's token is seen; SessionError naming the missing ones otherwise."""
@@ -181,6 +184,17 @@ class Presence:
                 self._cond.wait(min(left, 0.5))
 
 
+def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
+    """The --impair setting (inline JSON from the launcher, or a JSON5 file); SessionError if bad."""
+    text = getattr(args, "impair", None)
+    if not text:
+        return NO_IMPAIRMENT
+    try:
+        return ImpairmentConfig.from_json(text) if text.lstrip().startswith("{") else ImpairmentConfig.load(text)
+    except (ImpairmentError, ValueError, KeyError, TypeError) as e:
+        raise SessionError(f"--impair: {e}") from None
+
+
 class Node:
     """One fleet process on Zenoh: its session, keys, counters, liveliness token and publishers."""
 
@@ -192,6 +206,8 @@ class Node:
         self.conf = build_config(args, listen_default, connect_default)
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
+        self.impairment = impairment_of(args)
+        self._delay_line: DelayLine | None = None
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None
 
@@ -201,8 +217,19 @@ class Node:
         key of the process (and its close); a ring drops the oldest instead."""
         return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity), **kw)
 
-    def publisher(self, key: str) -> zenoh.Publisher:
-        return self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
+    def publisher(self, key: str) -> zenoh.Publisher | ImpairedPublisher:
+        """A publisher on key; on an impaired link, one that applies the link's fate to each put."""
+        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
+        link = self.keys.link_of(key)
+        if link is None or not self.impairment.active:
+            return pub
+        spec = self.impairment.spec(link)
+        if not spec.active:
+            return pub
+        if self._delay_line is None:
+            self._delay_line = DelayLine()
+        return ImpairedPublisher(pub, LinkChannel(spec, self.impairment.seed, link), link, self._delay_line,
+                                 self.counters.impaired)
 
     def announce(self) -> None:
         """Declare this process's liveliness token: do it after declaring the subscribers, so that

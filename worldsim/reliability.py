@@ -1,0 +1,129 @@
+"""Retransmission for the decision protocol: one outstanding request per sender, re-sent
+on a timeout until it is answered.
+
+The decision loop is stop-and-wait (decision d+1 cannot start before d is applied), so
+each sender has at most one request in flight: the world its visions of the pending
+decision, the coordinator its command, the rover its report while it waits for a
+command. The timeout is twice the median round trip of the last answered requests
+that were never re-sent (Karn's rule), clamped to [min_s, max_s]: quick on loopback,
+patient over a 20 ms link. Not TCP's srtt + 4·rttvar (RFC 6298), because here a clean
+request's answer can still be late — another sender's timer repaired a loss further
+down the loop — and those samples made rttvar, hence the timeout, balloon to a second;
+the median ignores them while they are fewer than half. Each timeout backs off 1.5x, not
+2x: a radio link loses messages at random, not from congestion.
+"""
+from __future__ import annotations
+
+import logging
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+from .wire import Counters
+
+log = logging.getLogger("lunarfleet.reliability")
+
+
+class RtoEstimator:
+    """Retransmission timeout: 2x the median of the recent clean round trips, backed off 1.5x
+    per timeout until the next sample."""
+
+    WINDOW = 31
+
+    def __init__(self, initial_s: float, min_s: float, max_s: float, backoff: float = 1.5):
+        if not 0 < min_s <= initial_s <= max_s:
+            raise ValueError(f"retransmission timeouts must satisfy 0 < min ({min_s}) <= initial ({initial_s}) "
+                             f"<= max ({max_s})")
+        self.min_s, self.max_s, self.factor = min_s, max_s, backoff
+        self.samples: deque[float] = deque(maxlen=self.WINDOW)
+        self.rto = initial_s
+
+    def sample(self, rtt: float) -> None:
+        self.samples.append(rtt)
+        self.rto = min(self.max_s, max(self.min_s, 2.0 * statistics.median(self.samples)))
+
+    def backoff(self) -> None:
+        self.rto = min(self.max_s, self.rto * self.factor)
+
+
+class Resender:
+    """Re-sends the one outstanding request until `answered` (or `clear`) is called.
+
+    `arm(tag, send)` records a request that was just sent; a background thread calls
+    `send()` again each time the timeout passes, counting `retransmits:<name>` in the
+    counters. `hold(True)` pauses it (nobody to answer: a peer's
+    liveliness is gone) without forgetting the request; `hold(False)` re-sends at once.
+    """
+
+    def __init__(self, counters: Counters, name: str, initial_s: float = 0.2, min_s: float = 0.02,
+                 max_s: float = 1.0, on_timeout: Callable[[Any, int], None] | None = None):
+        self.counters, self.name = counters, name
+        self.rto = RtoEstimator(initial_s, min_s, max_s)
+        self._on_timeout = on_timeout
+        self._cond = threading.Condition()
+        self._tag: Any = None
+        self._send: Callable[[], None] | None = None
+        self._sent_at = self._deadline = 0.0
+        self._tries = 0
+        self._held = False
+        threading.Thread(target=self._run, name=f"resend-{name}", daemon=True).start()
+
+    def arm(self, tag: Any, send: Callable[[], None]) -> None:
+        with self._cond:
+            self._tag, self._send, self._tries = tag, send, 0
+            self._sent_at = time.monotonic()
+            self._deadline = self._sent_at + self.rto.rto
+            self._cond.notify()
+
+    def answered(self, tag: Any) -> float | None:
+        """The request `tag` was answered: stop re-sending; its round trip in s (None if it
+        was re-sent, so the sample would be ambiguous, or if tag is not outstanding)."""
+        with self._cond:
+            if self._send is None or self._tag != tag:
+                return None
+            rtt = time.monotonic() - self._sent_at if self._tries == 0 else None
+            if rtt is not None:
+                self.rto.sample(rtt)
+            self._send = None
+            return rtt
+
+    def clear(self) -> None:
+        with self._cond:
+            self._send = None
+
+    def hold(self, held: bool) -> None:
+        with self._cond:
+            if self._held and not held and self._send is not None:
+                self._deadline = time.monotonic()  # the peer is back: re-send now
+            self._held = held
+            self._cond.notify()
+
+    @property
+    def outstanding(self) -> Any:
+        with self._cond:
+            return self._tag if self._send is not None else None
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._send is None or self._held or time.monotonic() < self._deadline:
+                    timeout = None if self._send is None or self._held else max(self._deadline - time.monotonic(), 0)
+                    self._cond.wait(timeout)
+                send, tag = self._send, self._tag
+                self._tries += 1
+                tries = self._tries
+                self.rto.backoff()
+                self._deadline = time.monotonic() + self.rto.rto
+            self.counters.sent[f"retransmits:{self.name}"] += 1
+            if tries == 1 or tries % 10 == 0:
+                log.info("%s %s: no answer, re-sent (try %d, next timeout %.0f ms)", self.name, tag, tries,
+                         self.rto.rto * 1e3)
+            if self._on_timeout is not None:
+                self._on_timeout(tag, tries)
+            try:
+                send()
+            except Exception as e:  # noqa: BLE001 - a closing session: the process is ending
+                log.debug("re-send failed: %s", e)

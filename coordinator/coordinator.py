@@ -115,6 +115,22 @@ def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_s
     return out
 
 
+class DecisionState:
+    """What the coordinator knows during an episode: the reports merged so far."""
+
+    def __init__(self, cfg: WorldConfig, episode: int, did0: int, did: int):
+        n = cfg.n_rovers
+        self.episode, self.did0, self.did = episode, did0, did
+        self.limits, self.zone_radius = limits_of(cfg), cfg.zone_radius
+        self.obs = ObsAssembler(cfg)
+        self.positions, self.carrying, self.blender = [[0, 0] for _ in range(n)], [False] * n, [0, 0]
+        self.known: set[int] = set()  # rovers whose state has been reported
+        self.need: set[int] = set()  # rovers the world says changed with the last decision
+        self.got: set[int] = set()  # rovers that reported for the pending decision
+        self.last_cmd: tuple[int, int, bytes] | None = None  # (decision, rover, wire bytes) of the last command
+        self.finished = False
+
+
 class Coordinator:
     def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool,
                  rto_s: tuple[float, float, float] = (0.2, 0.05, 2.0), rejoin_timeout: float = 60.0):
@@ -135,6 +151,7 @@ class Coordinator:
         self.lost: list[str] = []
         self.down: dict[str, float] = {}  # role -> when its liveliness went
         self.pending_rover: int | None = None  # the rover whose command is outstanding
+        self.decision: DecisionState | None = None
         self.guard_overrides = 0
         threading.Thread(target=self._rejoin_watch, name="rejoin", daemon=True).start()
 
@@ -243,85 +260,89 @@ class Coordinator:
         self.counters.sent[self.keys.cmd(rover)] += 1
 
     def _decide_all(self, cfg: WorldConfig, episode: int, did0: int, did: int) -> None:
-        """The decision loop from decision `did`: collect the reports of the decision, decide,
-        command (re-sent until the next decision's reports show it applied); until done.
+        """The decision loop from decision `did` until the world reports the episode done."""
+        self.decision = DecisionState(cfg, episode, did0, did)
+        while not self.decision.finished:
+            sample = self.obs_sub.recv()
+            self.on_obs(str(sample.key_expr), sample.payload.to_bytes())
+        self.pending_rover = None
+
+    def on_obs(self, key: str, data: bytes) -> str:
+        """One rover report: merged into the pending decision's state; when the decision is
+        ready, decide and command (re-sent until the next decision's reports show it applied).
 
         Every report of decision d describes the world's one state before d, so reports are
-        merged: d is ready once every rover the world named as changed has reported and
-        the coordinator knows every rover's state (after a restart it knows none)."""
-        n, keys, counters = self.n, self.keys, self.counters
-        limits = limits_of(cfg)
-        obs_of = ObsAssembler(cfg)
-        positions, carrying, blender = [[0, 0] for _ in range(n)], [False] * n, [0, 0]
-        known: set[int] = set()
-        need, got = set(), set()
-        last_cmd: tuple[int, int, bytes] | None = None
-        while True:
-            sample = self.obs_sub.recv()
-            key = str(sample.key_expr)
-            i = keys.rover_of(key)
-            if i is None or i >= n:
-                counters.drop(key, "unknown_rover", "no such rover in this run")
-                continue
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "obs", limits)
-            except WireError as e:
-                counters.drop(key, e)
-                continue
-            counters.recv["obs"] += 1
-            b = msg.body
-            if b["rover"] != i:
-                counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
-                continue
-            if b["episode"] != episode:
-                counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {episode}")
-                continue
-            if msg.did != did:
-                if last_cmd is not None and msg.did == last_cmd[0]:
-                    counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
-                    counters.sent["retransmits:cmd-on-report"] += 1
-                    self._send_cmd(last_cmd[1], last_cmd[2])
-                elif msg.did < did:
-                    counters.drop(key, "stale", f"report for decision {msg.did}, pending {did}")
-                else:
-                    counters.drop(key, "future", f"report for decision {msg.did}, pending {did}")
-                continue
-            if last_cmd is not None:
-                self.resender.answered(last_cmd[0])  # a report of the next decision: the command was applied
-                last_cmd = None
-            if i in got:
-                counters.duplicates["obs"] += 1
-            need |= set(b["updated"])
-            obs_of.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
-            positions[i], carrying[i], blender = b["pos"], b["carrying"], b["blender"]
-            got.add(i)
-            known.add(i)
-            if not need <= got or len(known) < n:
-                continue
-            t_all = time.perf_counter_ns()
-            if b["done"] != wire.DONE_RUNNING:
-                self.pending_rover = None
-                return
-            turn = (did - did0) % n  # cycling order; the world's turn must agree
-            if b["turn"] != turn:
-                raise SessionError(f"decision {did}: the world says it is rover {b['turn']}'s turn, cycling says {turn}")
-            obs = obs_of.build(turn)
-            t0 = time.perf_counter_ns()
-            action = int(self.policy.act(obs))
-            policy_us = (time.perf_counter_ns() - t0) // 1000
-            guarded = False
-            if self.blender_sync:
-                action, guarded = blender_guard(action, turn, positions, carrying, blender, cfg.zone_radius)
-                self.guard_overrides += guarded
-            body = {"rover": turn, "action": action, "policy_us": policy_us,
-                    "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
-            data = wire.encode("cmd", did, body, ROLE)
-            self._send_cmd(turn, data)
-            self.pending_rover = turn
-            self.resender.arm(did, lambda turn=turn, data=data: self._send_cmd(turn, data))
-            self.resender.hold(rover_role(turn) in self.down)  # its rover away: re-send when it is back
-            last_cmd = (did, turn, data)
-            did, need, got = did + 1, set(), set()
+        merged: d is ready once every rover the world named as changed has reported and the
+        coordinator knows every rover's state (after a restart it knows none). Returns what
+        happened to the report."""
+        st, n, counters = self.decision, self.n, self.counters
+        i = self.keys.rover_of(key)
+        if i is None or i >= n:
+            counters.drop(key, "unknown_rover", "no such rover in this run")
+            return "unknown_rover"
+        try:
+            msg = wire.decode(data, "obs", st.limits)
+        except WireError as e:
+            counters.drop(key, e)
+            return e.reason
+        counters.recv["obs"] += 1
+        b = msg.body
+        if b["rover"] != i:
+            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
+            return "rover_mismatch"
+        if b["episode"] != st.episode:
+            counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {st.episode}")
+            return "wrong_episode"
+        if msg.did != st.did:
+            if st.last_cmd is not None and msg.did == st.last_cmd[0]:
+                counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
+                counters.sent["retransmits:cmd-on-report"] += 1
+                self._send_cmd(st.last_cmd[1], st.last_cmd[2])
+                return "duplicate"
+            reason = "stale" if msg.did < st.did else "future"
+            counters.drop(key, reason, f"report for decision {msg.did}, pending {st.did}")
+            return reason
+        if st.last_cmd is not None:
+            self.resender.answered(st.last_cmd[0])  # a report of the next decision: the command was applied
+            st.last_cmd = None
+        if i in st.got:
+            counters.duplicates["obs"] += 1
+        st.need |= set(b["updated"])
+        st.obs.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
+        st.positions[i], st.carrying[i], st.blender = b["pos"], b["carrying"], b["blender"]
+        st.got.add(i)
+        st.known.add(i)
+        if not st.need <= st.got or len(st.known) < n:
+            return "merged"
+        if b["done"] != wire.DONE_RUNNING:
+            st.finished = True
+            return "done"
+        self._decide(st, b["turn"])
+        return "decided"
+
+    def _decide(self, st: "DecisionState", world_turn: int) -> None:
+        t_all = time.perf_counter_ns()
+        turn = (st.did - st.did0) % self.n  # cycling order; the world's turn must agree
+        if world_turn != turn:
+            raise SessionError(f"decision {st.did}: the world says it is rover {world_turn}'s turn, cycling says {turn}")
+        obs = st.obs.build(turn)
+        t0 = time.perf_counter_ns()
+        action = int(self.policy.act(obs))
+        policy_us = (time.perf_counter_ns() - t0) // 1000
+        guarded = False
+        if self.blender_sync:
+            action, guarded = blender_guard(action, turn, st.positions, st.carrying, st.blender, st.zone_radius)
+            self.guard_overrides += guarded
+        body = {"rover": turn, "action": action, "policy_us": policy_us,
+                "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
+        data = wire.encode("cmd", st.did, body, ROLE)
+        self._send_cmd(turn, data)
+        self.pending_rover = turn
+        self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
+        self.resender.hold(rover_role(turn) in self.down)  # its rover away: re-send when it is back
+        st.last_cmd = (st.did, turn, data)
+        st.did, st.need, st.got = st.did + 1, set(), set()
+
     def finish(self, roles: list[str], timeout: float) -> dict[str, Any]:
         """Ask every process for its counters; whatever answers within timeout."""
         self._control("finish")

@@ -31,7 +31,8 @@ def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:
     """Per episode (keyed by its first decision id): start, events and visions by decision id, result."""
     eps: dict[int, dict[str, Any]] = {}
     for _, msg in rec.by_kind("start"):
-        eps[msg.body["did0"]] = {"start": msg.body, "events": {}, "visions": defaultdict(list), "result": None}
+        eps.setdefault(msg.body["did0"], {"start": msg.body, "events": {}, "visions": defaultdict(list), "result": None,
+                                          "applied_twice": []})  # a start re-sent on sync is the same start
     firsts = sorted(eps)
 
     def owner(did: int) -> dict[str, Any] | None:
@@ -41,6 +42,8 @@ def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:
     for _, msg in rec.by_kind("event"):
         ep = owner(msg.did)
         if ep is not None:
+            if msg.did in ep["events"]:
+                ep["applied_twice"].append(msg.did)  # the world announces each applied decision once
             ep["events"].setdefault(msg.did, msg.body)
     for _, msg in rec.by_kind("vision"):
         ep = owner(msg.did)
@@ -83,6 +86,8 @@ def verify(rec: Recording) -> tuple[bool, list[str]]:
         problems: list[str] = []
         if world.map.hash() != st["map_hash"]:
             problems.append(f"map hash {world.map.hash()} != recorded {st['map_hash']}")
+        if ep["applied_twice"]:
+            problems.append(f"decisions {sorted(set(ep['applied_twice']))[:5]} applied more than once")
         did, checked = did0, 0
         while not problems:
             for v in ep["visions"].get(did, []):

@@ -128,7 +128,9 @@ def drive(session: zenoh.Session, who: str, attempts: dict[str, str], sentinel: 
 def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, topology, acl):
     """Under the shipped ACL, rover 0 gets the coordinator's command and the world's vision,
     and none from sessions of other roles holding valid certificates (another rover's, the
-    recorder's) nor the coordinator's vision or the world's command. Without it, all arrive."""
+    recorder's) nor the coordinator's vision or the world's command; nor does it see another
+    rover's session claim the coordinator's or the world's liveliness token. Without the ACL
+    (the same configs, access_control off) all of them arrive."""
     k = Keys(f"lunar/security/t{os.getpid()}-{topology}-{int(acl)}")
     ep = f"tls/127.0.0.1:{free_port()}"
     inbox = Inbox()
@@ -163,9 +165,27 @@ def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, t
         attempts = {"cmd": k.cmd(0), "vision": k.vision(0)}
         for who, (session, sentinel) in senders.items():
             drive(session, who, attempts, sentinel, inbox)
+        # presence: the rogue rover claims to be the coordinator and the world, then itself
+        # (same link, in order: once its own token is seen, the others would have been)
+        alive: set[str] = set()
+        seen = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(str(sample.key_expr))
+                if str(sample.key_expr) == k.alive("rover/1"):
+                    seen.set()
+
+        stack.enter_context(rover.liveliness().declare_subscriber(k.all_alive, on_token))
+        rogue = senders["rover-1"][0]
+        for role in ("coordinator", "world", "rover/1"):
+            stack.enter_context(rogue.liveliness().declare_token(k.alive(role)))
+        assert seen.wait(10), "the rogue's own liveliness token never arrived"
     allowed = {("coordinator", "cmd"), ("world", "vision")}
     everything = {(who, kind) for who in senders for kind in attempts}
     assert inbox.tried() == (allowed if acl else everything)
+    claimed = {k.alive(role) for role in ("coordinator", "world")}
+    assert alive == {k.alive("rover/1")} | (set() if acl else claimed)
 
 
 def test_tls_sessions_exchange_over_mutual_tls(certs):
@@ -227,13 +247,13 @@ def test_acl_configs_agree_and_cover_the_fleet_keys():
     assert subjects["rovers"]["cert_common_names"] == [f"rover-{i}" for i in range(64)]
     for prefix in ("lunar/default", "lunar/security/deep/run"):
         k = Keys(prefix)
-        owned = {"coordinator-only": [k.cmd(0), k.cmd(63), k.control],
-                 "world-only": [k.vision(0), k.vision(63), k.start, k.map, k.event, k.result],
-                 "rovers-only": [k.obs(5), k.act(5)]}
+        owned = {"coordinator-only": [k.cmd(0), k.cmd(63), k.control, k.alive("coordinator")],
+                 "world-only": [k.vision(0), k.vision(63), k.start, k.map, k.event, k.result, k.alive("world")],
+                 "rovers-only": [k.obs(5), k.act(5), k.alive("rover/5")]}
         for rule, keys in owned.items():
             for key in keys:
                 assert any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in rules[rule]["key_exprs"]), (rule, key)
-        for key in [k.everything, k.all_alive, k.stats("rover/1"), k.alive("coordinator")] + owned["world-only"]:
+        for key in [k.everything, k.all_alive, k.stats("rover/1"), k.alive("recorder")] + owned["world-only"]:
             assert zenoh.KeyExpr(rules["fleet"]["key_exprs"][0]).includes(zenoh.KeyExpr(key))
         # nothing of the fleet's own traffic is denied to the role that sends it
         assert not any(zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(k.stats("world")))

@@ -16,12 +16,15 @@ Topology (one namespace per process, so every hop crosses exactly one impaired l
 
 Every process listens on its own namespace address (`-l tcp/10.201.0.X:0`), so the direct
 peer-to-peer links that Zenoh's gossip opens run over the bridge too, never over loopback.
-Impairment is applied on each namespace's *egress* (`eth0`, OUTPUT chain): a message from A to
-B is impaired once, by A's link, so one decision (world→rover→coordinator→rover→world) crosses
-four impaired links.
+Each member's impairment is that of *its* link, for what it sends: a message from A to B is
+impaired once, by A's link, so one decision (world→rover→coordinator→rover→world) crosses four
+impaired links. Delay is applied at A's egress (OUTPUT); drops at the receiver's ingress
+(INPUT, matched on A's address), because a drop in OUTPUT fails A's sendmsg() with EPERM (Zenoh's
+UDP link closes on it, TCP hears of the loss at once), while a real lossy link fails silently.
 
 - loss: `iptables -m statistic --mode random --probability P -j DROP` (or nft `numgen random`);
-- partition: DROP everything on the link, in and out, from START for DURATION seconds;
+- partition: DROP everything to and from the member, from START (seconds after the rovers and
+  the coordinator are launched) for DURATION seconds;
 - delay (and jitter): netem where the kernel has it; otherwise an NFQUEUE rule
   (`-j NFQUEUE --queue-num 0 --queue-bypass`) and the small daemon in this module
   (`python -m worldsim.netns nfqueue`) that holds each packet and accepts it after the delay.
@@ -313,20 +316,39 @@ def run_delay_daemon(specs: Sequence[DelaySpec], seed: int = 0, queue_num: int =
 
 # --------------------------------------------------------------------------------------------
 # packet filter backends (iptables or nft) inside one namespace
+#
+# Loss and partitions drop at the *receiving* namespace's ingress (INPUT, matched on the sender's
+# address), delay queues at the sender's egress (OUTPUT). Why not drop at egress: a packet dropped
+# in OUTPUT fails the sender's sendmsg() with EPERM; Zenoh's UDP link closes on that error, and
+# TCP learns of the loss at once instead of by timeout. A real lossy link fails silently, and so
+# does a drop at the receiver. A packet from A to B is still impaired exactly once, by A's link.
+
+_COMMENT = re.compile(r"/\* (\S+) \*/")
+
 
 class Filter:
-    """The rules of one member namespace: egress loss, egress NFQUEUE, a partition chain."""
+    """The rules of one member namespace (see above); counters keyed by rule comment."""
 
     name = "?"
 
     def __init__(self, ns: str):
         self.ns = ns
-        self.partition_drops = 0
-        self.partitioned = False
 
-    def setup(self, loss: float, queue: bool) -> None: ...
-    def set_partition(self, on: bool) -> None: ...
-    def counters(self) -> dict[str, int]: ...
+    def setup(self, loss_from: dict[str, tuple[str, float]], queue: bool) -> None:
+        """loss_from: sender name -> (its address, its link's loss probability)."""
+        raise NotImplementedError
+
+    def partition_add(self, tag: str, src: str | None) -> None:
+        """Drop what arrives from src (everything when None) until partition_del(tag)."""
+        raise NotImplementedError
+
+    def partition_del(self, tag: str) -> int:
+        """Remove tag's partition rules; returns the packets they dropped."""
+        raise NotImplementedError
+
+    def counters(self) -> dict[str, int]:
+        """Packets per rule comment: lf-egress, lf-delay, lf-loss-<sender>, lf-part-<tag>."""
+        raise NotImplementedError
 
 
 class IptablesFilter(Filter):
@@ -335,43 +357,41 @@ class IptablesFilter(Filter):
     def ipt(self, *args: str) -> str:
         return sh(in_ns(self.ns, "iptables", "-w", *args)).stdout
 
-    def setup(self, loss: float, queue: bool) -> None:
+    def setup(self, loss_from: dict[str, tuple[str, float]], queue: bool) -> None:
         self.ipt("-N", "LF_PART")
-        self.ipt("-A", "OUTPUT", "-o", IFACE, "-j", "LF_PART")
         self.ipt("-A", "INPUT", "-i", IFACE, "-j", "LF_PART")
-        if loss > 0:
-            self.ipt("-A", "OUTPUT", "-o", IFACE, "-m", "statistic", "--mode", "random", "--probability",
-                     f"{loss:.6f}", "-m", "comment", "--comment", "lf-loss", "-j", "DROP")
+        for sender, (addr, p) in loss_from.items():
+            self.ipt("-A", "INPUT", "-i", IFACE, "-s", addr, "-m", "statistic", "--mode", "random", "--probability",
+                     f"{p:.6f}", "-m", "comment", "--comment", f"lf-loss-{sender}", "-j", "DROP")
+        self.ipt("-A", "OUTPUT", "-o", IFACE, "-m", "comment", "--comment", "lf-egress")
         if queue:
             self.ipt("-A", "OUTPUT", "-o", IFACE, "-m", "comment", "--comment", "lf-delay", "-j", "NFQUEUE",
                      "--queue-num", "0", "--queue-bypass")
 
-    def _part_count(self) -> int:
-        out = self.ipt("-L", "LF_PART", "-v", "-n", "-x")
-        return sum(int(ln.split()[0]) for ln in out.splitlines()[2:] if ln.split() and ln.split()[0].isdigit())
+    def _chain(self, chain: str) -> list[tuple[int, int, str]]:
+        """(line number, packets, comment) of each commented rule of chain."""
+        out = []
+        for ln in self.ipt("-L", chain, "-v", "-n", "-x", "--line-numbers").splitlines()[2:]:
+            parts, m = ln.split(), _COMMENT.search(ln)
+            if m and len(parts) > 1 and parts[0].isdigit():
+                out.append((int(parts[0]), int(parts[1]), m.group(1)))
+        return out
 
-    def set_partition(self, on: bool) -> None:
-        if on and not self.partitioned:
-            self.ipt("-A", "LF_PART", "-j", "DROP")
-        elif not on and self.partitioned:
-            self.partition_drops += self._part_count()
-            self.ipt("-F", "LF_PART")
-        self.partitioned = on
+    def partition_add(self, tag: str, src: str | None) -> None:
+        self.ipt("-A", "LF_PART", *(["-s", src] if src else []), "-m", "comment", "--comment", f"lf-part-{tag}",
+                 "-j", "DROP")
+
+    def partition_del(self, tag: str) -> int:
+        rules = [r for r in self._chain("LF_PART") if r[2] == f"lf-part-{tag}"]
+        for num, _, _ in sorted(rules, reverse=True):
+            self.ipt("-D", "LF_PART", str(num))
+        return sum(r[1] for r in rules)
 
     def counters(self) -> dict[str, int]:
-        out = self.ipt("-L", "OUTPUT", "-v", "-n", "-x")
-        c = {"loss_dropped": 0, "queued": 0, "egress_packets": 0}
-        for ln in out.splitlines()[2:]:
-            parts = ln.split()
-            if not parts or not parts[0].isdigit():
-                continue
-            if "lf-loss" in ln:
-                c["loss_dropped"] = int(parts[0])
-            elif "lf-delay" in ln:
-                c["queued"] = int(parts[0])
-            elif "LF_PART" in ln:
-                c["egress_packets"] = int(parts[0])
-        c["partition_dropped"] = self.partition_drops + (self._part_count() if self.partitioned else 0)
+        c: dict[str, int] = {}
+        for chain in ("INPUT", "OUTPUT", "LF_PART"):
+            for _, pkts, comment in self._chain(chain):
+                c[comment] = c.get(comment, 0) + pkts
         return c
 
 
@@ -381,47 +401,45 @@ class NftFilter(Filter):
     def nft(self, script: str) -> None:
         sh(in_ns(self.ns, "nft", "-f", "-"), input_text=script)
 
-    def setup(self, loss: float, queue: bool) -> None:
-        rules = [f'oifname "{IFACE}" jump part']
-        if loss > 0:
-            rules.append(f'oifname "{IFACE}" numgen random mod 1000000 < {int(round(loss * 1e6))} counter drop '
-                         'comment "lf-loss"')
+    def setup(self, loss_from: dict[str, tuple[str, float]], queue: bool) -> None:
+        inp = [f'iifname "{IFACE}" jump part']
+        for sender, (addr, p) in loss_from.items():
+            inp.append(f'iifname "{IFACE}" ip saddr {addr} numgen random mod 1000000 < {int(round(p * 1e6))} '
+                       f'counter drop comment "lf-loss-{sender}"')
+        out = [f'oifname "{IFACE}" counter comment "lf-egress"']
         if queue:
-            rules.append(f'oifname "{IFACE}" counter queue num 0 bypass comment "lf-delay"')
+            out.append(f'oifname "{IFACE}" counter queue num 0 bypass comment "lf-delay"')
         self.nft("table inet lunarfleet {\n chain part { }\n"
-                 " chain out { type filter hook output priority 0; policy accept;\n"
-                 f'  oifname "{IFACE}" counter comment "lf-egress"\n  ' + "\n  ".join(rules) + "\n }\n"
-                 f' chain in {{ type filter hook input priority 0; policy accept; iifname "{IFACE}" jump part }}\n}}\n')
+                 " chain in { type filter hook input priority 0; policy accept;\n  " + "\n  ".join(inp) + "\n }\n"
+                 " chain out { type filter hook output priority 0; policy accept;\n  " + "\n  ".join(out) + "\n }\n}\n")
 
     def _rules(self) -> list[dict[str, Any]]:
-        out = sh(in_ns(self.ns, "nft", "-j", "list", "table", "inet", "lunarfleet")).stdout
+        out = sh(in_ns(self.ns, "nft", "-j", "-a", "list", "table", "inet", "lunarfleet")).stdout
         return [x["rule"] for x in json.loads(out)["nftables"] if "rule" in x]
 
     @staticmethod
     def _packets(rule: dict[str, Any]) -> int:
         return sum(e["counter"]["packets"] for e in rule.get("expr", []) if isinstance(e, dict) and "counter" in e)
 
-    def set_partition(self, on: bool) -> None:
-        if on and not self.partitioned:
-            self.nft("add rule inet lunarfleet part counter drop\n")
-        elif not on and self.partitioned:
-            self.partition_drops += sum(self._packets(r) for r in self._rules() if r["chain"] == "part")
-            self.nft("flush chain inet lunarfleet part\n")
-        self.partitioned = on
+    def partition_add(self, tag: str, src: str | None) -> None:
+        self.nft(f"add rule inet lunarfleet part {f'ip saddr {src} ' if src else ''}counter drop "
+                 f'comment "lf-part-{tag}"\n')
+
+    def partition_del(self, tag: str) -> int:
+        rules = [r for r in self._rules() if r.get("comment") == f"lf-part-{tag}"]
+        for r in rules:
+            self.nft(f"delete rule inet lunarfleet part handle {r['handle']}\n")
+        return sum(self._packets(r) for r in rules)
 
     def counters(self) -> dict[str, int]:
-        c = {"loss_dropped": 0, "queued": 0, "egress_packets": 0, "partition_dropped": self.partition_drops}
-        names = {"lf-loss": "loss_dropped", "lf-delay": "queued", "lf-egress": "egress_packets"}
+        c: dict[str, int] = {}
         for r in self._rules():
-            if r.get("comment") in names:
-                c[names[r["comment"]]] = self._packets(r)
-            elif r["chain"] == "part" and self.partitioned:
-                c["partition_dropped"] += self._packets(r)
+            if r.get("comment"):
+                c[r["comment"]] = c.get(r["comment"], 0) + self._packets(r)
         return c
 
 
 FILTERS: dict[str, type[Filter]] = {"iptables": IptablesFilter, "nft": NftFilter}
-
 
 # --------------------------------------------------------------------------------------------
 # what the machine permits
@@ -432,7 +450,7 @@ def probe(check_netem: bool = True) -> dict[str, Any]:
     res: dict[str, Any] = {"root": os.geteuid() == 0, "ip": bool(shutil.which("ip")),
                            "iptables": bool(shutil.which("iptables")), "nft": bool(shutil.which("nft")),
                            "netns": False, "veth": False, "statistic": False, "nfqueue": False, "netem": False,
-                           "filter": None, "missing": [], "notes": []}
+                           "nft_drop": False, "nft_queue": False, "filter": None, "missing": [], "notes": []}
     miss = res["missing"]
     if not res["root"]:
         miss.append("not root (network namespaces and packet filter rules need CAP_NET_ADMIN)")
@@ -462,14 +480,17 @@ def probe(check_netem: bool = True) -> dict[str, Any]:
                 res["filter"] = "iptables"
             else:
                 res["notes"].append(f"iptables rules refused: {(r.stderr or q.stderr).strip()}")
-        if res["filter"] is None and res["nft"]:
+        if res["nft"]:  # nft's own queue statement needs nft_queue, which a kernel may lack (this one does)
             r = sh(in_ns(ns, "nft", "-f", "-"), check=False, input_text=(
-                "table inet lfprobe { chain o { type filter hook output priority 0; "
-                'oifname "lo" numgen random mod 100 < 1 drop\n oifname "lfa" queue num 0 bypass } }\n'))
-            if r.returncode == 0:
+                "table inet lfprobe {\n chain o {\n  type filter hook output priority 0;\n"
+                '  oifname "lo" numgen random mod 100 < 1 drop\n }\n}\n'))
+            q = sh(in_ns(ns, "nft", "add", "rule", "inet", "lfprobe", "o", "oifname", "lfa", "queue", "num", "0",
+                         "bypass"), check=False) if r.returncode == 0 else r
+            res["nft_drop"], res["nft_queue"] = r.returncode == 0, q.returncode == 0
+            if res["filter"] is None and r.returncode == 0:
                 res["filter"], res["statistic"] = "nft", True
-            else:
-                res["notes"].append(f"nft rules refused: {r.stderr.strip()}")
+            if q.returncode != 0:
+                res["notes"].append(f"nft rules refused: {(r.stderr or q.stderr).strip()}")
         if res["filter"] is None:
             if not (res["iptables"] or res["nft"]):
                 miss.append("no iptables or nft (apt-get install -y iptables)")
@@ -528,6 +549,8 @@ class Topology:
         self.filter_kind = filter_kind
         self.created: list[str] = []
         self.netem: list[str] = []
+        self.partitioned: set[str] = set()
+        self.partition_drops: dict[str, int] = {}
 
     def build(self) -> None:
         sh(["ip", "netns", "add", self.hub])
@@ -550,7 +573,9 @@ class Topology:
         for m in self.members.values():
             imp = m.impairment
             m.filter = FILTERS[self.filter_kind](m.ns)
-            m.filter.setup(imp.loss, queue=delay_via == "nfqueue" and (imp.delay_ms > 0 or imp.jitter_ms > 0))
+            loss_from = {o.name: (o.addr, o.impairment.loss) for o in self.members.values()
+                         if o is not m and o.impairment.loss > 0}
+            m.filter.setup(loss_from, queue=delay_via == "nfqueue" and (imp.delay_ms > 0 or imp.jitter_ms > 0))
             if delay_via == "netem" and (imp.delay_ms > 0 or imp.jitter_ms > 0):
                 args = ["delay", f"{imp.delay_ms}ms"] + ([f"{imp.jitter_ms}ms"] if imp.jitter_ms else [])
                 sh(["ip", "netns", "exec", m.ns, "tc", "qdisc", "add", "dev", IFACE, "root", "netem", *args])
@@ -559,20 +584,39 @@ class Topology:
                 sh(["ip", "-n", m.ns, "route", "replace", f"{SUBNET}.0/24", "dev", IFACE, "proto", "kernel",
                     "scope", "link", "src", m.addr, "rto_min", f"{rto_min_ms:g}ms"])
 
+    def set_partition(self, member: Member, on: bool) -> None:
+        """Cut member off (on) or reconnect it: nothing reaches it, nothing it sends arrives."""
+        if on == (member.name in self.partitioned):
+            return
+        if on:
+            self.partitioned.add(member.name)
+            for m in self.members.values():
+                m.filter.partition_add(member.name, None if m is member else member.addr)
+        else:
+            self.partitioned.discard(member.name)
+            for m in self.members.values():
+                self.partition_drops[member.name] = (self.partition_drops.get(member.name, 0)
+                                                     + m.filter.partition_del(member.name))
+
     def delay_specs(self) -> list[DelaySpec]:
         return [DelaySpec(m.ns, m.impairment.delay_ms, m.impairment.jitter_ms) for m in self.members.values()
                 if m.impairment.delay_ms > 0 or m.impairment.jitter_ms > 0]
 
     def counters(self) -> dict[str, dict[str, int]]:
-        """Per member: the filter's drops and the kernel's TCP / UDP counters of its namespace."""
+        """Per member's link: packets it sent, queued for delay, lost (dropped at the receivers'
+        ingress), cut by partitions; and the kernel's TCP / UDP counters of its namespace."""
+        raw: dict[str, dict[str, int]] = {}
+        for m in self.members.values():
+            try:
+                raw[m.name] = m.filter.counters() if m.filter is not None else {}
+            except RuntimeError:
+                raw[m.name] = {}
         out: dict[str, dict[str, int]] = {}
         for m in self.members.values():
-            c: dict[str, int] = {}
-            if m.filter is not None:
-                try:
-                    c.update(m.filter.counters())
-                except RuntimeError:
-                    pass
+            c = {"egress_packets": raw[m.name].get("lf-egress", 0), "queued": raw[m.name].get("lf-delay", 0),
+                 "loss_dropped": sum(r.get(f"lf-loss-{m.name}", 0) for r in raw.values()),
+                 "partition_dropped": self.partition_drops.get(m.name, 0)
+                 + sum(r.get(f"lf-part-{m.name}", 0) for r in raw.values())}
             c.update(kernel_net_counters(m.ns))
             out[m.name] = c
         return out
@@ -769,8 +813,11 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     if need_delay and delay_via == "nfqueue" and not info["nfqueue"]:
         raise NotPermitted("--delay-via nfqueue: the kernel refused an nfnetlink_queue bind: " + "; ".join(info["notes"]))
     filt = info["filter"] if opt.filter == "auto" else opt.filter
-    if filt != info["filter"] and not (filt == "nft" and info["nft"]):
-        raise NotPermitted(f"--filter {filt}: not usable here")
+    if filt == "nft" and not info["nft_drop"] or filt == "iptables" and info["filter"] != "iptables":
+        raise NotPermitted(f"--filter {filt}: not usable here (" + "; ".join(info["notes"]) + ")")
+    if filt == "nft" and need_delay and delay_via == "nfqueue" and not info["nft_queue"]:
+        raise NotPermitted("--filter nft cannot queue packets for the delay daemon on this kernel (no nft_queue; "
+                           "iptables-nft's NFQUEUE target works): " + "; ".join(info["notes"]))
 
     from .config import PRESETS  # here, not at the top: probe and the daemon stay stdlib-only
     n = opt.rovers or PRESETS[opt.preset].n_rovers
@@ -867,7 +914,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             now = time.monotonic()
             while events and events[0][0] <= now:
                 _, m, on = events.pop(0)
-                m.filter.set_partition(on)
+                topo.set_partition(m, on)
             if now > snapshot_at:  # keep the fullest picture of who talks to whom (gossip links come late)
                 snap = {m.name: sh(in_ns(m.ns, "ss", "-tuanp"), check=False).stdout for m in topo.members.values()}
                 if sum(v.count("\n") for v in snap.values()) >= sum(v.count("\n") for v in sockets.values()):

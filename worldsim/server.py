@@ -102,6 +102,9 @@ class WorldServer:
         self._announce: list[tuple[str, str, bytes]] = []  # the running episode's map and start messages
         self._results: list[bytes] = []  # every finished episode's result message
         self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
+        self._t_pub = 0  # when the pending decision's visions went out (ns)
+        self._parts: dict[str, list[int]] = {}
+        self._actions: list[int] = []
 
     # ---- publishing ----------------------------------------------------------------------
     def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> bytes:
@@ -186,7 +189,7 @@ class WorldServer:
 
     # ---- an episode ----------------------------------------------------------------------
     def run_episode(self, episode: int, seed: int) -> None:
-        cfg, keys, counters, limits = self.cfg, self.keys, self.counters, self.limits
+        cfg, keys = self.cfg, self.keys
         world = World.from_seed(cfg, seed)
         m = world.map
         did0 = did = self.next_did
@@ -203,70 +206,79 @@ class WorldServer:
         log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
         self._await_ready(episode)
         t_start = time.perf_counter()
+        self._parts = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+        self._actions = []
         with self._lock:
             self._world = world
-            t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, DONE_RUNNING)
-        parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
-        actions: list[int] = []
-        while True:
+            self._t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, DONE_RUNNING)
+        while not world.done:
             sample = self.act_sub.recv()
-            key = str(sample.key_expr)
-            i = keys.rover_of(key)
-            if i is None or i >= cfg.n_rovers:
-                counters.drop(key, "unknown_rover", "no such rover in this run")
-                continue
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "act", limits)
-            except WireError as e:
-                counters.drop(key, e)
-                continue
-            counters.recv["act"] += 1
-            b = msg.body
-            if b["rover"] != i:
-                counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
-            elif msg.did == did - 1 and did > did0:
-                counters.duplicates["act"] += 1  # a re-sent act for the decision just applied
-            elif msg.did < did:
-                counters.drop(key, "stale", f"decision {msg.did} < pending {did}")
-            elif msg.did > did:
-                counters.drop(key, "future", f"decision {msg.did} > pending {did}")
-            elif i != world.turn:
-                counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
-            else:
-                response_us = (time.perf_counter_ns() - t_pub) // 1000
-                self.resender.answered(did)
-                with self._lock:
-                    old = tuple(world.positions[i].tolist())
-                    res = world.step(b["action"])
-                    self.applied += 1
-                    actions.append(b["action"])
-                    done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
-                    self._did = did + 1
-                    t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, done)
-                for name in ("policy_us", "coord_us", "rover_us"):
-                    parts[name].append(b[name])
-                parts["response_us"].append(response_us)
-                self._put("event", keys.event, "event", did,
-                          {"episode": episode, "t": int(world.t) - 1, "rover": i, "action": b["action"],
-                           "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
-                           "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
-                           "arrived": world.arrived.tolist(), "turn": int(world.turn),
-                           "terminated": bool(world.terminated), "truncated": bool(world.truncated),
-                           "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                           "rover_us": b["rover_us"]})
-                did += 1
-                if done != DONE_RUNNING:
-                    break
+            self.on_act(str(sample.key_expr), sample.payload.to_bytes())
         wall_ms = (time.perf_counter() - t_start) * 1e3
+        parts = self._parts
         with self._lock:
-            self.next_did = did + 1  # the final visions carried `did`; no decision ever uses it
+            self.next_did = self._did + 1  # the final visions carried that id; no decision ever uses it
             self._results.append(self._put(
                 "result", keys.result, "result", wire.NO_DECISION,
                 {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(), "map_hash": m.hash(),
-                 "actions": actions, "response": {**parts, "summary": summarize_us(parts["response_us"])},
+                 "actions": self._actions, "response": {**parts, "summary": summarize_us(parts["response_us"])},
                  "wall_ms": wall_ms}))
         log.info("episode %d done: %s in %d decisions, %.0f ms", episode,
                  "success" if world.terminated else "truncated", world.t, wall_ms)
+
+    def on_act(self, key: str, data: bytes) -> str:
+        """One act message of the running episode: applied once if it is the pending decision's,
+        from the rover whose turn it is; otherwise counted and dropped. Returns what happened."""
+        cfg, counters, world, did, did0 = self.cfg, self.counters, self._world, self._did, self._episode[2]
+        i = self.keys.rover_of(key)
+        if i is None or i >= cfg.n_rovers:
+            counters.drop(key, "unknown_rover", "no such rover in this run")
+            return "unknown_rover"
+        try:
+            msg = wire.decode(data, "act", self.limits)
+        except WireError as e:
+            counters.drop(key, e)
+            return e.reason
+        counters.recv["act"] += 1
+        b = msg.body
+        if b["rover"] != i:
+            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
+            return "rover_mismatch"
+        if world is None or world.done:
+            counters.drop(key, "no_episode", "no decision is pending")
+            return "no_episode"
+        if msg.did == did - 1 and did > did0:
+            counters.duplicates["act"] += 1  # a re-sent act for the decision just applied
+            return "duplicate"
+        if msg.did != did:
+            reason = "stale" if msg.did < did else "future"
+            counters.drop(key, reason, f"decision {msg.did}, pending {did}")
+            return reason
+        if i != world.turn:
+            counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
+            return "not_your_turn"
+        response_us = (time.perf_counter_ns() - self._t_pub) // 1000
+        self.resender.answered(did)
+        with self._lock:
+            old = tuple(world.positions[i].tolist())
+            res = world.step(b["action"])
+            self.applied += 1
+            self._actions.append(b["action"])
+            done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
+            self._did = did + 1
+            self._t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, done)
+        for name in ("policy_us", "coord_us", "rover_us"):
+            self._parts[name].append(b[name])
+        self._parts["response_us"].append(response_us)
+        self._put("event", self.keys.event, "event", did,
+                  {"episode": self._episode[0], "t": int(world.t) - 1, "rover": i, "action": b["action"],
+                   "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
+                   "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
+                   "arrived": world.arrived.tolist(), "turn": int(world.turn),
+                   "terminated": bool(world.terminated), "truncated": bool(world.truncated),
+                   "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
+                   "rover_us": b["rover_us"]})
+        return "applied"
 
     def _control(self) -> wire.Msg:
         while True:
@@ -286,6 +298,10 @@ class WorldServer:
             op = msg.body["op"]
             if op == "ready" and msg.body["episode"] == episode:
                 return
+            if op == "episode" and msg.body["episode"] == episode:  # a restarted coordinator asks again
+                for name, _, data in self._announce:
+                    self.pubs[name].put(data)
+                continue
             if op == "exit":
                 raise Shutdown("exit")
             self.counters.drop(self.keys.control, "unexpected", f"control {op} while episode {episode} starts")

@@ -490,7 +490,8 @@ def probe(check_netem: bool = True) -> dict[str, Any]:
             if res["filter"] is None and r.returncode == 0:
                 res["filter"], res["statistic"] = "nft", True
             if q.returncode != 0:
-                res["notes"].append(f"nft rules refused: {(r.stderr or q.stderr).strip()}")
+                res["notes"].append(("nft queue statement refused (no nft_queue in this kernel?): " if r.returncode == 0
+                                     else "nft rules refused: ") + (r.stderr or q.stderr).strip().splitlines()[0])
         if res["filter"] is None:
             if not (res["iptables"] or res["nft"]):
                 miss.append("no iptables or nft (apt-get install -y iptables)")

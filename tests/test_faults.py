@@ -1,0 +1,128 @@
+"""Faults with real processes and real Zenoh sessions: lossy, slow, duplicating, reordering
+links; kill -9 of a rover, the coordinator and the recorder mid-episode. The fleet must
+finish with the same actions as in process, apply no action twice, and keep the
+recording readable up to the fault."""
+from __future__ import annotations
+
+import os
+import signal
+import time
+import uuid
+
+import pytest
+
+from coordinator.coordinator import resolve_policy, run_in_process
+from coordinator.replay import episodes_of, verify
+from tests.fleet_helpers import load_json, lunarfleet, processes_with, run_cli, wait_for
+from worldsim.recorder import read_recording
+from worldsim.server import run_config
+
+
+def fresh_run() -> str:
+    return "f" + uuid.uuid4().hex[:10]
+
+
+def bfs_actions(seeds: list[int]) -> list[list[int]]:
+    return [r["actions"] for r in run_in_process(resolve_policy("bfs"), run_config("paper"), seeds)]
+
+
+def test_lossy_duplicating_reordering_links_change_nothing_but_time(tmp_path):
+    run = fresh_run()
+    r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", "2", "--delay", "5ms", "--jitter", "2ms",
+                "--loss", "0.15", "--duplicate", "0.05", "--reorder", "0.05", "--impair-seed", "4",
+                "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"), timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = load_json(tmp_path / "s.json")
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions([1000, 1001])
+    pr = s["protocol"]
+    assert pr["applied"] == s["decisions"] and pr["double_applied"] == 0
+    lost = {k: v for k, v in pr["impaired"].items() if k.endswith(":lost")}
+    assert len(lost) == 4 and min(lost.values()) > 0, pr["impaired"]  # every link lost messages
+    assert pr["impaired"]["rover->world:duplicated"] > 0 and pr["impaired"]["world->rover:reordered"] > 0
+    assert sum(pr["retransmits"].values()) > 0 and pr["duplicates"].get("act", 0) > 0
+    assert s["impairment"]["default"]["loss"] == 0.15
+    rec = read_recording(tmp_path / "r.mcap")
+    ok, lines = verify(rec)
+    assert ok, lines
+    assert not processes_with(f"lunar/{run}")
+
+
+def test_pure_delay_appears_in_the_response_time(tmp_path):
+    """Four one-way hops per decision (world->rover->coordinator->rover->world): the floor is 4 d."""
+    d_ms = 10
+    r = run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--episodes", "1", "--delay", f"{d_ms}ms",
+                "--json", str(tmp_path / "s.json"), timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = load_json(tmp_path / "s.json")
+    p50_ms = s["response_us"]["p50"] / 1e3
+    assert 4 * d_ms <= p50_ms < 4 * d_ms + 20, s["response_us"]
+    assert s["protocol"]["retransmits"] == {} or sum(s["protocol"]["retransmits"].values()) <= 2
+
+
+def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = ()):
+    """Launch 6 episodes with --restart-on-crash, kill -9 the process whose command line has
+    role_marker after 3 s; return (summary, launcher output)."""
+    run = fresh_run()
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "6", "--delay", "4ms",
+                      "--restart-on-crash", "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"),
+                      *extra)
+    marker = role_marker
+    wait_for(lambda: [p for p in processes_with(f"lunar/{run}") if marker in p[1]], 60, role_marker)
+    time.sleep(3.0)
+    victims = [pid for pid, cmd in processes_with(f"lunar/{run}") if marker in cmd]
+    assert len(victims) == 1, victims
+    os.kill(victims[0], signal.SIGKILL)
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, out
+    assert not processes_with(f"lunar/{run}")
+    return load_json(tmp_path / "s.json"), out
+
+
+def _recording_is_whole(s, path) -> None:
+    rec = read_recording(path)
+    assert rec.complete and s["recording"]["ok"] and not s["recording"]["world_messages_missing"], s["recording"]
+    ok, lines = verify(rec)
+    assert ok, lines
+
+
+def test_kill9_rover_pauses_and_resumes_on_rejoin(tmp_path):
+    s, out = _kill_mid_run(tmp_path, "--rover 1 ")
+    assert "rover/1 exited with -9: restarting it" in out
+    assert s["processes"]["restarts"] == {"rover/1": 1}
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))
+    pr = s["protocol"]
+    assert pr["lost"] == {"rover/1": 1} and pr["rejoined"] == {"rover/1": 1}, pr
+    assert pr["resyncs"].get("rover", 0) >= 1 and pr["double_applied"] == 0
+    _recording_is_whole(s, tmp_path / "r.mcap")
+
+
+def test_kill9_coordinator_restarted_rebuilds_from_rovers_and_world(tmp_path):
+    s, out = _kill_mid_run(tmp_path, "coordinator.coordinator")
+    assert "coordinator exited with -9: restarting it" in out
+    assert s["processes"]["restarts"] == {"coordinator": 1}
+    assert len(s["episodes"]) == 6 and (s["took_over"]["running"] or s["took_over"]["completed"])
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))  # BFS is memoryless
+    pr = s["protocol"]
+    assert pr["resyncs"]["coordinator"] == 2 and pr["double_applied"] == 0
+    assert pr["safe_stops"] >= 1  # the rovers held while no coordinator was alive
+    _recording_is_whole(s, tmp_path / "r.mcap")
+
+
+def test_kill9_recorder_leaves_the_recording_up_to_the_crash(tmp_path):
+    s, out = _kill_mid_run(tmp_path, "worldsim.recorder")
+    assert s["processes"]["restarts"] == {"recorder": 1}
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))
+    first, second = (read_recording(p) for p in (tmp_path / "r.mcap", tmp_path / "r.restart1.mcap"))
+    assert not first.complete and second.complete and s["recording"]["ok"], s["recording"]
+    for rec in (first, second):
+        ok, lines = verify(rec)
+        assert ok, lines
+    # up to the crash nothing is missing: episodes from 0, each one's decisions without a gap,
+    # every episode but the one cut short whole
+    eps = [ep for _, ep in sorted(episodes_of(first).items())]
+    assert [ep["start"]["episode"] for ep in eps] == list(range(len(eps)))
+    for ep in eps:
+        did0, dids = ep["start"]["did0"], sorted(ep["events"])
+        assert dids == list(range(did0, did0 + len(dids)))
+    assert all(ep["result"] is not None for ep in eps[:-1])
+    assert sum(len(ep["events"]) for ep in eps) > 50

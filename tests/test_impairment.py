@@ -1,0 +1,150 @@
+"""Link impairment and the retransmission timeout, without processes: the seeded fates,
+their statistics, and the settings' errors."""
+from __future__ import annotations
+
+import statistics
+
+import pytest
+
+from coordinator.launch import configure_parser, impairment_from_args
+from worldsim import wire
+from worldsim.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
+                                 parse_link_override)
+from worldsim.reliability import RtoEstimator
+
+N = 20000
+
+
+def fates(spec: LinkSpec, n: int = N, seed: int = 1, link: str = "world->rover/0"):
+    ch = LinkChannel(spec, seed, link)
+    return [ch.fate() for _ in range(n)]
+
+
+def test_the_same_seed_and_link_give_the_same_fates_and_others_differ():
+    spec = LinkSpec(delay_s=0.02, jitter_s=0.005, loss=0.1, duplicate=0.05, reorder=0.05)
+    assert fates(spec, 500) == fates(spec, 500)
+    assert fates(spec, 500) != fates(spec, 500, link="world->rover/1")
+    assert fates(spec, 500) != fates(spec, 500, seed=2)
+
+
+def test_independent_loss_rate_is_the_setting():
+    lost = sum(what == "lost" for _, what in fates(LinkSpec(loss=0.1)))
+    assert abs(lost / N - 0.1) < 4 * (0.1 * 0.9 / N) ** 0.5  # 4 sigma
+
+
+def test_gilbert_elliott_mean_loss_and_bursts():
+    spec = LinkSpec(burst_p=0.02, burst_r=0.25, burst_loss=1.0)
+    seq = [what == "lost" for _, what in fates(spec, 100000)]
+    assert abs(sum(seq) / len(seq) - spec.mean_loss) < 0.012
+    runs, k = [], 0
+    for x in seq + [False]:
+        if x:
+            k += 1
+        elif k:
+            runs.append(k)
+            k = 0
+    assert abs(statistics.mean(runs) - 1 / spec.burst_r) < 0.4  # bursts last 1/r messages on average
+    independent = [what == "lost" for _, what in fates(LinkSpec(loss=spec.mean_loss), 100000)]
+    pairs = lambda s: sum(a and b for a, b in zip(s, s[1:])) / max(sum(s), 1)  # noqa: E731
+    assert pairs(seq) > 3 * pairs(independent)  # a loss follows a loss far more often than at random
+
+
+def test_jitter_distributions():
+    uni = [d[0] for d, what in fates(LinkSpec(delay_s=0.02, jitter_s=0.005)) if what == "ok"]
+    assert 0.015 <= min(uni) and max(uni) <= 0.025 and abs(statistics.mean(uni) - 0.02) < 2e-4
+    norm = [d[0] for d, what in fates(LinkSpec(delay_s=0.02, jitter_s=0.005, jitter_dist="normal"))]
+    assert abs(statistics.mean(norm) - 0.02) < 3e-4 and abs(statistics.stdev(norm) - 0.005) < 3e-4
+    assert min(norm) >= 0.0
+
+
+def test_duplication_and_reordering():
+    out = fates(LinkSpec(delay_s=0.01, duplicate=0.1, reorder=0.1, reorder_s=0.02))
+    dup = [d for d, what in out if what == "duplicated"]
+    reo = [d for d, what in out if what == "reordered"]
+    assert all(len(d) == 2 for d in dup) and abs(len(dup) / N - 0.09) < 0.01  # duplicated unless reordered first
+    assert all(d == [pytest.approx(0.03)] for d in reo) and abs(len(reo) / N - 0.1) < 0.01
+
+
+def test_no_setting_no_effect():
+    assert not LinkSpec().active and not ImpairmentConfig().active
+    assert {what for _, what in fates(LinkSpec(), 100)} == {"ok"}
+
+
+def test_per_link_overrides_layer_default_kind_rover():
+    cfg = ImpairmentConfig.parse({"delay": "20ms", "loss": 0.1},
+                                 {"coordinator->rover": {"loss": 0.2}, "coordinator->rover/1": {"delay": "50ms"}}, seed=3)
+    assert cfg.spec("world->rover/0") == LinkSpec(delay_s=0.02, loss=0.1)
+    assert cfg.spec("coordinator->rover/0") == LinkSpec(delay_s=0.02, loss=0.2)
+    assert cfg.spec("coordinator->rover/1") == LinkSpec(delay_s=0.05, loss=0.2)
+    assert ImpairmentConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_keys_name_their_links():
+    k = wire.Keys("lunar/x")
+    assert [k.link_of(k.vision(1)), k.link_of(k.obs(1)), k.link_of(k.cmd(0)), k.link_of(k.act(2))] == \
+        ["world->rover/1", "rover/1->coordinator", "coordinator->rover/0", "rover/2->world"]
+    assert k.link_of(k.control) is None and k.link_of(k.event) is None  # the control plane is never impaired
+
+
+@pytest.mark.parametrize("text, seconds", [("20ms", 0.02), ("1.5s", 1.5), ("300us", 3e-4), ("7", 0.007), (5, 0.005)])
+def test_durations(text, seconds):
+    assert parse_duration(text) == pytest.approx(seconds)
+
+
+@pytest.mark.parametrize("bad, words", [
+    ({"loss": 1.5}, "loss=1.5 is not a probability"),
+    ({"delay": "20 parsecs"}, "not a duration"),
+    ({"delay": "-5ms"}, "not a duration"),
+    ({"jitter_dist": "cauchy"}, "jitter_dist 'cauchy'"),
+    ({"burst": "0.1"}, "expected 'p,r' or 'p,r,h'"),
+    ({"burst": "0.1,0"}, "burst_r must be > 0"),
+    ({"latency": "5ms"}, "unknown setting 'latency'"),
+])
+def test_bad_settings_are_refused_by_name(bad, words):
+    with pytest.raises(ImpairmentError, match=words):
+        ImpairmentConfig.parse(bad)
+
+
+def test_link_override_syntax():
+    assert parse_link_override("rover/1->world:loss=0.2,burst=0.05,0.5,delay=5ms") == \
+        ("rover/1->world", {"loss": "0.2", "burst": "0.05,0.5", "delay": "5ms"})
+    for bad in ("rover->moon:loss=0.1", "rover->world", "world->rover:loss"):
+        with pytest.raises(ImpairmentError):
+            ImpairmentConfig.parse(links=dict([parse_link_override(bad)]))
+
+
+def test_launch_flags_and_file_make_one_config(tmp_path):
+    import argparse
+    f = tmp_path / "imp.json5"
+    f.write_text('{seed: 9, default: {delay: "5ms", loss: 0.01}, links: {"rover->world": {loss: 0.3}}}')
+    p = argparse.ArgumentParser()
+    configure_parser(p)
+    args = p.parse_args(["--impair", str(f), "--delay", "20ms", "--burst", "0.01,0.5", "--link",
+                         "coordinator->rover/1:reorder=0.1"])
+    cfg = impairment_from_args(args)
+    assert cfg.seed == 9 and cfg.default.delay_s == 0.02 and cfg.default.loss == 0.01 and cfg.default.burst_p == 0.01
+    assert cfg.spec("rover/0->world").loss == 0.3 and cfg.spec("coordinator->rover/1").reorder == 0.1
+    f.write_text('{default: {delay: "5ms"}, linkz: {}}')
+    with pytest.raises(ImpairmentError, match="expected keys seed, default, links"):
+        impairment_from_args(p.parse_args(["--impair", str(f)]))
+
+
+def test_rto_follows_the_median_round_trip_and_backs_off():
+    rto = RtoEstimator(0.2, 0.05, 1.0)
+    assert rto.rto == 0.2
+    for _ in range(20):
+        rto.sample(0.08)
+    assert rto.rto == pytest.approx(0.16)
+    for _ in range(5):  # a few late answers (another timer repaired a loss) do not move it
+        rto.sample(0.9)
+    assert rto.rto == pytest.approx(0.16)
+    rto.backoff()
+    assert rto.rto == pytest.approx(0.24)
+    for _ in range(10):
+        rto.backoff()
+    assert rto.rto == 1.0
+    for _ in range(40):
+        rto.sample(0.001)
+    assert rto.rto == 0.05  # never below min
+    with pytest.raises(ValueError):
+        RtoEstimator(0.01, 0.05, 1.0)

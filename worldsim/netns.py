@@ -844,6 +844,10 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
         certs = make_certs(logs, [m.addr for m in topo.members.values()])
         for k, v in certs.items():
             net_cfg += ["--cfg", f"transport/link/tls/{k}:{json.dumps(v)}"]
+    if proto == "udp":
+        # Zenoh's UDP session handshake is not retransmitted: one lost datagram fails the open, and
+        # the shipped configs exit on that. Keep retrying instead (the processes wait for each other).
+        net_cfg += ["--cfg", "connect/exit_on_failure:false"]
     start_timeout = 30.0 + n / 2
     common = ["--prefix", prefix, "--preset", opt.preset, "--start-timeout", str(start_timeout)]
     if opt.rovers:

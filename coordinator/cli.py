@@ -9,6 +9,7 @@ import sys
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
     "coordinator.launch",
+    "coordinator.experiment",
     "coordinator.replay",
     "worldsim.server",
     "rover_agent.agent",
@@ -27,6 +28,7 @@ SUBCOMMAND_MODULES = [
 # `launch` spawns by the dozen): only that module is imported, not torch behind `train` & co.
 FAST_SUBCOMMANDS = {
     "launch": "coordinator.launch",
+    "experiment": "coordinator.experiment",
     "replay": "coordinator.replay",
     "world": "worldsim.server",
     "rover": "rover_agent.agent",

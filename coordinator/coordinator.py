@@ -115,6 +115,15 @@ def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_s
     return out
 
 
+def warm_up(policy: Policy, cfg: WorldConfig, seed: int) -> None:
+    """One throwaway decision before the run, so that JIT compilation and cache loading
+    (0.5 s for the shipped Rainbow's numba kernels) are not counted as response time; each
+    episode resets the policy anyway."""
+    world = World.from_seed(cfg, seed)
+    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
+    policy.act(world.observe())
+
+
 class DecisionState:
     """What the coordinator knows during an episode: the reports merged so far."""
 
@@ -406,6 +415,7 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
             "decisions": decisions, "wall_s": round(wall_s, 3),
             "decisions_per_s": round(decisions / wall_s, 1) if wall_s > 0 else 0.0,
             "response_us": summarize_us(parts["response_us"]),
+            "response_samples_us": parts["response_us"],
             "response_parts_us": {"policy": summarize_us(parts["policy_us"]),
                                   "coordinator": summarize_us(parts["coord_us"]),
                                   "rover": summarize_us(parts["rover_us"]),
@@ -446,6 +456,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
         policy = resolve_policy(args.policy)
+        warm_up(policy, cfg, args.seed)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
         coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync, rto_of(args),

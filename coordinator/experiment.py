@@ -1,0 +1,269 @@
+"""`lunarfleet experiment`: what communication does to the fleet, as a sweep.
+
+A grid of link impairments (delay x jitter x loss x burst) — every point runs the same
+K maps (seeds SEED..SEED+K-1) with the same policy through the real multi-process
+fleet (`lunarfleet launch`), split over --parallel fleets side by side, each under its
+own key prefix and port. Per point it reports success rate, path length, decisions/s,
+response-time percentiles against the physical floor (4 one-way hops x delay), and
+what the protocol did (re-sends, duplicates, stale drops, safe stops, actions applied
+against decisions made). Writes points.csv, points.json and plots into --out.
+
+    lunarfleet experiment --policy rainbow --episodes 10 --parallel 5 \\
+        --delay 0,10ms,20ms --jitter 0 --loss 0,0.05,0.1 --out docs/results/sweep
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from policies.registry import known_policies
+from worldsim.impairment import ImpairmentError, LinkSpec, parse_duration
+from worldsim.server import summarize_us
+
+HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
+
+
+@dataclass(frozen=True)
+class Point:
+    delay: str
+    jitter: str
+    loss: float
+    burst: str  # "" or "p,r[,h]"
+
+    @property
+    def label(self) -> str:
+        b = f" burst {self.burst}" if self.burst else ""
+        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}"
+
+    def floor_ms(self) -> float:
+        return HOPS * parse_duration(self.delay) * 1e3
+
+    def flags(self) -> list[str]:
+        out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss)]
+        return out + (["--burst", self.burst] if self.burst else [])
+
+
+def grid(args: argparse.Namespace) -> list[Point]:
+    """The sweep's points; ImpairmentError names a bad value before anything runs."""
+    split = lambda text: [t.strip() for t in text.split(";" if ";" in text else ",") if t.strip()]  # noqa: E731
+    delays, jitters = split(args.delay), split(args.jitter)
+    losses = [float(x) for x in split(args.loss)]
+    bursts = [b if b != "none" else "" for b in (args.burst.split(";") if args.burst else ["none"])]
+    points = [Point(d, j, l, b) for d, j, l, b in itertools.product(delays, jitters, losses, bursts)]
+    for p in points:  # validate now: parse every setting as the launcher will
+        LinkSpec(delay_s=parse_duration(p.delay, "--delay"), jitter_s=parse_duration(p.jitter, "--jitter"), loss=p.loss)
+        if p.burst and len(p.burst.split(",")) not in (2, 3):
+            raise ImpairmentError(f"--burst {p.burst!r}: expected 'p,r' or 'p,r,h' per point, ';' between points")
+    return points
+
+
+def shards(k: int, parallel: int, seed: int) -> list[tuple[int, int]]:
+    """(first seed, episodes) for each of up to `parallel` fleets."""
+    n = min(parallel, k)
+    sizes = [k // n + (1 if i < k % n else 0) for i in range(n)]
+    starts = np.cumsum([0] + sizes[:-1])
+    return [(seed + int(s), z) for s, z in zip(starts, sizes)]
+
+
+def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "coordinator.cli", "launch", "--policy", args.policy, "--preset", args.preset,
+           "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--impair-seed", str(args.impair_seed),
+           "--timeout", str(args.timeout), *point.flags(), *args.launch_arg]
+    if args.hold_s:
+        cmd += ["--hold-s", str(args.hold_s)]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    if r.returncode != 0 or not out.exists():
+        return {"error": f"launch exited {r.returncode}: {(r.stdout + r.stderr)[-2000:]}", "seed": seed,
+                "episodes": episodes}
+    return json.loads(out.read_text())
+
+
+def combine(point: Point, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One point's row from its fleets' summaries."""
+    ok = [p for p in parts if "error" not in p]
+    eps = [ep for p in ok for ep in p["episodes"]]
+    samples = [x for p in ok for x in p["response_samples_us"]]
+    decisions = sum(p["decisions"] for p in ok)
+    proto = [p["protocol"] for p in ok]
+    total = lambda name: sum(sum(pr[name].values()) if isinstance(pr[name], dict) else pr[name] for pr in proto)  # noqa: E731
+    r = summarize_us(samples)
+    floor = point.floor_ms()
+    planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
+    return {
+        "delay": point.delay, "jitter": point.jitter, "loss": point.loss, "burst": point.burst or None,
+        "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
+        "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
+        "path_mean": float(np.mean([ep["metrics"]["path_length"] for ep in eps])) if eps else None,
+        "decisions": decisions,
+        # fleets run side by side: each fleet's own rate, summed, is the point's throughput per fleet x fleets
+        "decisions_per_s_per_fleet": float(np.median([p["decisions_per_s"] for p in ok])) if ok else 0.0,
+        "response_ms": {k: (v / 1e3 if k != "n" else v) for k, v in r.items()},
+        "floor_ms": floor, "overhead_p50_ms": (r["p50"] / 1e3 - floor) if r.get("n") else None,
+        "retransmits": total("retransmits"), "duplicates": total("duplicates"), "stale_dropped": total("stale_dropped"),
+        "safe_stops": total("safe_stops"), "applied": total("applied"),
+        "double_applied": total("double_applied"), "impaired": _sum_dicts([pr["impaired"] for pr in proto]),
+        "response_samples_us": samples,
+    }
+
+
+def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in ds:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return dict(sorted(out.items()))
+
+
+CSV_FIELDS = ["delay", "jitter", "loss", "burst", "episodes", "episodes_planned", "success_rate", "path_mean",
+              "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
+              "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
+              "double_applied"]
+
+
+def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "points.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in CSV_FIELDS} | {f"{q}_ms": r["response_ms"].get(q) for q in
+                                                            ("p50", "p90", "p99", "max")})
+    slim = [{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows]
+    (out / "points.json").write_text(json.dumps({**meta, "points": slim}, indent=1))
+    return [out / "points.csv", out / "points.json"] + plot(rows, out)
+
+
+def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
+              for r in rows]
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4.5))
+    data = [np.asarray(r["response_samples_us"]) / 1e3 for r in rows]
+    ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
+    ax.scatter(range(1, len(rows) + 1), [r["floor_ms"] for r in rows], marker="_", s=400, color="red",
+               label=f"floor: {HOPS} hops x delay", zorder=3)
+    ax.set_yscale("symlog", linthresh=1)
+    ax.set_xticks(range(1, len(rows) + 1), labels, fontsize=7)
+    ax.set_ylabel("response time (ms); box: quartiles, whiskers: p1-p99")
+    ax.set_title("Response time per point (delay/jitter per hop, loss per message)")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    paths.append(out / "response_per_point.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    losses = sorted({r["loss"] for r in rows})
+    for loss in losses:
+        sel = sorted([r for r in rows if r["loss"] == loss and not r["burst"]],
+                     key=lambda r: parse_duration(r["delay"]))
+        if not sel:
+            continue
+        x = [parse_duration(r["delay"]) * 1e3 for r in sel]
+        for ax, key, f in ((axes[0], "success_rate", lambda r: 100 * r["success_rate"]),
+                           (axes[1], "path", lambda r: r["path_mean"]),
+                           (axes[2], "dps", lambda r: r["decisions_per_s_per_fleet"]),
+                           (axes[3], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
+            ax.plot(x, [f(r) for r in sel], "o-", label=f"loss {loss:g}")
+    for ax, title in zip(axes, ("success (%)", "path length (mean)", "decisions/s (per fleet)",
+                                "safe stops per episode")):
+        ax.set_xlabel("one-way delay per hop (ms)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(0, 105)
+    axes[0].legend()
+    fig.tight_layout()
+    paths.append(out / "metrics_vs_delay.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default="rainbow", help=f"policy (known: {', '.join(known_policies())})")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--episodes", type=int, default=10, help="K episodes per point (the same maps at every point)")
+    p.add_argument("--seed", type=int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
+    p.add_argument("--delay", default="0,10ms,20ms", help="comma-separated one-way delays per hop")
+    p.add_argument("--jitter", default="0", help="comma-separated jitters")
+    p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
+    p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
+    p.add_argument("--parallel", type=int, default=4, help="fleets side by side per point")
+    p.add_argument("--impair-seed", type=int, default=0, help="the links' seed (the same at every point)")
+    p.add_argument("--hold-s", type=float, help="rovers' safe-stop timeout (default: the rover's)")
+    p.add_argument("--timeout", type=float, default=3600.0, help="per fleet")
+    p.add_argument("--launch-arg", action="append", default=[], metavar="ARG", help="extra argument for launch")
+    p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
+    p.add_argument("--json", action="store_true", help="print the points as JSON on stdout")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("experiment", help="sweep link impairments through the real fleet; CSV, JSON, plots",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure_parser(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        points = grid(args)
+    except (ImpairmentError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.episodes < 1 or args.parallel < 1:
+        print("error: --episodes and --parallel must be >= 1", file=sys.stderr)
+        return 2
+    plan = shards(args.episodes, args.parallel, args.seed)
+    t0 = time.perf_counter()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="lunarfleet-experiment-") as tmp, \
+            tqdm(total=len(points) * args.episodes, unit="episode", disable=args.no_progress) as bar:
+        for k, point in enumerate(points):
+            bar.set_description(point.label)
+            with ThreadPoolExecutor(len(plan)) as pool:
+                futs = [pool.submit(run_shard, args, point, s, n, Path(tmp) / f"p{k}s{i}.json")
+                        for i, (s, n) in enumerate(plan)]
+                parts = []
+                for f, (_, n) in zip(futs, plan):
+                    parts.append(f.result())
+                    bar.update(n)
+            rows.append(combine(point, parts))
+            for err in rows[-1]["fleet_errors"]:
+                tqdm.write(f"{point.label}: {err[:300]}")
+    meta = {"command": "lunarfleet " + " ".join(sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet"
+            else " ".join([Path(sys.executable).name] + sys.argv),
+            "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,
+            "parallel": args.parallel, "impair_seed": args.impair_seed, "hops": HOPS,
+            "wall_s": round(time.perf_counter() - t0, 1), "cpu_count": os.cpu_count()}
+    files = write_outputs(rows, meta, args.out)
+    if args.json:
+        print(json.dumps([{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows], indent=1))
+    else:
+        for r in rows:
+            rm = r["response_ms"]
+            print(f"{r['delay']:>6} {r['jitter']:>5} loss {r['loss']:<5g} {r['burst'] or '':<10} "
+                  f"success {100 * r['success_rate']:5.1f}% ({r['episodes']}/{r['episodes_planned']}) "
+                  f"path {r['path_mean'] or 0:6.2f}  {r['decisions_per_s_per_fleet']:7.1f} dec/s  "
+                  f"p50 {rm.get('p50', 0):7.1f} ms (floor {r['floor_ms']:.0f}) p99 {rm.get('p99', 0):7.1f}  "
+                  f"re-sent {r['retransmits']} stops {r['safe_stops']} twice {r['double_applied']}")
+        print("wrote " + ", ".join(str(f) for f in files))
+    return 0 if all(not r["fleet_errors"] for r in rows) else 1

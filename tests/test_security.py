@@ -165,8 +165,9 @@ def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, t
         attempts = {"cmd": k.cmd(0), "vision": k.vision(0)}
         for who, (session, sentinel) in senders.items():
             drive(session, who, attempts, sentinel, inbox)
-        # presence: the rogue rover claims to be the coordinator and the world, then itself
-        # (same link, in order: once its own token is seen, the others would have been)
+        # presence: the rogue rover claims to be the coordinator and the world, then itself.
+        # Its own token is seen live or in the history answer; a put sent after that comes
+        # behind either on the same link, so when it is in, every token that passed is too.
         alive: set[str] = set()
         seen = threading.Event()
 
@@ -176,11 +177,13 @@ def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, t
                 if str(sample.key_expr) == k.alive("rover/1"):
                     seen.set()
 
-        stack.enter_context(rover.liveliness().declare_subscriber(k.all_alive, on_token))
+        stack.enter_context(rover.liveliness().declare_subscriber(k.all_alive, on_token, history=True))
         rogue = senders["rover-1"][0]
         for role in ("coordinator", "world", "rover/1"):
             stack.enter_context(rogue.liveliness().declare_token(k.alive(role)))
         assert seen.wait(10), "the rogue's own liveliness token never arrived"
+        rogue.put(k.obs(1), "rover-1|sentinel|tokens")
+        assert inbox.wait(lambda p: p == "rover-1|sentinel|tokens", 10)
     allowed = {("coordinator", "cmd"), ("world", "vision")}
     everything = {(who, kind) for who in senders for kind in attempts}
     assert inbox.tried() == (allowed if acl else everything)

@@ -82,7 +82,8 @@ def shards(k: int, parallel: int, seed: int) -> list[tuple[int, int]]:
 def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "coordinator.cli", "launch", "--policy", args.policy, "--preset", args.preset,
            "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--impair-seed", str(args.impair_seed),
-           "--timeout", str(args.timeout), *point.flags(), *args.launch_arg]
+           "--timeout", str(args.timeout), "--start-timeout", "300",  # fleets start side by side: slow on few cores
+           *point.flags(), *args.launch_arg]
     if args.hold_s:
         cmd += ["--hold-s", str(args.hold_s)]
     r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
@@ -248,7 +249,7 @@ def run(args: argparse.Namespace) -> int:
                     bar.update(n)
             rows.append(combine(point, parts))
             for err in rows[-1]["fleet_errors"]:
-                tqdm.write(f"{point.label}: {err[:300]}")
+                tqdm.write(f"{point.label}: {err[-600:]}")
     meta = {"command": "lunarfleet " + " ".join(sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet"
             else " ".join([Path(sys.executable).name] + sys.argv),
             "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,

@@ -72,7 +72,8 @@ def run_case(name: str, transport: str, delay_ms: float, loss: float, rto_min_ms
         try:
             runs.append(one(transport, delay_ms, loss, rto_min_ms, episodes, timeout_s))
         except netns.RunFailed as e:
-            errors.append(str(e).splitlines()[0][:300])
+            lines = [ln for ln in str(e).splitlines() if ln.strip()]
+            errors.append(" | ".join(lines[:1] + lines[-2:])[:400])  # what failed, and the log's last words
     row: dict[str, Any] = {"case": name, "transport": transport, "delay_ms": delay_ms, "loss": loss,
                            "rto_min_ms": rto_min_ms, "runs": repeats, "completed": len(runs), "errors": errors}
     if runs:

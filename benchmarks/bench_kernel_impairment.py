@@ -29,22 +29,22 @@ sys.path.insert(0, str(ROOT))
 
 from worldsim import netns  # noqa: E402
 
-# (name, transport, delay_ms, loss, rto_min_ms, repeats)
+# (name, transport, delay_ms, loss, rto_min_ms, repeats): loss cases thrice, their p99 is a few samples
 CASES: list[tuple[str, str, float, float, float | None, int]] = [
     ("tcp none", "tcp", 0, 0, None, 1),
     ("tcp delay 10ms", "tcp", 10, 0, None, 1),
-    ("tcp loss 5%", "tcp", 0, 0.05, None, 1),
-    ("tcp loss 10%", "tcp", 0, 0.10, None, 1),
-    ("tcp loss 5% rto_min 20ms", "tcp", 0, 0.05, 20, 1),
-    ("tcp loss 10% rto_min 20ms", "tcp", 0, 0.10, 20, 1),
+    ("tcp loss 5%", "tcp", 0, 0.05, None, 3),
+    ("tcp loss 10%", "tcp", 0, 0.10, None, 3),
+    ("tcp loss 5% rto_min 20ms", "tcp", 0, 0.05, 20, 3),
+    ("tcp loss 10% rto_min 20ms", "tcp", 0, 0.10, 20, 3),
     ("udp none", "udp", 0, 0, None, 1),
     ("udp delay 10ms", "udp", 10, 0, None, 1),
     ("udp loss 5%", "udp", 0, 0.05, None, 3),
     ("udp loss 10%", "udp", 0, 0.10, None, 3),
     ("quic none", "quic", 0, 0, None, 1),
     ("quic delay 10ms", "quic", 10, 0, None, 1),
-    ("quic loss 5%", "quic", 0, 0.05, None, 1),
-    ("quic loss 10%", "quic", 0, 0.10, None, 1),
+    ("quic loss 5%", "quic", 0, 0.05, None, 3),
+    ("quic loss 10%", "quic", 0, 0.10, None, 3),
 ]
 
 
@@ -110,7 +110,9 @@ def main() -> int:
         cases = [c for c in cases if c[1] in args.only.split(",")]
     episodes = 1 if args.quick else args.episodes
     load0, t0 = os.getloadavg(), time.time()
-    rows = [run_case(*c, episodes=episodes, timeout_s=args.timeout) for c in cases]
+    # a UDP run under loss that stalls never finishes: do not wait the full --timeout for it
+    rows = [run_case(*c, episodes=episodes, timeout_s=min(args.timeout, 60.0) if c[1] == "udp" and c[3] else args.timeout)
+            for c in cases]
     import zenoh  # noqa: E402  (only for its version)
     out = {"bench": "kernel_impairment", "policy": "bfs", "preset": "paper", "episodes": episodes, "seed": 1000,
            "hops_per_decision": netns.HOPS_PER_DECISION,

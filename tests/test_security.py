@@ -266,3 +266,20 @@ def test_acl_configs_agree_and_cover_the_fleet_keys():
     for rule, owner in (("coordinator-only", "coordinator"), ("world-only", "world"), ("rovers-only", "rovers")):
         (policy,) = [p for p in acl["policies"] if rule in p["rules"]]
         assert set(policy["subjects"]) == set(subjects) - {owner}
+
+
+def test_cert_script_is_idempotent_and_names_the_roles(certs):
+    """A second run keeps every file; each certificate's CN is its role, signed by the CA."""
+    before = {p.name: p.read_bytes() for p in certs.iterdir()}
+    roles = ["coordinator", "world", "recorder", "router", "rover-0", "rover-1"]
+    assert set(before) == {"ca.pem", "ca.key"} | {f"{r}.{ext}" for r in roles for ext in ("pem", "key")}
+    make_certs(certs)
+    assert {p.name: p.read_bytes() for p in certs.iterdir()} == before
+    for role in roles:
+        out = subprocess.run(["openssl", "x509", "-in", str(certs / f"{role}.pem"), "-noout", "-subject"],
+                             check=True, capture_output=True, text=True).stdout
+        assert out.strip().endswith(f"CN = {role}") or out.strip().endswith(f"CN={role}"), out
+    subprocess.run(["openssl", "verify", "-CAfile", str(certs / "ca.pem")] + [str(certs / f"{r}.pem") for r in roles],
+                   check=True, capture_output=True)
+    bad = subprocess.run(["bash", str(SCRIPT), str(certs), "two"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "N_ROVERS" in bad.stderr

@@ -326,14 +326,15 @@ class Coordinator:
         if b["done"] != wire.DONE_RUNNING:
             st.finished = True
             return "done"
-        self._decide(st, b["turn"])
+        turn = (st.did - st.did0) % n  # cycling order; the world's turn must agree
+        if b["turn"] != turn:
+            counters.drop(key, "wrong_turn", f"decision {st.did}: report says rover {b['turn']}'s turn, cycling {turn}")
+            return "wrong_turn"
+        self._decide(st, turn)
         return "decided"
 
-    def _decide(self, st: "DecisionState", world_turn: int) -> None:
+    def _decide(self, st: "DecisionState", turn: int) -> None:
         t_all = time.perf_counter_ns()
-        turn = (st.did - st.did0) % self.n  # cycling order; the world's turn must agree
-        if world_turn != turn:
-            raise SessionError(f"decision {st.did}: the world says it is rover {world_turn}'s turn, cycling says {turn}")
         obs = st.obs.build(turn)
         t0 = time.perf_counter_ns()
         action = int(self.policy.act(obs))

@@ -108,35 +108,38 @@ class RoverAgent:
         self.node.presence.wait_for(self.expect, start_timeout, self.node.role)
         while True:
             sample = self.inbox.recv()
-            t0 = time.perf_counter_ns()
-            key = str(sample.key_expr)
-            leaf = key.rsplit("/", 1)[-1]
-            if leaf not in ("vision", "cmd"):
-                self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
-                continue
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), leaf, self.limits)
-            except WireError as e:
-                self.counters.drop(key, e)
-                continue
-            self.counters.recv[leaf] += 1
-            if msg.body["rover"] != self.i:
-                self.counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}")
-            elif leaf == "vision":
-                self.on_vision(key, msg)
-            else:
-                self.on_cmd(key, msg, t0)
+            self.on_inbox(str(sample.key_expr), sample.payload.to_bytes())
 
-    def on_vision(self, key: str, msg: wire.Msg) -> None:
+    def on_inbox(self, key: str, data: bytes) -> str:
+        """One message on this rover's keys: a vision or a command, checked; returns what happened."""
+        t0 = time.perf_counter_ns()
+        leaf = key.rsplit("/", 1)[-1]
+        if leaf not in ("vision", "cmd"):
+            self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
+            return "wrong_key"
+        try:
+            msg = wire.decode(data, leaf, self.limits)
+        except WireError as e:
+            self.counters.drop(key, e)
+            return e.reason
+        self.counters.recv[leaf] += 1
+        if msg.body["rover"] != self.i:
+            self.counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}")
+            return "rover_mismatch"
+        return self.on_vision(key, msg) if leaf == "vision" else self.on_cmd(key, msg, t0)
+
+    def on_vision(self, key: str, msg: wire.Msg) -> str:
         b, counters = msg.body, self.counters
         if msg.sender != "world":
             counters.drop(key, "not_the_world", f"vision from {msg.sender!r:.30}")
-            return
+            return "not_the_world"
         if msg.did < self.decision:
             counters.drop(key, "stale", f"vision for decision {msg.did} after {self.decision}")
-            return
+            return "stale"
+        outcome = "reported"
         if msg.did == self.decision:
             counters.duplicates["vision"] += 1  # the world re-sent it: report again
+            outcome = "duplicate"
         self.decision = msg.did
         data = wire.encode("obs", msg.did, b, self.node.role)
         self.obs_pub.put(data)
@@ -149,23 +152,24 @@ class RoverAgent:
             elif self.awaiting is not None and msg.did > self.awaiting:
                 self.awaiting = None  # the decision it waited for is past
                 self.resender.clear()
+        return outcome
 
-    def on_cmd(self, key: str, msg: wire.Msg, t0: int) -> None:
+    def on_cmd(self, key: str, msg: wire.Msg, t0: int) -> str:
         b, counters = msg.body, self.counters
         if msg.sender != COORDINATOR:
             counters.drop(key, "not_the_coordinator", f"command from {msg.sender!r:.30}")
-            return
+            return "not_the_coordinator"
         if self.decision == wire.NO_DECISION:
             counters.drop(key, "unsynced", f"command for decision {msg.did} before any state from the world")
-            return
+            return "unsynced"
         if msg.did == self.forwarded:
             counters.duplicates["cmd"] += 1  # the coordinator re-sent it: its act may be lost, forward again
             self.act_pub.put(self.last_act)
             counters.sent[self.act_key] += 1
-            return
+            return "duplicate"
         if msg.did < max(self.decision, self.forwarded + 1):
             counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is pending")
-            return
+            return "stale"
         self.forwarded = msg.did
         body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
                 "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"]}
@@ -177,6 +181,7 @@ class RoverAgent:
             if self.awaiting is not None and self.awaiting <= msg.did:
                 self.awaiting = None
         self._resume()
+        return "forwarded"
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:

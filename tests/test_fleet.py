@@ -113,12 +113,12 @@ def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
         yield key, wire.encode(keys.kind_of(key) or "act", 3, {"nonsense": True}, "x")
     yield keys.rover(99, "act"), wire.encode("act", 2, act, "x")  # unknown rover
     for i in range(n_rovers):
-        yield keys.act(i), wire.encode("act", 10**9, act | {"rover": i}, "x")  # future decision
+        yield keys.act(i), wire.encode("act", 10**9, act | {"rover": i}, f"rover/{i}")  # future decision (spoofed sender)
         yield keys.act(i), wire.encode("act", 5, act | {"rover": 1 - i}, "x")  # rover id mismatch
         if valid_too:
-            yield keys.act(i), wire.encode("act", 0, act | {"rover": i}, "x")  # stale
+            yield keys.act(i), wire.encode("act", 0, act | {"rover": i}, f"rover/{i}")  # stale
             yield keys.cmd(i), wire.encode("cmd", 0, {"rover": i, "action": 1, "policy_us": 0, "coord_us": 0,
-                                                      "guard": False}, "x")  # stale
+                                                      "guard": False}, "coordinator")  # stale
 
 
 def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):

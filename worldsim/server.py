@@ -152,16 +152,22 @@ class WorldServer:
         self._send_visions([(j, data)])
 
     def _on_control(self, sample: Any) -> None:
+        self.on_control(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_control(self, key: str, data: bytes) -> str:
+        """A control message: `sync` answered at once (from Zenoh's thread), the rest queued
+        for the main loop."""
         try:
-            msg = wire.decode(sample.payload.to_bytes(), "control")
+            msg = wire.decode(data, "control")
         except WireError as e:
-            self.counters.drop(str(sample.key_expr), e)
-            return
+            self.counters.drop(key, e)
+            return e.reason
         self.counters.recv["control"] += 1
         if msg.body["op"] == "sync":
             self._answer_sync()
-        else:
-            self._controls.put(msg)
+            return "sync"
+        self._controls.put(msg)
+        return "queued"
 
     def _answer_sync(self) -> None:
         """Tell a (re)started coordinator where the run stands: finished results, the running
@@ -188,7 +194,8 @@ class WorldServer:
             self.resender.arm(did, lambda: self._send_visions(out))
 
     # ---- an episode ----------------------------------------------------------------------
-    def run_episode(self, episode: int, seed: int) -> None:
+    def begin_episode(self, episode: int, seed: int) -> World:
+        """The episode's world, announced (map, start); acts wait for `go`."""
         cfg, keys = self.cfg, self.keys
         world = World.from_seed(cfg, seed)
         m = world.map
@@ -204,13 +211,23 @@ class WorldServer:
                     {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name,
                      "config": cfg.to_dict(), "map_hash": m.hash(), "n_rovers": cfg.n_rovers}))]
         log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
-        self._await_ready(episode)
-        t_start = time.perf_counter()
+        return world
+
+    def go(self, world: World) -> None:
+        """Send the first decision's visions: from now on acts are taken."""
         self._parts = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
         self._actions = []
         with self._lock:
             self._world = world
-            self._t_pub = self._publish_visions(world, list(range(cfg.n_rovers)), did, DONE_RUNNING)
+            self._t_pub = self._publish_visions(world, list(range(self.cfg.n_rovers)), self._did, DONE_RUNNING)
+
+    def run_episode(self, episode: int, seed: int) -> None:
+        keys = self.keys
+        world = self.begin_episode(episode, seed)
+        m = world.map
+        self._await_ready(episode)
+        t_start = time.perf_counter()
+        self.go(world)
         while not world.done:
             sample = self.act_sub.recv()
             self.on_act(str(sample.key_expr), sample.payload.to_bytes())
@@ -241,8 +258,8 @@ class WorldServer:
             return e.reason
         counters.recv["act"] += 1
         b = msg.body
-        if b["rover"] != i:
-            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
+        if b["rover"] != i or msg.sender != rover_role(i):
+            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}, sender {msg.sender!r:.30}")
             return "rover_mismatch"
         if world is None or world.done:
             counters.drop(key, "no_episode", "no decision is pending")

@@ -1,0 +1,214 @@
+"""Hostile input, property-based: every receiver of the fleet (world, coordinator, rover,
+recorder's timestamp reader, the wire decoder) is fed random bytes, wrong types, missing
+and extra fields, huge values, NaN, wrong decision ids, another rover's id and oversized
+payloads. None may raise; every rejection is counted under the reason it returns.
+
+The receivers run in real processes' classes on real Zenoh sessions (joined to a hub
+session in this process); hypothesis calls their handlers directly, one message at a time.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+import msgpack
+import pytest
+import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from coordinator.coordinator import Coordinator, DecisionState
+from rover_agent.agent import RoverAgent
+from rover_agent.agent import configure_parser as rover_parser
+from tests.fleet_helpers import ObsOnlyPolicy, free_port
+from worldsim import wire
+from worldsim.engine import World
+from worldsim.server import WorldServer, limits_of, run_config
+from worldsim.zenoh_session import Node, add_zenoh_args
+
+PREFIX = "lunar/hostile"
+CFG = run_config("paper")
+KEYS = wire.Keys(PREFIX)
+FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+# ---- strategies --------------------------------------------------------------------------
+ints = st.one_of(st.integers(-3, 12), st.integers(-2**63, 2**64 - 1))
+floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(math.nan))
+scalars = st.one_of(st.none(), st.booleans(), ints, floats, st.text(max_size=20), st.binary(max_size=40))
+values = st.recursive(scalars, lambda inner: st.one_of(st.lists(inner, max_size=5),
+                                                       st.dictionaries(st.text(max_size=8), inner, max_size=5)),
+                      max_leaves=12)
+
+
+def valid_body(kind: str, rover: int = 0) -> dict:
+    world = World.from_seed(CFG, 1000)
+    state = {"rover": rover, "episode": 0, "t": 0, "turn": 0, "pos": world.positions[rover].tolist(),
+             "carrying": False, "mine": world.map.mines[rover].tolist(), "blender": world.map.blender.tolist(),
+             "vision": world.vision(rover).tobytes(), "updated": [0, 1], "done": 0}
+    return {"vision": state, "obs": state,
+            "cmd": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "guard": False},
+            "act": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "rover_us": 5, "guard": False},
+            "control": {"op": "finish", "episode": 0, "seed": 0}}[kind]
+
+
+@st.composite
+def mutated_body(draw, kind: str):
+    """A valid body with some fields replaced, removed or added."""
+    body = dict(valid_body(kind, draw(st.integers(0, 1))))
+    for _ in range(draw(st.integers(0, 3))):
+        op = draw(st.sampled_from(["replace", "remove", "add", "keep"]))
+        name = draw(st.sampled_from(sorted(body))) if body else "x"
+        if op == "replace":
+            body[name] = draw(values)
+        elif op == "remove":
+            body.pop(name, None)
+        elif op == "add":
+            body[draw(st.text(min_size=1, max_size=8))] = draw(values)
+    return body
+
+
+def envelopes(kind: str):
+    """Wire bytes: garbage, broken envelopes, and well-formed envelopes with hostile contents."""
+    envelope = st.fixed_dictionaries({
+        "v": st.one_of(st.just(wire.SCHEMA_VERSION), values), "k": st.one_of(st.just(kind), st.sampled_from(wire.KINDS), values),
+        "d": st.one_of(st.integers(-2, 40), ints, values), "t": st.one_of(st.integers(0, 2**62), values),
+        "s": st.sampled_from(["world", "coordinator", "rover/0", "rover/1", "x", ""]),
+        "b": st.one_of(mutated_body(kind), values)})
+    packed = envelope.map(lambda m: msgpack.packb(m, use_bin_type=True))
+    return st.one_of(st.binary(max_size=300), packed, packed.map(lambda b: b[: len(b) // 2]))
+
+
+# ---- the receivers, on real sessions -----------------------------------------------------
+@pytest.fixture(scope="module")
+def hub():
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf) as s:
+        yield port
+
+
+def node(hub: int, role: str) -> Node:
+    p = argparse.ArgumentParser()
+    add_zenoh_args(p)
+    return Node(p.parse_args(["--prefix", PREFIX, "-e", f"tcp/127.0.0.1:{hub}"]), role)
+
+
+@pytest.fixture(scope="module")
+def world(hub):
+    server = WorldServer(node(hub, "world"), CFG, "paper", [], (0.2, 0.05, 1.0))
+    server.go(server.begin_episode(0, 1000))
+    return server
+
+
+@pytest.fixture(scope="module")
+def coordinator(hub):
+    policy = ObsOnlyPolicy()
+    policy.reset(CFG, None, 0)
+    coord = Coordinator(node(hub, "coordinator"), CFG.n_rovers, policy, [], True)
+    coord.decision = DecisionState(CFG, 0, 0, 0)
+    return coord
+
+
+@pytest.fixture(scope="module")
+def rover(hub):
+    args = rover_parser_args(["--rover", "0", "--prefix", PREFIX, "-e", f"tcp/127.0.0.1:{hub}"])
+    agent = RoverAgent(Node(args, "rover/0"), 0, limits_of(CFG), [], 0.5)
+    agent.on_inbox(KEYS.vision(0), wire.encode("vision", 0, valid_body("vision"), "world"))  # synced at decision 0
+    return agent
+
+
+def rover_parser_args(argv):
+    p = argparse.ArgumentParser()
+    rover_parser(p)
+    return p.parse_args(argv)
+
+
+ACCEPTED = {"applied", "duplicate", "merged", "decided", "done", "reported", "forwarded", "queued", "sync"}
+
+
+def check_counted(counters: wire.Counters, before: dict, outcome: str) -> None:
+    """A rejection is counted once under its reason; an accepted message under recv/duplicates."""
+    after = counters.snapshot()
+    if outcome in ACCEPTED:
+        return
+    assert after["dropped"].get(outcome, 0) == before["dropped"].get(outcome, 0) + 1, (outcome, before, after)
+
+
+@FUZZ
+@given(key=st.sampled_from([KEYS.act(0), KEYS.act(1), KEYS.act(7), KEYS.rover("x", "act")]), data=envelopes("act"))
+def test_world_takes_any_act(world, key, data):
+    before = world.counters.snapshot()
+    applied = world.applied
+    outcome = world.on_act(key, data)
+    check_counted(world.counters, before, outcome)
+    assert world.applied == applied + (outcome == "applied")
+
+
+@FUZZ
+@given(data=envelopes("control"))
+def test_world_takes_any_control(world, data):
+    before = world.counters.snapshot()
+    check_counted(world.counters, before, world.on_control(KEYS.control, data))
+    while not world._controls.empty():
+        world._controls.get()
+
+
+@FUZZ
+@given(key=st.sampled_from([KEYS.obs(0), KEYS.obs(1), KEYS.obs(5), KEYS.rover("01", "obs")]), data=envelopes("obs"))
+def test_coordinator_takes_any_report(coordinator, key, data):
+    before = coordinator.counters.snapshot()
+    check_counted(coordinator.counters, before, coordinator.on_obs(key, data))
+
+
+@FUZZ
+@given(key=st.sampled_from([KEYS.vision(0), KEYS.cmd(0), KEYS.obs(0), KEYS.rover(0, "act")]),
+       data=st.one_of(envelopes("vision"), envelopes("cmd")))
+def test_rover_takes_anything_and_never_moves_backwards(rover, key, data):
+    before = rover.counters.snapshot()
+    forwarded, decision = rover.forwarded, rover.decision
+    outcome = rover.on_inbox(key, data)
+    check_counted(rover.counters, before, outcome)
+    assert rover.forwarded >= forwarded and rover.decision >= decision
+    if outcome == "forwarded":  # a new command: from the coordinator, for a decision not yet past
+        msg = wire.decode(data, "cmd", rover.limits)
+        assert msg.sender == "coordinator" and msg.did >= decision and msg.did > forwarded
+
+
+@FUZZ
+@given(data=st.binary(max_size=500))
+def test_publish_time_never_raises(data):
+    t = wire.publish_time(data)
+    assert t is None or isinstance(t, int)
+
+
+@FUZZ
+@given(kind=st.sampled_from(wire.KINDS), data=st.data())
+def test_decode_raises_only_wire_errors(kind, data):
+    raw = data.draw(envelopes(kind) if kind in ("vision", "obs", "cmd", "act", "control") else st.binary(max_size=200))
+    try:
+        wire.decode(raw, kind, limits_of(CFG))
+    except wire.WireError as e:
+        assert e.reason  # a short reason code for the counters
+
+
+def test_oversized_payloads_are_refused_by_size(rover, coordinator):
+    huge_vision = valid_body("vision") | {"vision": bytes(8 << 20)}
+    for who, key in ((rover, KEYS.vision(0)), (coordinator, KEYS.obs(0))):
+        data = wire.encode("vision" if who is rover else "obs", 1, huge_vision, "world")
+        handler = who.on_inbox if who is rover else who.on_obs
+        assert handler(key, data) == "bad_size"
+    assert rover.on_inbox(KEYS.cmd(0), bytes(8 << 20)) in {"not_msgpack", "bad_envelope"}
+
+
+def test_a_rogue_command_is_ignored_by_the_rover(rover):
+    """Without ACL anyone on the Zenoh network can publish on a rover's cmd key: the rover still
+    moves only on the coordinator's command for the pending decision (a spoofed sender that
+    guesses the decision id is the ACL's job: tests/test_security.py)."""
+    cmd = valid_body("cmd")
+    d = rover.decision
+    assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d + 1, cmd, "rogue")) == "not_the_coordinator"
+    assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d + 1, cmd | {"rover": 1}, "coordinator")) == "rover_mismatch"
+    if d > 0:
+        assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d - 1, cmd, "coordinator")) == "stale"

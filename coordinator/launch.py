@@ -42,6 +42,7 @@ from policies.registry import known_policies
 from worldsim.config import PRESETS
 from worldsim.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
 from worldsim.server import run_config
+from worldsim.zenoh_session import CONFIG_DIR
 
 PR_SET_PDEATHSIG = 1
 
@@ -210,6 +211,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
     p.add_argument("--topology", choices=("peer", "router"), default="peer",
                    help="peer: direct peer links on loopback (default); router: every process a client of a router")
+    p.add_argument("--secure", type=Path, metavar="CERTS_DIR",
+                   help="mutual TLS on every link and the shipped ACL (acl_peer.json5, or acl_router.json5 + "
+                        "tls_client.json5); CERTS_DIR from scripts/make_test_certs.sh CERTS_DIR N_ROVERS (docs/security.md)")
     p.add_argument("--port", type=int, help="loopback port of the world server (or router); default: a free one")
     p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
@@ -270,7 +274,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int, logs: Path,
                 summary_path: Path, impairment: ImpairmentConfig) -> tuple[Fleet, Child | None]:
     py = [sys.executable, "-m"]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
     start_timeout = args.start_timeout or 30.0 + n_rovers / 2
     common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers),
               "--start-timeout", str(start_timeout)] + args.child_arg
@@ -279,14 +283,18 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
     if args.record:
         common.append("--expect-recorder")
+    secure = (lambda name: ["-c", str(CONFIG_DIR / name), "--tls-certs", str(args.secure.resolve())]) \
+        if args.secure else (lambda name: [])
     if args.topology == "router":
-        world_net, net = ["-m", "client", "-e", endpoint], ["-m", "client", "-e", endpoint]
+        client = secure("tls_client.json5") or ["-m", "client"]
+        world_net, net = client + ["-e", endpoint], client + ["-e", endpoint]
     else:
-        world_net, net = ["-l", endpoint], ["-e", endpoint]
+        world_net, net = secure("acl_peer.json5") + ["-l", endpoint], secure("acl_peer.json5") + ["-e", endpoint]
     fleet = Fleet()
     router = None
     if args.topology == "router":
-        router = Child("router", py + ["worldsim.zenoh_session", "-l", endpoint, "--prefix", prefix], logs / "router.log")
+        router = Child("router", py + ["worldsim.zenoh_session"] + secure("acl_router.json5") +
+                       ["-l", endpoint, "--prefix", prefix], logs / "router.log")
     world_argv = py + ["worldsim.server"] + common + rto + world_net
     if args.max_decisions:
         world_argv += ["--max-decisions", str(args.max_decisions)]
@@ -351,7 +359,8 @@ def run(args: argparse.Namespace) -> int:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t0 = time.perf_counter()
     rc = 0
-    print(f"launching {n} rovers on {args.preset} ({args.topology}, tcp/127.0.0.1:{port}, prefix {prefix}); "
+    scheme = "tls (ACL, certificates from " + str(args.secure) + ")" if args.secure else "tcp"
+    print(f"launching {n} rovers on {args.preset} ({args.topology}, {scheme}/127.0.0.1:{port}, prefix {prefix}); "
           f"logs in {logs}" + (f"; impairment {impairment.describe()['default']}" if impairment.active else ""),
           flush=True)
     try:

@@ -27,7 +27,10 @@ from .impairment import NO_IMPAIRMENT, DelayLine, ImpairedPublisher, ImpairmentC
 from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 
 CONFIG_DIR = Path(__file__).with_name("zenoh_configs")
-SHIPPED = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5"}
+SHIPPED = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5",
+           "acl_peer": "acl_peer.json5", "acl_router": "acl_router.json5",
+           "tls_router": "tls_router.json5", "tls_client": "tls_client.json5"}
+TLS_KEY = "transport/link/tls/"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the world server's (or router's) listen endpoint by default
 RING_CAPACITY = 8192  # samples a subscriber buffers before dropping the oldest
 
@@ -71,6 +74,9 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("-c", "--config", metavar="FILE", help="JSON5 config file, or a shipped one: " + ", ".join(SHIPPED))
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="set a config key to a JSON5 value, e.g. --cfg transport/link/tx/lease:3000 (repeatable)")
+    g.add_argument("--tls-certs", metavar="DIR",
+                   help="TLS files from scripts/make_test_certs.sh: DIR/ca.pem and this process's DIR/<role>.pem/.key "
+                        "(rover/3 -> rover-3) as the config's root CA and listen/connect certificate (docs/security.md)")
     g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting (off by default)")
     g.add_argument("--run", default="default", help="run name; keys live under lunar/<run>")
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
@@ -98,7 +104,7 @@ def _load_config_text(name: str) -> tuple[str, str]:
 
 
 def build_config(args: argparse.Namespace, listen_default: Iterable[str] = (),
-                 connect_default: Iterable[str] = ()) -> zenoh.Config:
+                 connect_default: Iterable[str] = (), role: str = "router") -> zenoh.Config:
     """The session config from the flags; defaults apply only where neither -c nor the flag sets them."""
     mode = args.mode or "peer"
     path, text = _load_config_text(args.config or mode)
@@ -123,6 +129,16 @@ def build_config(args: argparse.Namespace, listen_default: Iterable[str] = (),
         insert("connect/endpoints", json.dumps(connect), "--connect")
     if args.no_multicast_scouting:
         insert("scouting/multicast/enabled", "false", "--no-multicast-scouting")
+    if getattr(args, "tls_certs", None):
+        certs, cn = Path(args.tls_certs), role.replace("/", "-")
+        files = {"root_ca_certificate": certs / "ca.pem"}
+        for side in ("listen", "connect"):
+            files[f"{side}_certificate"], files[f"{side}_private_key"] = certs / f"{cn}.pem", certs / f"{cn}.key"
+        for key, file in files.items():
+            if not file.is_file():
+                raise SessionError(f"--tls-certs {certs}: no {file.name} for role {role!r} "
+                                   f"(make it with scripts/make_test_certs.sh {certs} N_ROVERS)")
+            insert(TLS_KEY + key, json.dumps(str(file.resolve())), "--tls-certs")
     for kv in args.cfg:
         key, sep, value = kv.partition(":")
         if not sep or not key:
@@ -203,7 +219,7 @@ class Node:
                  on_presence: Callable[[str, bool], None] | None = None):
         self.role = role
         self.keys = Keys(prefix_of(args))
-        self.conf = build_config(args, listen_default, connect_default)
+        self.conf = build_config(args, listen_default, connect_default, role=role)
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
         self.impairment = impairment_of(args)

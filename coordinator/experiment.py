@@ -22,7 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -71,9 +71,10 @@ def grid(args: argparse.Namespace) -> list[Point]:
     return points
 
 
-def shards(k: int, parallel: int, seed: int) -> list[tuple[int, int]]:
-    """(first seed, episodes) for each of up to `parallel` fleets."""
-    n = min(parallel, k)
+def shards(k: int, parallel: int, seed: int, most: int) -> list[tuple[int, int]]:
+    """(first seed, episodes) per fleet run: enough runs to keep `parallel` fleets busy, none
+    longer than `most` episodes (so the progress bar moves; each run costs a fleet start)."""
+    n = max(min(parallel, k), -(-k // most))
     sizes = [k // n + (1 if i < k % n else 0) for i in range(n)]
     starts = np.cumsum([0] + sizes[:-1])
     return [(seed + int(s), z) for s, z in zip(starts, sizes)]
@@ -208,6 +209,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
     p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
     p.add_argument("--parallel", type=int, default=4, help="fleets side by side per point")
+    p.add_argument("--shard-episodes", type=int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=int, default=0, help="the links' seed (the same at every point)")
     p.add_argument("--hold-s", type=float, help="rovers' safe-stop timeout (default: the rover's)")
     p.add_argument("--timeout", type=float, default=3600.0, help="per fleet")
@@ -230,23 +232,23 @@ def run(args: argparse.Namespace) -> int:
     except (ImpairmentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.episodes < 1 or args.parallel < 1:
-        print("error: --episodes and --parallel must be >= 1", file=sys.stderr)
+    if min(args.episodes, args.parallel, args.shard_episodes) < 1:
+        print("error: --episodes, --parallel and --shard-episodes must be >= 1", file=sys.stderr)
         return 2
-    plan = shards(args.episodes, args.parallel, args.seed)
+    plan = shards(args.episodes, args.parallel, args.seed, args.shard_episodes)
     t0 = time.perf_counter()
     rows = []
     with tempfile.TemporaryDirectory(prefix="lunarfleet-experiment-") as tmp, \
             tqdm(total=len(points) * args.episodes, unit="episode", disable=args.no_progress) as bar:
         for k, point in enumerate(points):
             bar.set_description(point.label)
-            with ThreadPoolExecutor(len(plan)) as pool:
-                futs = [pool.submit(run_shard, args, point, s, n, Path(tmp) / f"p{k}s{i}.json")
-                        for i, (s, n) in enumerate(plan)]
+            with ThreadPoolExecutor(args.parallel) as pool:
+                futs = {pool.submit(run_shard, args, point, s, n, Path(tmp) / f"p{k}s{i}.json"): n
+                        for i, (s, n) in enumerate(plan)}
                 parts = []
-                for f, (_, n) in zip(futs, plan):
+                for f in as_completed(futs):
                     parts.append(f.result())
-                    bar.update(n)
+                    bar.update(futs[f])
             rows.append(combine(point, parts))
             for err in rows[-1]["fleet_errors"]:
                 tqdm.write(f"{point.label}: {err[-600:]}")

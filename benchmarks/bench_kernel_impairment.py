@@ -78,9 +78,9 @@ def run_case(name: str, transport: str, delay_ms: float, loss: float, rto_min_ms
                            "rto_min_ms": rto_min_ms, "runs": repeats, "completed": len(runs), "errors": errors}
     if runs:
         row["median_of_completed"] = {
-            "response_ms": {k: statistics.median(x["response_ms"][k] for x in runs) for k in ("p50", "p90", "p99",
-                                                                                             "max")},
-            "decisions_per_s": statistics.median(x["decisions_per_s"] for x in runs)}
+            "response_ms": {k: round(statistics.median(x["response_ms"][k] for x in runs), 2)
+                            for k in ("p50", "p90", "p99", "max")},
+            "decisions_per_s": round(statistics.median(x["decisions_per_s"] for x in runs), 1)}
         row["each"] = runs
     print(json.dumps({"case": name, "completed": f"{len(runs)}/{repeats}",
                       **row.get("median_of_completed", {}), "errors": errors}), file=sys.stderr, flush=True)

@@ -844,9 +844,11 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
         certs = make_certs(logs, [m.addr for m in topo.members.values()])
         for k, v in certs.items():
             net_cfg += ["--cfg", f"transport/link/tls/{k}:{json.dumps(v)}"]
-    if proto == "udp":
-        # Zenoh's UDP session handshake is not retransmitted: one lost datagram fails the open, and
-        # the shipped configs exit on that. Keep retrying instead (the processes wait for each other).
+    lossy = any(m.impairment.loss > 0 or m.impairment.partitions for m in topo.members.values())
+    if proto == "udp" or lossy:
+        # The shipped configs give up when the first connect fails within 5 s; a lost handshake
+        # does that (Zenoh's UDP open is not retransmitted at all; QUIC's and TCP's back off past 5 s
+        # at 10 % loss). Keep retrying instead: the processes wait for each other's liveliness.
         net_cfg += ["--cfg", "connect/exit_on_failure:false"]
     start_timeout = 30.0 + n / 2
     common = ["--prefix", prefix, "--preset", opt.preset, "--start-timeout", str(start_timeout)]
@@ -934,6 +936,8 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
         while any(p.poll() is None for p in procs) and time.monotonic() < end:
             time.sleep(0.02)
         counters = topo.counters()
+    except RunFailed as e:
+        raise RunFailed(f"{e}\n(logs kept in {logs})") from None
     finally:
         for p in procs:
             p.stop()
@@ -952,6 +956,8 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             signal.signal(s, h)
     wall = time.perf_counter() - t0
     summary = json.loads(summary_path.read_text())
+    if opt.logs is None:
+        shutil.rmtree(logs, ignore_errors=True)  # kept, and named, when the run failed
     delayed = daemon_stats.get("delayed_packets", {})
     members = {}
     for m in topo.members.values():

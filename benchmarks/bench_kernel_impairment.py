@@ -111,8 +111,8 @@ def main() -> int:
     episodes = 1 if args.quick else args.episodes
     load0, t0 = os.getloadavg(), time.time()
     # a UDP run under loss that stalls never finishes: do not wait the full --timeout for it
-    rows = [run_case(*c, episodes=episodes, timeout_s=min(args.timeout, 60.0) if c[1] == "udp" and c[3] else args.timeout)
-            for c in cases]
+    rows = [run_case(*c, episodes=episodes,
+                     timeout_s=min(args.timeout, 60.0) if c[1] == "udp" and c[3] else args.timeout) for c in cases]
     import zenoh  # noqa: E402  (only for its version)
     out = {"bench": "kernel_impairment", "policy": "bfs", "preset": "paper", "episodes": episodes, "seed": 1000,
            "hops_per_decision": netns.HOPS_PER_DECISION,

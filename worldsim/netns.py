@@ -812,7 +812,8 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     if need_delay and delay_via == "netem" and not info["netem"]:
         raise NotPermitted("--delay-via netem: this kernel has no netem qdisc")
     if need_delay and delay_via == "nfqueue" and not info["nfqueue"]:
-        raise NotPermitted("--delay-via nfqueue: the kernel refused an nfnetlink_queue bind: " + "; ".join(info["notes"]))
+        raise NotPermitted("--delay-via nfqueue: the kernel refused an nfnetlink_queue bind: "
+                           + "; ".join(info["notes"]))
     filt = info["filter"] if opt.filter == "auto" else opt.filter
     if filt == "nft" and not info["nft_drop"] or filt == "iptables" and info["filter"] != "iptables":
         raise NotPermitted(f"--filter {filt}: not usable here (" + "; ".join(info["notes"]) + ")")

@@ -31,7 +31,7 @@ from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
-from worldsim.reliability import Resender
+from worldsim.reliability import Echo, Resender
 from worldsim.server import add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
 from worldsim.wire import Limits, Msg, WireError, rover_role
 from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
@@ -161,6 +161,7 @@ class Coordinator:
         self.down: dict[str, float] = {}  # role -> when its liveliness went
         self.pending_rover: int | None = None  # the rover whose command is outstanding
         self.decision: DecisionState | None = None
+        self.echo = Echo()
         self.guard_overrides = 0
         threading.Thread(target=self._rejoin_watch, name="rejoin", daemon=True).start()
 
@@ -305,8 +306,9 @@ class Coordinator:
         if msg.did != st.did:
             if st.last_cmd is not None and msg.did == st.last_cmd[0]:
                 counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
-                counters.sent["retransmits:cmd-on-report"] += 1
-                self._send_cmd(st.last_cmd[1], st.last_cmd[2])
+                if self.echo.due(msg.did):
+                    counters.sent["retransmits:cmd-on-report"] += 1
+                    self._send_cmd(st.last_cmd[1], st.last_cmd[2])
                 return "duplicate"
             reason = "stale" if msg.did < st.did else "future"
             counters.drop(key, reason, f"report for decision {msg.did}, pending {st.did}")
@@ -346,6 +348,7 @@ class Coordinator:
         body = {"rover": turn, "action": action, "policy_us": policy_us,
                 "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
         data = wire.encode("cmd", st.did, body, ROLE)
+        self.echo.due(st.did)  # the first send counts as the echo of the reports that made it
         self._send_cmd(turn, data)
         self.pending_rover = turn
         self.resender.arm(st.did, lambda: self._send_cmd(turn, data))

@@ -43,17 +43,19 @@ class Point:
     jitter: str
     loss: float
     burst: str  # "" or "p,r[,h]"
+    copies: int = 1
 
     @property
     def label(self) -> str:
         b = f" burst {self.burst}" if self.burst else ""
-        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}"
+        c = f" x{self.copies}" if self.copies > 1 else ""
+        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}"
 
     def floor_ms(self) -> float:
         return HOPS * parse_duration(self.delay) * 1e3
 
     def flags(self) -> list[str]:
-        out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss)]
+        out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss), "--copies", str(self.copies)]
         return out + (["--burst", self.burst] if self.burst else [])
 
 
@@ -63,7 +65,10 @@ def grid(args: argparse.Namespace) -> list[Point]:
     delays, jitters = split(args.delay), split(args.jitter)
     losses = [float(x) for x in split(args.loss)]
     bursts = [b if b != "none" else "" for b in (args.burst.split(";") if args.burst else ["none"])]
-    points = [Point(d, j, l, b) for d, j, l, b in itertools.product(delays, jitters, losses, bursts)]
+    copies = [int(c) for c in split(args.copies)]
+    if min(copies) < 1:
+        raise ValueError("--copies values must be >= 1")
+    points = [Point(d, j, l, b, c) for c, d, j, l, b in itertools.product(copies, delays, jitters, losses, bursts)]
     for p in points:  # validate now: parse every setting as the launcher will
         LinkSpec(delay_s=parse_duration(p.delay, "--delay"), jitter_s=parse_duration(p.jitter, "--jitter"), loss=p.loss)
         if p.burst and len(p.burst.split(",")) not in (2, 3):
@@ -107,6 +112,7 @@ def combine(point: Point, parts: list[dict[str, Any]]) -> dict[str, Any]:
     planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
     return {
         "delay": point.delay, "jitter": point.jitter, "loss": point.loss, "burst": point.burst or None,
+        "copies": point.copies,
         "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
         "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
         "path_mean": float(np.mean([ep["metrics"]["path_length"] for ep in eps])) if eps else None,
@@ -130,7 +136,7 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-CSV_FIELDS = ["delay", "jitter", "loss", "burst", "episodes", "episodes_planned", "success_rate", "path_mean",
+CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "episodes", "episodes_planned", "success_rate", "path_mean",
               "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
               "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
               "double_applied"]
@@ -156,7 +162,7 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
     paths = []
     labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
-              for r in rows]
+              + (f"\nx{r['copies']}" if r["copies"] > 1 else "") for r in rows]
     fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4.5))
     data = [np.asarray(r["response_samples_us"]) / 1e3 for r in rows]
     ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
@@ -174,8 +180,8 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
     losses = sorted({r["loss"] for r in rows})
-    for loss in losses:
-        sel = sorted([r for r in rows if r["loss"] == loss and not r["burst"]],
+    for loss, copies in itertools.product(losses, sorted({r["copies"] for r in rows})):
+        sel = sorted([r for r in rows if r["loss"] == loss and r["copies"] == copies and not r["burst"]],
                      key=lambda r: parse_duration(r["delay"]))
         if not sel:
             continue
@@ -184,7 +190,8 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
                            (axes[1], "path", lambda r: r["path_mean"]),
                            (axes[2], "dps", lambda r: r["decisions_per_s_per_fleet"]),
                            (axes[3], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
-            ax.plot(x, [f(r) for r in sel], "o-", label=f"loss {loss:g}")
+            ax.plot(x, [f(r) for r in sel], "o-" if copies == 1 else "s--",
+                    label=f"loss {loss:g}" + (f", {copies} copies" if copies > 1 else ""))
     for ax, title in zip(axes, ("success (%)", "path length (mean)", "decisions/s (per fleet)",
                                 "safe stops per episode")):
         ax.set_xlabel("one-way delay per hop (ms)")
@@ -208,6 +215,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter", default="0", help="comma-separated jitters")
     p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
     p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
+    p.add_argument("--copies", default="1", help="comma-separated protocol redundancy settings (launch --copies)")
     p.add_argument("--parallel", type=int, default=4, help="fleets side by side per point")
     p.add_argument("--shard-episodes", type=int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=int, default=0, help="the links' seed (the same at every point)")
@@ -263,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         for r in rows:
             rm = r["response_ms"]
-            print(f"{r['delay']:>6} {r['jitter']:>5} loss {r['loss']:<5g} {r['burst'] or '':<10} "
+            print(f"{r['delay']:>6} {r['jitter']:>5} loss {r['loss']:<5g} {r['burst'] or '':<10} x{r['copies']} "
                   f"success {100 * r['success_rate']:5.1f}% ({r['episodes']}/{r['episodes_planned']}) "
                   f"path {r['path_mean'] or 0:6.2f}  {r['decisions_per_s_per_fleet']:7.1f} dec/s  "
                   f"p50 {rm.get('p50', 0):7.1f} ms (floor {r['floor_ms']:.0f}) p99 {rm.get('p99', 0):7.1f}  "

@@ -247,6 +247,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "(repeatable)")
     g.add_argument("--impair", type=Path, metavar="FILE", help="impairment config (JSON5: seed, default, links); "
                                                                 "the flags above override its default")
+    g.add_argument("--copies", type=int, default=1, metavar="N",
+                   help="protocol redundancy: every decision-loop message sent N times (default 1)")
     g.add_argument("--impair-seed", type=int, help="seed of the links' random fates (default: the file's, or 0)")
     p.set_defaults(func=run)
 
@@ -280,6 +282,8 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
               "--start-timeout", str(start_timeout)] + args.child_arg
     if impairment.active:
         common += ["--impair", impairment.to_json()]
+    if args.copies > 1:
+        common += ["--copies", str(args.copies)]
     rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
     if args.record:
         common.append("--expect-recorder")
@@ -303,7 +307,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
-                "impairment": impairment.describe(),
+                "impairment": impairment.describe(), "copies": args.copies,
                 "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
         fleet.children.append(Child("recorder", py + ["worldsim.recorder", str(args.record), "--meta", json.dumps(meta),
                                                       "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
@@ -413,7 +417,7 @@ def run(args: argparse.Namespace) -> int:
            "rover_max": round(max(c.rss_peak for c in rovers), 1)},
         "exit_codes": {c.role: c.rc for c in everyone if c.rc},
         "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
-    summary["impairment"] = impairment.describe()
+    summary["impairment"] = impairment.describe() | {"copies": args.copies}
     if args.record:
         summary["recording"] = check_recording(recordings[-1], summary["stats"].get("world", {}).get("sent", {}),
                                                prefix, impaired=impairment.active)

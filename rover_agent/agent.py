@@ -25,7 +25,7 @@ import time
 import zenoh
 
 from worldsim import wire
-from worldsim.reliability import Resender
+from worldsim.reliability import Echo, Resender
 from worldsim.server import add_run_args, limits_of, run_config
 from worldsim.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
@@ -49,6 +49,7 @@ class RoverAgent:
         self.decision = wire.NO_DECISION  # the newest decision whose state this rover has seen
         self.forwarded = wire.NO_DECISION  # the decision of the last command forwarded
         self.last_act: bytes | None = None
+        self._echo_obs, self._echo_act = Echo(), Echo()
         self._lock = threading.Lock()
         self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
         self.awaiting_since = 0.0
@@ -138,12 +139,13 @@ class RoverAgent:
             return "stale"
         outcome = "reported"
         if msg.did == self.decision:
-            counters.duplicates["vision"] += 1  # the world re-sent it: report again
+            counters.duplicates["vision"] += 1  # the world re-sent it: report again (once per copy burst)
             outcome = "duplicate"
         self.decision = msg.did
         data = wire.encode("obs", msg.did, b, self.node.role)
-        self.obs_pub.put(data)
-        counters.sent[self.obs_key] += 1
+        if self._echo_obs.due(msg.did):
+            self.obs_pub.put(data)
+            counters.sent[self.obs_key] += 1
         with self._lock:
             if b["done"] == DONE_RUNNING and b["turn"] == self.i and msg.did > self.forwarded:
                 if self.awaiting != msg.did:
@@ -164,8 +166,9 @@ class RoverAgent:
             return "unsynced"
         if msg.did == self.forwarded:
             counters.duplicates["cmd"] += 1  # the coordinator re-sent it: its act may be lost, forward again
-            self.act_pub.put(self.last_act)
-            counters.sent[self.act_key] += 1
+            if self._echo_act.due(msg.did):
+                self.act_pub.put(self.last_act)
+                counters.sent[self.act_key] += 1
             return "duplicate"
         if msg.did < max(self.decision, self.forwarded + 1):
             counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is pending")
@@ -174,6 +177,7 @@ class RoverAgent:
         body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
                 "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"]}
         self.last_act = wire.encode("act", msg.did, body, self.node.role)
+        self._echo_act.due(msg.did)
         self.act_pub.put(self.last_act)
         counters.sent[self.act_key] += 1
         self.resender.answered(msg.did)

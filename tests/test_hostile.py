@@ -99,7 +99,8 @@ def node(hub: int, role: str) -> Node:
 def world(hub):
     server = WorldServer(node(hub, "world"), CFG, "paper", [], (0.2, 0.05, 1.0))
     server.go(server.begin_episode(0, 1000))
-    return server
+    yield server
+    server.node.close()  # an open session's threads would keep the interpreter from exiting
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,8 @@ def coordinator(hub):
     policy.reset(CFG, None, 0)
     coord = Coordinator(node(hub, "coordinator"), CFG.n_rovers, policy, [], True)
     coord.decision = DecisionState(CFG, 0, 0, 0)
-    return coord
+    yield coord
+    coord.node.close()
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +118,8 @@ def rover(hub):
     args = rover_parser_args(["--rover", "0", "--prefix", PREFIX, "-e", f"tcp/127.0.0.1:{hub}"])
     agent = RoverAgent(Node(args, "rover/0"), 0, limits_of(CFG), [], 0.5)
     agent.on_inbox(KEYS.vision(0), wire.encode("vision", 0, valid_body("vision"), "world"))  # synced at decision 0
-    return agent
+    yield agent
+    agent.node.close()
 
 
 def rover_parser_args(argv):

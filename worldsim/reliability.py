@@ -4,13 +4,19 @@ on a timeout until it is answered.
 The decision loop is stop-and-wait (decision d+1 cannot start before d is applied), so
 each sender has at most one request in flight: the world its visions of the pending
 decision, the coordinator its command, the rover its report while it waits for a
-command. The timeout is twice the median round trip of the last answered requests
+command. The timeout is 1.5x the median round trip of the last answered requests
 that were never re-sent (Karn's rule), clamped to [min_s, max_s]: quick on loopback,
 patient over a 20 ms link. Not TCP's srtt + 4·rttvar (RFC 6298), because here a clean
 request's answer can still be late — another sender's timer repaired a loss further
 down the loop — and those samples made rttvar, hence the timeout, balloon to a second;
 the median ignores them while they are fewer than half. Each timeout backs off 1.5x, not
 2x: a radio link loses messages at random, not from congestion.
+
+A receiver answers a repeated request again (a re-sent vision with a report, a re-sent
+command with its act) because its first answer may have been lost — but at most once per
+`ECHO_GAP_S`: copies of one message (`--copies`, duplicating links) arrive within a few ms
+of each other, re-sends at least `min_s` apart, and answering every copy would multiply
+the traffic at each hop.
 """
 from __future__ import annotations
 
@@ -25,10 +31,26 @@ from typing import Any
 from .wire import Counters
 
 log = logging.getLogger("lunarfleet.reliability")
+ECHO_GAP_S = 0.02  # below the smallest re-send timeout (50 ms by default)
+
+
+class Echo:
+    """Answers a repeated request at most once per ECHO_GAP_S (per request tag)."""
+
+    def __init__(self) -> None:
+        self._tag: Any = None
+        self._at = 0.0
+
+    def due(self, tag: Any) -> bool:
+        now = time.monotonic()
+        if tag == self._tag and now - self._at < ECHO_GAP_S:
+            return False
+        self._tag, self._at = tag, now
+        return True
 
 
 class RtoEstimator:
-    """Retransmission timeout: 2x the median of the recent clean round trips, backed off 1.5x
+    """Retransmission timeout: 1.5x the median of the recent clean round trips, backed off 1.5x
     per timeout until the next sample."""
 
     WINDOW = 31
@@ -43,7 +65,7 @@ class RtoEstimator:
 
     def sample(self, rtt: float) -> None:
         self.samples.append(rtt)
-        self.rto = min(self.max_s, max(self.min_s, 2.0 * statistics.median(self.samples)))
+        self.rto = min(self.max_s, max(self.min_s, 1.5 * statistics.median(self.samples)))
 
     def backoff(self) -> None:
         self.rto = min(self.max_s, self.rto * self.factor)

@@ -82,6 +82,9 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
     g.add_argument("--impair", metavar="JSON|FILE", help="link impairment of what this process sends: a JSON5 "
                    "file or inline JSON (see worldsim/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
+    g.add_argument("--copies", type=int, default=1, metavar="N",
+                   help="send every decision-loop message N times (redundancy against loss; receivers deduplicate "
+                        "by decision id)")
     g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
 
 
@@ -200,6 +203,20 @@ class Presence:
                 self._cond.wait(min(left, 0.5))
 
 
+class RepeatingPublisher:
+    """Puts each message `copies` times, each meeting its own fate on an impaired link."""
+
+    def __init__(self, pub: zenoh.Publisher | ImpairedPublisher, copies: int):
+        self._pub, self._copies = pub, copies
+
+    def put(self, data: bytes) -> None:
+        for _ in range(self._copies):
+            self._pub.put(data)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
 def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
     """The --impair setting (inline JSON from the launcher, or a JSON5 file); SessionError if bad."""
     text = getattr(args, "impair", None)
@@ -223,6 +240,9 @@ class Node:
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
         self.impairment = impairment_of(args)
+        self.copies = getattr(args, "copies", 1)
+        if self.copies < 1:
+            raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
         self._delay_line: DelayLine | None = None
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None
@@ -237,15 +257,15 @@ class Node:
         """A publisher on key; on an impaired link, one that applies the link's fate to each put."""
         pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
         link = self.keys.link_of(key)
-        if link is None or not self.impairment.active:
+        if link is None:
             return pub
         spec = self.impairment.spec(link)
-        if not spec.active:
-            return pub
-        if self._delay_line is None:
-            self._delay_line = DelayLine()
-        return ImpairedPublisher(pub, LinkChannel(spec, self.impairment.seed, link), link, self._delay_line,
-                                 self.counters.impaired)
+        if spec.active:
+            if self._delay_line is None:
+                self._delay_line = DelayLine()
+            pub = ImpairedPublisher(pub, LinkChannel(spec, self.impairment.seed, link), link, self._delay_line,
+                                    self.counters.impaired)
+        return RepeatingPublisher(pub, self.copies) if self.copies > 1 else pub
 
     def announce(self) -> None:
         """Declare this process's liveliness token: do it after declaring the subscribers, so that

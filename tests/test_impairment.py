@@ -134,12 +134,12 @@ def test_rto_follows_the_median_round_trip_and_backs_off():
     assert rto.rto == 0.2
     for _ in range(20):
         rto.sample(0.08)
-    assert rto.rto == pytest.approx(0.16)
+    assert rto.rto == pytest.approx(0.12)
     for _ in range(5):  # a few late answers (another timer repaired a loss) do not move it
         rto.sample(0.9)
-    assert rto.rto == pytest.approx(0.16)
+    assert rto.rto == pytest.approx(0.12)
     rto.backoff()
-    assert rto.rto == pytest.approx(0.24)
+    assert rto.rto == pytest.approx(0.18)
     for _ in range(10):
         rto.backoff()
     assert rto.rto == 1.0

@@ -148,3 +148,11 @@ def test_rto_follows_the_median_round_trip_and_backs_off():
     assert rto.rto == 0.05  # never below min
     with pytest.raises(ValueError):
         RtoEstimator(0.01, 0.05, 1.0)
+
+
+def test_launch_refuses_a_bad_impairment_at_start():
+    from tests.fleet_helpers import run_cli
+    r = run_cli("launch", "--loss", "2", "--episodes", "1", timeout=60)
+    assert r.returncode == 2 and "loss=2.0 is not a probability" in r.stderr
+    r = run_cli("launch", "--link", "rover->moon:loss=0.1", timeout=60)
+    assert r.returncode == 2 and "expected LINK:KEY=VALUE" in r.stderr

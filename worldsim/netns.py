@@ -754,7 +754,7 @@ class RunOptions:
     partitions: list[tuple[str, float, float]] = field(default_factory=list)  # (member, start_s, duration_s)
     delay_via: str = "auto"  # auto, netem, nfqueue
     filter: str = "auto"  # auto, iptables, nft
-    retransmit_ms: float | None = None  # the world's --retransmit-ms
+    retransmit_ms: float | None = None  # the world's first re-send timeout (its --rto-ms)
     rto_min_ms: float | None = None  # the namespaces' TCP rto_min (route attribute)
     timeout_s: float = 120.0
     jitter_seed: int = 0
@@ -762,23 +762,11 @@ class RunOptions:
     extra_world: list[str] = field(default_factory=list)
 
 
-def world_retransmit_args(ms: float) -> list[str]:
-    """The world's flag for its first re-send timeout: `--retransmit-ms` (fixed timeout) in older
-    servers, `--rto-ms` (the adaptive timeout's start) in newer ones; asked from its --help."""
-    text = sh([sys.executable, "-m", "worldsim.server", "--help"], check=False).stdout
-    if "--retransmit-ms" in text:
-        return ["--retransmit-ms", f"{ms:g}"]
-    if "--rto-ms" in text:
-        return ["--rto-ms", f"{ms:g}"]
-    raise ValueError("the world server takes neither --retransmit-ms nor --rto-ms")
-
-
 def count_retransmits(summary: dict[str, Any]) -> dict[str, int]:
-    """Application-level re-sends per process, from the summary's stats (`retransmits` or
-    `retransmits:<kind>` counters, whichever the processes keep)."""
+    """Application-level re-sends per process, from the summary's stats (`retransmits:<kind>`)."""
     out: dict[str, int] = {}
     for role, c in summary.get("stats", {}).items():
-        n = sum(v for k, v in c.get("sent", {}).items() if k == "retransmits" or k.startswith("retransmits:"))
+        n = sum(v for k, v in c.get("sent", {}).items() if k.startswith("retransmits:"))
         if n:
             out[role] = n
     return out
@@ -858,7 +846,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     py = [sys.executable, "-m"]
     world_argv = py + ["worldsim.server"] + common + ["-l", world_ep] + net_cfg + opt.extra_world
     if opt.retransmit_ms is not None:
-        world_argv += world_retransmit_args(opt.retransmit_ms)
+        world_argv += ["--rto-ms", f"{opt.retransmit_ms:g}", "--rto-min-ms", f"{min(50.0, opt.retransmit_ms):g}"]
     procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
     for i in range(n):
         m = topo.members[f"r{i}"]
@@ -1025,7 +1013,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--delay-via", choices=("auto", "netem", "nfqueue"), default="auto",
                    help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
     r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto")
-    r.add_argument("--retransmit-ms", type=float, help="the world's --retransmit-ms (default: the world's)")
+    r.add_argument("--retransmit-ms", type=float, help="the world's first re-send timeout, ms (its --rto-ms; "
+                   "default: the world's)")
     r.add_argument("--rto-min-ms", type=float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
     r.add_argument("--timeout", type=float, default=120.0, help="seconds for the whole run")
     r.add_argument("--logs", type=Path, help="keep the process logs here")

@@ -54,7 +54,6 @@ class RoverAgent:
         self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
         self.awaiting_since = 0.0
         self.holding = False
-        self.coordinator_up = True
         # the rover's own request: its report, re-sent while its turn's command does not come
         self.resender = Resender(self.counters, "obs", initial_s=hold_s, min_s=min(0.05, hold_s), max_s=max(1.0, hold_s))
         node.presence.on_change = self._on_presence
@@ -76,8 +75,6 @@ class RoverAgent:
 
     def _on_presence(self, role: str, alive: bool) -> None:
         if role == COORDINATOR:
-            with self._lock:
-                self.coordinator_up = alive
             self.resender.hold(not alive)
             if not alive:
                 self._hold("the coordinator's liveliness is gone")

@@ -96,8 +96,8 @@ def test_cli_specs_parse_and_reject():
         netns._members_for(["r3"], topo)
 
 
-def test_summary_counts_retransmits_old_and_new_counters():
-    s = {"stats": {"world": {"sent": {"retransmits": 3, "k/vision": 9}},
+def test_summary_counts_retransmits_per_process():
+    s = {"stats": {"world": {"sent": {"retransmits:vision": 3, "k/vision": 9}},
                    "coordinator": {"sent": {"retransmits:cmd": 2, "retransmits:cmd-on-report": 1}},
                    "rover/0": {"sent": {"k/obs": 4}}}}
     assert netns.count_retransmits(s) == {"world": 3, "coordinator": 3}

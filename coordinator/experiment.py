@@ -150,8 +150,11 @@ def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -
         for r in rows:
             w.writerow({k: r.get(k) for k in CSV_FIELDS} | {f"{q}_ms": r["response_ms"].get(q) for q in
                                                             ("p50", "p90", "p99", "max")})
-    slim = [{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows]
-    (out / "points.json").write_text(json.dumps({**meta, "points": slim}, indent=1))
+    # the samples too (--replot draws from this file alone), one line per point
+    text = json.dumps({**meta, "points": [{**r, "response_samples_us": None} for r in rows]}, indent=1)
+    for r in rows:
+        text = text.replace('"response_samples_us": null', '"response_samples_us": ' + json.dumps(r["response_samples_us"]), 1)
+    (out / "points.json").write_text(text)
     return [out / "points.csv", out / "points.json"] + plot(rows, out)
 
 
@@ -161,24 +164,31 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
-              + (f"\nx{r['copies']}" if r["copies"] > 1 else "") for r in rows]
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(rows)), 4.5))
-    data = [np.asarray(r["response_samples_us"]) / 1e3 for r in rows]
-    ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
-    ax.scatter(range(1, len(rows) + 1), [r["floor_ms"] for r in rows], marker="_", s=400, color="red",
-               label=f"floor: {HOPS} hops x delay", zorder=3)
-    ax.set_yscale("symlog", linthresh=1)
-    ax.set_xticks(range(1, len(rows) + 1), labels, fontsize=7)
-    ax.set_ylabel("response time (ms); box: quartiles, whiskers: p1-p99")
-    ax.set_title("Response time per point (delay/jitter per hop, loss per message)")
-    ax.legend(loc="upper left")
+    copies = sorted({r["copies"] for r in rows})
+    groups = [[r for r in rows if r["copies"] == c] for c in copies]
+    width = max(6.0, 0.6 * max(len(g) for g in groups) + 1.5)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(width, 3.6 * len(groups)), squeeze=False, sharey=True)
+    for ax, c, g in zip(axes[:, 0], copies, groups):
+        labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
+                  for r in g]
+        data = [np.asarray(r["response_samples_us"]) / 1e3 for r in g]
+        ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
+        ax.scatter(range(1, len(g) + 1), [r["floor_ms"] for r in g], marker="_", s=300, color="red",
+                   label=f"floor: {HOPS} hops x delay", zorder=3)
+        ax.set_yscale("symlog", linthresh=1)
+        ax.set_xticks(range(1, len(g) + 1), labels, fontsize=7)
+        ax.set_ylabel("response (ms)")
+        ax.set_title(f"{'1 copy' if c == 1 else f'{c} copies'} of each message: box quartiles, whiskers p1-p99",
+                     fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(loc="upper left", fontsize=8)
+    fig.suptitle("Response time per point (delay/jitter per hop, loss per message)")
     fig.tight_layout()
     paths.append(out / "response_per_point.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.8))
     losses = sorted({r["loss"] for r in rows})
     for loss, copies in itertools.product(losses, sorted({r["copies"] for r in rows})):
         sel = sorted([r for r in rows if r["loss"] == loss and r["copies"] == copies and not r["burst"]],
@@ -189,21 +199,29 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         for ax, key, f in ((axes[0], "success_rate", lambda r: 100 * r["success_rate"]),
                            (axes[1], "path", lambda r: r["path_mean"]),
                            (axes[2], "dps", lambda r: r["decisions_per_s_per_fleet"]),
-                           (axes[3], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
+                           (axes[3], "p99", lambda r: r["response_ms"].get("p99", np.nan)),
+                           (axes[4], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
             ax.plot(x, [f(r) for r in sel], "o-" if copies == 1 else "s--",
                     label=f"loss {loss:g}" + (f", {copies} copies" if copies > 1 else ""))
     for ax, title in zip(axes, ("success (%)", "path length (mean)", "decisions/s (per fleet)",
-                                "safe stops per episode")):
+                                "response p99 (ms)", "safe stops per episode")):
         ax.set_xlabel("one-way delay per hop (ms)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[0].set_ylim(0, 105)
+    axes[2].set_yscale("log")
+    axes[3].set_yscale("log")
     axes[0].legend()
     fig.tight_layout()
     paths.append(out / "metrics_vs_delay.png")
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
     return paths
+
+
+def replot(out: Path) -> list[Path]:
+    """Draw the plots again from a sweep's points.json (e.g. after changing the plot code)."""
+    return plot(json.loads((out / "points.json").read_text())["points"], out)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -223,6 +241,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=3600.0, help="per fleet")
     p.add_argument("--launch-arg", action="append", default=[], metavar="ARG", help="extra argument for launch")
     p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
+    p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")
     p.add_argument("--json", action="store_true", help="print the points as JSON on stdout")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -235,6 +254,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.replot:
+        print("wrote " + ", ".join(str(f) for f in replot(args.out)))
+        return 0
     try:
         points = grid(args)
     except (ImpairmentError, ValueError) as e:

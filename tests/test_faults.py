@@ -126,3 +126,21 @@ def test_kill9_recorder_leaves_the_recording_up_to_the_crash(tmp_path):
         assert dids == list(range(did0, did0 + len(dids)))
     assert all(ep["result"] is not None for ep in eps[:-1])
     assert sum(len(ep["events"]) for ep in eps) > 50
+
+
+def test_experiment_writes_csv_json_and_plots(tmp_path):
+    out = tmp_path / "sweep"
+    r = run_cli("experiment", "--policy", "bfs", "--episodes", "2", "--parallel", "2", "--delay", "0,3ms",
+                "--loss", "0.1", "--out", str(out), "--no-progress", "--json", timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import csv
+    import json
+    rows = list(csv.DictReader(open(out / "points.csv")))
+    assert [(row["delay"], row["loss"]) for row in rows] == [("0", "0.1"), ("3ms", "0.1")]
+    points = json.loads((out / "points.json").read_text())["points"]
+    assert all(p["success_rate"] == 1.0 and p["double_applied"] == 0 and p["retransmits"] > 0 for p in points)
+    assert points[1]["response_ms"]["p50"] >= 12 and len(points[1]["response_samples_us"]) == points[1]["decisions"]
+    for png in ("response_per_point.png", "metrics_vs_delay.png"):
+        (out / png).unlink()
+    assert run_cli("experiment", "--replot", "--out", str(out)).returncode == 0
+    assert (out / "response_per_point.png").stat().st_size > 10_000

@@ -18,6 +18,7 @@ import csv
 import itertools
 import json
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
@@ -282,8 +283,7 @@ def run(args: argparse.Namespace) -> int:
             rows.append(combine(point, parts))
             for err in rows[-1]["fleet_errors"]:
                 tqdm.write(f"{point.label}: {err[-600:]}")
-    meta = {"command": "lunarfleet " + " ".join(sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet"
-            else " ".join([Path(sys.executable).name] + sys.argv),
+    meta = {"command": shlex.join(["lunarfleet", *sys.argv[1:]]),  # also when run as python -m coordinator.cli
             "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,
             "parallel": args.parallel, "impair_seed": args.impair_seed, "hops": HOPS,
             "wall_s": round(time.perf_counter() - t0, 1), "cpu_count": os.cpu_count()}

@@ -1,15 +1,16 @@
 """`lunarfleet experiment`: what communication does to the fleet, as a sweep.
 
-A grid of link impairments (delay x jitter x loss x burst) — every point runs the same
+A grid of link impairments (delay x jitter x loss x burst x copies) — every point runs the same
 K maps (seeds SEED..SEED+K-1) with the same policy through the real multi-process
 fleet (`lunarfleet launch`), split over --parallel fleets side by side, each under its
 own key prefix and port. Per point it reports success rate, path length, decisions/s,
 response-time percentiles against the physical floor (4 one-way hops x delay), and
 what the protocol did (re-sends, duplicates, stale drops, safe stops, actions applied
-against decisions made). Writes points.csv, points.json and plots into --out.
+against decisions made). Writes points.csv, points.json (with every response sample),
+points.md and plots into --out; --replot redraws them from points.json.
 
-    lunarfleet experiment --policy rainbow --episodes 10 --parallel 5 \\
-        --delay 0,10ms,20ms --jitter 0 --loss 0,0.05,0.1 --out docs/results/sweep
+    lunarfleet experiment --policy rainbow --episodes 10 --parallel 4 \\
+        --delay 0,10ms,20ms --jitter 0 --loss 0,0.05,0.1 --copies 1,2 --out docs/results/sweep
 """
 from __future__ import annotations
 
@@ -156,7 +157,7 @@ def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -
     for r in rows:
         text = text.replace('"response_samples_us": null', '"response_samples_us": ' + json.dumps(r["response_samples_us"]), 1)
     (out / "points.json").write_text(text)
-    return [out / "points.csv", out / "points.json"] + plot(rows, out)
+    return [out / "points.csv", out / "points.json", table(rows, out)] + plot(rows, out)
 
 
 def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
@@ -220,9 +221,26 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def table(rows: list[dict[str, Any]], out: Path) -> Path:
+    """points.md: the sweep as a Markdown table, for the docs."""
+    lines = ["| delay | jitter | loss | burst | copies | success | path | decisions/s per fleet | response p50 (ms) "
+             "| p99 | floor | p50 - floor | re-sent | safe stops | applied / decided |",
+             "|" + " --- |" * 15]
+    for r in rows:
+        rm = r["response_ms"]
+        lines.append(f"| {r['delay']} | {r['jitter']} | {r['loss']:g} | {r['burst'] or '-'} | {r['copies']} "
+                     f"| {100 * r['success_rate']:.1f}% ({r['episodes']}/{r['episodes_planned']}) "
+                     f"| {r['path_mean']:.2f} | {r['decisions_per_s_per_fleet']:.1f} | {rm.get('p50', 0):.1f} "
+                     f"| {rm.get('p99', 0):.1f} | {r['floor_ms']:.0f} | {r['overhead_p50_ms']:.1f} | {r['retransmits']} "
+                     f"| {r['safe_stops']} | {r['applied']} / {r['decisions']} |")
+    (out / "points.md").write_text("\n".join(lines) + "\n")
+    return out / "points.md"
+
+
 def replot(out: Path) -> list[Path]:
-    """Draw the plots again from a sweep's points.json (e.g. after changing the plot code)."""
-    return plot(json.loads((out / "points.json").read_text())["points"], out)
+    """Draw the plots and the table again from a sweep's points.json (e.g. after changing the plot code)."""
+    rows = json.loads((out / "points.json").read_text())["points"]
+    return [table(rows, out)] + plot(rows, out)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:

@@ -283,3 +283,20 @@ def test_cert_script_is_idempotent_and_names_the_roles(certs):
                    check=True, capture_output=True)
     bad = subprocess.run(["bash", str(SCRIPT), str(certs), "two"], capture_output=True, text=True)
     assert bad.returncode == 2 and "N_ROVERS" in bad.stderr
+
+
+@pytest.mark.parametrize("topology", ["peer", "router"])
+def test_launch_secure_runs_a_whole_fleet_over_tls_and_acl(certs, topology, tmp_path):
+    """`launch --secure`: every process with its own certificate and the shipped ACL; the fleet
+    takes the same actions as in process, and the recording is complete."""
+    from coordinator.coordinator import resolve_policy, run_in_process
+    from tests.fleet_helpers import load_json, run_cli
+    from worldsim.server import run_config
+
+    r = run_cli("launch", "--policy", "bfs", "--episodes", "1", "--secure", str(certs), "--topology", topology,
+                "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"), timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "tls (ACL" in r.stdout
+    s = load_json(tmp_path / "s.json")
+    ref = run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])
+    assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["recording"]["ok"]

@@ -286,20 +286,11 @@ class Coordinator:
         coordinator knows every rover's state (after a restart it knows none). Returns what
         happened to the report."""
         st, n, counters = self.decision, self.n, self.counters
-        i = self.keys.rover_of(key)
-        if i is None or i >= n:
-            counters.drop(key, "unknown_rover", "no such rover in this run")
-            return "unknown_rover"
-        try:
-            msg = wire.decode(data, "obs", st.limits)
-        except WireError as e:
-            counters.drop(key, e)
-            return e.reason
-        counters.recv["obs"] += 1
+        msg = wire.receive_from_rover(key, data, "obs", self.keys, st.limits, counters)
+        if isinstance(msg, str):
+            return msg
         b = msg.body
-        if b["rover"] != i:
-            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}")
-            return "rover_mismatch"
+        i = b["rover"]
         if b["episode"] != st.episode:
             counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {st.episode}")
             return "wrong_episode"

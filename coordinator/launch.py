@@ -466,7 +466,7 @@ def print_summary(s: dict[str, Any]) -> None:
     if pr["lost"] or s["processes"]["restarts"]:
         lines.append(f"  processes lost {pr['lost']}, rejoined {pr['rejoined']}, restarted {s['processes']['restarts']}")
     rss = s["processes"]["rss_mib"]
-    lines.append(f"  memory (peak RSS, MiB): " + ", ".join(f"{k} {v}" for k, v in rss.items()))
+    lines.append("  memory (peak RSS, MiB): " + ", ".join(f"{k} {v}" for k, v in rss.items()))
     if "recording" in s:
         rec = s["recording"]
         lines.append(f"  recording {rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "

@@ -246,20 +246,14 @@ class WorldServer:
     def on_act(self, key: str, data: bytes) -> str:
         """One act message of the running episode: applied once if it is the pending decision's,
         from the rover whose turn it is; otherwise counted and dropped. Returns what happened."""
-        cfg, counters, world, did, did0 = self.cfg, self.counters, self._world, self._did, self._episode[2]
-        i = self.keys.rover_of(key)
-        if i is None or i >= cfg.n_rovers:
-            counters.drop(key, "unknown_rover", "no such rover in this run")
-            return "unknown_rover"
-        try:
-            msg = wire.decode(data, "act", self.limits)
-        except WireError as e:
-            counters.drop(key, e)
-            return e.reason
-        counters.recv["act"] += 1
+        counters, world, did, did0 = self.counters, self._world, self._did, self._episode[2]
+        msg = wire.receive_from_rover(key, data, "act", self.keys, self.limits, counters)
+        if isinstance(msg, str):
+            return msg
         b = msg.body
-        if b["rover"] != i or msg.sender != rover_role(i):
-            counters.drop(key, "rover_mismatch", f"body says rover {b['rover']}, sender {msg.sender!r:.30}")
+        i = b["rover"]
+        if msg.sender != rover_role(i):
+            counters.drop(key, "rover_mismatch", f"act for rover {i} sent by {msg.sender!r:.30}")
             return "rover_mismatch"
         if world is None or world.done:
             counters.drop(key, "no_episode", "no decision is pending")

@@ -407,6 +407,26 @@ def decode(data: bytes, expect: str, limits: Limits = Limits()) -> Msg:
     return Msg(kind, did, ts, sender, body)
 
 
+def receive_from_rover(key: str, data: bytes, kind: str, keys: Keys, limits: Limits, counters: "Counters") -> Msg | str:
+    """The checks every receiver of a rover's message (act, obs) makes first: the key names a
+    rover of the run, the bytes decode as `kind`, the body names that same rover. A failure is
+    counted and its reason returned; otherwise the message, counted as received."""
+    i = keys.rover_of(key)
+    if i is None or (limits.n_rovers is not None and i >= limits.n_rovers):
+        counters.drop(key, "unknown_rover", "no such rover in this run")
+        return "unknown_rover"
+    try:
+        msg = decode(data, kind, limits)
+    except WireError as e:
+        counters.drop(key, e)
+        return e.reason
+    counters.recv[kind] += 1
+    if msg.body["rover"] != i:
+        counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}, key rover {i}")
+        return "rover_mismatch"
+    return msg
+
+
 def json_schema(kind: str) -> dict[str, Any]:
     """JSON Schema of a kind's decoded envelope, for the MCAP schema records."""
     json_types = {"int": {"type": "integer"}, "float": {"type": "number"}, "bool": {"type": "boolean"},

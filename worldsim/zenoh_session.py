@@ -219,7 +219,7 @@ class RepeatingPublisher:
 
 def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
     """The --impair setting (inline JSON from the launcher, or a JSON5 file); SessionError if bad."""
-    text = getattr(args, "impair", None)
+    text = args.impair
     if not text:
         return NO_IMPAIRMENT
     try:
@@ -240,7 +240,7 @@ class Node:
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
         self.impairment = impairment_of(args)
-        self.copies = getattr(args, "copies", 1)
+        self.copies = args.copies
         if self.copies < 1:
             raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
         self._delay_line: DelayLine | None = None

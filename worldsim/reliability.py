@@ -81,16 +81,16 @@ class Resender:
     """
 
     def __init__(self, counters: Counters, name: str, initial_s: float = 0.2, min_s: float = 0.02,
-                 max_s: float = 1.0, on_timeout: Callable[[Any, int], None] | None = None):
+                 max_s: float = 1.0):
         self.counters, self.name = counters, name
         self.rto = RtoEstimator(initial_s, min_s, max_s)
-        self._on_timeout = on_timeout
         self._cond = threading.Condition()
         self._tag: Any = None
         self._send: Callable[[], None] | None = None
         self._sent_at = self._deadline = 0.0
         self._tries = 0
         self._held = False
+        self._wake_at = float("inf")  # when the thread will look next (inf: when woken)
         threading.Thread(target=self._run, name=f"resend-{name}", daemon=True).start()
 
     def arm(self, tag: Any, send: Callable[[], None]) -> None:
@@ -98,7 +98,8 @@ class Resender:
             self._tag, self._send, self._tries = tag, send, 0
             self._sent_at = time.monotonic()
             self._deadline = self._sent_at + self.rto.rto
-            self._cond.notify()
+            if self._deadline < self._wake_at:  # else it finds this deadline when it wakes: no thread
+                self._cond.notify()  # switch per decision on the hot path
 
     def answered(self, tag: Any) -> float | None:
         """The request `tag` was answered: stop re-sending; its round trip in s (None if it
@@ -123,17 +124,14 @@ class Resender:
             self._held = held
             self._cond.notify()
 
-    @property
-    def outstanding(self) -> Any:
-        with self._cond:
-            return self._tag if self._send is not None else None
-
     def _run(self) -> None:
         while True:
             with self._cond:
                 while self._send is None or self._held or time.monotonic() < self._deadline:
-                    timeout = None if self._send is None or self._held else max(self._deadline - time.monotonic(), 0)
-                    self._cond.wait(timeout)
+                    idle = self._send is None or self._held
+                    self._wake_at = float("inf") if idle else self._deadline
+                    self._cond.wait(None if idle else max(self._deadline - time.monotonic(), 0))
+                self._wake_at = float("inf")
                 send, tag = self._send, self._tag
                 self._tries += 1
                 tries = self._tries
@@ -143,8 +141,6 @@ class Resender:
             if tries == 1 or tries % 10 == 0:
                 log.info("%s %s: no answer, re-sent (try %d, next timeout %.0f ms)", self.name, tag, tries,
                          self.rto.rto * 1e3)
-            if self._on_timeout is not None:
-                self._on_timeout(tag, tries)
             try:
                 send()
             except Exception as e:  # noqa: BLE001 - a closing session: the process is ending

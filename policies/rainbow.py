@@ -2,8 +2,14 @@
 
 All six parts: double Q-learning, dueling heads, prioritized replay (beta annealed),
 n-step returns, C51 distributional values, noisy linear layers (noise resampled every
-step, target net too). Hyperparameters live in `RainbowConfig`; `PAPER` holds the
-paper's Table 3 values, the defaults are the tuned ones (docs/results.md compares them).
+step, target net too) — or, as the paper trained, epsilon-greedy exploration with the
+noisy layers held at their mean. Hyperparameters live in `RainbowConfig`; `PAPER` holds
+the paper's Table 3 values, `PAPER_EXPERIMENT` the paper's experiment at this project's
+budget, the defaults are the tuned belief-observation ones (docs/results.md compares them).
+
+Speed (benchmarks/bench_training.py): the learner's matrix products run in bfloat16
+under autocast (`precision="bf16"`, AMX/AVX-512 on this CPU; master weights and Adam
+stay float32), Adam is fused, and n-step returns are assembled for all envs at once.
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ class RainbowConfig:
     # step for standing still or oscillating (measured: greedy rovers oscillated); 1.0 keeps the
     # shaping potential-based for the undiscounted task and adds no such bonus
     observation: str = "belief"  # "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief features
+    engine: str = "scalar"  # "batch": worldsim.batch.BatchWorld (fast); "scalar": one engine.World per env
     n_envs: int = 64
     total_decisions: int = 2_000_000
     seed: int = 1
@@ -37,7 +44,10 @@ class RainbowConfig:
     batch_size: int = 128
     hidden: tuple[int, ...] = (512, 256)
     target_update: int = 100  # gradient steps between target-net copies (1000 learned nothing in 300k decisions)
-    updates_per_step: int = 1  # gradient steps per vector step of n_envs decisions
+    updates_per_step: int = 1  # gradient steps per vector step of n_envs decisions (when replay_ratio is 0)
+    replay_ratio: float = 0.0  # replayed samples per decision: batch_size * updates / decisions; 0: updates_per_step
+    precision: str = "fp32"  # "bf16": learner and acting forward passes under bfloat16 autocast
+    torch_threads: int = 2
     learning_starts: int = 20_000  # decisions before the first update
     reward_scale: float = 0.01  # returns of ~1100 -> ~11 fit the C51 support
     grad_clip: float = 10.0
@@ -51,6 +61,12 @@ class RainbowConfig:
     per_beta0: float = 0.4  # annealed linearly to 1 over training
     per_eps: float = 1e-6
     noisy_sigma0: float = 0.1  # 0.5 drowned the small action differences of this task
+    # exploration: "noisy" (Rainbow's noisy nets) or "epsilon" (the paper's epsilon-greedy: the noisy
+    # layers stay at their mean; epsilon decays linearly from eps_start to eps_end over eps_decay decisions)
+    exploration: str = "noisy"
+    eps_start: float = 0.6
+    eps_end: float = 0.05
+    eps_decay: int = 2_000_000
     # guided exploration: with probability guide_prob (annealed linearly to 0 over guide_decisions)
     # a decision takes the belief-greedy action instead of the agent's; off-policy, so Q-learning
     # learns from it, and successes (the +800) enter the replay from the start
@@ -71,10 +87,36 @@ class RainbowConfig:
         return d
 
 
-# Paper Table 3 (epsilon 0.6 is replaced by noisy nets, as in Rainbow)
+    def __post_init__(self) -> None:
+        for name, allowed in (("engine", ("scalar", "batch")), ("precision", ("fp32", "bf16")),
+                              ("exploration", ("noisy", "epsilon")), ("observation", ("paper", "belief"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be one of {allowed}")
+        if self.replay_ratio < 0 or self.torch_threads < 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
+            raise ValueError("replay_ratio must be >= 0, torch_threads >= 1 and 0 <= eps_end <= eps_start <= 1")
+
+    def epsilon(self, decisions: int) -> float:
+        """The exploration rate after `decisions` (epsilon mode)."""
+        frac = min(1.0, decisions / self.eps_decay) if self.eps_decay else 1.0
+        return self.eps_start + frac * (self.eps_end - self.eps_start)
+
+
+# Paper Table 3, as written: epsilon 0.6, buffer 80,000, lr 3e-5, gamma 0.9, batch 64, [512, 256],
+# target update 320; the C51 support and atoms are Tianshou's defaults (the paper's framework)
 PAPER = RainbowConfig(lr=3e-5, gamma=0.9, batch_size=64, hidden=(512, 256), target_update=320, buffer_size=80_000,
-                      atoms=51, v_min=-10.0, v_max=10.0, noisy_sigma0=0.5,
+                      atoms=51, v_min=-10.0, v_max=10.0, exploration="epsilon", eps_start=0.6,
                       guide_prob=0.0, demo_weight=0.0)
+
+# The paper's experiment at this project's budget (docs/results.md, "The paper's experiment"): Eq. 12,
+# paper shaping, epsilon-greedy, Table 3 with the changes that reach >= 4 replayed samples per decision
+# at thousands of decisions/s on CPU cores: batch 512 (8x Table 3's; lr 3e-5 -> 1e-4, between the
+# square-root and linear scaling rules), a bfloat16 learner, one torch thread (two seeds train side
+# by side on this 2-core machine); epsilon decays 0.6 -> 0.05 over the first 2e6 decisions
+PAPER_EXPERIMENT = RainbowConfig(**{
+    **PAPER.to_dict(), "hidden": PAPER.hidden, "observation": "paper", "shaping": "paper", "engine": "batch",
+    "n_envs": 512, "batch_size": 512, "lr": 1e-4, "replay_ratio": 4.0, "precision": "bf16", "torch_threads": 1,
+    "learning_starts": 20_000, "total_decisions": 5_000_000, "n_train_maps": 2000, "eval_every": 250_000,
+    "eps_decay": 2_000_000})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -239,31 +281,58 @@ class PrioritizedReplay:
 # n-step returns, per environment
 # ---------------------------------------------------------------------------------------------
 class NStepAccumulator:
-    """Turns 1-step transitions of B envs into n-step ones: R = sum_k gamma^k r_k, discount gamma^n."""
+    """Turns 1-step transitions of B envs into n-step ones: R = sum_k gamma^k r_k, discount gamma^n.
+
+    All envs step together, so one ring of the last n steps (n, B, ...) serves them all; an
+    env's pending steps are the last `count[e]` slots. Vectorised over envs: the loops run
+    over n (3), never over B.
+    """
 
     def __init__(self, n_envs: int, n: int, gamma: float):
-        self.n, self.gamma = n, gamma
-        self.pending: list[list[tuple[np.ndarray, int, float, bool]]] = [[] for _ in range(n_envs)]
+        self.n, self.gamma, self.n_envs = n, gamma, n_envs
+        self.count = np.zeros(n_envs, dtype=np.int64)
+        self.t = 0
+        self.obs: np.ndarray | None = None
+        self.actions = np.zeros((n, n_envs), dtype=np.int64)
+        self.rewards = np.zeros((n, n_envs), dtype=np.float64)
+        self.demo = np.zeros((n, n_envs), dtype=bool)
+
+    def _returns(self, envs: np.ndarray, start: np.ndarray, length: np.ndarray) -> np.ndarray:
+        ret = np.zeros(len(envs))
+        for k in range(self.n):
+            live = k < length
+            ret += np.where(live, self.gamma ** k * self.rewards[(start + k) % self.n, envs], 0.0)
+        return ret
 
     def push(self, obs, actions, rewards, next_obs, terminated, done, demo=None):
         """Feed one vector step; returns the completed n-step transitions
-        (obs, a, R, next_obs, discount, demo)."""
-        out_o, out_a, out_r, out_n, out_d, out_x = [], [], [], [], [], []
-        for e in range(len(actions)):
-            q = self.pending[e]
-            q.append((obs[e], int(actions[e]), float(rewards[e]), bool(demo[e]) if demo is not None else False))
-            flush = done[e]
-            while q and (len(q) == self.n or flush):
-                ret = sum(self.gamma ** k * x[2] for k, x in enumerate(q))
-                out_o.append(q[0][0]); out_a.append(q[0][1]); out_r.append(ret); out_n.append(next_obs[e])
-                out_d.append(0.0 if terminated[e] else self.gamma ** len(q)); out_x.append(q[0][3])
-                q.pop(0)
-                if not flush:
-                    break
-        if not out_a:
+        (obs, a, R, next_obs, discount, demo), or None."""
+        n, t = self.n, self.t
+        if self.obs is None:
+            self.obs = np.zeros((n, self.n_envs) + obs.shape[1:], dtype=np.float32)
+        slot = t % n
+        self.obs[slot], self.actions[slot], self.rewards[slot] = obs, actions, rewards
+        self.demo[slot] = False if demo is None else demo
+        self.count += 1
+        done = np.asarray(done, dtype=bool)
+        envs_out, start_out, len_out = [], [], []
+        full = np.flatnonzero((self.count == n) & ~done)  # a whole window, bootstrapped
+        envs_out.append(full), start_out.append(np.full(len(full), t - n + 1)), len_out.append(np.full(len(full), n))
+        ended = np.flatnonzero(done)  # flush every pending step, oldest first
+        for j in range(n):
+            e = ended[self.count[ended] > j]
+            c = self.count[e]
+            envs_out.append(e), start_out.append(t - c + 1 + j), len_out.append(c - j)
+        self.count[full] = n - 1
+        self.count[ended] = 0
+        self.t += 1
+        envs, start, length = np.concatenate(envs_out), np.concatenate(start_out), np.concatenate(len_out)
+        if not len(envs):
             return None
-        return (np.stack(out_o), np.array(out_a), np.array(out_r, dtype=np.float32), np.stack(out_n),
-                np.array(out_d, dtype=np.float32), np.array(out_x, dtype=bool))
+        slots = start % n
+        disc = np.where(np.asarray(terminated, dtype=bool)[envs], 0.0, self.gamma ** length)
+        return (self.obs[slots, envs], self.actions[slots, envs], self._returns(envs, start, length).astype(np.float32),
+                np.asarray(next_obs)[envs], disc.astype(np.float32), self.demo[slots, envs])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,21 +348,33 @@ class Agent:
 
     def __post_init__(self):
         c = self.cfg
+        torch.set_num_threads(c.torch_threads)
         self.support = torch.linspace(c.v_min, c.v_max, c.atoms)
         make = lambda: RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0)
         self.online, self.target = make(), make()
         self.target.load_state_dict(self.online.state_dict())
-        self.optim = torch.optim.Adam(self.online.parameters(), lr=c.lr, eps=c.adam_eps)
+        self.optim = torch.optim.Adam(self.online.parameters(), lr=c.lr, eps=c.adam_eps, fused=True)
+        self.noisy = c.exploration == "noisy"  # else the noisy layers stay at their mean (epsilon-greedy)
+        if not self.noisy:
+            for net in (self.online, self.target):
+                net.value.eps_in.zero_(), net.value.eps_out.zero_()
+                net.advantage.eps_in.zero_(), net.advantage.eps_out.zero_()
         self.updates = 0
+
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16")
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
-        """Greedy on the expected Q; exploration comes from the noisy layers (resampled each step)."""
+        """Greedy on the expected Q; with noisy exploration the noisy layers are resampled each step
+        (epsilon-greedy draws its random actions in the trainer)."""
+        explore = explore and self.noisy
         self.online.train(explore)
         if explore:
             self.online.reset_noise()
-        q = expected_q(self.online(torch.from_numpy(obs)), self.support)
-        return q.argmax(dim=1).numpy()
+        with self._autocast():
+            log_p = self.online(torch.from_numpy(obs))
+        return expected_q(log_p.float(), self.support).argmax(dim=1).numpy()
 
     def learn(self, buf: PrioritizedReplay, beta: float) -> dict[str, float]:
         c = self.cfg
@@ -303,16 +384,22 @@ class Agent:
         actions = torch.from_numpy(buf.actions[idx])
         returns = torch.from_numpy(buf.returns[idx]) * c.reward_scale
         discounts = torch.from_numpy(buf.discounts[idx])
-        self.online.train()
-        self.target.train()
-        self.online.reset_noise()
-        self.target.reset_noise()
+        self.online.train(self.noisy)
+        self.target.train(self.noisy)
+        if self.noisy:
+            self.online.reset_noise()
+            self.target.reset_noise()
+        rows = torch.arange(len(idx))
         with torch.no_grad():
-            next_a = expected_q(self.online(next_obs), self.support).argmax(dim=1)  # double Q: online picks
-            next_probs = self.target(next_obs).exp()[torch.arange(len(idx)), next_a]  # target evaluates
+            with self._autocast():
+                online_next, target_next = self.online(next_obs), self.target(next_obs)
+            next_a = expected_q(online_next.float(), self.support).argmax(dim=1)  # double Q: online picks
+            next_probs = target_next.float().exp()[rows, next_a]  # target evaluates
             target_probs = project_distribution(next_probs, returns, discounts, self.support)
-        log_p_all = self.online(obs)
-        log_p = log_p_all[torch.arange(len(idx)), actions]
+        with self._autocast():
+            log_p_all = self.online(obs)
+        log_p_all = log_p_all.float()
+        log_p = log_p_all[rows, actions]
         loss_each = -(target_probs * log_p).sum(dim=1)
         loss = (torch.from_numpy(weights) * loss_each).mean()
         demo = torch.from_numpy(buf.demo[idx])

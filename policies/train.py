@@ -2,13 +2,16 @@
 
 Reads top to bottom: build envs and agent, loop (act, step, store n-step transitions,
 learn), evaluate on the selection suite (seeds 2000-2199, never the validation suite),
-log CSV, checkpoint the best and the last.
+log CSV, checkpoint the best and the last. `--base paper-experiment` is the paper's own
+experiment (Eq. 12, paper shaping, epsilon-greedy, Table 3 as the start) on the batch engine.
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import shlex
+import subprocess
 import sys
 import time
 from collections import deque
@@ -24,8 +27,10 @@ from worldsim.config import SELECTION_SEEDS, preset
 from . import checkpoint
 from .belief import BeliefTracker
 from .belief_greedy import greedy_actions, slot_starts
-from .rainbow import PAPER, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
-from .vec import ScalarVecWorlds
+from .rainbow import PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
+from .vec import BatchVecWorlds, ScalarVecWorlds
+
+BASES = {"tuned": RainbowConfig(), "paper": PAPER, "paper-experiment": PAPER_EXPERIMENT}
 
 
 class Encoder:
@@ -50,11 +55,29 @@ def world_config(cfg: RainbowConfig):
     return preset(cfg.preset, shaping=cfg.shaping, shaping_gamma=cfg.shaping_gamma)
 
 
+def make_vec(cfg: RainbowConfig, wcfg, seeds, n_envs: int, rng: np.random.Generator | None, auto_reset: bool = True):
+    if cfg.engine == "batch":
+        return BatchVecWorlds(wcfg, list(seeds), n_envs, None if rng is None else cfg.seed, auto_reset)
+    return ScalarVecWorlds(wcfg, list(seeds), n_envs, rng, auto_reset)
+
+
+def source_commit() -> dict:
+    """The commit the code runs at and whether the tree had changes: recorded in every checkpoint."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, timeout=10).stdout.strip() != ""
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": "unknown", "dirty": None}
+    return {"commit": commit or "unknown", "dirty": dirty}
+
+
 def evaluate_agent(agent: Agent, cfg: RainbowConfig, seeds) -> dict:
     """Greedy (noise off) episodes on the given map seeds, batched; the world computes the metrics."""
     wcfg = world_config(cfg)
     seeds = list(seeds)
-    vec = ScalarVecWorlds(wcfg, seeds, len(seeds), rng=None, auto_reset=False)
+    vec = make_vec(cfg, wcfg, seeds, len(seeds), rng=None, auto_reset=False)
     enc = Encoder(wcfg, cfg.observation, len(seeds))
     obs = vec.observe()
     results = {}
@@ -70,7 +93,8 @@ def evaluate_agent(agent: Agent, cfg: RainbowConfig, seeds) -> dict:
     ok = [m for m in ms if m.success]
     return {"success": len(ok) / len(ms), "path_length": float(np.mean([m.path_length for m in ok])) if ok else float("nan"),
             "small_crossings": float(np.mean([m.small_crossings for m in ok])) if ok else float("nan"),
-            "near_large": float(np.mean([m.near_large for m in ok])) if ok else float("nan")}
+            "near_large": float(np.mean([m.near_large for m in ok])) if ok else float("nan"),
+            "return": float(np.mean([m.total_reward for m in ms]))}
 
 
 def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
@@ -81,7 +105,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     wcfg = world_config(cfg)
     train_seeds = range(cfg.train_seed_base, cfg.train_seed_base + cfg.n_train_maps)
     assert not set(train_seeds) & (set(range(1000, 1200)) | set(SELECTION_SEEDS)), "training maps overlap a suite"
-    vec = ScalarVecWorlds(wcfg, train_seeds, cfg.n_envs, rng)
+    vec = make_vec(cfg, wcfg, train_seeds, cfg.n_envs, rng)
     enc = Encoder(wcfg, cfg.observation, cfg.n_envs)
     obs = vec.observe()
     feats = enc(obs)
@@ -102,7 +126,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     log = csv.writer(log_file)
     if not resume:
         log.writerow(["decisions", "wall_s", "episodes", "mean_reward", "train_success", "mean_length", "loss", "q",
-                      "eval_success", "eval_path_length", "eval_small", "eval_near_large"])
+                      "eval_success", "eval_path_length", "eval_small", "eval_near_large", "eval_return", "epsilon", "updates"])
     recent = deque(maxlen=200)
     episodes, stats = 0, {"loss": float("nan"), "q": float("nan")}
     best = (-1.0, float("inf"))
@@ -118,11 +142,18 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
             "n_actions": 7, "state_dict": agent.online.state_dict(), "target_state_dict": agent.target.state_dict(),
             "optimizer": agent.optim.state_dict(),
             "train": {"decisions": decisions, "updates": agent.updates, "seed": cfg.seed, "command": command,
-                      "wall_s": time.perf_counter() - t0, **extra}})
+                      "wall_s": time.perf_counter() - t0, **source, **extra}})
 
+    source = source_commit()
     slots = slot_starts(wcfg)
+    update_credit = 0.0
+    eps = cfg.epsilon(decisions)
     while decisions < cfg.total_decisions:
         actions = agent.act(feats)
+        if cfg.exploration == "epsilon":
+            eps = cfg.epsilon(decisions)
+            rand = rng.random(cfg.n_envs) < eps
+            actions = np.where(rand, rng.integers(7, size=cfg.n_envs), actions)
         p_guide = cfg.guide_prob * max(0.0, 1.0 - decisions / cfg.guide_decisions) if cfg.guide_decisions else 0.0
         guided = np.zeros(cfg.n_envs, dtype=bool)
         if p_guide > 0 and cfg.observation == "belief":
@@ -148,20 +179,24 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
 
         if buf.size >= cfg.learning_starts:  # also after a resume, whose replay starts empty
             beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, decisions / cfg.total_decisions)
-            for _ in range(cfg.updates_per_step):
+            update_credit += (cfg.replay_ratio * cfg.n_envs / cfg.batch_size) if cfg.replay_ratio else cfg.updates_per_step
+            while update_credit >= 1.0:
+                update_credit -= 1.0
                 stats = agent.learn(buf, beta)
 
         if recent and decisions >= next_log:
             next_log += cfg.log_every
             r = np.array(recent)
-            bar.set_postfix(rew=f"{r[:, 0].mean():.0f}", succ=f"{r[:, 1].mean():.2f}", loss=f"{stats['loss']:.3f}")
+            bar.set_postfix(rew=f"{r[:, 0].mean():.0f}", succ=f"{r[:, 1].mean():.2f}", loss=f"{stats['loss']:.3f}",
+                            len=f"{r[:, 2].mean():.0f}")
         if decisions >= next_eval or decisions >= cfg.total_decisions:
             next_eval += cfg.eval_every
             ev = evaluate_agent(agent, cfg, list(SELECTION_SEEDS)[: cfg.eval_maps])
             r = np.array(recent) if recent else np.full((1, 3), np.nan)
             log.writerow([decisions, round(time.perf_counter() - t0, 1), episodes, r[:, 0].mean(), r[:, 1].mean(),
                           r[:, 2].mean(), stats["loss"], stats["q"], ev["success"], ev["path_length"],
-                          ev["small_crossings"], ev["near_large"]])
+                          ev["small_crossings"], ev["near_large"], ev["return"], round(eps, 4),
+                          agent.updates])
             log_file.flush()
             if first_95 is None and ev["success"] >= 0.95:
                 first_95 = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1)}
@@ -182,18 +217,23 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints",
-                       description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("runs/rainbow"), help="directory for best.pt, last.pt, train_log.csv")
-    p.add_argument("--paper-hparams", action="store_true", help="start from the paper's Table 3 values")
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/rainbow"),
+                   help="directory for best.pt, last.pt, train_log.csv (default: runs/rainbow)")
+    p.add_argument("--base", choices=sorted(BASES), default="tuned",
+                   help="the settings every option below changes: 'tuned' (belief observation, guided; the "
+                        "shipped policy), 'paper' (Table 3 as written), 'paper-experiment' (the paper's experiment "
+                        "on the batch engine at >= 5,000 decisions/s) (default: tuned)")
     p.add_argument("--resume", type=Path, help="continue from a checkpoint (its weights and optimizer; fresh replay)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     defaults = RainbowConfig()
     for f in fields(RainbowConfig):
         v = getattr(defaults, f.name)
+        flag = f"--{f.name.replace('_', '-')}"
         if isinstance(v, tuple):
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=int, nargs="+", default=None)
+            p.add_argument(flag, type=int, nargs="+", default=None, help=f"(tuned: {' '.join(map(str, v))})")
         else:
-            p.add_argument(f"--{f.name.replace('_', '-')}", type=type(v), default=None, help=f"(default {v})")
+            p.add_argument(flag, type=type(v), default=None, help=f"(tuned: {v})")
     p.set_defaults(func=run)
     register_export(sub)
 
@@ -208,11 +248,17 @@ def register_export(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    base = PAPER if args.paper_hparams else RainbowConfig()
+    base = BASES[args.base]
     changes = {f.name: getattr(args, f.name) for f in fields(RainbowConfig) if getattr(args, f.name) is not None}
     if "hidden" in changes:
         changes["hidden"] = tuple(changes["hidden"])
-    cfg = RainbowConfig(**{**base.to_dict(), "hidden": tuple(base.hidden), **changes})
-    summary = train(cfg, args.out, args.resume, progress=not args.no_progress, command=" ".join(sys.argv))
+    try:
+        cfg = RainbowConfig(**{**base.to_dict(), "hidden": tuple(base.hidden), **changes})
+        world_config(cfg)
+    except ValueError as e:
+        print(f"lunarfleet train: {e}", file=sys.stderr)
+        return 2
+    command = " ".join(["lunarfleet"] + [shlex.quote(a) for a in sys.argv[1:]])
+    summary = train(cfg, args.out, args.resume, progress=not args.no_progress, command=command)
     print(json.dumps(summary, indent=2))
     return 0

@@ -1,6 +1,6 @@
 """A vector of worlds for training and batched evaluation, behind one small interface.
 
-`VecWorlds` wraps the batch engine when it is available for the config, else a list of
+`BatchVecWorlds` wraps the batch engine (training speed), `ScalarVecWorlds` a list of
 scalar engines; both auto-reset finished envs onto the next map of their schedule and
 return the final observation and metrics of every finished episode.
 """
@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldsim.batch import BatchWorld, MapPool, episode_metrics
 from worldsim.config import WorldConfig
 from worldsim.engine import World
 from worldsim.maps import Map, generate
@@ -84,4 +85,44 @@ class ScalarVecWorlds:
         for e in range(b):
             if final[e] is not None:
                 final_obs[e] = final[e]
+        return VecStep(obs, rewards, term, trunc, final_obs, finished)
+
+
+class BatchVecWorlds:
+    """The same interface over `worldsim.batch.BatchWorld`: one NumPy step for all envs.
+
+    With `auto_reset=False` (evaluation) env e plays map seeds[e] once; it keeps stepping on
+    further maps afterwards (the batch engine always resets), but only its first episode counts.
+    """
+
+    def __init__(self, cfg: WorldConfig, seeds: list[int], n_envs: int, seed: int | None, auto_reset: bool = True):
+        self.seeds = np.asarray(list(seeds), dtype=np.int64)
+        if not auto_reset and n_envs != len(self.seeds):
+            raise ValueError("an evaluation vector plays one env per map seed")
+        self.pool = MapPool.generate(cfg, self.seeds)
+        schedule = None if auto_reset else np.arange(len(self.seeds))
+        self.world = BatchWorld(self.pool, n_envs, seed=0 if seed is None else seed, schedule=schedule)
+        self.n_envs, self.auto_reset = n_envs, auto_reset
+        self.active = np.ones(n_envs, dtype=bool)
+
+    @property
+    def map_seed(self) -> np.ndarray:
+        return self.seeds[self.world.map_ids]
+
+    def observe(self) -> np.ndarray:
+        return self.world.observe().copy()
+
+    def step(self, actions: np.ndarray) -> VecStep:
+        seeds_before = self.map_seed
+        rewards, term, trunc, info = self.world.step(np.asarray(actions, dtype=np.int64))
+        obs = self.world.observe().copy()
+        final_obs = obs.copy()
+        envs = info["env_ids"]
+        final_obs[envs] = info["final_obs"]
+        finished = []
+        for e, m in zip(envs.tolist(), episode_metrics(info["metrics"])):
+            if self.active[e]:
+                finished.append((e, int(seeds_before[e]), m))
+            if not self.auto_reset:
+                self.active[e] = False
         return VecStep(obs, rewards, term, trunc, final_obs, finished)

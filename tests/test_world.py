@@ -160,19 +160,23 @@ def test_apf_equations_by_hand():
 
 def test_paper_fields_on_hand_made_map():
     w = corridor_world("paper")
-    f, c = w.fields, apf.APF
+    f, c = w.fields, apf.APF_PAPER
+    assert (c.k_target, c.d_target) == (0.4, 1.0)
     # cell (2,0): large at (1,0) q=1; small at (2,1) q=1
     expect_static = c.alpha_large * -2.0 + c.alpha_small * (1 / 3 - 1)
     assert f.static[2, 0] == pytest.approx(expect_static)
-    # target of rover 0 is mine 0 at (2,2): distance 2 < D_t -> -K_t D_t
-    assert f.target[0, 2, 0] == pytest.approx(c.alpha_target * -0.02 * 3)
+    # target of rover 0 is mine 0 at (2,2): distance 2 >= D_t -> -K_t q (far); on the mine -K_t D_t
+    assert f.target[0, 2, 0] == pytest.approx(c.alpha_target * -0.4 * 2)
+    assert f.target[0, 2, 2] == pytest.approx(c.alpha_target * -0.4 * 1.0)
     # zone target from (0,0): nearest zone cell (2,4): dist sqrt(4+16)
-    assert f.target[2, 0, 0] == pytest.approx(c.alpha_target * -0.02 * math.hypot(2, 4))
+    assert f.target[2, 0, 0] == pytest.approx(c.alpha_target * -0.4 * math.hypot(2, 4))
+    # one cell of progress outweighs one adjacent large obstacle (the point of these K, D)
+    assert c.alpha_target * c.k_target > -c.alpha_large * apf.repulsive_gain(1.0, c.k_large, c.d_large)
     # rover term: other rover at offset (0,1), q = 1: alpha_r * -2
     assert f.rover[4 + 0, 6 + 1] == pytest.approx(c.alpha_rover * -2.0)
     # first reward: rover 0 waits at (2,0); rover 1 at (0,6) is far: h = static + target
     res = w.step(Action.WAIT)
-    assert res.reward == pytest.approx(-2.0 + expect_static + c.alpha_target * -0.06)
+    assert res.reward == pytest.approx(-2.0 + expect_static + c.alpha_target * -0.4 * 2)
 
 
 def test_rover_term_off_inside_zone():

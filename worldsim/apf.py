@@ -35,7 +35,11 @@ Q_MIN = 1.0
 
 @dataclass(frozen=True)
 class ApfConstants:
-    """Weights from paper §4.1; K and D chosen here (the paper gives none)."""
+    """Weights from paper §4.1; K and D chosen here (the paper gives none).
+
+    The defaults are the `potential` mode's; `paper` mode uses APF_PAPER, whose attraction
+    is stronger (see there).
+    """
 
     alpha_large: float = 0.6
     alpha_small: float = 0.6
@@ -52,6 +56,18 @@ class ApfConstants:
 
 
 APF = ApfConstants()
+
+# `paper` mode adds h (Eq. 13) to every reward, so the action a rover prefers at one step is
+# decided by differences of h between neighbouring cells. With APF's K_t = 0.02, D_t = 3 the
+# attraction (Eq. 21: -a_t K_t q far, -a_t K_t D_t near) was worth 0.1 per cell of progress and
+# nothing within 3 cells of the target, while one neighbouring obstacle costs 0.4 (small, Eq. 17
+# at q = 1) or 1.2 (large, Eq. 15): greedy rovers froze beside obstacles (0% on 100 maps). Here
+# a_t K_t = 2 per cell, so one cell of progress outweighs one adjacent large obstacle (1.2) and
+# up to four adjacent small ones (1.6), but not two adjacent large ones (2.4): a rover squeezes
+# past one hazard, not through a gap between two. D_t = 1 leaves the near (linear-potential,
+# constant-gradient) branch only on the target itself (q = 0: the mine cell, or inside the zone).
+APF_PAPER = ApfConstants(k_target=0.4, d_target=1.0)
+CONSTANTS = {"paper": APF_PAPER, "potential": APF}
 
 
 def repulsive_potential(q: np.ndarray | float, k: float, d: float) -> np.ndarray:
@@ -131,7 +147,9 @@ class ShapingFields:
     rover: np.ndarray
 
 
-def shaping_fields(m: Map, mode: str, c: ApfConstants = APF) -> ShapingFields:
+def shaping_fields(m: Map, mode: str, c: ApfConstants | None = None) -> ShapingFields:
+    """The tables of `mode` on map m, with the mode's constants (CONSTANTS) unless `c` is given."""
+    c = c or CONSTANTS.get(mode, APF)
     h, w = m.shape
     n = m.n_rovers
     if mode == "none":

@@ -55,7 +55,7 @@ def run_episode(policy: Policy, cfg, seed: int) -> dict:
             first_action_s = calc
         actions.append(int(a))
         world.step(a)
-    m = world.metrics.to_dict()
+    m = {**world.metrics.to_dict(), **(policy.episode_stats() if hasattr(policy, "episode_stats") else {})}
     # responding: a planner's first action needs its whole plan; a reactive policy answers per decision
     responding = first_action_s if policy.needs_full_map else statistics.median(act_times)
     return {"seed": seed, "map_hash": world.map.hash(), **m, "calculating_ms": calc * 1e3,
@@ -63,23 +63,56 @@ def run_episode(policy: Policy, cfg, seed: int) -> dict:
             "actions": actions}
 
 
+def agreement(rows: list[dict], cfg, others: list[str]) -> dict[str, dict]:
+    """Share of the evaluated policy's decisions on which each of `others` picks the same action.
+
+    Replays every episode of `rows` (its recorded actions) and asks each other policy, fed the
+    same observation stream from the same seed, what it would do in each state the evaluated
+    policy met: a learned policy that agrees ~100% with a hand-written one is that policy.
+    """
+    out = {}
+    for name in others:
+        other = load_policy(name)
+        same = total = episodes_identical = 0
+        for r in rows:
+            world = World(cfg, generate(cfg, r["seed"]))
+            other.reset(cfg, world.map if other.needs_full_map else None, r["seed"])
+            hits = 0
+            for a in r["actions"]:
+                hits += int(other.act(world.observe())) == a
+                world.step(a)
+            same, total = same + hits, total + len(r["actions"])
+            episodes_identical += hits == len(r["actions"])
+        out[name] = {"decisions": total, "same_action": same, "rate": same / total if total else float("nan"),
+                     "episodes_identical": episodes_identical, "episodes": len(rows)}
+    return out
+
+
 def summarize(rows: list[dict]) -> dict:
     ok = [r for r in rows if r["success"]]
-    out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0}
+    out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0,
+           "mean_return": float(np.mean([r["total_reward"] for r in rows])) if rows else float("nan")}
+    if rows and "stall_fires" in rows[0]:
+        decisions = sum(len(r["actions"]) for r in rows)
+        out["stall_breaker"] = {"fires": sum(r["stall_fires"] for r in rows),
+                                "changed_action": sum(r["stall_changed"] for r in rows), "decisions": decisions}
     for k in PATH_ROWS + ("crashes", "blocked", "waits", "arrival_spread", "decisions"):
         vals = [r[k] for r in ok]
         out[k] = (float(np.mean(vals)), float(np.std(vals))) if vals else (float("nan"), float("nan"))
     return out
 
 
-def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True) -> dict:
+def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = ()) -> dict:
     cfg = preset(preset_name)
     policy = load_policy(policy_name)
     run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
     rows = [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=f"eval {policy_name}", disable=not progress)]
-    return {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
-            "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summarize(rows), "episodes": rows,
-            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
+    out = {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
+           "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summarize(rows), "episodes": rows,
+           "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
+    if agree_with:
+        out["agreement"] = agreement(rows, cfg, list(agree_with))
+    return out
 
 
 def format_table(results: list[dict], with_paper: bool = True) -> str:
@@ -96,6 +129,9 @@ def format_table(results: list[dict], with_paper: bool = True) -> str:
     for k in ("success",) + PATH_ROWS:
         vals = [r["summary"][k] for r in results] + ([PAPER_TABLE6[p][k] for p in PAPER_TABLE6] if with_paper else [])
         lines.append(f"| {k} | " + " | ".join(cell(v) for v in vals) + " |")
+    returns = [r["summary"].get("mean_return") for r in results] + ([None] * len(PAPER_TABLE6) if with_paper else [])
+    if any(v is not None for v in returns):  # the reward of the evaluated world (its shaping included), all episodes
+        lines.append("| mean_return | " + " | ".join("—" if v is None else f"{v:.1f}" for v in returns) + " |")
     return "\n".join(lines)
 
 
@@ -117,6 +153,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", type=parse_seeds, help="map seeds A:B instead of the suite")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     p.add_argument("--json", type=Path, help="write the summary and one row per episode here")
+    p.add_argument("--agree-with", default="", metavar="P1,P2",
+                   help="hand-written policies to compare with, decision by decision, on the evaluated policy's own "
+                        "trajectories (e.g. belief-greedy,window-planner,apf-descent)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -124,12 +163,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     seeds = args.seeds if args.seeds is not None else SUITES[args.suite]
     try:
-        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress)
+        others = [x for x in args.agree_with.split(",") if x]
+        unknown = [x for x in others if x not in known_policies()]
+        if unknown:
+            raise ValueError(f"--agree-with {','.join(unknown)}: unknown policies; known: {known_policies()}")
+        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress, agree_with=others)
     except (ValueError, FileNotFoundError) as e:
         print(f"lunarfleet eval: {e}", file=sys.stderr)
         return 2
     res["suite"] = None if args.seeds is not None else args.suite
     print(format_table([res], with_paper=args.preset == "paper"))
+    for name, a in res.get("agreement", {}).items():
+        print(f"agreement with {name}: {100 * a['rate']:.2f}% of {a['decisions']} decisions; "
+              f"{a['episodes_identical']} of {a['episodes']} episodes identical action for action")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(res, indent=1))

@@ -104,7 +104,11 @@ class RainbowPolicy:
                 self.tracker = BeliefTracker(cfg, 1)
                 self.slots = slot_starts(cfg)
             self.tracker.reset()
-        self.stall_overrides = 0
+        self.stall_fires = self.stall_overrides = 0
+
+    def episode_stats(self) -> dict[str, int]:
+        """How often the stall breaker fired this episode, and how often it changed the network's action."""
+        return {"stall_fires": self.stall_fires, "stall_changed": self.stall_overrides} if self.tracker else {}
 
     def q_values(self, feats: np.ndarray) -> np.ndarray:
         """Expected Q per action. At batch 1 the first layer reads only the rows of its
@@ -126,6 +130,7 @@ class RainbowPolicy:
         a = int(np.argmax(self.q_values(feats)[0]))
         if self.tracker is not None and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
             hint = int(greedy_actions(feats, self.slots)[0])
+            self.stall_fires += 1
             self.stall_overrides += hint != a
             a = hint
         if self.tracker is not None:

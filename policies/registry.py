@@ -32,6 +32,13 @@ def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     return make
 
 
+def _memoryless(name: str) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from .memoryless import ApfDescentPolicy, WindowPlannerPolicy
+        return {"apf-descent": ApfDescentPolicy, "window-planner": WindowPlannerPolicy}[name]()
+    return make
+
+
 def _mappo() -> Policy:
     from .mappo import MappoPolicy
     return MappoPolicy(SHIPPED_DIR / "mappo_paper.pt")
@@ -46,6 +53,11 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "rainbow3": _shipped("rainbow_paper3"),
     "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
     "mappo": _mappo,
+    "apf-descent": _memoryless("apf-descent"),  # hand-written, memoryless, Eq. 12 information only
+    "window-planner": _memoryless("window-planner"),
+    # the paper's own experiment (Eq. 12, paper shaping, epsilon-greedy; docs/results.md): best of 3 seeds
+    "rainbow-paper": _shipped("rainbow_paper_experiment", pure=True),
+    "rainbow-paper-none": _shipped("rainbow_paper_experiment_none", pure=True),  # its no-shaping ablation
 }
 
 

@@ -132,6 +132,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     best = (-1.0, float("inf"))
     first_95 = None
     t0 = time.perf_counter()
+    eval_s, learn_t0, learn_d0, learn_u0 = 0.0, None, 0, 0  # speed is measured while learning, evaluations excluded
     next_eval, next_log = decisions + cfg.eval_every, decisions + cfg.log_every
     bar = tqdm(total=cfg.total_decisions, initial=decisions, unit="dec", disable=not progress, smoothing=0.05,
                dynamic_ncols=True)
@@ -178,6 +179,8 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
         bar.update(cfg.n_envs)
 
         if buf.size >= cfg.learning_starts:  # also after a resume, whose replay starts empty
+            if learn_t0 is None:
+                learn_t0, learn_d0, learn_u0 = time.perf_counter(), decisions, agent.updates
             beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, decisions / cfg.total_decisions)
             update_credit += (cfg.replay_ratio * cfg.n_envs / cfg.batch_size) if cfg.replay_ratio else cfg.updates_per_step
             while update_credit >= 1.0:
@@ -191,7 +194,9 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
                             len=f"{r[:, 2].mean():.0f}")
         if decisions >= next_eval or decisions >= cfg.total_decisions:
             next_eval += cfg.eval_every
+            t_eval = time.perf_counter()
             ev = evaluate_agent(agent, cfg, list(SELECTION_SEEDS)[: cfg.eval_maps])
+            eval_s += time.perf_counter() - t_eval
             r = np.array(recent) if recent else np.full((1, 3), np.nan)
             log.writerow([decisions, round(time.perf_counter() - t0, 1), episodes, r[:, 0].mean(), r[:, 1].mean(),
                           r[:, 2].mean(), stats["loss"], stats["q"], ev["success"], ev["path_length"],
@@ -209,7 +214,13 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
                        f"small {ev['small_crossings']:.2f} near-large {ev['near_large']:.1f}", file=sys.stderr)
     bar.close()
     log_file.close()
-    summary = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1), "best_selection": best,
+    speed = {}
+    if learn_t0 is not None:
+        learn_s = time.perf_counter() - learn_t0 - eval_s
+        d, u = decisions - learn_d0, agent.updates - learn_u0
+        speed = {"decisions_per_s": round(d / learn_s, 1), "updates_per_s": round(u / learn_s, 2),
+                 "replayed_samples_per_decision": round(u * cfg.batch_size / d, 3)}
+    summary = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1), **speed, "best_selection": best,
                "first_95_selection": first_95, "out_dir": str(out_dir)}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -56,3 +56,39 @@ def test_policy_refuses_another_world(tmp_path):
         policy.reset(preset("paper3"), None, 0)
     with pytest.raises(checkpoint.CheckpointError, match="height=20"):
         policy.reset(WorldConfig(height=24, width=20), None, 0)
+
+
+def fast_tiny(**kw) -> RainbowConfig:
+    """The paper-experiment settings (batch engine, bf16 learner, epsilon-greedy, Eq. 12, paper shaping), tiny."""
+    from policies.rainbow import PAPER_EXPERIMENT
+    base = {**PAPER_EXPERIMENT.to_dict(), "hidden": (64, 32), "n_envs": 16, "batch_size": 32, "total_decisions": 3000,
+            "learning_starts": 500, "buffer_size": 4000, "eval_every": 3000, "eval_maps": 4, "n_train_maps": 20,
+            "eps_decay": 2000}
+    return RainbowConfig(**{**base, **kw})
+
+
+def test_fast_trainer_is_reproducible_and_records_how_it_was_trained(tmp_path):
+    """The batch-engine trainer, twice with one seed: identical weights; the checkpoint names its commit and settings."""
+    import torch
+    sa = train(fast_tiny(), tmp_path / "a", progress=False)
+    train(fast_tiny(), tmp_path / "b", progress=False)
+    a, b = (checkpoint.load(tmp_path / r / "last.pt") for r in ("a", "b"))
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    c = train(fast_tiny(seed=2), tmp_path / "c", progress=False)
+    other = checkpoint.load(tmp_path / "c" / "last.pt")["state_dict"]
+    assert not all(torch.equal(a["state_dict"][k], other[k]) for k in other)  # the seed matters
+    assert len(a["train"]["commit"]) == 40 and a["train"]["dirty"] in (True, False)
+    assert a["rainbow_config"] == fast_tiny().to_dict() and a["world_config"]["shaping"] == "paper"
+    # replay ratio as set: 4 replayed samples per decision while learning
+    assert sa["replayed_samples_per_decision"] == pytest.approx(4.0, rel=0.1)
+    assert c["decisions_per_s"] > 0
+
+
+def test_epsilon_schedule_and_bad_settings():
+    cfg = fast_tiny(eps_start=0.6, eps_end=0.05, eps_decay=1000)
+    assert cfg.epsilon(0) == pytest.approx(0.6) and cfg.epsilon(500) == pytest.approx(0.325)
+    assert cfg.epsilon(10 ** 6) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="engine"):
+        fast_tiny(engine="gpu")
+    with pytest.raises(ValueError, match="precision"):
+        fast_tiny(precision="fp8")

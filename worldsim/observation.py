@@ -107,3 +107,17 @@ def flatten(visions: np.ndarray, positions: np.ndarray, blender: np.ndarray, min
     return np.concatenate([v.reshape(-1), (positions / scale).reshape(-1).astype(np.float32),
                            (blender / scale).astype(np.float32), (mines / scale).reshape(-1).astype(np.float32),
                            carrying.astype(np.float32), turn_1h])
+
+
+def decode(obs: np.ndarray, cfg: WorldConfig) -> dict[str, np.ndarray | int]:
+    """The parts of one flat Eq. 12 vector (the inverse of `flatten`): visions (N, 5, s, s) int8
+    with terrain classes 0/1/2, positions (N, 2), blender (2,), mines (N, 2), carrying (N,) bool, turn."""
+    n, s = cfg.n_rovers, vision_side(cfg)
+    lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
+    scale = _scale((cfg.height, cfg.width))
+    visions = obs[: n * len(VISION_CHANNELS) * s * s].reshape(n, len(VISION_CHANNELS), s, s).copy()
+    visions[:, CH_TERRAIN] /= TERRAIN_SCALE
+    coords = lambda sl, k: np.rint(obs[sl].reshape(k, 2) * scale).astype(np.int64)
+    return {"visions": np.rint(visions).astype(np.int8), "positions": coords(lay["rover_pos"], n),
+            "blender": coords(lay["blender_pos"], 1)[0], "mines": coords(lay["mine_pos"], n),
+            "carrying": obs[lay["carrying"]] > 0.5, "turn": int(np.argmax(obs[lay["turn"]]))}

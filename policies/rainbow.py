@@ -168,11 +168,16 @@ class RainbowNet(nn.Module):
         self.n_actions, self.atoms = n_actions, atoms
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Log-probabilities over atoms, (B, A, atoms)."""
+        """Log-probabilities over atoms, (B, A, atoms).
+
+        The heads always run in float32, also under a bfloat16 autocast of the trunk: the
+        advantages between actions are ~0.5% of the values here, bfloat16's own resolution."""
         z = self.trunk(x)
-        v = self.value(z).view(-1, 1, self.atoms)
-        a = self.advantage(z).view(-1, self.n_actions, self.atoms)
-        return F.log_softmax(v + a - a.mean(dim=1, keepdim=True), dim=2)
+        with torch.autocast("cpu", enabled=False):
+            z = z.float()
+            v = self.value(z).view(-1, 1, self.atoms)
+            a = self.advantage(z).view(-1, self.n_actions, self.atoms)
+            return F.log_softmax(v + a - a.mean(dim=1, keepdim=True), dim=2)
 
     def reset_noise(self) -> None:
         self.value.reset_noise()

@@ -4,6 +4,10 @@ Inputs (all committed, each made by the command the report names):
   docs/results/eval_*.json   `lunarfleet eval --suite validation --json ...`
   docs/results/train_*.csv   the train_log.csv of `lunarfleet train` / `train-mappo` runs
   docs/results/notes.md      hand-written findings placed under the table
+  docs/results/paper_experiment/   the paper's own experiment (Eq. 12, APF shaping, epsilon-greedy):
+      train_<shaping>_s<seed>.csv (train_log.csv of `lunarfleet train --base paper-experiment`),
+      eval_<shaping>_s<seed>.json (`lunarfleet eval` of its best selection checkpoint, with --agree-with),
+      notes.md (hand-written findings)
 """
 from __future__ import annotations
 
@@ -17,11 +21,15 @@ import numpy as np
 from .evaluate import PAPER_TABLE6, format_table
 
 RESULTS = Path("docs/results")
+PAPER_EXP = "paper_experiment"
+SHAPINGS = ("paper", "none", "potential")  # the paper's configuration, its ablation, and ours
+HANDWRITTEN = ("apf-descent", "window-planner", "belief-greedy")
 
 
 def _load_evals(d: Path) -> list[dict]:
-    order = ["rainbow", "rainbow-seed2", "rainbow-seed3", "rainbow-pure", "rainbow-paper-shaping", "rainbow-no-shaping", "rainbow-paper-obs", "mappo", "astar",
-             "belief-greedy", "bfs"]
+    order = ["rainbow", "rainbow-seed2", "rainbow-seed3", "rainbow-pure", "rainbow-paper", "rainbow-paper-none",
+             "rainbow-paper-shaping", "rainbow-no-shaping", "rainbow-paper-obs", "mappo", "astar", "belief-greedy",
+             "window-planner", "apf-descent", "bfs"]
     evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted(d.glob("eval_*.json"))}
     keys = [k for k in order if k in evals] + sorted(k for k in evals if k not in order)
     out = []
@@ -43,7 +51,7 @@ def training_curves(d: Path, out: Path) -> str | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    logs = {p.stem.removeprefix("train_"): _read_csv(p) for p in sorted(d.glob("train_*.csv"))}
+    logs = {p.stem.removeprefix("train_"): _read_csv(p) for p in sorted(d.glob("train_*.csv"))}  # not paper_experiment/
     logs = {k: v for k, v in logs.items() if v and k != "rainbow3"}  # one preset (paper) per figure
     if not logs:
         return None
@@ -122,6 +130,131 @@ def path_comparison(evals: list[dict], out: Path) -> str | None:
     return path.name
 
 
+def _runs(d: Path) -> dict[str, dict[int, dict]]:
+    """shaping -> seed -> {"log": CSV columns, "eval": eval JSON or None} of the paper-experiment runs."""
+    out: dict[str, dict[int, dict]] = {}
+    for p in sorted((d / PAPER_EXP).glob("train_*_s*.csv")):
+        shaping, seed = p.stem.removeprefix("train_").rsplit("_s", 1)
+        ev = p.with_name(f"eval_{shaping}_s{seed}.json")
+        out.setdefault(shaping, {})[int(seed)] = {"log": _read_csv(p),
+                                                  "eval": json.loads(ev.read_text()) if ev.exists() else None}
+    return out
+
+
+def _best_row(log: dict[str, np.ndarray]) -> int:
+    """The evaluation the trainer kept as best.pt: highest selection success, then shortest path."""
+    key = [(s, -pl if s > 0 else 0.0) for s, pl in zip(log["eval_success"], log["eval_path_length"])]
+    return max(range(len(key)), key=lambda k: (key[k], -k))
+
+
+def paper_curves(runs: dict, out: Path) -> str | None:
+    """Figs. 4-7 per shaping mode: the seeds' mean, their range shaded."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not runs:
+        return None
+    panels = [("mean_reward", "training episode reward (Fig. 4)"), ("loss", "loss (Fig. 5)"),
+              ("mean_length", "training episode length, decisions (Fig. 6)"),
+              ("eval_success", "greedy success, 200 selection maps (Fig. 7)")]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    for k, shaping in enumerate(s for s in SHAPINGS if s in runs):
+        logs = [r["log"] for r in runs[shaping].values()]
+        n = min(len(g["decisions"]) for g in logs)
+        x = logs[0]["decisions"][:n]
+        for ax, (key, title) in zip(axes.flat, panels):
+            ys = np.stack([g[key][:n] for g in logs])
+            ax.plot(x, np.nanmean(ys, axis=0), color=f"C{k}", label=f"{shaping} shaping ({len(logs)} seeds)")
+            if len(logs) > 1:
+                ax.fill_between(x, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=f"C{k}", alpha=0.2)
+            ax.set_title(title)
+            ax.set_xlabel("decisions")
+            ax.grid(alpha=0.3)
+    axes.flat[3].axhline(0.915, color="k", ls="--", lw=1, label="paper's RL, 91.5%")
+    axes.flat[3].legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "paper_experiment_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
+    """The section on the paper's own configuration: per run, the best selection checkpoint on the
+    validation maps beside the memoryless baselines, and its agreement with the hand-written policies."""
+    runs = _runs(d)
+    if not runs:
+        return []
+    by = {e["policy"]: e for e in evals}
+    head = ("| policy | learned? | selection success (at decisions) | validation success | path | small | near-large "
+            "| mean return | agreement: " + " / ".join(HANDWRITTEN) + " |")
+    lines = ["## The paper's experiment at its budget", "",
+             "Eq. 12 observation, the paper's own APF shaping (K_t, D_t in `worldsim/apf.py`: `APF_PAPER`), "
+             "epsilon-greedy exploration, Table 3 as the start (`RainbowConfig` `PAPER_EXPERIMENT`); no guide, "
+             "no demonstration loss, no stall breaker, no route hints: learned end to end. Each run's best "
+             "selection checkpoint (seeds 2000–2199) played the 200 validation maps; agreement is the share of "
+             "its validation decisions on which each hand-written policy picks the same action in the same state.",
+             "", head, "|---" * 9 + "|"]
+
+    def fmt(e: dict | None) -> list[str]:
+        if e is None:
+            return ["—"] * 5
+        sm = e["summary"]
+        cell = lambda v: "—" if v[0] != v[0] else f"{v[0]:.2f}"
+        return [f"{100 * sm['success']:.1f}%", cell(sm["path_length"]), cell(sm["small_crossings"]),
+                cell(sm["near_large"]), f"{sm.get('mean_return', float('nan')):.1f}"]
+
+    for shaping in (s for s in SHAPINGS if s in runs):
+        for seed, r in sorted(runs[shaping].items()):
+            log, e = r["log"], r["eval"]
+            b = _best_row(log)
+            agree = " / ".join(f"{100 * e['agreement'][h]['rate']:.1f}%" if e and h in e.get("agreement", {}) else "—"
+                               for h in HANDWRITTEN)
+            lines.append(f"| Rainbow, {shaping} shaping, seed {seed} | end to end | {100 * log['eval_success'][b]:.1f}% "
+                         f"({int(log['decisions'][b]):,}) | " + " | ".join(fmt(e)) + f" | {agree} |")
+    for h in HANDWRITTEN:
+        lines.append(f"| `{h}` | hand-written | — | " + " | ".join(fmt(by.get(h))) + " | — |")
+    lines += ["| paper's RL (Table 6) | — | — | 91.5% | 50.68 | 4.96 | 19.47 | — | — |", "", "Commands:", ""]
+    for shaping in (s for s in SHAPINGS if s in runs):
+        for seed in sorted(runs[shaping]):
+            lines.append(f"- `lunarfleet train --base paper-experiment --shaping {shaping} --seed {seed} "
+                         f"--out runs/paper-{shaping}-s{seed}`, then `lunarfleet eval --policy "
+                         f"{d}/{PAPER_EXP}/checkpoints/{shaping}_s{seed}.pt --agree-with {','.join(HANDWRITTEN)} "
+                         f"--json {d}/{PAPER_EXP}/eval_{shaping}_s{seed}.json`")
+    notes = d / PAPER_EXP / "notes.md"
+    lines.append("")
+    if notes.exists():
+        lines += [notes.read_text(), ""]
+    name = paper_curves(runs, d)
+    if name:
+        lines += [f"![The paper's experiment: training curves](results/{name})", ""]
+    return lines
+
+
+def agreement_table(evals: list[dict]) -> list[str]:
+    """Every evaluated policy that carries agreement figures: is it its own policy or a copy?"""
+    rows = [e for e in evals if e.get("agreement")]
+    if not rows:
+        return []
+    lines = ["## Agreement with the hand-written policies", "",
+             "Share of the policy's own validation decisions on which a hand-written policy, fed the same "
+             "observations from the same start, picks the same action (`lunarfleet eval --agree-with ...`), and "
+             "the episodes that are identical action for action. `belief-greedy` sees what the belief-observation "
+             "policies see; `window-planner` and `apf-descent` see only Eq. 12 (no memory).", "",
+             "| policy | " + " | ".join(HANDWRITTEN) + " | stall breaker: fired / changed the action |",
+             "|---" * (len(HANDWRITTEN) + 2) + "|"]
+    for e in rows:
+        cells = []
+        for h in HANDWRITTEN:
+            a = e["agreement"].get(h)
+            cells.append("—" if a is None else f"{100 * a['rate']:.2f}% ({a['episodes_identical']}/{a['episodes']})")
+        sb = e["summary"].get("stall_breaker")
+        sb_cell = "—" if not sb else (f"{sb['fires']} / {sb['changed_action']} of {sb['decisions']} decisions")
+        lines.append(f"| `{e['policy']}` | " + " | ".join(cells) + f" | {sb_cell} |")
+    return lines + [""]
+
+
 def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
     evals = _load_evals(d)
     parts = ["# Results", "",
@@ -136,6 +269,8 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
             parts.append(f"- `{e['policy']}`: `lunarfleet eval --policy {e['policy_arg']} --preset {preset_name} "
                          f"--suite validation --json {d}/eval_{e['policy']}.json`")
         parts.append("")
+    parts += paper_experiment(d, evals)
+    parts += agreement_table(evals)
     notes = d / "notes.md"
     if notes.exists():
         parts += [notes.read_text(), ""]

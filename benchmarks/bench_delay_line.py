@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldsim.impairment import DelayLine
+from radio.impairment import DelayLine
 
 
 def measure(delay_s: float, n: int) -> dict[str, float]:

@@ -68,7 +68,7 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
            timeout: float) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "s.json"
-        cmd = [sys.executable, "-m", "coordinator.cli", "launch", "--preset", preset, "--policy", POLICY[policy],
+        cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--policy", POLICY[policy],
                "--episodes", str(episodes), "--json", str(out), "--timeout", str(timeout)] + extra
         if record:
             cmd += ["--record", str(Path(d) / "r.mcap")]

@@ -4,7 +4,7 @@ kernel has it) and dropping (iptables random drop) its packets; over Zenoh on TC
 
 Per case: response time the world measures (p50/p90/p99/max), decisions/s, the kernel's drops
 and TCP retransmissions, the fleet's own re-sends and duplicates. Each case is
-`worldsim.netns.run_fleet` (= `python -m worldsim.netns run ...`): bfs policy, preset paper,
+`lunarfleet.netns.run_fleet` (= `lunarfleet netns run ...`): bfs policy, preset paper,
 seeds 1000.., --episodes each.
 
     python benchmarks/bench_kernel_impairment.py --out benchmarks/results/kernel_impairment.json
@@ -27,7 +27,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from worldsim import netns  # noqa: E402
+from lunarfleet import netns as netns_cmd  # noqa: E402
+from radio import netns  # noqa: E402
 
 # (name, transport, delay_ms, loss, rto_min_ms, repeats): loss cases thrice, their p99 is a few samples
 CASES: list[tuple[str, str, float, float, float | None, int]] = [
@@ -50,7 +51,7 @@ CASES: list[tuple[str, str, float, float, float | None, int]] = [
 
 def one(transport: str, delay_ms: float, loss: float, rto_min_ms: float | None, episodes: int,
         timeout_s: float) -> dict[str, Any]:
-    s = netns.run_fleet(netns.RunOptions(policy="bfs", preset="paper", episodes=episodes, seed=1000,
+    s = netns_cmd.run_fleet(netns_cmd.RunOptions(policy="bfs", preset="paper", episodes=episodes, seed=1000,
                                          transport=transport, delay_ms=delay_ms, loss=loss, rto_min_ms=rto_min_ms,
                                          timeout_s=timeout_s))
     nn, r = s["netns"], s["response_us"]
@@ -71,7 +72,7 @@ def run_case(name: str, transport: str, delay_ms: float, loss: float, rto_min_ms
     for _ in range(repeats):
         try:
             runs.append(one(transport, delay_ms, loss, rto_min_ms, episodes, timeout_s))
-        except netns.RunFailed as e:
+        except netns_cmd.RunFailed as e:
             lines = [ln for ln in str(e).splitlines() if ln.strip()]
             errors.append(" | ".join(lines[:1] + lines[-2:])[:400])  # what failed, and the log's last words
     row: dict[str, Any] = {"case": name, "transport": transport, "delay_ms": delay_ms, "loss": loss,
@@ -104,7 +105,7 @@ def main() -> int:
     info = netns.probe()
     if info["missing"]:
         print("not permitted here: " + "; ".join(info["missing"]), file=sys.stderr)
-        return netns.EXIT_NOT_PERMITTED
+        return netns_cmd.EXIT_NOT_PERMITTED
     cases = CASES[:3] if args.quick else CASES
     if args.only:
         cases = [c for c in cases if c[1] in args.only.split(",")]
@@ -115,8 +116,8 @@ def main() -> int:
                      timeout_s=min(args.timeout, 60.0) if c[1] == "udp" and c[3] else args.timeout) for c in cases]
     import zenoh  # noqa: E402  (only for its version)
     out = {"bench": "kernel_impairment", "policy": "bfs", "preset": "paper", "episodes": episodes, "seed": 1000,
-           "hops_per_decision": netns.HOPS_PER_DECISION,
-           "how": {"delay": "egress NFQUEUE + worldsim.netns delay daemon" if not info["netem"] else "netem",
+           "hops_per_decision": netns_cmd.HOPS_PER_DECISION,
+           "how": {"delay": "egress NFQUEUE + radio.netns delay daemon" if not info["netem"] else "netem",
                    "loss": "iptables statistic random DROP at the receiver's ingress, per sender link",
                    "filter": info["filter"]},
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "loadavg_before": load0,

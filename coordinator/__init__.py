@@ -1,1 +1,1 @@
-"""The centralized cycling decision maker, blender synchronisation, the fleet launcher, replay and the CLI."""
+"""The coordinator process: the centralized cycling decision maker and blender synchronisation."""

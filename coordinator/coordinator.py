@@ -18,6 +18,7 @@ import logging
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +27,16 @@ import zenoh
 
 from policies.base import Policy
 from policies.registry import known_policies, load_policy
-from worldsim import wire
+from radio import wire
+from radio.lifecycle import Shutdown, request_shutdown, run_process
+from radio.reliability import Echo, Resender
+from radio.session import Node, SessionError, add_zenoh_args
+from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
-from worldsim.reliability import Echo, Resender
 from worldsim.server import add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
-from worldsim.wire import Limits, Msg, WireError, rover_role
-from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
-                                    request_shutdown, setup_logging)
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
@@ -443,10 +444,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
-    install_shutdown_handlers()
-    node = coord = None
-    try:
+    coord: Coordinator | None = None  # set once the node is up; its presence callback and Shutdown read it
+
+    def work(closing: ExitStack) -> None:
+        nonlocal coord
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
@@ -454,8 +455,10 @@ def run(args: argparse.Namespace) -> int:
         warm_up(policy, cfg, args.seed)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
+        closing.callback(node.close)
         coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync, rto_of(args),
                             args.rejoin_timeout)
+        closing.callback(setattr, coord, "finishing", True)  # its presence callback must not stop a run that ended
         node.announce()
         node.presence.wait_for(expect, args.start_timeout, ROLE)
         t0 = time.perf_counter()
@@ -481,21 +484,15 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
         coord.finishing = True
         coord._control("exit")
-    except (SessionError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Shutdown as s:
+
+    def on_shutdown(s: Shutdown) -> int:
         if coord is not None and coord.lost:
             print(f"error: {', '.join(coord.lost)} disappeared during the run", file=sys.stderr)
             return 3
         log.info("shutting down on %s", s)
         return 130
-    finally:
-        if coord is not None:
-            coord.finishing = True
-        if node is not None:
-            node.close()
-    return 0
+
+    return run_process(args.verbose, work, on_shutdown)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,15 +21,16 @@ import logging
 import sys
 import threading
 import time
+from contextlib import ExitStack
 
 import zenoh
 
-from worldsim import wire
-from worldsim.reliability import Echo, Resender
+from radio import wire
+from radio.lifecycle import Shutdown, request_shutdown, run_process
+from radio.reliability import Echo, Resender
+from radio.session import Node, add_zenoh_args
+from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.server import add_run_args, limits_of, run_config
-from worldsim.wire import DONE_RUNNING, Limits, WireError, rover_role
-from worldsim.zenoh_session import (Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
-                                    request_shutdown, setup_logging)
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
@@ -202,30 +203,25 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
-    install_shutdown_handlers()
-    node = None
-    try:
+    def work(closing: ExitStack) -> None:
         cfg = run_config(args.preset, args.rovers)
         if not 0 <= args.rover < cfg.n_rovers:
             raise ValueError(f"--rover {args.rover} is invalid: the run has rovers 0..{cfg.n_rovers - 1}")
         role = rover_role(args.rover)
         node = Node(args, role)
+        closing.callback(node.close)
         expect = ["world", "coordinator"] + (["recorder"] if args.expect_recorder else [])
         if args.hold_s <= 0:
             raise ValueError(f"--hold-s {args.hold_s} is invalid: must be > 0")
         agent = RoverAgent(node, args.rover, limits_of(cfg), expect, args.hold_s)
         node.announce()
         agent.run(args.start_timeout)
-    except (SessionError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Shutdown as s:
+
+    def on_shutdown(s: Shutdown) -> int:
         log.info("rover %d shutting down on %s", args.rover, s)
-    finally:
-        if node is not None:
-            node.close()
-    return 0
+        return 0
+
+    return run_process(args.verbose, work, on_shutdown)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.cli import main as cli_main
+from lunarfleet.cli import main as cli_main
 from worldsim import dem
 from worldsim.dem import DemError, Heightmap, SlopeThresholds, Window
 from worldsim.maps import FREE, LARGE, SMALL, MapError

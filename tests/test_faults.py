@@ -12,9 +12,9 @@ import uuid
 import pytest
 
 from coordinator.coordinator import resolve_policy, run_in_process
-from coordinator.replay import episodes_of, verify
+from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import load_json, lunarfleet, processes_with, run_cli, wait_for
-from worldsim.recorder import read_recording
+from radio.recorder import read_recording
 from worldsim.server import run_config
 
 
@@ -109,7 +109,7 @@ def test_kill9_coordinator_restarted_rebuilds_from_rovers_and_world(tmp_path):
 
 
 def test_kill9_recorder_leaves_the_recording_up_to_the_crash(tmp_path):
-    s, out = _kill_mid_run(tmp_path, "worldsim.recorder")
+    s, out = _kill_mid_run(tmp_path, "radio.recorder")
     assert s["processes"]["restarts"] == {"recorder": 1}
     assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))
     first, second = (read_recording(p) for p in (tmp_path / "r.mcap", tmp_path / "r.restart1.mcap"))

@@ -16,9 +16,9 @@ import numpy as np
 
 from coordinator.coordinator import ObsAssembler, blender_guard, resolve_policy, run_in_process
 from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
-from worldsim import wire
+from radio import wire
 from worldsim.engine import World
-from worldsim.recorder import read_recording
+from radio.recorder import read_recording
 from worldsim.server import changed_rovers, run_config
 
 

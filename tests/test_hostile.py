@@ -21,10 +21,10 @@ from coordinator.coordinator import Coordinator, DecisionState
 from rover_agent.agent import RoverAgent
 from rover_agent.agent import configure_parser as rover_parser
 from tests.fleet_helpers import ObsOnlyPolicy, free_port
-from worldsim import wire
+from radio import wire
 from worldsim.engine import World
 from worldsim.server import WorldServer, limits_of, run_config
-from worldsim.zenoh_session import Node, add_zenoh_args
+from radio.session import Node, add_zenoh_args
 
 PREFIX = "lunar/hostile"
 CFG = run_config("paper")

@@ -6,11 +6,11 @@ import statistics
 
 import pytest
 
-from coordinator.launch import configure_parser, impairment_from_args
-from worldsim import wire
-from worldsim.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
+from lunarfleet.launch import configure_parser, impairment_from_args
+from radio import wire
+from radio.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
                                  parse_link_override)
-from worldsim.reliability import RtoEstimator
+from radio.reliability import RtoEstimator
 
 N = 20000
 

@@ -1,4 +1,4 @@
-"""Kernel-level impairment (worldsim.netns): the fleet in network namespaces, each process behind
+"""Kernel-level impairment (radio.netns; lunarfleet.netns runs the fleet): the fleet in network namespaces, each process behind
 its own veth link, with the kernel dropping and delaying its packets. The delay must show up in
 the response time the world measures (four impaired hops per decision) and loss in the counters
 (the kernel's drops, TCP's retransmissions, the fleet's re-sends and duplicates) while the
@@ -12,7 +12,8 @@ import subprocess
 
 import pytest
 
-from worldsim import netns
+from lunarfleet import netns as netns_cmd
+from radio import netns
 
 DELAY_MS = 10.0
 LOSS = 0.05
@@ -33,7 +34,7 @@ def _leftover(summary: dict) -> list[str]:
 
 
 def _run(**kw) -> dict:
-    s = netns.run_fleet(netns.RunOptions(policy="bfs", preset="paper", episodes=1, seed=1000, timeout_s=60, **kw))
+    s = netns_cmd.run_fleet(netns_cmd.RunOptions(policy="bfs", preset="paper", episodes=1, seed=1000, timeout_s=60, **kw))
     assert _leftover(s) == [], "namespaces left behind"
     return s
 
@@ -48,7 +49,7 @@ def test_kernel_delay_and_loss_reach_the_fleet(kernel):
     slow = _run(delay_ms=DELAY_MS)
     assert slow["success_rate"] == 1.0
     grew_ms = (slow["response_us"]["p50"] - base["response_us"]["p50"]) / 1e3
-    want_ms = netns.HOPS_PER_DECISION * DELAY_MS
+    want_ms = netns_cmd.HOPS_PER_DECISION * DELAY_MS
     assert grew_ms >= 0.9 * want_ms, f"response p50 grew by {grew_ms:.1f} ms, expected ~{want_ms:.0f} ms"
     assert grew_ms < 3 * want_ms, f"response p50 grew by {grew_ms:.1f} ms, far more than the {want_ms:.0f} ms added"
     if slow["netns"]["delay_via"] == "nfqueue":
@@ -83,21 +84,21 @@ def test_nfnetlink_messages_round_trip():
 
 
 def test_cli_specs_parse_and_reject():
-    assert netns._parse_partition("r1@1.5+2") == ("r1", 1.5, 2.0)
-    assert netns._parse_link("world:delay_ms=20,loss=0.1") == ("world", {"delay_ms": 20.0, "loss": 0.1})
+    assert netns_cmd._parse_partition("r1@1.5+2") == ("r1", 1.5, 2.0)
+    assert netns_cmd._parse_link("world:delay_ms=20,loss=0.1") == ("world", {"delay_ms": 20.0, "loss": 0.1})
     for bad in ("r1", "r1@x+1"):
         with pytest.raises(argparse.ArgumentTypeError):
-            netns._parse_partition(bad)
+            netns_cmd._parse_partition(bad)
     with pytest.raises(argparse.ArgumentTypeError):
-        netns._parse_link("r0:bandwidth=1")
+        netns_cmd._parse_link("r0:bandwidth=1")
     topo = netns.Topology(3, run_id="0x000")
-    assert [m.name for m in netns._members_for(["coordinator", "rover2", "world"], topo)] == ["coord", "r2", "world"]
+    assert [m.name for m in netns_cmd._members_for(["coordinator", "rover2", "world"], topo)] == ["coord", "r2", "world"]
     with pytest.raises(ValueError):
-        netns._members_for(["r3"], topo)
+        netns_cmd._members_for(["r3"], topo)
 
 
 def test_summary_counts_retransmits_per_process():
     s = {"stats": {"world": {"sent": {"retransmits:vision": 3, "k/vision": 9}},
                    "coordinator": {"sent": {"retransmits:cmd": 2, "retransmits:cmd-on-report": 1}},
                    "rover/0": {"sent": {"k/obs": 4}}}}
-    assert netns.count_retransmits(s) == {"world": 3, "coordinator": 3}
+    assert netns_cmd.count_retransmits(s) == {"world": 3, "coordinator": 3}

@@ -14,8 +14,8 @@ import zenoh
 from mcap.writer import Writer
 
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
-from worldsim import wire
-from worldsim.recorder import RUN_METADATA, read_recording
+from radio import wire
+from radio.recorder import RUN_METADATA, read_recording
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     run, path = f"k{uuid.uuid4().hex[:10]}", tmp_path / "killed.mcap"
     proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(path))
     wait_for(lambda: path.exists() and len(read_recording(path).messages) > 300, 60, "messages in the recording")
-    (pid, _), = [p for p in processes_with(f"lunar/{run}") if "worldsim.recorder" in p[1]]
+    (pid, _), = [p for p in processes_with(f"lunar/{run}") if "radio.recorder" in p[1]]
     signal_sent = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     out, _ = proc.communicate(timeout=30)

@@ -1,5 +1,5 @@
 """Only the coordinator moves rovers: the shipped Zenoh access-control and TLS configs
-(worldsim/zenoh_configs/acl_*.json5, tls_*.json5; docs/security.md) on real sessions.
+(radio/zenoh_configs/acl_*.json5, tls_*.json5; docs/security.md) on real sessions.
 
 The configs are read from disk as shipped; only endpoints, certificate paths (made in a
 temporary directory by scripts/make_test_certs.sh) and, for the controls and the rogues,
@@ -27,7 +27,7 @@ import pytest
 import zenoh
 
 from tests.fleet_helpers import ROOT, free_port
-from worldsim.wire import Keys
+from radio.wire import Keys
 
 CONFIGS = ROOT / "worldsim" / "zenoh_configs"
 SCRIPT = ROOT / "scripts" / "make_test_certs.sh"

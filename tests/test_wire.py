@@ -10,9 +10,9 @@ import msgpack
 import pytest
 
 from tests.fleet_helpers import ROOT, free_port
-from worldsim import wire
-from worldsim.wire import Keys, Limits, WireError
-from worldsim.zenoh_session import SessionError, add_zenoh_args, build_config
+from radio import wire
+from radio.wire import Keys, Limits, WireError
+from radio.session import SessionError, add_zenoh_args, build_config
 
 LIMITS = Limits.of(n_rovers=2, height=20, width=20, vision_radius=4)
 

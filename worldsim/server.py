@@ -5,7 +5,7 @@ publishes each rover's vision for the decision to come, and blocks on the rovers
 `act` messages. Each decision id is applied exactly once (duplicates, stale and
 future ids are counted and dropped), then the next visions go out first (the hot
 path), then the event with the state after the decision. The visions of the pending
-decision are re-sent on an adaptive timeout (`worldsim.reliability`), so a lost
+decision are re-sent on an adaptive timeout (`radio.reliability`), so a lost
 message costs time, not the episode.
 
 It is also what a restarted process resynchronises from: a rover whose liveliness
@@ -27,17 +27,19 @@ import queue
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
 
-from . import wire
+from radio import wire
+from radio.lifecycle import Shutdown, run_process
+from radio.reliability import Resender
+from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
+
 from .config import PRESETS, WorldConfig, preset
 from .engine import World
-from .reliability import Resender
-from .wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
-from .zenoh_session import (DEFAULT_ENDPOINT, Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers,
-                            setup_logging)
 
 ROLE = "world"
 log = logging.getLogger("lunarfleet.world")
@@ -378,27 +380,22 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
-    install_shutdown_handlers()
-    node = None
-    try:
+    def work(closing: ExitStack) -> None:
         cfg = run_config(args.preset, args.rovers, args.max_decisions)
         node = Node(args, ROLE, listen_default=[DEFAULT_ENDPOINT], connect_default=[])
+        closing.callback(node.close)
         expect = [rover_role(i) for i in range(cfg.n_rovers)] + ["coordinator"] + (["recorder"] if args.expect_recorder else [])
         server = WorldServer(node, cfg, args.preset, expect, rto_of(args))
         node.presence.on_change = server.on_presence
         node.announce()
         print(f"READY {ROLE}", flush=True)
         server.serve(args.start_timeout)
-    except (SessionError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Shutdown as s:
+
+    def on_shutdown(s: Shutdown) -> int:
         log.info("shutting down on %s", s)
-    finally:
-        if node is not None:
-            node.close()
-    return 0
+        return 0
+
+    return run_process(args.verbose, work, on_shutdown)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,33 +8,35 @@ import sys
 
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
-    "coordinator.launch",
-    "coordinator.experiment",
-    "coordinator.replay",
+    "lunarfleet.launch",
+    "lunarfleet.experiment",
+    "lunarfleet.replay",
     "worldsim.server",
     "rover_agent.agent",
     "coordinator.coordinator",
-    "worldsim.recorder",
-    "worldsim.zenoh_session",
-    "coordinator.demo",
+    "radio.recorder",
+    "radio.router",
+    "lunarfleet.netns",
+    "lunarfleet.demo",
     "policies.train",
     "policies.evaluate",
     "policies.mappo",
     "policies.report",
-    "coordinator.dem_cli",
+    "lunarfleet.dem",
 ]
 
 # subcommand -> its module, for the commands that must start fast (the fleet's processes, which
 # `launch` spawns by the dozen): only that module is imported, not torch behind `train` & co.
 FAST_SUBCOMMANDS = {
-    "launch": "coordinator.launch",
-    "experiment": "coordinator.experiment",
-    "replay": "coordinator.replay",
+    "launch": "lunarfleet.launch",
+    "experiment": "lunarfleet.experiment",
+    "replay": "lunarfleet.replay",
     "world": "worldsim.server",
     "rover": "rover_agent.agent",
     "coordinator": "coordinator.coordinator",
-    "record": "worldsim.recorder",
-    "router": "worldsim.zenoh_session",
+    "record": "radio.recorder",
+    "router": "radio.router",
+    "netns": "lunarfleet.netns",
 }
 
 

@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from radio.lifecycle import Shutdown, install_shutdown_handlers
+from radio.recorder import RUN_METADATA, Recording, read_recording
+from radio.session import Node, SessionError, add_zenoh_args
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
 from worldsim.engine import World
-from worldsim.recorder import RUN_METADATA, Recording, read_recording
 from worldsim.server import summarize_us
-from worldsim.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
-from worldsim.zenoh_session import Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers
 
 
 def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:
@@ -228,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
     if args.png:
         print("drew " + ", ".join(draw(rec, args.png)))
     if args.foxglove:
-        from coordinator.foxglove_export import export
+        from lunarfleet.foxglove_export import export
         try:
             print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
         except ImportError:

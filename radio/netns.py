@@ -27,17 +27,14 @@ UDP link closes on it, TCP hears of the loss at once), while a real lossy link f
   the coordinator are launched) for DURATION seconds;
 - delay (and jitter): netem where the kernel has it; otherwise an NFQUEUE rule
   (`-j NFQUEUE --queue-num 0 --queue-bypass`) and the small daemon in this module
-  (`python -m worldsim.netns nfqueue`) that holds each packet and accepts it after the delay.
+  (`lunarfleet netns nfqueue`) that holds each packet and accepts it after the delay.
   The daemon speaks nfnetlink_queue over a raw netlink socket (stdlib only, no C extension),
   one socket per namespace, opened with setns(2).
 
 The kernel's random drop is not seeded (the message-level impairment is); delay jitter is.
 
-    python -m worldsim.netns probe                       # what this machine permits
-    python -m worldsim.netns run --delay-ms 10 --json    # one bfs episode over 10 ms links
-    python -m worldsim.netns run --loss 0.05 --retransmit-ms 200
-    python -m worldsim.netns run --partition r1@1.0+2.0  # cut rover 1 off for 2 s after 1 s
-    python -m worldsim.netns cleanup                     # remove namespaces left by a killed run
+The fleet run inside the namespaces, and its command, are `lunarfleet/netns.py`
+(`lunarfleet netns probe|run|cleanup`).
 
 Needs root, `ip` (iproute2) with netns and veth, and iptables or nft (`apt-get install
 iptables`); delay also needs the kernel's nfnetlink_queue (or netem). Where something is
@@ -45,7 +42,6 @@ missing it says which and exits with code 3.
 """
 from __future__ import annotations
 
-import argparse
 import ctypes
 import errno
 import heapq
@@ -59,35 +55,19 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 NS_PREFIX = "lfk"  # every namespace this module creates starts with it (cleanup relies on that)
 SUBNET = "10.201.0"
-WORLD_PORT = 7447
 IFACE = "eth0"  # the link's end inside each member namespace
-EXIT_NOT_PERMITTED = 3
-EXIT_RUN_FAILED = 2
-HOPS_PER_DECISION = 4  # world→rover→coordinator→rover→world
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 class NotPermitted(RuntimeError):
     """This machine (or user) cannot build namespaces / filter rules / queues; the message says what."""
-
-
-class RunFailed(RuntimeError):
-    """The fleet did not finish inside the namespaces; the message names the process and its log tail."""
-
-
-class Interrupted(Exception):
-    """SIGINT / SIGTERM during a run: tear down, then leave with 130."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +98,7 @@ def setns(fd: int) -> None:
         raise OSError(e, f"setns: {os.strerror(e)}")
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """preexec_fn: the child gets SIGTERM if this process dies, so no fleet outlives a crash."""
     _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
@@ -679,420 +659,3 @@ def cleanup_leftovers() -> list[str]:
         sh(["ip", "netns", "del", name], check=False)
         removed.append(name)
     return removed
-
-
-# --------------------------------------------------------------------------------------------
-# the fleet inside the namespaces
-
-@dataclass
-class Proc:
-    role: str
-    ns: str
-    argv: list[str]
-    log: Path
-    popen: subprocess.Popen | None = None
-
-    def start(self, env: dict[str, str]) -> None:
-        with open(self.log, "wb") as out:
-            self.popen = subprocess.Popen(in_ns(self.ns, *self.argv), stdout=out, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL, env=env, cwd=ROOT, preexec_fn=_die_with_parent)
-
-    def poll(self) -> int | None:
-        return None if self.popen is None else self.popen.poll()
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def tail(self, n: int = 15) -> str:
-        return "\n".join(self.text().splitlines()[-n:])
-
-    def stop(self, grace_s: float = 3.0) -> None:
-        if self.popen is None or self.popen.poll() is not None:
-            return
-        self.popen.send_signal(signal.SIGTERM)
-        try:
-            self.popen.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait(5)
-
-
-def make_certs(directory: Path, addrs: Sequence[str]) -> dict[str, str]:
-    """A throwaway CA and one server certificate for every namespace address (QUIC needs TLS)."""
-    if not shutil.which("openssl"):
-        raise NotPermitted("QUIC needs TLS certificates and there is no openssl to make them")
-    ca_key, ca, key, csr, crt = (directory / n for n in ("ca.key", "ca.pem", "key.pem", "req.csr", "cert.pem"))
-    ext = directory / "san.ext"
-    ext.write_text("subjectAltName=" + ",".join(f"IP:{a}" for a in addrs) + ",DNS:localhost\n")
-    sh(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-        "-keyout", str(ca_key), "-out", str(ca), "-days", "2", "-subj", "/CN=lunarfleet-ca"])
-    sh(["openssl", "req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", str(key),
-        "-out", str(csr), "-subj", "/CN=lunarfleet"])
-    sh(["openssl", "x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial",
-        "-out", str(crt), "-days", "2", "-extfile", str(ext)])
-    return {"root_ca_certificate": str(ca), "listen_private_key": str(key), "listen_certificate": str(crt),
-            "connect_private_key": str(key), "connect_certificate": str(crt)}
-
-
-@dataclass
-class RunOptions:
-    """One fleet run over namespaces (the CLI's `run` and the benchmark build these)."""
-    policy: str = "bfs"
-    preset: str = "paper"
-    episodes: int = 1
-    seed: int = 1000
-    rovers: int | None = None
-    transport: str = "tcp"  # tcp, udp or quic (Zenoh link protocol on every link)
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    loss: float = 0.0
-    links: list[str] | None = None  # members the global impairment applies to (default: all)
-    link_overrides: dict[str, dict[str, float]] = field(default_factory=dict)
-    partitions: list[tuple[str, float, float]] = field(default_factory=list)  # (member, start_s, duration_s)
-    delay_via: str = "auto"  # auto, netem, nfqueue
-    filter: str = "auto"  # auto, iptables, nft
-    retransmit_ms: float | None = None  # the world's first re-send timeout (its --rto-ms)
-    rto_min_ms: float | None = None  # the namespaces' TCP rto_min (route attribute)
-    timeout_s: float = 120.0
-    jitter_seed: int = 0
-    logs: Path | None = None
-    extra_world: list[str] = field(default_factory=list)
-
-
-def count_retransmits(summary: dict[str, Any]) -> dict[str, int]:
-    """Application-level re-sends per process, from the summary's stats (`retransmits:<kind>`)."""
-    out: dict[str, int] = {}
-    for role, c in summary.get("stats", {}).items():
-        n = sum(v for k, v in c.get("sent", {}).items() if k.startswith("retransmits:"))
-        if n:
-            out[role] = n
-    return out
-
-
-def _members_for(names: Iterable[str], topo: Topology) -> list[Member]:
-    out = []
-    for n in names:
-        key = {"coordinator": "coord"}.get(n, n)
-        key = f"r{key[5:]}" if key.startswith("rover") and key[5:].isdigit() else key
-        if key not in topo.members:
-            raise ValueError(f"unknown link {n!r}: expected one of {', '.join(topo.members)}")
-        out.append(topo.members[key])
-    return out
-
-
-def run_fleet(opt: RunOptions) -> dict[str, Any]:
-    """Build the namespaces, impair the links, run the fleet inside, collect, tear down (always).
-
-    Returns the coordinator's summary with a `netns` section: the topology, the impairment as
-    applied, the filter's and the kernel's counters per namespace, the delay daemon's counts."""
-    info = probe(check_netem=opt.delay_via != "nfqueue")
-    need_delay = opt.delay_ms > 0 or opt.jitter_ms > 0 or any(
-        o.get("delay_ms", 0) > 0 or o.get("jitter_ms", 0) > 0 for o in opt.link_overrides.values())
-    missing = [m for m in info["missing"] if need_delay or not m.startswith("no way to delay")]
-    if missing:
-        raise NotPermitted("; ".join(missing))
-    delay_via = opt.delay_via
-    if delay_via == "auto":
-        delay_via = "netem" if info["netem"] else "nfqueue"
-    if need_delay and delay_via == "netem" and not info["netem"]:
-        raise NotPermitted("--delay-via netem: this kernel has no netem qdisc")
-    if need_delay and delay_via == "nfqueue" and not info["nfqueue"]:
-        raise NotPermitted("--delay-via nfqueue: the kernel refused an nfnetlink_queue bind: "
-                           + "; ".join(info["notes"]))
-    filt = info["filter"] if opt.filter == "auto" else opt.filter
-    if filt == "nft" and not info["nft_drop"] or filt == "iptables" and info["filter"] != "iptables":
-        raise NotPermitted(f"--filter {filt}: not usable here (" + "; ".join(info["notes"]) + ")")
-    if filt == "nft" and need_delay and delay_via == "nfqueue" and not info["nft_queue"]:
-        raise NotPermitted("--filter nft cannot queue packets for the delay daemon on this kernel (no nft_queue; "
-                           "iptables-nft's NFQUEUE target works): " + "; ".join(info["notes"]))
-
-    from .config import PRESETS  # here, not at the top: probe and the daemon stay stdlib-only
-    n = opt.rovers or PRESETS[opt.preset].n_rovers
-    topo = Topology(n, filter_kind=filt)
-    for m in _members_for(opt.links or list(topo.members), topo):
-        m.impairment = Impairment(opt.delay_ms, opt.jitter_ms, opt.loss)
-    for name, o in opt.link_overrides.items():
-        (m,) = _members_for([name], topo)
-        m.impairment = Impairment(**{**asdict(m.impairment), **o})
-    for name, start, dur in opt.partitions:
-        (m,) = _members_for([name], topo)
-        m.impairment.partitions.append((start, dur))
-
-    logs = opt.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-netns-{topo.id}-"))
-    logs.mkdir(parents=True, exist_ok=True)
-    summary_path = logs / "summary.json"
-    prefix = f"lunar/netns{topo.id}"
-    proto = opt.transport
-    world = topo.members["world"]
-    world_ep = f"{proto}/{world.addr}:{WORLD_PORT}"
-    net_cfg: list[str] = []
-    if proto == "quic":
-        certs = make_certs(logs, [m.addr for m in topo.members.values()])
-        for k, v in certs.items():
-            net_cfg += ["--cfg", f"transport/link/tls/{k}:{json.dumps(v)}"]
-    lossy = any(m.impairment.loss > 0 or m.impairment.partitions for m in topo.members.values())
-    if proto == "udp" or lossy:
-        # The shipped configs give up when the first connect fails within 5 s; a lost handshake
-        # does that (Zenoh's UDP open is not retransmitted at all; QUIC's and TCP's back off past 5 s
-        # at 10 % loss). Keep retrying instead: the processes wait for each other's liveliness.
-        net_cfg += ["--cfg", "connect/exit_on_failure:false"]
-    start_timeout = 30.0 + n / 2
-    common = ["--prefix", prefix, "--preset", opt.preset, "--start-timeout", str(start_timeout)]
-    if opt.rovers:
-        common += ["--rovers", str(n)]
-    py = [sys.executable, "-m"]
-    world_argv = py + ["worldsim.server"] + common + ["-l", world_ep] + net_cfg + opt.extra_world
-    if opt.retransmit_ms is not None:
-        world_argv += ["--rto-ms", f"{opt.retransmit_ms:g}", "--rto-min-ms", f"{min(50.0, opt.retransmit_ms):g}"]
-    procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
-    for i in range(n):
-        m = topo.members[f"r{i}"]
-        procs.append(Proc(f"rover/{i}", m.ns, py + ["rover_agent.agent", "--rover", str(i)] + common +
-                          ["-e", world_ep, "-l", f"{proto}/{m.addr}:0"] + net_cfg, logs / f"rover{i}.log"))
-    cm = topo.members["coord"]
-    coord = Proc("coordinator", cm.ns, py + ["coordinator.coordinator", "--policy", opt.policy, "--episodes",
-                                            str(opt.episodes), "--seed", str(opt.seed), "--summary",
-                                            str(summary_path)] + common +
-                 ["-e", world_ep, "-l", f"{proto}/{cm.addr}:0"] + net_cfg, logs / "coordinator.log")
-    procs.append(coord)
-
-    def interrupt(signum, _frame):
-        raise Interrupted(signal.Signals(signum).name)
-
-    old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
-               PYTHONPATH=os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if "PYTHONPATH" in os.environ
-                                                         else [])))
-    daemon: subprocess.Popen | None = None
-    daemon_stats: dict[str, Any] = {}
-    counters: dict[str, Any] = {}
-    sockets: dict[str, str] = {}
-    t0 = time.perf_counter()
-    try:
-        topo.build()
-        topo.impair(delay_via if need_delay else "none", opt.rto_min_ms)
-        specs = topo.delay_specs()
-        if specs and delay_via == "nfqueue":
-            daemon = subprocess.Popen(
-                [sys.executable, "-m", "worldsim.netns", "nfqueue", "--seed", str(opt.jitter_seed)]
-                + [f"--queue={s.netns}={s.delay_ms}:{s.jitter_ms}" for s in specs],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
-                preexec_fn=_die_with_parent)
-            line = daemon.stdout.readline()
-            if not line.startswith("READY"):
-                err = daemon.stderr.read()
-                raise NotPermitted(f"the NFQUEUE delay daemon did not start: {line.strip()} {err.strip()}")
-        procs[0].start(env)
-        deadline = time.monotonic() + 30.0
-        while "READY world" not in procs[0].text():
-            if procs[0].poll() is not None:
-                raise RunFailed(f"world exited with {procs[0].poll()} at start:\n{procs[0].tail()}")
-            if time.monotonic() > deadline:
-                raise RunFailed(f"world not ready after 30 s:\n{procs[0].tail()}")
-            time.sleep(0.02)
-        for p in procs[1:]:
-            p.start(env)
-        t_start = time.monotonic()
-        events = sorted([(t_start + s, m, True) for m in topo.members.values() for s, _ in m.impairment.partitions]
-                        + [(t_start + s + d, m, False) for m in topo.members.values()
-                           for s, d in m.impairment.partitions], key=lambda e: e[0])
-        deadline = t_start + opt.timeout_s
-        snapshot_at = t_start + 0.3
-        while coord.poll() is None:
-            dead = [p for p in procs if p is not coord and p.poll() not in (None, 0)]
-            if dead:
-                raise RunFailed(f"{dead[0].role} exited with {dead[0].poll()} during the run:\n{dead[0].tail()}")
-            if daemon is not None and daemon.poll() is not None:
-                raise RunFailed(f"the NFQUEUE daemon died: {daemon.stderr.read().strip()}")
-            now = time.monotonic()
-            while events and events[0][0] <= now:
-                _, m, on = events.pop(0)
-                topo.set_partition(m, on)
-            if now > snapshot_at:  # keep the fullest picture of who talks to whom (gossip links come late)
-                snap = {m.name: sh(in_ns(m.ns, "ss", "-tuanp"), check=False).stdout for m in topo.members.values()}
-                if sum(v.count("\n") for v in snap.values()) >= sum(v.count("\n") for v in sockets.values()):
-                    sockets = snap
-                snapshot_at = now + 0.5
-            if now > deadline:
-                raise RunFailed(f"run not done after {opt.timeout_s:.0f} s:\n{coord.tail()}")
-            time.sleep(0.01)
-        if coord.poll() != 0:
-            raise RunFailed(f"coordinator exited with {coord.poll()}:\n{coord.tail()}")
-        end = time.monotonic() + 5.0
-        while any(p.poll() is None for p in procs) and time.monotonic() < end:
-            time.sleep(0.02)
-        counters = topo.counters()
-    except RunFailed as e:
-        raise RunFailed(f"{e}\n(logs kept in {logs})") from None
-    finally:
-        for p in procs:
-            p.stop()
-        if daemon is not None:
-            if daemon.poll() is None:
-                daemon.send_signal(signal.SIGTERM)
-            try:
-                out, _ = daemon.communicate(timeout=5)
-                stats = [ln for ln in out.splitlines() if ln.startswith("STATS ")]
-                daemon_stats = json.loads(stats[-1][6:]) if stats else {}
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.communicate()
-        topo.teardown()
-        for s, h in old.items():
-            signal.signal(s, h)
-    wall = time.perf_counter() - t0
-    summary = json.loads(summary_path.read_text())
-    if opt.logs is None:
-        shutil.rmtree(logs, ignore_errors=True)  # kept, and named, when the run failed
-    delayed = daemon_stats.get("delayed_packets", {})
-    members = {}
-    for m in topo.members.values():
-        members[m.name] = {"netns": m.ns, "addr": m.addr, "impairment": asdict(m.impairment),
-                           "counters": counters.get(m.name, {})}
-        if m.ns in delayed:
-            members[m.name]["counters"]["delayed_packets"] = delayed[m.ns]
-    total = {k: sum(c["counters"].get(k, 0) for c in members.values())
-             for k in ("loss_dropped", "partition_dropped", "tcp_retrans_segs", "tcp_timeouts", "tcp_loss_probes")}
-    summary["netns"] = {
-        "transport": proto, "world_endpoint": world_ep, "filter": filt,
-        "delay_via": delay_via if need_delay else None, "retransmit_ms": opt.retransmit_ms,
-        "rto_min_ms": opt.rto_min_ms, "hops_per_decision": HOPS_PER_DECISION, "links": members, "totals": total,
-        "world_retransmits": count_retransmits(summary).get("world", 0),
-        "retransmits": count_retransmits(summary),
-        "retransmits_total": sum(count_retransmits(summary).values()),
-        "duplicates_total": sum(sum(d.values()) for d in summary.get("duplicates", {}).values()),
-        "wall_s": round(wall, 2), "sockets": sockets}
-    return summary
-
-
-# --------------------------------------------------------------------------------------------
-# CLI
-
-def _parse_link(spec: str) -> tuple[str, dict[str, float]]:
-    name, sep, rest = spec.partition(":")
-    if not sep:
-        raise argparse.ArgumentTypeError(f"--link {spec!r}: expected NAME:key=value,... e.g. r0:delay_ms=20,loss=0.1")
-    vals = {}
-    for kv in rest.split(","):
-        k, _, v = kv.partition("=")
-        if k not in ("delay_ms", "jitter_ms", "loss"):
-            raise argparse.ArgumentTypeError(f"--link {spec!r}: unknown key {k!r} (delay_ms, jitter_ms, loss)")
-        vals[k] = float(v)
-    return name, vals
-
-
-def _parse_partition(spec: str) -> tuple[str, float, float]:
-    m = re.fullmatch(r"([\w/]+)@([\d.]+)\+([\d.]+)", spec)
-    if not m:
-        raise argparse.ArgumentTypeError(f"--partition {spec!r}: expected NAME@START+DURATION, e.g. r1@1.0+2.0")
-    return m.group(1), float(m.group(2)), float(m.group(3))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m worldsim.netns", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("run", help="run the fleet over impaired namespace links; print its summary")
-    r.add_argument("--policy", default="bfs")
-    r.add_argument("--preset", default="paper")
-    r.add_argument("--episodes", type=int, default=1)
-    r.add_argument("--seed", type=int, default=1000)
-    r.add_argument("--rovers", type=int)
-    r.add_argument("--transport", choices=("tcp", "udp", "quic"), default="tcp", help="Zenoh link protocol")
-    r.add_argument("--delay-ms", type=float, default=0.0, help="egress delay of each link (one way, per hop)")
-    r.add_argument("--jitter-ms", type=float, default=0.0, help="egress delay jitter (normal, seeded; order kept)")
-    r.add_argument("--loss", type=float, default=0.0, help="egress drop probability of each link")
-    r.add_argument("--links", help="comma-separated members the above apply to: world,coord,r0,... (default all)")
-    r.add_argument("--link", action="append", default=[], type=_parse_link, metavar="NAME:key=value,...",
-                   help="override one link, e.g. r0:delay_ms=20,loss=0.1 (repeatable)")
-    r.add_argument("--partition", action="append", default=[], type=_parse_partition, metavar="NAME@START+DUR",
-                   help="drop everything on NAME's link from START s after launch for DUR s (repeatable)")
-    r.add_argument("--delay-via", choices=("auto", "netem", "nfqueue"), default="auto",
-                   help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
-    r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto")
-    r.add_argument("--retransmit-ms", type=float, help="the world's first re-send timeout, ms (its --rto-ms; "
-                   "default: the world's)")
-    r.add_argument("--rto-min-ms", type=float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
-    r.add_argument("--timeout", type=float, default=120.0, help="seconds for the whole run")
-    r.add_argument("--logs", type=Path, help="keep the process logs here")
-    r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.add_argument("--out", type=Path, help="also write the summary JSON here")
-    sub.add_parser("probe", help="say what this machine permits (JSON)")
-    sub.add_parser("cleanup", help="delete namespaces left behind by killed runs")
-    d = sub.add_parser("nfqueue", help="the delaying NFQUEUE daemon (started by `run`)")
-    d.add_argument("--queue", action="append", required=True, metavar="NETNS=DELAY_MS[:JITTER_MS]")
-    d.add_argument("--queue-num", type=int, default=0)
-    d.add_argument("--seed", type=int, default=0)
-    return p
-
-
-def print_run(s: dict[str, Any]) -> None:
-    r, nn = s["response_us"], s["netns"]
-    imp = {k: v["impairment"] for k, v in nn["links"].items()}
-    first = next(iter(imp.values()))
-    print(f"{s['n_rovers']} rovers, {s['preset']}, {s['policy']} over {nn['transport']} in namespaces "
-          f"(delay {first['delay_ms']} ms via {nn['delay_via']}, loss {first['loss']}, filter {nn['filter']}): "
-          f"success {s['success_rate']:.0%}, {s['decisions']} decisions, {s['decisions_per_s']:.1f} decisions/s")
-    if r.get("n"):
-        print(f"  response p50 {r['p50'] / 1e3:.1f} ms, p99 {r['p99'] / 1e3:.1f} ms, max {r['max'] / 1e3:.1f} ms")
-    t = nn["totals"]
-    print(f"  kernel: dropped {t['loss_dropped']} (loss) + {t['partition_dropped']} (partition); TCP retransmitted "
-          f"{t['tcp_retrans_segs']} segments ({t['tcp_timeouts']} timeouts); fleet re-sent "
-          f"{nn['retransmits_total']} messages (world {nn['world_retransmits']}), duplicates {nn['duplicates_total']}; "
-          f"{nn['wall_s']} s")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.cmd == "probe":
-        info = probe()
-        print(json.dumps(info, indent=1))
-        return EXIT_NOT_PERMITTED if info["missing"] else 0
-    if args.cmd == "cleanup":
-        print(json.dumps({"removed": cleanup_leftovers()}))
-        return 0
-    if args.cmd == "nfqueue":
-        specs = []
-        for q in args.queue:
-            ns, _, rest = q.partition("=")
-            d, _, j = rest.partition(":")
-            specs.append(DelaySpec(ns, float(d), float(j or 0)))
-        try:
-            stats = run_delay_daemon(specs, args.seed, args.queue_num)
-        except OSError as e:
-            print(f"NOT PERMITTED nfqueue: {e}", flush=True)
-            return EXIT_NOT_PERMITTED
-        print("STATS " + json.dumps(stats), flush=True)
-        return 0
-    opt = RunOptions(policy=args.policy, preset=args.preset, episodes=args.episodes, seed=args.seed,
-                     rovers=args.rovers, transport=args.transport, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
-                     loss=args.loss, links=args.links.split(",") if args.links else None,
-                     link_overrides=dict(args.link), partitions=list(args.partition), delay_via=args.delay_via,
-                     filter=args.filter, retransmit_ms=args.retransmit_ms, rto_min_ms=args.rto_min_ms,
-                     timeout_s=args.timeout, logs=args.logs)
-    try:
-        summary = run_fleet(opt)
-    except NotPermitted as e:
-        print(f"not permitted here: {e}", file=sys.stderr)
-        return EXIT_NOT_PERMITTED
-    except (RunFailed, RuntimeError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_RUN_FAILED
-    except Interrupted as e:
-        print(f"{e}: stopped, namespaces removed", file=sys.stderr)
-        return 130
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(summary, indent=1))
-    if args.json:
-        print(json.dumps(summary, indent=1))
-    else:
-        print_run(summary)
-    return 0 if summary.get("success_rate", 0) == 1.0 else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,20 +1,16 @@
 """Zenoh session setup for every fleet process: the flags Zenoh's own tools take, the
-shipped JSON5 configs, clear errors at start, liveliness, and clean shutdown.
+shipped JSON5 configs, clear errors at start, liveliness, and a clean close.
 
 Flags (as in zenoh's examples): -m/--mode, -e/--connect, -l/--listen, -c/--config,
 --cfg KEY:VALUE (VALUE is JSON5), --no-multicast-scouting. Without -c, the shipped
 config for the mode is used (`zenoh_configs/{peer,client,router}.json5`); `-c NAME`
-also accepts those names. Run `python -m worldsim.zenoh_session -l tcp/0.0.0.0:7447`
-(or `lunarfleet router`) for a router in a Python session.
+also accepts those names. The router process is `radio.router` (`lunarfleet router`).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
-import os
-import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -41,29 +37,6 @@ class SessionError(RuntimeError):
     """A Zenoh config or connection problem at start; the message says what to fix."""
 
 
-class Shutdown(Exception):
-    """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit')."""
-
-
-def install_shutdown_handlers() -> None:
-    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too."""
-    def handler(signum, _frame):
-        raise Shutdown(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
-def request_shutdown() -> None:
-    """From any thread: make the main thread raise Shutdown (as SIGTERM does)."""
-    os.kill(os.getpid(), signal.SIGTERM)
-
-
-def setup_logging(verbose: int = 0) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
-
-
 def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("zenoh")
     g.add_argument("-m", "--mode", choices=("peer", "client", "router"), help="session mode (default: the config's; peer)")
@@ -81,7 +54,7 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--run", default="default", help="run name; keys live under lunar/<run>")
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
     g.add_argument("--impair", metavar="JSON|FILE", help="link impairment of what this process sends: a JSON5 "
-                   "file or inline JSON (see worldsim/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
+                   "file or inline JSON (see radio/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
     g.add_argument("--copies", type=int, default=1, metavar="N",
                    help="send every decision-loop message N times (redundancy against loss; receivers deduplicate "
                         "by decision id)")
@@ -279,41 +252,3 @@ class Node:
             self.session.close()
         except zenoh.ZError as e:
             log.warning("%s: closing the Zenoh session: %s", self.role, e)
-
-
-def run_router(args: argparse.Namespace) -> int:
-    """A Zenoh router in a Python session, until SIGINT / SIGTERM."""
-    setup_logging(args.verbose)
-    install_shutdown_handlers()
-    args.mode = "router"
-    try:
-        conf = build_config(args, listen_default=[DEFAULT_ENDPOINT])
-        session = open_session(conf, "router")
-    except SessionError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"READY router {session.zid()} listening on {conf.get_json('listen/endpoints')}", flush=True)
-    try:
-        while True:
-            time.sleep(3600)
-    except Shutdown:
-        pass
-    session.close()
-    return 0
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("router", help="run a Zenoh router (Python session in router mode) for multi-host fleets",
-                       description=run_router.__doc__)
-    add_zenoh_args(p)
-    p.set_defaults(func=run_router)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m worldsim.zenoh_session", description=run_router.__doc__)
-    add_zenoh_args(p)
-    return run_router(p.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

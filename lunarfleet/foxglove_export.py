@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from radio.recorder import Recording
 from worldsim.engine import Action, Event
-from worldsim.recorder import Recording
 
 COLORS = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74), (1.0, 0.5, 0.05),
           (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]

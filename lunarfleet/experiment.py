@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policies.registry import known_policies
-from worldsim.impairment import ImpairmentError, LinkSpec, parse_duration
+from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from worldsim.server import summarize_us
 
 HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
@@ -88,7 +88,7 @@ def shards(k: int, parallel: int, seed: int, most: int) -> list[tuple[int, int]]
 
 
 def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "coordinator.cli", "launch", "--policy", args.policy, "--preset", args.preset,
+    cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", args.policy, "--preset", args.preset,
            "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--impair-seed", str(args.impair_seed),
            "--timeout", str(args.timeout), "--start-timeout", "300",  # fleets start side by side: slow on few cores
            *point.flags(), *args.launch_arg]
@@ -301,7 +301,7 @@ def run(args: argparse.Namespace) -> int:
             rows.append(combine(point, parts))
             for err in rows[-1]["fleet_errors"]:
                 tqdm.write(f"{point.label}: {err[-600:]}")
-    meta = {"command": shlex.join(["lunarfleet", *sys.argv[1:]]),  # also when run as python -m coordinator.cli
+    meta = {"command": shlex.join(["lunarfleet", *sys.argv[1:]]),  # also when run as python -m lunarfleet.cli
             "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,
             "parallel": args.parallel, "impair_seed": args.impair_seed, "hops": HOPS,
             "wall_s": round(time.perf_counter() - t0, 1), "cpu_count": os.cpu_count()}

@@ -39,10 +39,10 @@ from pathlib import Path
 from typing import Any
 
 from policies.registry import known_policies
+from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
+from radio.session import CONFIG_DIR
 from worldsim.config import PRESETS
-from worldsim.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
 from worldsim.server import run_config
-from worldsim.zenoh_session import CONFIG_DIR
 
 PR_SET_PDEATHSIG = 1
 
@@ -161,8 +161,8 @@ def check_recording(path: Path, world_sent: dict[str, int], prefix: str, impaire
     """Did the recorder keep every message the world sent? (per key expression). On impaired
     links the recorder, like any receiver, gets what the link delivered, so only the world's
     unimpaired keys (events, starts, maps, results) are checked then."""
-    from worldsim.recorder import read_recording
-    from worldsim.wire import Keys
+    from radio.recorder import read_recording
+    from radio.wire import Keys
 
     rec, keys = read_recording(path), Keys(prefix)
     counts: dict[str, int] = {}
@@ -297,7 +297,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     fleet = Fleet()
     router = None
     if args.topology == "router":
-        router = Child("router", py + ["worldsim.zenoh_session"] + secure("acl_router.json5") +
+        router = Child("router", py + ["radio.router"] + secure("acl_router.json5") +
                        ["-l", endpoint, "--prefix", prefix], logs / "router.log")
     world_argv = py + ["worldsim.server"] + common + rto + world_net
     if args.max_decisions:
@@ -309,7 +309,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
                 "impairment": impairment.describe(), "copies": args.copies,
                 "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
-        fleet.children.append(Child("recorder", py + ["worldsim.recorder", str(args.record), "--meta", json.dumps(meta),
+        fleet.children.append(Child("recorder", py + ["radio.recorder", str(args.record), "--meta", json.dumps(meta),
                                                       "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
     for i in range(n_rovers):
         hold = ["--hold-s", str(args.hold_s)] if args.hold_s else []
@@ -402,7 +402,7 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if rc:
         if args.record and args.record.exists():
-            from worldsim.recorder import read_recording
+            from radio.recorder import read_recording
             print(read_recording(args.record).describe(), file=sys.stderr)
         return rc
 
@@ -422,7 +422,7 @@ def run(args: argparse.Namespace) -> int:
         summary["recording"] = check_recording(recordings[-1], summary["stats"].get("world", {}).get("sent", {}),
                                                prefix, impaired=impairment.active)
         if len(recordings) > 1:  # the last file misses what came before its restart; each part must read
-            from worldsim.recorder import read_recording
+            from radio.recorder import read_recording
             parts = [read_recording(p) for p in recordings]
             summary["recording"]["parts"] = [{"path": str(p), "complete": r.complete, "messages": len(r.messages),
                                               "description": r.describe()} for p, r in zip(recordings, parts)]

@@ -12,7 +12,7 @@ The mcap library cannot read a file without its footer, so `read_recording` scan
 records linearly and keeps every complete one (chunks whose CRC checks), and says
 how much of the file that covers.
 
-    python -m worldsim.recorder out/run.mcap -e tcp/127.0.0.1:7447
+    python -m radio.recorder out/run.mcap -e tcp/127.0.0.1:7447
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ import threading
 import time
 import zlib
 from collections import Counter
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -42,7 +43,8 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from . import wire
-from .zenoh_session import Node, SessionError, Shutdown, add_zenoh_args, install_shutdown_handlers, setup_logging
+from .lifecycle import Shutdown, run_process
+from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "recorder"
 MAGIC = b"\x89MCAP0\r\n"
@@ -315,12 +317,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    setup_logging(args.verbose)
-    install_shutdown_handlers()
-    node = sink = None
-    if args.nice > 0:
-        os.nice(args.nice)
-    try:
+    def work(closing: ExitStack) -> None:
+        if args.nice > 0:
+            os.nice(args.nice)
         try:
             extra = json.loads(args.meta)
         except json.JSONDecodeError as e:
@@ -328,30 +327,27 @@ def run(args: argparse.Namespace) -> int:
         if not isinstance(extra, dict):
             raise ValueError("--meta must be a JSON object")
         node = Node(args, ROLE)
+        closing.callback(node.close)
         run_meta = {"prefix": node.keys.prefix, "argv": json.dumps(sys.argv), "versions": json.dumps(versions()),
                     "zenoh_config": str(node.conf), "schema_version": str(wire.SCHEMA_VERSION),
                     "started_ns": str(time.time_ns())}
         run_meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()})
         sink = McapSink(args.output, node.keys, run_meta, args.chunk_kib * 1024, args.flush_ms / 1e3)
+        closing.callback(sink.close)
         recorder = Recorder(node, sink)
         node.announce()
         print(f"READY {ROLE}", flush=True)
         recorder.run(args.drain_ms / 1e3)
-    except (SessionError, ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except Shutdown as s:
+
+    def on_shutdown(s: Shutdown) -> int:
         log.info("finalising %s on %s", args.output, s)
-    finally:
-        if sink is not None:
-            sink.close()
-        if node is not None:
-            node.close()
-    return 0
+        return 0
+
+    return run_process(args.verbose, work, on_shutdown, errors=(SessionError, ValueError, OSError))
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m worldsim.recorder", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m radio.recorder", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     configure_parser(p)
     return run(p.parse_args(argv))

@@ -166,7 +166,7 @@ class Keys:
 
     def link_of(self, key: str) -> str | None:
         """The directed link a key travels ('world->rover/1', 'rover/1->world', ...), None for
-        the control plane; the names `worldsim.impairment` uses."""
+        the control plane; the names `radio.impairment` uses."""
         i, kind = self.rover_of(key), self.kind_of(key)
         if i is None:
             return None

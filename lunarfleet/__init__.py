@@ -1,0 +1,1 @@
+"""The console: the `lunarfleet` command (`cli.py`) and one module per operator command."""

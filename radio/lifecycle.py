@@ -1,0 +1,56 @@
+"""The one lifecycle of every fleet process (world, rover, coordinator, recorder, router):
+logging, SIGINT/SIGTERM as `Shutdown`, the process's own work, one clear error line and
+exit 2 on bad input or an unreachable session, and whatever it opened closed on every way out."""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+from collections.abc import Callable
+from contextlib import ExitStack
+
+from .session import SessionError
+
+
+class Shutdown(Exception):
+    """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit')."""
+
+
+def install_shutdown_handlers() -> None:
+    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too."""
+    def handler(signum, _frame):
+        raise Shutdown(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def request_shutdown() -> None:
+    """From any thread: make the main thread raise Shutdown (as SIGTERM does)."""
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def setup_logging(verbose: int = 0) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+
+
+def run_process(verbose: int, work: Callable[[ExitStack], int | None], on_shutdown: Callable[[Shutdown], int],
+                errors: tuple[type[Exception], ...] = (SessionError, ValueError)) -> int:
+    """Run `work(closing)` as a fleet process and return its exit code.
+
+    `work` registers what it opens on `closing` (`closing.callback(node.close)`), in the order
+    it opens them: they are closed last-opened first, whatever happens. `errors` are bad input
+    or an unusable session: one `error:` line on stderr, exit 2. A Shutdown (a signal, or the
+    run's `exit`) is the normal end of most processes: `on_shutdown` says what it means."""
+    setup_logging(verbose)
+    install_shutdown_handlers()
+    with ExitStack() as closing:
+        try:
+            return work(closing) or 0
+        except errors as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except Shutdown as s:
+            return on_shutdown(s)

@@ -1,0 +1,102 @@
+"""The house rules of the layout (SPEC §1, docs/architecture.md): dependencies point one way,
+`worldsim ← policies ← coordinator` and `radio ← worldsim.server, rover_agent, coordinator,
+lunarfleet`. Read from every module's imports (lazy ones inside functions included), so a
+violation fails here before it is a tangle."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("worldsim", "radio", "policies", "coordinator", "rover_agent", "lunarfleet")
+
+# package (or module) -> the top-level names it must not import; the most specific entry applies
+FORBIDDEN: dict[str, set[str]] = {
+    "radio": {"worldsim", "policies", "coordinator", "rover_agent", "lunarfleet"},
+    "worldsim": {"radio", "zenoh", "policies", "coordinator", "rover_agent", "lunarfleet"},
+    "worldsim.server": {"policies", "coordinator", "rover_agent", "lunarfleet"},
+    "policies": {"radio", "zenoh", "coordinator", "rover_agent", "lunarfleet"},
+    "coordinator": {"rover_agent", "lunarfleet"},
+    "rover_agent": {"policies", "coordinator", "lunarfleet"},
+    "lunarfleet": set(),
+}
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imported(source: str, module: str, is_package: bool = False) -> set[str]:
+    """Every module `source` (the text of `module`) imports, relative imports resolved."""
+    package = module if is_package else module.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            out.add(name)
+            out.update(f"{name}.{a.name}".lstrip(".") for a in node.names)  # `from radio import wire`: radio.wire
+    return out
+
+
+def rule_for(module: str) -> set[str]:
+    parts = module.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in FORBIDDEN:
+            return FORBIDDEN[".".join(parts[:n])]
+    raise KeyError(module)
+
+
+def violations(source: str, module: str, is_package: bool = False) -> list[str]:
+    bad = rule_for(module)
+    return sorted(f"{module} imports {name}" for name in imported(source, module, is_package)
+                  if name.split(".")[0] in bad)
+
+
+def modules() -> list[tuple[str, Path]]:
+    found = [(module_name(p), p) for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))]
+    assert {m.split(".")[0] for m, _ in found} == set(PACKAGES)
+    return found
+
+
+@pytest.mark.parametrize("module,path", modules(), ids=lambda v: v if isinstance(v, str) else "")
+def test_imports_point_one_way(module: str, path: Path) -> None:
+    assert violations(path.read_text(), module, path.name == "__init__.py") == []
+
+
+@pytest.mark.parametrize("module,source,culprit", [
+    ("radio.wire", "from worldsim.config import PRESETS", "worldsim.config"),
+    ("radio.netns", "def f():\n    from worldsim import config\n", "worldsim"),  # a lazy import counts too
+    ("worldsim.engine", "from radio import wire", "radio"),
+    ("worldsim.render", "import zenoh", "zenoh"),
+    ("worldsim.apf", "from policies.base import Policy", "policies.base"),
+    ("worldsim.server", "from lunarfleet import launch", "lunarfleet"),
+    ("policies.bfs", "from ..radio import wire", "radio"),
+    ("coordinator.coordinator", "from lunarfleet.cli import main", "lunarfleet.cli"),
+    ("rover_agent.agent", "import coordinator.coordinator", "coordinator.coordinator"),
+])
+def test_the_check_catches_a_violation(module: str, source: str, culprit: str) -> None:
+    assert f"{module} imports {culprit}" in violations(source, module)
+
+
+def test_relative_imports_resolve() -> None:
+    assert "radio.session" in imported("from .session import Node", "radio.router")
+    assert "worldsim.config" in imported("from .config import preset", "worldsim", is_package=True)
+    assert "radio" in imported("from .. import radio", "policies.bfs")
+
+
+def test_old_module_paths_are_gone() -> None:
+    """No shims: the radio's and the console's modules live in one place only."""
+    for old in ("worldsim/wire.py", "worldsim/zenoh_session.py", "worldsim/reliability.py", "worldsim/impairment.py",
+                "worldsim/netns.py", "worldsim/recorder.py", "worldsim/zenoh_configs", "coordinator/cli.py",
+                "coordinator/launch.py", "coordinator/experiment.py", "coordinator/replay.py", "coordinator/demo.py",
+                "coordinator/dem_cli.py", "coordinator/foxglove_export.py"):
+        assert not (ROOT / old).exists(), old

@@ -28,7 +28,7 @@ import zenoh
 from policies.base import Policy
 from policies.registry import known_policies, load_policy
 from radio import wire
-from radio.lifecycle import Shutdown, request_shutdown, run_process
+from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, SessionError, add_zenoh_args
 from radio.wire import Limits, Msg, WireError, rover_role
@@ -438,9 +438,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("coordinator", help="run the coordinator process", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "coordinator", "run the coordinator process", __doc__, configure_parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -492,14 +490,11 @@ def run(args: argparse.Namespace) -> int:
         log.info("shutting down on %s", s)
         return 130
 
-    return run_process(args.verbose, work, on_shutdown)
+    return run_process(ROLE, args.verbose, work, on_shutdown)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m coordinator.coordinator", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
-    return run(p.parse_args(argv))
+    return main_of("python -m coordinator.coordinator", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

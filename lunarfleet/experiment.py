@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from policies.registry import known_policies
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
+from radio.lifecycle import add_subcommand
 from worldsim.server import summarize_us
 
 HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
@@ -267,9 +268,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("experiment", help="sweep link impairments through the real fleet; CSV, JSON, plots",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "experiment", "sweep link impairments through the real fleet; CSV, JSON, plots",
+                   __doc__, configure_parser)
 
 
 def run(args: argparse.Namespace) -> int:

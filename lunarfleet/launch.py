@@ -40,6 +40,7 @@ from typing import Any
 
 from policies.registry import known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
+from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR
 from worldsim.config import PRESETS
 from worldsim.server import run_config
@@ -268,9 +269,8 @@ def impairment_from_args(args: argparse.Namespace) -> ImpairmentConfig:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("launch", help="run the whole fleet (world, rovers, coordinator, recorder) as processes",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "launch", "run the whole fleet (world, rovers, coordinator, recorder) as processes",
+                   __doc__, configure_parser)
 
 
 def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int, logs: Path,

@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from radio.lifecycle import add_subcommand, main_of
 from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
 
@@ -397,9 +398,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("netns", help="run the fleet over kernel-impaired links in network namespaces (root)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "netns", "run the fleet over kernel-impaired links in network namespaces (root)", __doc__,
+                   configure_parser)
 
 
 def print_run(s: dict[str, Any]) -> None:
@@ -467,11 +467,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m lunarfleet.netns", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
-    return run(p.parse_args(argv))
+def main(argv: list[str] | None = None) -> int:
+    return main_of("python -m lunarfleet.netns", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from radio.lifecycle import Shutdown, install_shutdown_handlers
+from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import RUN_METADATA, Recording, read_recording
 from radio.session import Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
@@ -196,9 +196,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("replay", help="summarise, verify, re-publish or draw an MCAP recording",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "replay", "summarise, verify, re-publish or draw an MCAP recording", __doc__, configure_parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,8 +1,10 @@
 """The one lifecycle of every fleet process (world, rover, coordinator, recorder, router):
-logging, SIGINT/SIGTERM as `Shutdown`, the process's own work, one clear error line and
-exit 2 on bad input or an unreachable session, and whatever it opened closed on every way out."""
+its command line (`lunarfleet NAME` or `python -m MODULE`, the same flags), logging,
+SIGINT/SIGTERM as `Shutdown`, the process's own work, one clear error line and exit 2 on bad
+input or an unreachable session, and whatever it opened closed on every way out."""
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import signal
@@ -11,6 +13,8 @@ from collections.abc import Callable
 from contextlib import ExitStack
 
 from .session import SessionError
+
+log = logging.getLogger("lunarfleet.lifecycle")
 
 
 class Shutdown(Exception):
@@ -36,14 +40,30 @@ def setup_logging(verbose: int = 0) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
 
 
-def run_process(verbose: int, work: Callable[[ExitStack], int | None], on_shutdown: Callable[[Shutdown], int],
+def add_subcommand(sub: argparse._SubParsersAction, name: str, help: str, doc: str | None,
+                   configure: Callable[[argparse.ArgumentParser], None]) -> None:
+    """`lunarfleet NAME`: `configure` adds the flags and sets `func`."""
+    configure(sub.add_parser(name, help=help, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter))
+
+
+def main_of(prog: str, doc: str | None, configure: Callable[[argparse.ArgumentParser], None],
+            argv: list[str] | None = None) -> int:
+    """`python -m MODULE` (what the launchers spawn): the same command as `lunarfleet NAME`."""
+    p = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    configure(p)
+    args = p.parse_args(argv)
+    return args.func(args)
+
+
+def run_process(role: str, verbose: int, work: Callable[[ExitStack], int | None],
+                on_shutdown: Callable[[Shutdown], int] | None = None,
                 errors: tuple[type[Exception], ...] = (SessionError, ValueError)) -> int:
-    """Run `work(closing)` as a fleet process and return its exit code.
+    """Run `work(closing)` as the fleet process `role` and return its exit code.
 
     `work` registers what it opens on `closing` (`closing.callback(node.close)`), in the order
     it opens them: they are closed last-opened first, whatever happens. `errors` are bad input
     or an unusable session: one `error:` line on stderr, exit 2. A Shutdown (a signal, or the
-    run's `exit`) is the normal end of most processes: `on_shutdown` says what it means."""
+    run's `exit`) is the normal end of most processes (exit 0); `on_shutdown` says otherwise."""
     setup_logging(verbose)
     install_shutdown_handlers()
     with ExitStack() as closing:
@@ -53,4 +73,7 @@ def run_process(verbose: int, work: Callable[[ExitStack], int | None], on_shutdo
             print(f"error: {e}", file=sys.stderr)
             return 2
         except Shutdown as s:
-            return on_shutdown(s)
+            if on_shutdown is not None:
+                return on_shutdown(s)
+            log.info("%s shutting down on %s", role, s)
+            return 0

@@ -43,7 +43,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from . import wire
-from .lifecycle import Shutdown, run_process
+from .lifecycle import Shutdown, add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "recorder"
@@ -311,9 +311,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("record", help="record every message of a run to MCAP", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "record", "record every message of a run to MCAP", __doc__, configure_parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -339,18 +337,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"READY {ROLE}", flush=True)
         recorder.run(args.drain_ms / 1e3)
 
-    def on_shutdown(s: Shutdown) -> int:
-        log.info("finalising %s on %s", args.output, s)
-        return 0
-
-    return run_process(args.verbose, work, on_shutdown, errors=(SessionError, ValueError, OSError))
+    return run_process(ROLE, args.verbose, work, errors=(SessionError, ValueError, OSError))
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m radio.recorder", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
-    return run(p.parse_args(argv))
+    return main_of("python -m radio.recorder", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import sys
 import time
 from contextlib import ExitStack
 
-from .lifecycle import run_process
+from .lifecycle import add_subcommand, main_of, run_process
 from .session import DEFAULT_ENDPOINT, add_zenoh_args, build_config, open_session
 
 
@@ -25,20 +25,21 @@ def run(args: argparse.Namespace) -> int:
         while True:
             time.sleep(3600)
 
-    return run_process(args.verbose, work, on_shutdown=lambda _: 0)
+    return run_process("router", args.verbose, work)
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("router", help="run a Zenoh router (Python session in router mode) for multi-host fleets",
-                       description=run.__doc__)
+def configure_parser(p: argparse.ArgumentParser) -> None:
     add_zenoh_args(p)
     p.set_defaults(func=run)
 
 
+def register(sub: argparse._SubParsersAction) -> None:
+    add_subcommand(sub, "router", "run a Zenoh router (Python session in router mode) for multi-host fleets",
+                   __doc__, configure_parser)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m radio.router", description=run.__doc__)
-    add_zenoh_args(p)
-    return run(p.parse_args(argv))
+    return main_of("python -m radio.router", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from contextlib import ExitStack
 import zenoh
 
 from radio import wire
-from radio.lifecycle import Shutdown, request_shutdown, run_process
+from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, add_zenoh_args
 from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
@@ -197,9 +197,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("rover", help="run one rover agent process", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "rover", "run one rover agent process", __doc__, configure_parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -207,8 +205,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = run_config(args.preset, args.rovers)
         if not 0 <= args.rover < cfg.n_rovers:
             raise ValueError(f"--rover {args.rover} is invalid: the run has rovers 0..{cfg.n_rovers - 1}")
-        role = rover_role(args.rover)
-        node = Node(args, role)
+        node = Node(args, rover_role(args.rover))
         closing.callback(node.close)
         expect = ["world", "coordinator"] + (["recorder"] if args.expect_recorder else [])
         if args.hold_s <= 0:
@@ -217,18 +214,11 @@ def run(args: argparse.Namespace) -> int:
         node.announce()
         agent.run(args.start_timeout)
 
-    def on_shutdown(s: Shutdown) -> int:
-        log.info("rover %d shutting down on %s", args.rover, s)
-        return 0
-
-    return run_process(args.verbose, work, on_shutdown)
+    return run_process(rover_role(args.rover), args.verbose, work)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rover_agent.agent", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
-    return run(p.parse_args(argv))
+    return main_of("python -m rover_agent.agent", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

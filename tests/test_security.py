@@ -29,7 +29,7 @@ import zenoh
 from tests.fleet_helpers import ROOT, free_port
 from radio.wire import Keys
 
-CONFIGS = ROOT / "worldsim" / "zenoh_configs"
+CONFIGS = ROOT / "radio" / "zenoh_configs"
 SCRIPT = ROOT / "scripts" / "make_test_certs.sh"
 TLS = "transport/link/tls/"
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from radio import wire
-from radio.lifecycle import Shutdown, run_process
+from radio.lifecycle import Shutdown, add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
@@ -366,9 +366,7 @@ def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("world", help="run the world server process", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
+    add_subcommand(sub, "world", "run the world server process", __doc__, configure_parser)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -391,18 +389,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"READY {ROLE}", flush=True)
         server.serve(args.start_timeout)
 
-    def on_shutdown(s: Shutdown) -> int:
-        log.info("shutting down on %s", s)
-        return 0
-
-    return run_process(args.verbose, work, on_shutdown)
+    return run_process(ROLE, args.verbose, work)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m worldsim.server", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    configure_parser(p)
-    return run(p.parse_args(argv))
+    return main_of("python -m worldsim.server", __doc__, configure_parser, argv)
 
 
 if __name__ == "__main__":

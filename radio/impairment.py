@@ -4,7 +4,7 @@ Every directed link of the decision loop — world->rover, rover->coordinator,
 coordinator->rover, rover->world, each also per rover (``world->rover/1``) — can be
 given a fixed delay, a jitter (uniform or normal), independent loss, bursty loss
 (Gilbert–Elliott), duplication and reordering. The sender's publisher applies it
-(`zenoh_session.Node.publisher`), so no process knows it is impaired and nothing
+(`radio.session.Node.publisher`), so no process knows it is impaired and nothing
 else in the code spells it. The control plane (episode start, results, counters)
 is not a radio link and is never impaired.
 

@@ -1,0 +1,54 @@
+"""The one process lifecycle (radio/lifecycle.py): every way out closes what was opened, last
+first; bad input is one `error:` line and exit 2; a Shutdown is a normal end unless the
+process says otherwise."""
+from __future__ import annotations
+
+import signal
+from contextlib import ExitStack
+
+import pytest
+
+from radio.lifecycle import Shutdown, run_process
+from radio.session import SessionError
+
+
+@pytest.fixture(autouse=True)
+def _restore_signals():
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in old.items():
+        signal.signal(s, h)
+
+
+def _work(closed: list[str], end: BaseException | int | None):
+    def work(closing: ExitStack) -> int | None:
+        closing.callback(closed.append, "node")
+        closing.callback(closed.append, "sink")
+        if isinstance(end, BaseException):
+            raise end
+        return end
+    return work
+
+
+@pytest.mark.parametrize("end,code", [(None, 0), (3, 3), (Shutdown("SIGTERM"), 0), (ValueError("--x 1 is invalid"), 2),
+                                      (SessionError("cannot open"), 2)])
+def test_every_way_out_closes_last_opened_first(end, code, capsys) -> None:
+    closed: list[str] = []
+    assert run_process("world", 0, _work(closed, end)) == code
+    assert closed == ["sink", "node"]
+    err = capsys.readouterr().err
+    assert err == (f"error: {end}\n" if code == 2 else "")
+
+
+def test_a_process_may_say_what_a_shutdown_means() -> None:
+    closed: list[str] = []
+    assert run_process("coordinator", 0, _work(closed, Shutdown("exit")), on_shutdown=lambda s: 130) == 130
+    assert closed == ["sink", "node"]
+
+
+def test_an_error_outside_the_listed_ones_is_not_swallowed() -> None:
+    closed: list[str] = []
+    with pytest.raises(OSError):
+        run_process("world", 0, _work(closed, OSError("disk full")))
+    assert closed == ["sink", "node"]
+    assert run_process("recorder", 0, _work([], OSError("disk full")), errors=(OSError,)) == 2

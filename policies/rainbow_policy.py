@@ -108,7 +108,8 @@ class RainbowPolicy:
 
     def episode_stats(self) -> dict[str, int]:
         """How often the stall breaker fired this episode, and how often it changed the network's action."""
-        return {"stall_fires": self.stall_fires, "stall_changed": self.stall_overrides} if self.tracker else {}
+        return ({"stall_fires": self.stall_fires, "stall_changed": self.stall_overrides}
+                if self.tracker is not None and self.stall_limit else {})
 
     def q_values(self, feats: np.ndarray) -> np.ndarray:
         """Expected Q per action. At batch 1 the first layer reads only the rows of its

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,10 @@ from .evaluate import PAPER_TABLE6, format_table
 
 RESULTS = Path("docs/results")
 PAPER_EXP = "paper_experiment"
-SHAPINGS = ("paper", "none", "potential")  # the paper's configuration, its ablation, and ours
+# run kinds: the paper's configuration, its no-shaping ablation, our potential shaping, and the paper's
+# configuration with Rainbow's noisy nets instead of epsilon-greedy; each with the flags it adds
+SHAPINGS = {"paper": "--shaping paper", "none": "--shaping none", "potential": "--shaping potential",
+            "paper-noisy": "--shaping paper --exploration noisy --noisy-sigma0 0.5"}
 HANDWRITTEN = ("apf-descent", "window-planner", "belief-greedy")
 
 
@@ -142,9 +146,50 @@ def _runs(d: Path) -> dict[str, dict[int, dict]]:
 
 
 def _best_row(log: dict[str, np.ndarray]) -> int:
-    """The evaluation the trainer kept as best.pt: highest selection success, then shortest path."""
-    key = [(s, -pl if s > 0 else 0.0) for s, pl in zip(log["eval_success"], log["eval_path_length"])]
-    return max(range(len(key)), key=lambda k: (key[k], -k))
+    """The first evaluation with the run's highest selection success."""
+    return int(np.argmax(log["eval_success"]))
+
+
+def failure_anatomy(e: dict) -> dict[str, float]:
+    """Where the failed episodes of an evaluation stood: replayed from their recorded actions.
+
+    collected / arrived: share of rovers (over failed episodes) that took their material / reached
+    the zone with it; looping: share of rovers that visited at most 2 distinct cells in the
+    episode's last 100 decisions (oscillating or standing). For a Rainbow checkpoint also, in reward
+    units on every 10th decision: the median gap between its best and second-best move's expected Q,
+    and the median |Q| of its best move — how small the preferences it learned are."""
+    from worldsim.config import preset
+    from worldsim.engine import World
+    from worldsim.maps import generate
+
+    cfg = preset(e.get("preset", "paper"))
+    failed = [r for r in e["episodes"] if not r["success"]]
+    if not failed:
+        return {}
+    net = None
+    if str(e.get("policy_arg", e["policy"])).endswith(".pt"):
+        from .rainbow_policy import RainbowPolicy
+        net = RainbowPolicy(e.get("policy_arg", e["policy"]))
+        scale = net.meta["rainbow_config"]["reward_scale"]
+    gaps, values = [], []
+    collected = arrived = looping = 0
+    for r in failed:
+        w = World(cfg, generate(cfg, r["seed"]))
+        for k, a in enumerate(r["actions"]):
+            if net is not None and k % 10 == 0:
+                q = np.sort(net.q_values(w.observe()[None].astype(np.float32))[0, :4])[::-1] / scale
+                gaps.append(q[0] - q[1])
+                values.append(abs(q[0]))
+            w.step(a)
+        tail = np.array(w.trajectory[-100:])  # (T, N, 2)
+        collected += int(w.carrying.sum())
+        arrived += int(w.arrived.sum())
+        looping += sum(len({tuple(p) for p in tail[:, i]}) <= 2 for i in range(cfg.n_rovers))
+    n = len(failed) * cfg.n_rovers
+    out = {"failed": len(failed), "collected": collected / n, "arrived": arrived / n, "looping": looping / n}
+    if gaps:
+        out.update(q_gap=float(np.median(gaps)), q_abs=float(np.median(values)))
+    return out
 
 
 def paper_curves(runs: dict, out: Path) -> str | None:
@@ -165,12 +210,16 @@ def paper_curves(runs: dict, out: Path) -> str | None:
         x = logs[0]["decisions"][:n]
         for ax, (key, title) in zip(axes.flat, panels):
             ys = np.stack([g[key][:n] for g in logs])
-            ax.plot(x, np.nanmean(ys, axis=0), color=f"C{k}", label=f"{shaping} shaping ({len(logs)} seeds)")
-            if len(logs) > 1:
-                ax.fill_between(x, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=f"C{k}", alpha=0.2)
+            with warnings.catch_warnings():  # evaluations before the first finished episode have no reward yet
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ax.plot(x, np.nanmean(ys, axis=0), color=f"C{k}", label=f"{shaping} ({len(logs)} seed{'s' * (len(logs) > 1)})")
+                if len(logs) > 1:
+                    ax.fill_between(x, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=f"C{k}", alpha=0.2)
             ax.set_title(title)
             ax.set_xlabel("decisions")
             ax.grid(alpha=0.3)
+    axes.flat[0].set_yscale("symlog", linthresh=100)  # each shaping mode pays on its own scale
+    axes.flat[0].set_title("training episode reward, own shaping, symlog (Fig. 4)")
     axes.flat[3].axhline(0.915, color="k", ls="--", lw=1, label="paper's RL, 91.5%")
     axes.flat[3].legend(fontsize=8)
     fig.tight_layout()
@@ -189,12 +238,15 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
     by = {e["policy"]: e for e in evals}
     head = ("| policy | learned? | selection success (at decisions) | validation success | path | small | near-large "
             "| mean return | agreement: " + " / ".join(HANDWRITTEN) + " |")
+    # column "selection success": the run's highest, at the first evaluation that reached it
     lines = ["## The paper's experiment at its budget", "",
              "Eq. 12 observation, the paper's own APF shaping (K_t, D_t in `worldsim/apf.py`: `APF_PAPER`), "
              "epsilon-greedy exploration, Table 3 as the start (`RainbowConfig` `PAPER_EXPERIMENT`); no guide, "
              "no demonstration loss, no stall breaker, no route hints: learned end to end. Each run's best "
              "selection checkpoint (seeds 2000–2199) played the 200 validation maps; agreement is the share of "
-             "its validation decisions on which each hand-written policy picks the same action in the same state.",
+             "its validation decisions on which each hand-written policy picks the same action in the same state. "
+             "Mean return is over all 200 episodes in the evaluation world's reward (task rewards plus `paper` "
+             "shaping), the same for every row.",
              "", head, "|---" * 9 + "|"]
 
     def fmt(e: dict | None) -> list[str]:
@@ -211,14 +263,26 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
             b = _best_row(log)
             agree = " / ".join(f"{100 * e['agreement'][h]['rate']:.1f}%" if e and h in e.get("agreement", {}) else "—"
                                for h in HANDWRITTEN)
-            lines.append(f"| Rainbow, {shaping} shaping, seed {seed} | end to end | {100 * log['eval_success'][b]:.1f}% "
+            lines.append(f"| Rainbow, `{SHAPINGS[shaping]}`, seed {seed} | end to end | {100 * log['eval_success'][b]:.1f}% "
                          f"({int(log['decisions'][b]):,}) | " + " | ".join(fmt(e)) + f" | {agree} |")
     for h in HANDWRITTEN:
         lines.append(f"| `{h}` | hand-written | — | " + " | ".join(fmt(by.get(h))) + " | — |")
-    lines += ["| paper's RL (Table 6) | — | — | 91.5% | 50.68 | 4.96 | 19.47 | — | — |", "", "Commands:", ""]
+    lines += ["| paper's RL (Table 6) | — | — | 91.5% | 50.68 | 4.96 | 19.47 | — | — |", "",
+              "Where the failed validation episodes stood (replayed; share of rovers): took its material / reached "
+              "the zone with it / looped on at most 2 cells over the last 100 decisions; and, for the network, how much "
+              "it prefers its chosen move (median gap to the next-best move) against the size of its values.", ""]
+    for shaping in (s for s in SHAPINGS if s in runs):
+        for seed, r in sorted(runs[shaping].items()):
+            fa = failure_anatomy(r["eval"]) if r["eval"] else {}
+            if fa:
+                q = (f"; best-vs-second move gap {fa['q_gap']:.2f} reward units against |Q| {fa['q_abs']:.0f}"
+                     if "q_gap" in fa else "")
+                lines.append(f"- {shaping}, seed {seed}: {fa['failed']} failed; collected {100 * fa['collected']:.0f}%, "
+                             f"arrived {100 * fa['arrived']:.0f}%, looping {100 * fa['looping']:.0f}%{q}")
+    lines += ["", "Commands:", ""]
     for shaping in (s for s in SHAPINGS if s in runs):
         for seed in sorted(runs[shaping]):
-            lines.append(f"- `lunarfleet train --base paper-experiment --shaping {shaping} --seed {seed} "
+            lines.append(f"- `lunarfleet train --base paper-experiment {SHAPINGS[shaping]} --seed {seed} "
                          f"--out runs/paper-{shaping}-s{seed}`, then `lunarfleet eval --policy "
                          f"{d}/{PAPER_EXP}/checkpoints/{shaping}_s{seed}.pt --agree-with {','.join(HANDWRITTEN)} "
                          f"--json {d}/{PAPER_EXP}/eval_{shaping}_s{seed}.json`")

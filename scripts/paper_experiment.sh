@@ -5,18 +5,24 @@
 # checkpoint, evaluates it on the 200 validation maps with its agreement to the hand-written
 # policies, then regenerates docs/results.md. About 20 minutes per pair of runs here.
 #
-#   scripts/paper_experiment.sh                 # all runs: paper x3, none x3, potential x1
+#   scripts/paper_experiment.sh                 # all runs: paper x3, none x3, potential x1, paper-noisy x1
 #   RUNS="paper:1 none:1" scripts/paper_experiment.sh
+# A kind is a shaping mode, or paper-noisy: the paper's configuration with Rainbow's noisy nets
+# (sigma0 0.5) instead of epsilon-greedy.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LF=${LF:-.venv/bin/lunarfleet}
-RUNS=${RUNS:-"paper:1 paper:2 paper:3 none:1 none:2 none:3 potential:1"}
+RUNS=${RUNS:-"paper:1 paper:2 paper:3 none:1 none:2 none:3 potential:1 paper-noisy:1"}
 OUT=docs/results/paper_experiment
 AGREE=apf-descent,window-planner,belief-greedy
 mkdir -p "$OUT/checkpoints" runs
 
-train() {  # shaping seed
-  OMP_NUM_THREADS=1 "$LF" train --base paper-experiment --shaping "$1" --seed "$2" --out "runs/paper-$1-s$2" \
+train() {  # kind seed
+  case "$1" in
+    paper-noisy) flags=(--shaping paper --exploration noisy --noisy-sigma0 0.5) ;;
+    *) flags=(--shaping "$1") ;;
+  esac
+  OMP_NUM_THREADS=1 "$LF" train --base paper-experiment "${flags[@]}" --seed "$2" --out "runs/paper-$1-s$2" \
     --no-progress > "runs/paper-$1-s$2.log" 2>&1
 }
 

@@ -97,6 +97,13 @@ def evaluate_agent(agent: Agent, cfg: RainbowConfig, seeds) -> dict:
             "return": float(np.mean([m.total_reward for m in ms]))}
 
 
+def selection_key(ev: dict) -> tuple[float, float]:
+    """Which selection evaluation is best: success first, then the shorter path, or, while nothing
+    succeeds, the higher mean return (so a run that never succeeds keeps its most trained-looking
+    checkpoint, not its first)."""
+    return ev["success"], (-ev["path_length"] if ev["success"] > 0 else ev["return"] - 1e9)
+
+
 def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
           command: str = "") -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -129,7 +136,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
                       "eval_success", "eval_path_length", "eval_small", "eval_near_large", "eval_return", "epsilon", "updates"])
     recent = deque(maxlen=200)
     episodes, stats = 0, {"loss": float("nan"), "q": float("nan")}
-    best = (-1.0, float("inf"))
+    best, best_key = (-1.0, float("inf")), None
     first_95 = None
     t0 = time.perf_counter()
     eval_s, learn_t0, learn_d0, learn_u0 = 0.0, None, 0, 0  # speed is measured while learning, evaluations excluded
@@ -205,9 +212,9 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
             log_file.flush()
             if first_95 is None and ev["success"] >= 0.95:
                 first_95 = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1)}
-            key = (ev["success"], -ev["path_length"] if ev["success"] > 0 else 0.0)
-            if key > (best[0], -best[1] if best[0] > 0 else 0.0):
-                best = (ev["success"], ev["path_length"])
+            key = selection_key(ev)
+            if best_key is None or key > best_key:
+                best, best_key = (ev["success"], ev["path_length"]), key
                 save("best.pt", {"selection": ev, "first_95": first_95})
             save("last.pt", {"selection": ev, "first_95": first_95})
             tqdm.write(f"[{decisions:>9,d}] selection success {ev['success']:.3f} path {ev['path_length']:.1f} "

@@ -28,7 +28,7 @@ from . import checkpoint
 from .belief import BeliefTracker
 from .belief_greedy import greedy_actions, slot_starts
 from .rainbow import PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
-from .vec import BatchVecWorlds, ScalarVecWorlds
+from .vec import BatchVecWorlds, ScalarVecWorlds, check_pool
 
 BASES = {"tuned": RainbowConfig(), "paper": PAPER, "paper-experiment": PAPER_EXPERIMENT}
 
@@ -272,6 +272,8 @@ def run(args: argparse.Namespace) -> int:
         changes["hidden"] = tuple(changes["hidden"])
     try:
         cfg = RainbowConfig(**{**base.to_dict(), "hidden": tuple(base.hidden), **changes})
+        if cfg.engine == "batch":
+            check_pool(world_config(cfg), cfg.n_train_maps)
         world_config(cfg)
     except ValueError as e:
         print(f"lunarfleet train: {e}", file=sys.stderr)

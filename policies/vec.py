@@ -88,6 +88,24 @@ class ScalarVecWorlds:
         return VecStep(obs, rewards, term, trunc, final_obs, finished)
 
 
+POOL_BUDGET_BYTES = 4 << 30  # the batch engine's map pool: beyond this, refuse rather than exhaust the machine
+
+
+def pool_bytes(cfg: WorldConfig, n_maps: int) -> int:
+    """Memory of a MapPool of n_maps: the per-cell vision windows dominate (worldsim.batch.MapPool)."""
+    side = 2 * cfg.vision_radius + 1
+    return n_maps * cfg.height * cfg.width * (5 * side * side * 4 + 64)
+
+
+def check_pool(cfg: WorldConfig, n_maps: int) -> None:
+    """Refuse, naming the way out, a map pool that would not fit its memory budget."""
+    need = pool_bytes(cfg, n_maps)
+    if need > POOL_BUDGET_BYTES:
+        most = POOL_BUDGET_BYTES // pool_bytes(cfg, 1)
+        raise ValueError(f"{n_maps} maps would take {need / 2**30:.1f} GiB in the batch engine's map pool "
+                         f"(budget {POOL_BUDGET_BYTES / 2**30:.0f} GiB): use --n-train-maps {most} or fewer")
+
+
 class BatchVecWorlds:
     """The same interface over `worldsim.batch.BatchWorld`: one NumPy step for all envs.
 
@@ -97,6 +115,7 @@ class BatchVecWorlds:
 
     def __init__(self, cfg: WorldConfig, seeds: list[int], n_envs: int, seed: int | None, auto_reset: bool = True):
         self.seeds = np.asarray(list(seeds), dtype=np.int64)
+        check_pool(cfg, len(self.seeds))
         if not auto_reset and n_envs != len(self.seeds):
             raise ValueError("an evaluation vector plays one env per map seed")
         self.pool = MapPool.generate(cfg, self.seeds)

@@ -92,3 +92,11 @@ def test_epsilon_schedule_and_bad_settings():
         fast_tiny(engine="gpu")
     with pytest.raises(ValueError, match="precision"):
         fast_tiny(precision="fp8")
+
+
+def test_train_refuses_a_map_pool_beyond_its_memory_budget(capsys):
+    """The batch engine keeps every training map's vision windows: 20,000 maps would take 12.5 GiB."""
+    from lunarfleet.cli import main
+    assert main(["train", "--engine", "batch", "--n-train-maps", "20000", "--out", "/nonexistent/never"]) == 2
+    err = capsys.readouterr().err
+    assert "12.5 GiB" in err and "--n-train-maps" in err and "Traceback" not in err

@@ -6,6 +6,9 @@ import argparse
 import importlib
 import sys
 
+from worldsim.config import ConfigError
+from worldsim.maps import MapError
+
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
     "lunarfleet.launch",
@@ -59,7 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, MapError) as e:  # a world that cannot be: one line, not a traceback
+        print(f"lunarfleet {args.command}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

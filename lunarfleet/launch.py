@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from policies.registry import known_policies
-from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, ImpairmentError, parse_link_override
+from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR
 from worldsim.config import PRESETS
@@ -325,10 +325,13 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = run_config(args.preset, args.rovers, args.max_decisions)
-    try:
+    try:  # every bad input is refused here, before any process starts
+        cfg = run_config(args.preset, args.rovers, args.max_decisions)
         impairment = impairment_from_args(args)
-    except ImpairmentError as e:
+        for flag, value in (("--episodes", args.episodes), ("--copies", args.copies)):
+            if value < 1:
+                raise ValueError(f"{flag} {value} is invalid: must be >= 1")
+    except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)
         return 2
     n = cfg.n_rovers

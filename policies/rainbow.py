@@ -92,6 +92,9 @@ class RainbowConfig:
                               ("exploration", ("noisy", "epsilon")), ("observation", ("paper", "belief"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be one of {allowed}")
+        for name in ("n_envs", "batch_size", "total_decisions", "n_train_maps", "buffer_size", "n_step", "atoms"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be >= 1")
         if self.replay_ratio < 0 or self.torch_threads < 1 or not 0 <= self.eps_end <= self.eps_start <= 1:
             raise ValueError("replay_ratio must be >= 0, torch_threads >= 1 and 0 <= eps_end <= eps_start <= 1")
 
@@ -320,14 +323,15 @@ class NStepAccumulator:
         self.demo[slot] = False if demo is None else demo
         self.count += 1
         done = np.asarray(done, dtype=bool)
-        envs_out, start_out, len_out = [], [], []
         full = np.flatnonzero((self.count == n) & ~done)  # a whole window, bootstrapped
-        envs_out.append(full), start_out.append(np.full(len(full), t - n + 1)), len_out.append(np.full(len(full), n))
+        envs_out, start_out, len_out = [full], [np.full(len(full), t - n + 1)], [np.full(len(full), n)]
         ended = np.flatnonzero(done)  # flush every pending step, oldest first
         for j in range(n):
             e = ended[self.count[ended] > j]
             c = self.count[e]
-            envs_out.append(e), start_out.append(t - c + 1 + j), len_out.append(c - j)
+            envs_out.append(e)
+            start_out.append(t - c + 1 + j)
+            len_out.append(c - j)
         self.count[full] = n - 1
         self.count[ended] = 0
         self.t += 1
@@ -353,7 +357,6 @@ class Agent:
 
     def __post_init__(self):
         c = self.cfg
-        torch.set_num_threads(c.torch_threads)
         self.support = torch.linspace(c.v_min, c.v_max, c.atoms)
         make = lambda: RainbowNet(self.obs_size, self.n_actions, tuple(c.hidden), c.atoms, c.noisy_sigma0)
         self.online, self.target = make(), make()

@@ -40,7 +40,7 @@ class Encoder:
         self.tracker = BeliefTracker(world_cfg, n_envs) if mode == "belief" else None
 
     def __call__(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
-        return self.tracker.features(obs, env_ids) if self.tracker else obs.astype(np.float32)
+        return self.tracker.features(obs, env_ids) if self.tracker else obs.astype(np.float32, copy=False)
 
     def record(self, obs: np.ndarray, actions: np.ndarray) -> None:
         if self.tracker:
@@ -101,12 +101,13 @@ def selection_key(ev: dict) -> tuple[float, float]:
     """Which selection evaluation is best: success first, then the shorter path, or, while nothing
     succeeds, the higher mean return (so a run that never succeeds keeps its most trained-looking
     checkpoint, not its first)."""
-    return ev["success"], (-ev["path_length"] if ev["success"] > 0 else ev["return"] - 1e9)
+    return ev["success"], (-ev["path_length"] if ev["success"] > 0 else ev["return"])
 
 
 def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
           command: str = "") -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     wcfg = world_config(cfg)
@@ -155,7 +156,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     source = source_commit()
     slots = slot_starts(wcfg)
     update_credit = 0.0
-    eps = cfg.epsilon(decisions)
+    eps = 0.0  # logged; stays 0 with noisy exploration
     while decisions < cfg.total_decisions:
         actions = agent.act(feats)
         if cfg.exploration == "epsilon":
@@ -272,9 +273,9 @@ def run(args: argparse.Namespace) -> int:
         changes["hidden"] = tuple(changes["hidden"])
     try:
         cfg = RainbowConfig(**{**base.to_dict(), "hidden": tuple(base.hidden), **changes})
+        wcfg = world_config(cfg)
         if cfg.engine == "batch":
-            check_pool(world_config(cfg), cfg.n_train_maps)
-        world_config(cfg)
+            check_pool(wcfg, cfg.n_train_maps)
     except ValueError as e:
         print(f"lunarfleet train: {e}", file=sys.stderr)
         return 2

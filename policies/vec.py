@@ -6,6 +6,7 @@ return the final observation and metrics of every finished episode.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,6 +107,12 @@ def check_pool(cfg: WorldConfig, n_maps: int) -> None:
                          f"(budget {POOL_BUDGET_BYTES / 2**30:.0f} GiB): use --n-train-maps {most} or fewer")
 
 
+@functools.lru_cache(maxsize=2)
+def _map_pool(cfg: WorldConfig, seeds: tuple[int, ...]) -> MapPool:
+    """One pool per (config, seeds): training evaluates on the same selection maps every time."""
+    return MapPool.generate(cfg, seeds)
+
+
 class BatchVecWorlds:
     """The same interface over `worldsim.batch.BatchWorld`: one NumPy step for all envs.
 
@@ -118,7 +125,7 @@ class BatchVecWorlds:
         check_pool(cfg, len(self.seeds))
         if not auto_reset and n_envs != len(self.seeds):
             raise ValueError("an evaluation vector plays one env per map seed")
-        self.pool = MapPool.generate(cfg, self.seeds)
+        self.pool = _map_pool(cfg, tuple(self.seeds.tolist()))
         schedule = None if auto_reset else np.arange(len(self.seeds))
         self.world = BatchWorld(self.pool, n_envs, seed=0 if seed is None else seed, schedule=schedule)
         self.n_envs, self.auto_reset = n_envs, auto_reset

@@ -186,3 +186,17 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 2 and ("rover/1 disappeared" in out or "rover/1 exited with -9" in out), out
     assert not processes_with(f"lunar/{run}")
+
+
+@pytest.mark.parametrize("argv, says", [
+    (("launch", "--rovers", "0"), "n_rovers=0 is invalid"),
+    (("launch", "--max-decisions", "0"), "max_decisions=0 is invalid"),
+    (("launch", "--episodes", "-1"), "--episodes -1 is invalid"),
+    (("launch", "--copies", "0"), "--copies 0 is invalid"),
+    (("world-demo", "--seed", "-1"), "seed=-1 is invalid"),
+])
+def test_bad_input_gets_one_line_before_any_process_starts(argv, says):
+    from tests.fleet_helpers import run_cli
+    r = run_cli(*argv, timeout=60)
+    assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "launching" not in r.stdout

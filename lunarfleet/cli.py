@@ -43,6 +43,21 @@ FAST_SUBCOMMANDS = {
 }
 
 
+# modules that need torch (the `train` extra), and the subcommands they register
+TRAINING_MODULES = {"policies.train": ("train", "export-policy"), "policies.mappo": ("train-mappo",)}
+TRAIN_EXTRA = "pip install 'lunarfleet[train]'"
+
+
+def _needs_torch(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> None:
+    """Without torch the training subcommands still exist, and say in one line what to install."""
+    for name in names:
+        sub.add_parser(name, help=f"(needs the train extra: {TRAIN_EXTRA})")
+        _WITHOUT_TORCH.add(name)
+
+
+_WITHOUT_TORCH: set[str] = set()  # training subcommands registered as placeholders (torch missing)
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lunarfleet",
@@ -51,13 +66,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
     for mod in [only] if only else SUBCOMMAND_MODULES:
-        importlib.import_module(mod).register(sub)
+        try:
+            module = importlib.import_module(mod)
+        except ModuleNotFoundError as e:
+            if mod in TRAINING_MODULES and e.name == "torch":
+                _needs_torch(sub, TRAINING_MODULES[mod])
+                continue
+            raise
+        module.register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser(FAST_SUBCOMMANDS.get(argv[0]) if argv else None)
+    if argv and argv[0] in _WITHOUT_TORCH:
+        print(f"lunarfleet {argv[0]}: training needs torch, which is not installed: {TRAIN_EXTRA} "
+              f"(the fleet, eval and the demo run without it)", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

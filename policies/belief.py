@@ -24,11 +24,12 @@ import numpy as np
 from worldsim.config import WorldConfig
 from worldsim.observation import VISION_CHANNELS, centralized_layout, vision_side
 
+from .ego import VISIT_SCALE  # visit count k enters as min(k * VISIT_SCALE, 2), in both observations
+
 UNKNOWN = -1  # belief of a cell no rover has seen; planned through as free
 STEP_COST_FREE = 1.0
 STEP_COST_SMALL = 1.5  # a small obstacle vs a detour (swept on the validation maps, docs/results.md)
 STEP_COST_NEAR_LARGE = 0.5  # added for a cell next to a known large obstacle: the safety margin
-VISIT_SCALE = 0.25  # visit count k enters as min(k * VISIT_SCALE, 2)
 
 
 def feature_layout(cfg: WorldConfig) -> list[tuple[str, int]]:
@@ -109,15 +110,52 @@ def cost_to_go(cost: np.ndarray, goals: np.ndarray, n_goals: int) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def fold_row(o: np.ndarray, b: int, belief: np.ndarray, visits: np.ndarray, phase: np.ndarray, n: int, s: int,
+             zone_radius: int, pos: np.ndarray, mines: np.ndarray, carrying: np.ndarray, in_zone: np.ndarray) -> tuple:
+    """Decode one Eq. 12 row into pos/mines/carrying/in_zone, fold every rover's window into
+    env b's belief, restart visit counts of a rover whose task phase changed and count one
+    visit of the acting rover. Returns (acting rover, blender row, blender col, all in zone)."""
+    _, h, w = belief.shape
+    r0 = s // 2
+    vis_len = 5 * s * s
+    base = n * vis_len
+    sh, sw = max(h - 1, 1), max(w - 1, 1)
+    for j in range(n):
+        pos[j, 0] = int(np.rint(o[base + 2 * j] * sh))
+        pos[j, 1] = int(np.rint(o[base + 2 * j + 1] * sw))
+        mines[j, 0] = int(np.rint(o[base + 2 * n + 2 + 2 * j] * sh))
+        mines[j, 1] = int(np.rint(o[base + 2 * n + 2 + 2 * j + 1] * sw))
+        carrying[j] = o[base + 4 * n + 2 + j] > 0.5
+    br = int(np.rint(o[base + 2 * n] * sh))
+    bc = int(np.rint(o[base + 2 * n + 1] * sw))
+    i = 0
+    for j in range(n):
+        if o[base + 5 * n + 2 + j] > 0.5:
+            i = j
+    all_in = True
+    for j in range(n):
+        in_zone[j] = abs(pos[j, 0] - br) <= zone_radius and abs(pos[j, 1] - bc) <= zone_radius
+        all_in = all_in and carrying[j] and in_zone[j]
+        for a in range(s):
+            for c in range(s):
+                if o[j * vis_len + 4 * s * s + a * s + c] < 0.5:  # on the map
+                    belief[b, pos[j, 0] + a - r0, pos[j, 1] + c - r0] = np.int8(np.rint(o[j * vis_len + a * s + c] * 2.0))
+        ph = np.int8(1 if carrying[j] else 0) + np.int8(1 if (carrying[j] and in_zone[j]) else 0)
+        if ph != phase[b, j]:
+            visits[b, j] = 0
+            phase[b, j] = ph
+    visits[b, i, pos[i, 0], pos[i, 1]] += 1
+    return i, br, bc, all_in
+
+
+@numba.njit(cache=True)
 def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: np.ndarray, phase: np.ndarray, last_action: np.ndarray,
               n: int, s: int, zone_radius: int, out: np.ndarray) -> None:
     """Fold visions into the beliefs, update visits, and write the belief observation (one pass per env)."""
     _, h, w = belief.shape
     d = obs.shape[1]
-    r0 = s // 2
     vis_len = 5 * s * s
     base = n * vis_len
-    sh, sw = max(h - 1, 1), max(w - 1, 1)
     pos = np.empty((n, 2), dtype=np.int64)
     mines = np.empty((n, 2), dtype=np.int64)
     carrying = np.empty(n, dtype=np.bool_)
@@ -129,33 +167,8 @@ def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: 
     for row in range(obs.shape[0]):
         o = obs[row]
         b = env_ids[row]
-        for j in range(n):
-            pos[j, 0] = int(np.rint(o[base + 2 * j] * sh))
-            pos[j, 1] = int(np.rint(o[base + 2 * j + 1] * sw))
-            mines[j, 0] = int(np.rint(o[base + 2 * n + 2 + 2 * j] * sh))
-            mines[j, 1] = int(np.rint(o[base + 2 * n + 2 + 2 * j + 1] * sw))
-            carrying[j] = o[base + 4 * n + 2 + j] > 0.5
-        br = int(np.rint(o[base + 2 * n] * sh))
-        bc = int(np.rint(o[base + 2 * n + 1] * sw))
-        i = 0
-        for j in range(n):
-            if o[base + 5 * n + 2 + j] > 0.5:
-                i = j
-        all_in = True
-        for j in range(n):
-            in_zone[j] = abs(pos[j, 0] - br) <= zone_radius and abs(pos[j, 1] - bc) <= zone_radius
-            all_in = all_in and carrying[j] and in_zone[j]
-            # fold rover j's window into the belief map
-            for a in range(s):
-                for c in range(s):
-                    if o[j * vis_len + 4 * s * s + a * s + c] < 0.5:  # on the map
-                        belief[b, pos[j, 0] + a - r0, pos[j, 1] + c - r0] = np.int8(np.rint(o[j * vis_len + a * s + c] * 2.0))
-            ph = np.int8(1 if carrying[j] else 0) + np.int8(1 if (carrying[j] and in_zone[j]) else 0)
-            if ph != phase[b, j]:
-                visits[b, j] = 0
-                phase[b, j] = ph
+        i, br, bc, all_in = fold_row(o, b, belief, visits, phase, n, s, zone_radius, pos, mines, carrying, in_zone)
         pr, pc = pos[i, 0], pos[i, 1]
-        visits[b, i, pr, pc] += 1
         # Eq. 12's state slots, then the acting rover's vision (the other visions live in the belief)
         ns = d - base
         for k in range(ns):

@@ -22,11 +22,10 @@ import torch.nn as nn
 from tqdm import tqdm
 
 from worldsim.config import SELECTION_SEEDS, WorldConfig, preset
-from worldsim.maps import Map
-from worldsim.observation import centralized_layout
 
 from . import checkpoint
-from .belief import BeliefTracker, feature_layout
+from .belief import BeliefTracker
+from .mappo_policy import actor_input, actor_slices
 from .vec import ScalarVecWorlds
 
 
@@ -61,30 +60,6 @@ class MappoConfig:
         d = asdict(self)
         d["hidden"] = list(self.hidden)
         return d
-
-
-def actor_slices(cfg: WorldConfig) -> np.ndarray:
-    """Indices of the belief observation an acting rover knows by itself: everything but Eq. 12's
-    state slots (other rovers' positions and carrying flags)."""
-    start, keep = 0, []
-    for name, size in feature_layout(cfg):
-        if name != "eq12_state":
-            keep.extend(range(start, start + size))
-        start += size
-    return np.array(keep)
-
-
-def actor_input(feats: np.ndarray, cfg: WorldConfig, keep: np.ndarray) -> np.ndarray:
-    """Own slots + own position and own mine (chosen by the turn one-hot) + the blender."""
-    lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
-    n = cfg.n_rovers
-    off = lay["rover_pos"].start  # the belief observation starts at Eq. 12's state slots
-    sl = {k: slice(v.start - off, v.stop - off) for k, v in lay.items() if v.start >= off}
-    rows = np.arange(len(feats))
-    turn = np.argmax(feats[:, sl["turn"]], axis=1)
-    pos = feats[:, sl["rover_pos"]].reshape(-1, n, 2)[rows, turn]
-    mine = feats[:, sl["mine_pos"]].reshape(-1, n, 2)[rows, turn]
-    return np.concatenate([feats[:, keep], pos, mine, feats[:, sl["blender_pos"]]], axis=1).astype(np.float32)
 
 
 def mlp(n_in: int, hidden, n_out: int, out_gain: float) -> nn.Sequential:
@@ -232,43 +207,6 @@ def evaluate_net(net: ActorCritic, wcfg: WorldConfig, keep: np.ndarray, seeds: l
         obs = st.obs
     ok = [results[s] for s in seeds if results[s].success]
     return {"success": len(ok) / len(seeds), "path_length": float(np.mean([m.path_length for m in ok])) if ok else float("nan")}
-
-
-class MappoPolicy:
-    """A trained MAPPO actor behind the Policy interface (greedy)."""
-
-    needs_full_map = False
-
-    def __init__(self, path: Path | str):
-        self.path = Path(path)
-        ck = checkpoint.load(self.path)
-        self.meta = ck
-        self.name = f"mappo:{self.path.name}"
-        rc = ck["rainbow_config"]
-        self.wcfg = WorldConfig.from_dict(ck["world_config"])
-        self.keep = actor_slices(self.wcfg)
-        self.net = ActorCritic(int(ck["actor_in"]), int(ck["obs_size"]), tuple(rc["hidden"]))
-        try:
-            self.net.load_state_dict(ck["state_dict"])
-        except RuntimeError as e:
-            raise checkpoint.CheckpointError(f"{self.path}: network shape mismatch: {str(e).splitlines()[0]}") from None
-        self.net.eval()
-        self.tracker: BeliefTracker | None = None
-
-    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
-        for key in ("height", "width", "n_rovers", "vision_radius", "zone_radius"):
-            if getattr(cfg, key) != getattr(self.wcfg, key):
-                raise checkpoint.CheckpointError(f"{self.path}: trained for {key}={getattr(self.wcfg, key)} but the "
-                                                 f"world has {key}={getattr(cfg, key)}")
-        self.tracker = BeliefTracker(cfg, 1)
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> int:
-        o = obs.reshape(1, -1).astype(np.float32)
-        feats = self.tracker.features(o)
-        a = int(self.net.actor(torch.from_numpy(actor_input(feats, self.wcfg, self.keep))).argmax(dim=1))
-        self.tracker.record_actions(o, np.array([a]))
-        return a
 
 
 def register(sub: argparse._SubParsersAction) -> None:

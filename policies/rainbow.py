@@ -30,7 +30,8 @@ class RainbowConfig:
     shaping_gamma: float = 1.0  # F = Phi(s') - Phi(s): with gamma < 1 a negative Phi pays (1-gamma)|Phi| per
     # step for standing still or oscillating (measured: greedy rovers oscillated); 1.0 keeps the
     # shaping potential-based for the undiscounted task and adds no such bonus
-    observation: str = "belief"  # "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief features
+    observation: str = "belief"  # "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief features;
+    # "ego": policies.ego's egocentric belief crop (memory, no planning: the end-to-end policy)
     engine: str = "scalar"  # "batch": worldsim.batch.BatchWorld (fast); "scalar": one engine.World per env
     n_envs: int = 64
     total_decisions: int = 2_000_000
@@ -89,7 +90,7 @@ class RainbowConfig:
 
     def __post_init__(self) -> None:
         for name, allowed in (("engine", ("scalar", "batch")), ("precision", ("fp32", "bf16")),
-                              ("exploration", ("noisy", "epsilon")), ("observation", ("paper", "belief"))):
+                              ("exploration", ("noisy", "epsilon")), ("observation", ("paper", "belief", "ego"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be one of {allowed}")
         for name in ("n_envs", "batch_size", "total_decisions", "n_train_maps", "buffer_size", "n_step", "atoms"):
@@ -121,6 +122,18 @@ PAPER_EXPERIMENT = RainbowConfig(**{
     "learning_starts": 20_000, "total_decisions": 5_000_000, "n_train_maps": 2000, "eval_every": 250_000,
     "eps_decay": 2_000_000})
 
+
+# The end-to-end policy (issue 11): the egocentric belief crop (memory, no planning), geodesic potential
+# shaping (the privileged signal is in the reward only), no guide and no demonstration loss, so every
+# decision part is learned. n_step = 4 = two turns of each of the 2 rovers: the bootstrap state is the
+# acting rover's own next view, not the other rover's; epsilon-greedy (pilots with noisy nets at sigma 0.1,
+# n_step 3 and 4, had no selection success by 400k decisions, epsilon-greedy 3% at 500k); the batch
+# engine's speed; [256, 256] keeps NumPy inference at batch 1 inside the 0.1 ms budget
+END_TO_END = RainbowConfig(observation="ego", shaping="potential", engine="batch", n_envs=256, batch_size=256,
+                           hidden=(256, 256), atoms=101, n_step=4, lr=2.5e-4, replay_ratio=4.0, precision="bf16",
+                           torch_threads=1, exploration="epsilon", eps_start=0.5, eps_end=0.01, eps_decay=1_000_000,
+                           guide_prob=0.0, demo_weight=0.0, total_decisions=8_000_000, n_train_maps=4000,
+                           eval_every=250_000, learning_starts=20_000)
 
 # ---------------------------------------------------------------------------------------------
 # Noisy linear layer (Fortunato et al. 2018), factorised Gaussian noise

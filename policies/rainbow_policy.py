@@ -14,16 +14,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from worldsim.config import WorldConfig
 from worldsim.maps import Map
 
 from . import checkpoint
-from .belief import VISIT_SCALE, BeliefTracker, belief_size
-from .belief_greedy import greedy_actions, slot_starts
 from .checkpoint import CheckpointError
+from .ego import VISIT_SCALE, EgoTracker, ego_size
 
 STALL_LIMIT = 4
 
@@ -31,32 +29,14 @@ STALL_LIMIT = 4
 _WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
 
 
-@numba.njit(cache=True)
 def _expected_q(v: np.ndarray, a: np.ndarray, support: np.ndarray) -> np.ndarray:
     """Dueling C51 head: softmax over atoms of v + a - mean_a(a), then the mean of the support.
-    v: (B, atoms), a: (B, A*atoms). Compiled: at batch 1 NumPy's per-call overhead dominated."""
-    b_n, atoms = v.shape
-    n_act = a.shape[1] // atoms
-    out = np.empty((b_n, n_act), dtype=np.float32)
-    mean = np.empty(atoms, dtype=np.float32)
-    for b in range(b_n):
-        for z in range(atoms):
-            acc = 0.0
-            for k in range(n_act):
-                acc += a[b, k * atoms + z]
-            mean[z] = acc / n_act
-        for k in range(n_act):
-            top = -np.inf
-            for z in range(atoms):
-                top = max(top, v[b, z] + a[b, k * atoms + z] - mean[z])
-            num = 0.0
-            den = 0.0
-            for z in range(atoms):
-                e = np.exp(v[b, z] + a[b, k * atoms + z] - mean[z] - top)
-                num += e * support[z]
-                den += e
-            out[b, k] = num / den
-    return out
+    v: (B, atoms), a: (B, A*atoms) -> (B, A)."""
+    atoms = v.shape[1]
+    a = a.reshape(len(a), -1, atoms)
+    logits = v[:, None, :] + a - a.mean(axis=1, keepdims=True)
+    e = np.exp(logits - logits.max(axis=2, keepdims=True))
+    return (e @ support) / e.sum(axis=2)
 
 
 class RainbowPolicy:
@@ -70,7 +50,7 @@ class RainbowPolicy:
         self.world = ck["world_config"]
         self.observation = ck["rainbow_config"].get("observation", "paper")
         self.name = f"rainbow:{self.path.name}" + ("" if stall_limit else ":pure")
-        sd = {k: v.numpy().astype(np.float32) for k, v in ck["state_dict"].items()}
+        sd = {k: np.asarray(v, dtype=np.float32) for k, v in ck["state_dict"].items()}
         hidden = list(ck["rainbow_config"]["hidden"])
         try:
             self.layers = [(sd[f"trunk.{2 * k}.weight"].T.copy(), sd[f"trunk.{2 * k}.bias"]) for k in range(len(hidden))]
@@ -85,31 +65,42 @@ class RainbowPolicy:
         self.n_actions = self.w_a.shape[1] // self.atoms
         rc = ck["rainbow_config"]
         self.support = np.linspace(rc["v_min"], rc["v_max"], rc["atoms"]).astype(np.float32)
-        self.tracker: BeliefTracker | None = None
+        self.tracker = None  # BeliefTracker or EgoTracker, per the checkpoint's observation
+        self.slots: dict[str, int] = {}  # belief-feature slots (the stall breaker reads them)
 
     def check_world(self, cfg: WorldConfig) -> None:
         """Refuse a world this checkpoint was not trained for, naming the mismatch."""
         for key in _WORLD_KEYS:
+            if key == "n_rovers" and self.observation == "ego":
+                continue  # the egocentric crop does not depend on the number of rovers
             if getattr(cfg, key) != self.world[key]:
                 raise CheckpointError(f"{self.path}: trained for {key}={self.world[key]} but the world has "
                                       f"{key}={getattr(cfg, key)}")
-        want = belief_size(cfg) if self.observation == "belief" else None
+        if self.observation == "belief":
+            from .belief import belief_size  # numba-compiled route hints: imported only for this observation
+            want = belief_size(cfg)
+        else:
+            want = ego_size() if self.observation == "ego" else None
         if want is not None and want != self.meta["obs_size"]:
             raise CheckpointError(f"{self.path}: obs_size {self.meta['obs_size']} does not fit this world ({want})")
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
         self.check_world(cfg)
-        if self.observation == "belief":
+        if self.observation in ("belief", "ego"):
             if self.tracker is None or self.tracker.cfg != cfg:
-                self.tracker = BeliefTracker(cfg, 1)
-                self.slots = slot_starts(cfg)
+                if self.observation == "belief":
+                    from .belief import BeliefTracker
+                    from .belief_greedy import slot_starts
+                    self.tracker, self.slots = BeliefTracker(cfg, 1), slot_starts(cfg)
+                else:
+                    self.tracker = EgoTracker(cfg, 1)
             self.tracker.reset()
         self.stall_fires = self.stall_overrides = 0
 
     def episode_stats(self) -> dict[str, int]:
         """How often the stall breaker fired this episode, and how often it changed the network's action."""
         return ({"stall_fires": self.stall_fires, "stall_changed": self.stall_overrides}
-                if self.tracker is not None and self.stall_limit else {})
+                if self.observation == "belief" and self.stall_limit else {})
 
     def q_values(self, feats: np.ndarray) -> np.ndarray:
         """Expected Q per action. At batch 1 the first layer reads only the rows of its
@@ -129,7 +120,8 @@ class RainbowPolicy:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)
         feats = self.tracker.features(o) if self.tracker is not None else o
         a = int(np.argmax(self.q_values(feats)[0]))
-        if self.tracker is not None and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
+        if self.slots and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
+            from .belief_greedy import greedy_actions
             hint = int(greedy_actions(feats, self.slots)[0])
             self.stall_fires += 1
             self.stall_overrides += hint != a

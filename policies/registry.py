@@ -28,7 +28,7 @@ def _astar() -> Policy:
 def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     def make() -> Policy:
         from .rainbow_policy import STALL_LIMIT, RainbowPolicy
-        return RainbowPolicy(SHIPPED_DIR / f"{name}.pt", stall_limit=None if pure else STALL_LIMIT)
+        return RainbowPolicy(SHIPPED_DIR / f"{name}.npz", stall_limit=None if pure else STALL_LIMIT)
     return make
 
 
@@ -40,8 +40,8 @@ def _memoryless(name: str) -> Callable[[], Policy]:
 
 
 def _mappo() -> Policy:
-    from .mappo import MappoPolicy
-    return MappoPolicy(SHIPPED_DIR / "mappo_paper.pt")
+    from .mappo_policy import MappoPolicy
+    return MappoPolicy(SHIPPED_DIR / "mappo_paper.npz")
 
 
 BUILTIN: dict[str, Callable[[], Policy]] = {
@@ -70,13 +70,13 @@ def load_policy(name_or_path: str) -> Policy:
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path]()
     p = Path(name_or_path)
-    if p.suffix in (".pt", ".pth") or p.exists():
+    if p.suffix in (".pt", ".pth", ".npz") or p.exists():
         from . import checkpoint
         ck = checkpoint.load(p)
         if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
-            from .mappo import MappoPolicy
+            from .mappo_policy import MappoPolicy
             return MappoPolicy(p)
         from .rainbow_policy import RainbowPolicy
         return RainbowPolicy(p)
     raise ValueError(f"unknown policy {name_or_path!r}: known policies are {known_policies()}, "
-                     "or give a checkpoint path (*.pt)")
+                     "or give a checkpoint path (*.npz, or a training *.pt)")

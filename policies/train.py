@@ -27,17 +27,20 @@ from worldsim.config import SELECTION_SEEDS, preset
 from . import checkpoint
 from .belief import BeliefTracker
 from .belief_greedy import greedy_actions, slot_starts
-from .rainbow import PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
+from .ego import EgoTracker
+from .rainbow import END_TO_END, PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
 from .vec import BatchVecWorlds, ScalarVecWorlds, check_pool
 
-BASES = {"tuned": RainbowConfig(), "paper": PAPER, "paper-experiment": PAPER_EXPERIMENT}
+BASES = {"tuned": RainbowConfig(), "paper": PAPER, "paper-experiment": PAPER_EXPERIMENT, "end-to-end": END_TO_END}
 
 
 class Encoder:
-    """Observation encoder of a training run: Eq. 12 as is, or with the belief features."""
+    """Observation encoder of a training run: Eq. 12 as is, with the belief's route hints, or the
+    egocentric belief crop (no planning)."""
 
     def __init__(self, world_cfg, mode: str, n_envs: int):
-        self.tracker = BeliefTracker(world_cfg, n_envs) if mode == "belief" else None
+        trackers = {"belief": BeliefTracker, "ego": EgoTracker}
+        self.tracker = trackers[mode](world_cfg, n_envs) if mode in trackers else None
 
     def __call__(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
         return self.tracker.features(obs, env_ids) if self.tracker else obs.astype(np.float32, copy=False)

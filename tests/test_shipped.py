@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from policies.evaluate import run_episode
@@ -27,7 +28,11 @@ def test_shipped_policy_reproduces_committed_episodes(name, preset_name, results
 
 
 def test_shipped_checkpoints_are_plain_weights_and_small():
-    for p in SHIPPED_DIR.glob("*.pt"):
+    shipped = sorted(SHIPPED_DIR.glob("*"))
+    assert shipped and all(p.suffix == ".npz" for p in shipped), shipped  # no pickles ship
+    for p in shipped:
         assert p.stat().st_size < 8 * 2**20, p
+        with np.load(p, allow_pickle=False) as z:  # raises on any object (pickled) member
+            assert all(z[k].dtype != object for k in z.files)
     ck = load_policy("rainbow").meta
     assert "optimizer" not in ck and ck["train"]["command"].startswith(("lunarfleet train", "/"))

@@ -1,0 +1,54 @@
+"""`pip install lunarfleet` without extras has no torch, and a fleet episode on the shipped policy
+runs there: a fresh virtual environment, the package installed from this tree, one launch."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SKIP = shutil.ignore_patterns(".git", ".venv", "runs", "out", "build", "*.egg-info", "__pycache__", ".pytest_cache",
+                              ".hypothesis", "results", "tests")
+
+IN_PROCESS = """
+import json, sys
+from policies.evaluate import run_episode
+from policies.registry import load_policy
+from worldsim.config import preset
+m = run_episode(load_policy("rainbow"), preset("paper"), 1000)
+print(json.dumps({"success": bool(m["success"]), "torch": "torch" in sys.modules, "numba": "numba" in sys.modules}))
+"""
+
+
+def test_fleet_runs_the_shipped_policy_without_torch(tmp_path):
+    src, env_dir = tmp_path / "src", tmp_path / "venv"
+    shutil.copytree(ROOT, src, ignore=SKIP)  # a copy: the build never writes into this checkout
+    venv.create(env_dir, with_pip=True)
+    py = env_dir / "bin" / "python"
+    inst = subprocess.run([str(py), "-m", "pip", "install", "-q", str(src)], capture_output=True, text=True, timeout=600)
+    if inst.returncode != 0:
+        pytest.skip(f"cannot install the package's dependencies here: {inst.stderr.strip().splitlines()[-1:]}")
+    probe = subprocess.run([str(py), "-c", "import importlib.util as u; print(u.find_spec('torch') is None)"],
+                           capture_output=True, text=True, timeout=60)
+    assert probe.stdout.strip() == "True", "installing without extras brought torch"
+
+    out = tmp_path / "demo.json"
+    run = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "launch", "--preset", "paper", "--policy", "rainbow",
+                          "--episodes", "1", "--json", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    summary = json.loads(out.read_text())
+    assert summary["success_rate"] == 1.0 and summary["episodes"][0]["metrics"]["success"], summary["episodes"][0]
+
+    inproc = subprocess.run([str(py), "-c", IN_PROCESS], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert inproc.returncode == 0, inproc.stderr[-2000:]
+    got = json.loads(inproc.stdout.strip().splitlines()[-1])
+    assert got["success"] and not got["torch"], got
+
+    train = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "train", "--seed", "1"], capture_output=True, text=True,
+                           timeout=120, cwd=tmp_path)
+    assert train.returncode == 2 and "lunarfleet[train]" in train.stderr and "Traceback" not in train.stderr

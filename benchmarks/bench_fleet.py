@@ -8,6 +8,12 @@ Every case is a `lunarfleet launch` run (real processes, real Zenoh sessions). P
   decision costs the policy ~nothing: the fleet's own overhead (transport, wire, assembly).
 - `randomwalk`: seeded random moves, for the scale runs (64x64 and 128x128 BFS in Python
   would measure the planner, not the fleet); episodes are capped at --max-decisions.
+- `rainbow` and `belief-greedy`: the shipped default policy and the hand-written follower.
+
+The same run measures the yardstick: a Zenoh round trip between two Python processes on
+loopback (ping, echo, pong, back to back; the fleet's own session settings and blocking `recv()`), so every
+response time is also given in round trips (`response_p50_round_trips`): a decision is four
+one-way hops (vision, report, command, action), two round trips at the least.
 
     python benchmarks/bench_fleet.py --out benchmarks/results/fleet.json   # a few minutes
     python benchmarks/bench_fleet.py --quick                               # smoke run
@@ -61,11 +67,69 @@ class RandomWalkPolicy:
 
 
 POLICY = {"bfs": "bfs", "playback": "benchmarks.bench_fleet:PlaybackPolicy",
-          "randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy"}
+          "randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy", "rainbow": "rainbow", "rainbow-e2e": "rainbow-e2e",
+          "belief-greedy": "belief-greedy"}
+
+_PEER = '{mode: "peer", listen: {endpoints: [%s]}, connect: {endpoints: [%s]}, scouting: {multicast: {enabled: false}}}'
+_ECHO = """
+import sys, zenoh
+s = zenoh.open(zenoh.Config.from_json5(sys.argv[1]))
+sub = s.declare_subscriber("bench/rtt/ping", zenoh.handlers.RingChannel(64))
+pub = s.declare_publisher("bench/rtt/pong", express=sys.argv[2] == "express")
+print("ready", flush=True)
+while (b := sub.recv().payload.to_bytes()) != b"stop":
+    pub.put(b)
+s.close()
+"""
+
+
+def zenoh_round_trip(pings: int = 3000, payload: int = 200, express: bool = False, gap_s: float = 0.0) -> dict:
+    """Round trips between this process and an echo process over Zenoh on loopback, in us: ring-channel
+    subscribers, blocking recv() and default publishers as the fleet's processes (express=True: Zenoh's
+    express publishers, no batching); gap_s > 0 sleeps that long before each ping, as a fleet's process
+    sleeps between its messages (on a VM an idle vCPU wakes slowly)."""
+    import socket
+
+    import zenoh
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    s = zenoh.open(zenoh.Config.from_json5(_PEER % (f'"tcp/127.0.0.1:{port}"', "")))
+    echo = subprocess.Popen([sys.executable, "-c", _ECHO, _PEER % ("", f'"tcp/127.0.0.1:{port}"'),
+                             "express" if express else "batched"], stdout=subprocess.PIPE, text=True)
+    try:
+        echo.stdout.readline()
+        pub = s.declare_publisher("bench/rtt/ping", express=express)
+        sub = s.declare_subscriber("bench/rtt/pong", zenoh.handlers.RingChannel(64))
+        data = bytes(payload)
+        deadline = time.monotonic() + 10
+        while sub.try_recv() is None:  # until the echo's routes exist
+            pub.put(data)
+            time.sleep(0.01)
+            if time.monotonic() > deadline:
+                raise RuntimeError("no echo from the round-trip process")
+        time.sleep(0.2)
+        while sub.try_recv() is not None:
+            pass
+        out = []
+        for _ in range(pings):
+            if gap_s:
+                time.sleep(gap_s)
+            t = time.perf_counter_ns()
+            pub.put(data)
+            sub.recv()
+            out.append((time.perf_counter_ns() - t) / 1000)
+        pub.put(b"stop")
+    finally:
+        echo.wait(timeout=10)
+        s.close()
+    q = np.percentile(out, [50, 90, 99])
+    return {"pings": pings, "payload_bytes": payload, "express": express, "gap_ms": gap_s * 1e3, "p50_us": round(float(q[0]), 1),
+            "p90_us": round(float(q[1]), 1), "p99_us": round(float(q[2]), 1)}
 
 
 def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str], record: bool,
-           timeout: float) -> dict:
+           timeout: float, env: dict[str, str] | None = None) -> dict:
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "s.json"
         cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--policy", POLICY[policy],
@@ -73,11 +137,13 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
         if record:
             cmd += ["--record", str(Path(d) / "r.mcap")]
         t0 = time.perf_counter()
-        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout + 120)
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout + 120,
+                           env={**os.environ, **(env or {})})
         if r.returncode != 0:
             return {"case": name, "error": (r.stdout + r.stderr)[-2000:]}
         s = json.loads(out.read_text())
     result = {"case": name, "preset": preset, "policy": policy, "n_rovers": s["n_rovers"], "record": record,
+              "env": env or {},
               "episodes": len(s["episodes"]), "success_rate": s["success_rate"], "decisions": s["decisions"],
               "decisions_per_s": s["decisions_per_s"], "response_us": s["response_us"],
               "response_parts_us": {k: {q: v.get(q) for q in ("p50", "p99")} for k, v in s["response_parts_us"].items()},
@@ -92,7 +158,8 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
 def repeated(repeats: int, *case, timeout: float) -> dict:
     """A case run `repeats` times: the first run's details, every run's headline, their medians
     (this machine is shared, so single runs vary)."""
-    runs = [launch(*case, timeout=timeout) for _ in range(repeats)]
+    *case, env = case
+    runs = [launch(*case, timeout=timeout, env=env) for _ in range(repeats)]
     ok = [r for r in runs if "error" not in r]
     if not ok:
         return runs[0]
@@ -109,30 +176,51 @@ def main() -> None:
     p.add_argument("--out", type=Path, help="also write the JSON here")
     p.add_argument("--scale-decisions", type=int, default=1500, help="decision cap of each scale episode")
     p.add_argument("--repeats", type=int, default=3, help="runs of each 2-rover paper case")
+    p.add_argument("--only", help="comma-separated case names to run (default: all)")
     args = p.parse_args()
     eps = 2 if args.quick else 20
     cases = [
-        ("paper-bfs", "paper", "bfs", eps, [], False),
-        ("paper-playback", "paper", "playback", eps, [], False),
-        ("paper-playback-recorded", "paper", "playback", eps, [], True),
-        ("paper-playback-router", "paper", "playback", eps, ["--topology", "router"], False),
+        ("paper-rainbow", "paper", "rainbow", eps, [], False, None),
+        ("paper-rainbow-e2e", "paper", "rainbow-e2e", eps, [], False, None),
+        ("paper-rainbow-e2e-spin", "paper", "rainbow-e2e", eps, ["--spin-us", "1000"], False, None),
+        ("paper-belief-greedy", "paper", "belief-greedy", eps, [], False, None),
+        ("paper-bfs", "paper", "bfs", eps, [], False, None),
+        ("paper-playback", "paper", "playback", eps, [], False, None),
+        ("paper-playback-recorded", "paper", "playback", eps, [], True, None),
+        ("paper-playback-router", "paper", "playback", eps, ["--topology", "router"], False, None),
     ]
     scale = [(2, "paper"), (16, "large16")] if args.quick else [(2, "paper"), (16, "large16"), (64, "large64")]
     cap = 300 if args.quick else args.scale_decisions
     for n, preset in scale:
-        cases.append((f"scale-{n}", preset, "randomwalk", 1, ["--max-decisions", str(cap)], False))
+        cases.append((f"scale-{n}", preset, "randomwalk", 1, ["--max-decisions", str(cap)], False, None))
+    if args.only:
+        cases = [c for c in cases if c[0] in args.only.split(",")]
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     repeats = 1 if args.quick else args.repeats
+    rtt = [zenoh_round_trip(), zenoh_round_trip(express=True)]
     results = [repeated(repeats if c[1] == "paper" and not c[0].startswith("scale") else 1, *c, timeout=900)
                for c in cases]
+    # before and after the cases: the yardstick (the fleet's settings, back to back) drifts with the machine;
+    # express publishers and a round trip after 1.5 ms idle (a fleet process's wait) beside it
+    rtt += [zenoh_round_trip(), zenoh_round_trip(express=True), zenoh_round_trip(pings=1000, gap_s=0.0015)]
+    rtt_p50 = float(np.median([r["p50_us"] for r in rtt if not r["express"] and not r["gap_ms"]]))
+    for r in results:
+        if "response_us" in r:
+            med = r.get("median_of_runs", {})
+            r["response_p50_round_trips"] = round(med.get("response_p50_us", r["response_us"]["p50"]) / rtt_p50, 2)
+            r["response_p99_round_trips"] = round(med.get("response_p99_us", r["response_us"]["p99"]) / rtt_p50, 2)
     load = os.getloadavg()
     out = {"benchmark": "fleet over Zenoh on loopback (SPEC §7)", "command": " ".join(["python"] + sys.argv),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "loadavg_1_5_15_before": [round(x, 2) for x in load_before],
                        "loadavg_1_5_15_after": [round(x, 2) for x in load],
                        "note": "shared 2-core VM: loadavg_1_5_15_before tells whether other jobs ran; the 64-rover case loads the machine by itself"},
-           "targets": {"response_p50_us": 1000, "response_p99_us": 3000, "decisions_per_s_2_rovers": 1000},
+           "targets": {"response_p50_round_trips": 3, "response_p99_round_trips": 8, "decisions_per_s_2_rovers": 1000,
+                       "coordinator_rss_mib": 120},
+           "zenoh_round_trip_us": {"runs": rtt, "p50_median": rtt_p50,
+                                   "p50_median_express": float(np.median([r["p50_us"] for r in rtt if r["express"]])),
+                                   "p50_after_1_5_ms_idle": rtt[-1]["p50_us"]},
            "wall_s": round(time.perf_counter() - t0, 1), "cases": results,
            "scale": [{"n_rovers": r.get("n_rovers"), "rover_rss_mib_mean": r.get("rss_mib", {}).get("rover_mean"),
                       "response_p50_us": r.get("response_us", {}).get("p50"),

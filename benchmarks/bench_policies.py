@@ -1,7 +1,9 @@
 """Policy benchmarks (SPEC §7), JSON out: in-process decision latency at batch 1 (p50, p99)
-of the shipped Rainbow policy (belief features + network, everything the coordinator runs
-per decision), multi-agent A* plan time per `paper` map, the BFS controller for
-reference, and the shipped checkpoint's training cost (decisions and wall time until 95%
+of the shipped Rainbow policies (features + network, everything the coordinator runs per
+decision: `rainbow`, the end-to-end `rainbow-e2e`, the guided `rainbow-guided`), the memory
+of a fresh process that loads each and plays one episode (peak RSS; the coordinator's
+share of the policy), multi-agent A* plan time per `paper` map, the BFS controller for
+reference, and the shipped checkpoints' training cost (decisions and wall time until 95%
 selection success, recorded by `lunarfleet train`).
 
     python benchmarks/bench_policies.py --out benchmarks/results/policies.json
@@ -12,6 +14,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -46,6 +50,23 @@ def decision_latency(name: str, seeds, repeats: int) -> dict:
             "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())}
 
 
+_RSS = """
+import resource, sys
+from policies.evaluate import run_episode
+from policies.registry import load_policy
+from worldsim.config import preset
+run_episode(load_policy(sys.argv[1]), preset("paper"), 1000)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "torch" in sys.modules, "numba" in sys.modules)
+"""
+
+
+def process_memory(name: str) -> dict:
+    """Peak RSS of a fresh Python process that loads the policy and plays one validation episode."""
+    r = subprocess.run([sys.executable, "-c", _RSS, name], capture_output=True, text=True, timeout=300, check=True)
+    rss, torch, numba = r.stdout.split()
+    return {"peak_rss_mib": round(float(rss), 1), "imports_torch": torch == "True", "imports_numba": numba == "True"}
+
+
 def astar_plan_time(seeds) -> dict:
     policy = load_policy("astar")
     cfg = preset("paper")
@@ -67,18 +88,18 @@ def main() -> None:
     ap.add_argument("--maps", type=int, default=200, help="validation maps to use")
     args = ap.parse_args()
     seeds = list(VALIDATION_SEEDS)[: args.maps]
-    rainbow = load_policy("rainbow")
-    train = rainbow.meta["train"]
+    shipped = ["rainbow", "rainbow-e2e", "rainbow-guided"]
     out = {
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
                     "cpus": os.cpu_count(), "threads": 1},
-        "targets": {"decision_p50_us": 100, "decision_p99_us": 300, "astar_plan_ms": 5,
+        "targets": {"decision_p50_us": 100, "decision_p99_us": 300, "peak_rss_mib": 120, "astar_plan_ms": 5,
                     "train_decisions_to_95": 2_000_000, "train_wall_s_to_95": 1800},
-        "rainbow_decision": decision_latency("rainbow", seeds[:50], 1),
+        "decision": {name: decision_latency(name, seeds[:50], 1) for name in shipped + ["belief-greedy"]},
+        "memory": {name: process_memory(name) for name in shipped + ["belief-greedy"]},
         "bfs_decision": decision_latency("bfs", seeds[:20], 1),
         "astar_plan": astar_plan_time(seeds),
-        "rainbow_training": {"first_95_selection": train.get("first_95"), "decisions": train.get("decisions"),
-                             "wall_s": train.get("wall_s"), "command": train.get("command"), "seed": train.get("seed")},
+        "training": {name: {k: load_policy(name).meta["train"].get(k) for k in ("first_95", "decisions", "wall_s",
+                                                                              "command", "seed")} for name in shipped},
     }
     text = json.dumps(out, indent=2)
     print(text)

@@ -30,13 +30,13 @@ from policies.registry import known_policies, load_policy
 from radio import wire
 from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
-from radio.session import Node, SessionError, add_zenoh_args
+from radio.session import Node, SessionError, add_zenoh_args, receive
 from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
-from worldsim.server import add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
+from worldsim.server import RESPONSE_PARTS, add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
@@ -138,6 +138,7 @@ class DecisionState:
         self.need: set[int] = set()  # rovers the world says changed with the last decision
         self.got: set[int] = set()  # rovers that reported for the pending decision
         self.last_cmd: tuple[int, int, bytes] | None = None  # (decision, rover, wire bytes) of the last command
+        self.report = (0, 0)  # the latest report's send time (ns) and one-way latency (us): timing, in cmd
         self.finished = False
 
 
@@ -274,7 +275,7 @@ class Coordinator:
         """The decision loop from decision `did` until the world reports the episode done."""
         self.decision = DecisionState(cfg, episode, did0, did)
         while not self.decision.finished:
-            sample = self.obs_sub.recv()
+            sample = receive(self.obs_sub, self.node.spin_s)
             self.on_obs(str(sample.key_expr), sample.payload.to_bytes())
         self.pending_rover = None
 
@@ -312,6 +313,7 @@ class Coordinator:
             counters.duplicates["obs"] += 1
         st.need |= set(b["updated"])
         st.obs.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
+        st.report = (msg.ts, max(0, time.time_ns() - msg.ts) // 1000)
         st.positions[i], st.carrying[i], st.blender = b["pos"], b["carrying"], b["blender"]
         st.got.add(i)
         st.known.add(i)
@@ -338,7 +340,8 @@ class Coordinator:
             action, guarded = blender_guard(action, turn, st.positions, st.carrying, st.blender, st.zone_radius)
             self.guard_overrides += guarded
         body = {"rover": turn, "action": action, "policy_us": policy_us,
-                "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded}
+                "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded,
+                "report_ns": st.report[0], "report_us": st.report[1]}
         data = wire.encode("cmd", st.did, body, ROLE)
         self.echo.due(st.did)  # the first send counts as the echo of the reports that made it
         self._send_cmd(turn, data)
@@ -396,10 +399,10 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
 
 def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
     """The run's summary: per-episode metrics, response-time percentiles and parts, throughput, drops."""
-    parts: dict[str, list[int]] = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+    parts: dict[str, list[int]] = {name: [] for name in RESPONSE_PARTS}
     for ep in episodes:
         for name in parts:
-            parts[name] += ep["response"][name]
+            parts[name] += ep["response"].get(name, [])  # a recording from before the hop split has none
     transport = [r - c for r, c in zip(parts["response_us"], parts["coord_us"])]
     decisions = sum(ep["metrics"]["decisions"] for ep in episodes)
     wall_s = sum(ep["wall_ms"] for ep in episodes) / 1e3
@@ -415,7 +418,12 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
             "response_parts_us": {"policy": summarize_us(parts["policy_us"]),
                                   "coordinator": summarize_us(parts["coord_us"]),
                                   "rover": summarize_us(parts["rover_us"]),
-                                  "transport": summarize_us(transport)},
+                                  "transport": summarize_us(transport),
+                                  # one-way, each from its sender's send time to its receiver's decode
+                                  "hop_vision": summarize_us(parts["vision_us"]),
+                                  "hop_report": summarize_us(parts["report_us"]),
+                                  "hop_cmd": summarize_us(parts["cmd_us"]),
+                                  "hop_act": summarize_us(parts["act_us"])},
             "protocol": protocol_counts(stats, decisions),
             "dropped": {role: c.get("dropped", {}) for role, c in stats.items() if c.get("dropped")},
             "duplicates": {role: c.get("duplicates", {}) for role, c in stats.items() if c.get("duplicates")},

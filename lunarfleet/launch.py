@@ -251,6 +251,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     g.add_argument("--copies", type=int, default=1, metavar="N",
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
     g.add_argument("--impair-seed", type=int, help="seed of the links' random fates (default: the file's, or 0)")
+    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                   help="every process polls its next decision-loop message for up to US microseconds before sleeping: "
+                        "lower response time for CPU (2-core VM: response p50 -25%% at 1000, benchmarks/bench_fleet.py; "
+                        "default 0)")
     p.set_defaults(func=run)
 
 
@@ -284,6 +288,8 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         common += ["--impair", impairment.to_json()]
     if args.copies > 1:
         common += ["--copies", str(args.copies)]
+    if args.spin_us:
+        common += ["--spin-us", str(args.spin_us)]
     rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
     if args.record:
         common.append("--expect-recorder")
@@ -307,7 +313,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
-                "impairment": impairment.describe(), "copies": args.copies,
+                "impairment": impairment.describe(), "copies": args.copies, "spin_us": args.spin_us,
                 "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
         fleet.children.append(Child("recorder", py + ["radio.recorder", str(args.record), "--meta", json.dumps(meta),
                                                       "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
@@ -331,6 +337,8 @@ def run(args: argparse.Namespace) -> int:
         for flag, value in (("--episodes", args.episodes), ("--copies", args.copies)):
             if value < 1:
                 raise ValueError(f"{flag} {value} is invalid: must be >= 1")
+        if not 0 <= args.spin_us <= 1e6:
+            raise ValueError(f"--spin-us {args.spin_us} is invalid: must be in [0, 1e6]")
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -456,6 +464,9 @@ def print_summary(s: dict[str, Any]) -> None:
     if r.get("n"):
         lines.append(f"  response p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "
                      f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})")
+        if parts.get("hop_vision", {}).get("n"):
+            lines.append("  one-way hops p50: " + ", ".join(f"{h} {parts['hop_' + h]['p50']:.0f} us"
+                                                         for h in ("vision", "report", "cmd", "act")))
     drops = {f"{role}:{reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
     lines.append(f"  dropped: {drops or 'none'}; blender guard overrides: {s['guard_overrides']}")
     pr = s["protocol"]

@@ -91,7 +91,10 @@ def agreement(rows: list[dict], cfg, others: list[str]) -> dict[str, dict]:
 def summarize(rows: list[dict]) -> dict:
     ok = [r for r in rows if r["success"]]
     out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0,
-           "mean_return": float(np.mean([r["total_reward"] for r in rows])) if rows else float("nan")}
+           "mean_return": float(np.mean([r["total_reward"] for r in rows])) if rows else float("nan"),
+           # Table 4 alone: potential-based shaping telescopes to -Phi(start) on a success, the same for every
+           # policy on a map, so this is the return a potential-shaped learner is ranked by
+           "mean_task_return": float(np.mean([r["task_reward"] for r in rows])) if rows else float("nan")}
     if rows and "stall_fires" in rows[0]:
         decisions = sum(len(r["actions"]) for r in rows)
         out["stall_breaker"] = {"fires": sum(r["stall_fires"] for r in rows),

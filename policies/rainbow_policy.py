@@ -29,12 +29,20 @@ STALL_LIMIT = 4
 _WORLD_KEYS = ("height", "width", "n_rovers", "vision_radius", "zone_radius")
 
 
-def _expected_q(v: np.ndarray, a: np.ndarray, support: np.ndarray) -> np.ndarray:
-    """Dueling C51 head: softmax over atoms of v + a - mean_a(a), then the mean of the support.
-    v: (B, atoms), a: (B, A*atoms) -> (B, A)."""
-    atoms = v.shape[1]
-    a = a.reshape(len(a), -1, atoms)
-    logits = v[:, None, :] + a - a.mean(axis=1, keepdims=True)
+def _dueling_logits(w_v: np.ndarray, b_v: np.ndarray, w_a: np.ndarray, b_a: np.ndarray,
+                    n_actions: int) -> tuple[np.ndarray, np.ndarray]:
+    """One matrix for both dueling heads: v + a - mean_a(a) is linear in the trunk's output, so
+    logit[k, z] = (W_v[z] + W_a[k, z] - mean_k W_a[k, z]) h + (same for the biases)."""
+    atoms = w_v.shape[1]
+    wa = w_a.reshape(-1, n_actions, atoms)
+    w = (w_v[:, None, :] + wa - wa.mean(axis=1, keepdims=True)).reshape(len(w_v), -1)
+    ba = b_a.reshape(n_actions, atoms)
+    b = (b_v[None, :] + ba - ba.mean(axis=0, keepdims=True)).reshape(-1)
+    return np.ascontiguousarray(w, dtype=np.float32), b.astype(np.float32)
+
+
+def _expected_q(logits: np.ndarray, support: np.ndarray) -> np.ndarray:
+    """C51: softmax over atoms per action, then the mean of the support. logits: (B, A, atoms) -> (B, A)."""
     e = np.exp(logits - logits.max(axis=2, keepdims=True))
     return (e @ support) / e.sum(axis=2)
 
@@ -54,15 +62,16 @@ class RainbowPolicy:
         hidden = list(ck["rainbow_config"]["hidden"])
         try:
             self.layers = [(sd[f"trunk.{2 * k}.weight"].T.copy(), sd[f"trunk.{2 * k}.bias"]) for k in range(len(hidden))]
-            self.w_v, self.b_v = sd["value.weight_mu"].T.copy(), sd["value.bias_mu"]
-            self.w_a, self.b_a = sd["advantage.weight_mu"].T.copy(), sd["advantage.bias_mu"]
+            w_v, b_v = sd["value.weight_mu"].T, sd["value.bias_mu"]
+            w_a, b_a = sd["advantage.weight_mu"].T, sd["advantage.bias_mu"]
         except KeyError as e:
             raise CheckpointError(f"{self.path}: network lacks layer {e} for hidden sizes {hidden}") from None
         if self.layers[0][0].shape[0] != ck["obs_size"]:
             raise CheckpointError(f"{self.path}: first layer takes {self.layers[0][0].shape[0]} inputs but the "
                                   f"checkpoint says obs_size={ck['obs_size']}")
-        self.atoms = self.w_v.shape[1]
-        self.n_actions = self.w_a.shape[1] // self.atoms
+        self.atoms = w_v.shape[1]
+        self.n_actions = w_a.shape[1] // self.atoms
+        self.w_head, self.b_head = _dueling_logits(w_v, b_v, w_a, b_a, self.n_actions)
         rc = ck["rainbow_config"]
         self.support = np.linspace(rc["v_min"], rc["v_max"], rc["atoms"]).astype(np.float32)
         self.tracker = None  # BeliefTracker or EgoTracker, per the checkpoint's observation
@@ -114,7 +123,7 @@ class RainbowPolicy:
             x = np.maximum(feats @ w0 + b0, 0.0)
         for w, b in rest:
             x = np.maximum(x @ w + b, 0.0)
-        return _expected_q(x @ self.w_v + self.b_v, x @ self.w_a + self.b_a, self.support)
+        return _expected_q((x @ self.w_head + self.b_head).reshape(len(x), self.n_actions, self.atoms), self.support)
 
     def act(self, obs: np.ndarray) -> int:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)

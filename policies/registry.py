@@ -48,8 +48,13 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
     "belief-greedy": _belief_greedy,
-    "rainbow": _shipped("rainbow_paper"),  # the shipped paper (2-rover) policy, with its stall breaker
+    "rainbow": _shipped("rainbow_paper"),  # the default: the guided policy below (the end-to-end one missed its targets)
+    # the guided policy: a network on belief-greedy's route hints, guided by it, with the stall breaker
+    "rainbow-guided": _shipped("rainbow_paper"),
     "rainbow-pure": _shipped("rainbow_paper", pure=True),  # the same network alone
+    # learned end to end (issue 11): the egocentric belief crop, no planner features, no stall breaker;
+    # its observation does not depend on N, so the same network plays paper3
+    "rainbow-e2e": _shipped("rainbow_paper_e2e", pure=True),
     "rainbow3": _shipped("rainbow_paper3"),
     "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
     "mappo": _mappo,

@@ -8,6 +8,9 @@ Inputs (all committed, each made by the command the report names):
       train_<shaping>_s<seed>.csv (train_log.csv of `lunarfleet train --base paper-experiment`),
       eval_<shaping>_s<seed>.json (`lunarfleet eval` of its best selection checkpoint, with --agree-with),
       notes.md (hand-written findings)
+  docs/results/end_to_end/   the end-to-end policy (`lunarfleet train --base end-to-end`, scripts/end_to_end.sh):
+      train_s<seed>.csv, eval_<policy>_<suite>.json for the policy and the hand-written baselines on the
+      validation maps, fresh maps (seeds 5000-5199) and paper3's validation maps, notes.md
 """
 from __future__ import annotations
 
@@ -192,8 +195,8 @@ def failure_anatomy(e: dict) -> dict[str, float]:
     return out
 
 
-def paper_curves(runs: dict, out: Path) -> str | None:
-    """Figs. 4-7 per shaping mode: the seeds' mean, their range shaded."""
+def paper_curves(runs: dict, out: Path, filename: str = "paper_experiment_curves.png") -> str | None:
+    """Figs. 4-7 per kind of run (shaping mode): the seeds' mean, their range shaded."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -204,7 +207,7 @@ def paper_curves(runs: dict, out: Path) -> str | None:
               ("mean_length", "training episode length, decisions (Fig. 6)"),
               ("eval_success", "greedy success, 200 selection maps (Fig. 7)")]
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
-    for k, shaping in enumerate(s for s in SHAPINGS if s in runs):
+    for k, shaping in enumerate([s for s in SHAPINGS if s in runs] + [s for s in runs if s not in SHAPINGS]):
         logs = [r["log"] for r in runs[shaping].values()]
         n = min(len(g["decisions"]) for g in logs)
         x = logs[0]["decisions"][:n]
@@ -296,6 +299,120 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
     return lines
 
 
+E2E = "end_to_end"
+E2E_SUITES = {"validation": ("paper", "validation maps (seeds 1000–1199)"),
+              "fresh": ("paper", "fresh maps (seeds 5000–5199, never used before)"),
+              "paper3": ("paper3", "`paper3` validation maps (3 rovers)")}
+E2E_BASELINES = ("window-planner", "belief-greedy")
+E2E_PAPER = {"success": 0.915, "path_length": 50.68, "small_crossings": 4.96, "near_large": 19.47}
+
+
+def waiting_moves(e: dict) -> dict[str, float]:
+    """How the successful episodes spent the decisions of rovers that had already arrived in the zone
+    (replayed from the recorded actions): moves (they count in the path) and waits, per episode.
+    Table 4 charges a wait 2 and a move 0.5, so a return-maximiser moves while it waits."""
+    from worldsim.config import preset
+    from worldsim.engine import World
+    from worldsim.maps import generate
+
+    cfg = preset(e.get("preset", "paper"))
+    ok = [r for r in e["episodes"] if r["success"]]
+    moves = waits = 0
+    for r in ok:
+        w = World(cfg, generate(cfg, r["seed"]))
+        for a in r["actions"]:
+            if w.arrived[w.turn]:
+                moves += a < 4
+                waits += a == 4
+            w.step(a)
+    n = max(len(ok), 1)
+    return {"moves": moves / n, "waits": waits / n, "path": float(np.mean([r["path_length"] for r in ok])) if ok else float("nan")}
+
+
+def end_to_end(d: Path) -> list[str]:
+    """The end-to-end policy beside the hand-written policies that see the same information, per suite,
+    with its agreement rates and the issue's targets checked."""
+    e2e = d / E2E
+    evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted(e2e.glob("eval_*.json"))}
+    if not evals:
+        return []
+    lines = ["## Learned end to end: `rainbow-e2e`", "",
+             "What decides is the network's greedy action alone: its input is the egocentric crop of the belief "
+             "map the fleet has seen (terrain, unknown, off-map, this rover's visit counts, the other rovers, its "
+             "target; `policies/ego.py`) plus the target offset, flags and the last action — memory, no planner "
+             "output: no route hints, no distances on the belief, no stall breaker, no fallback. Training "
+             "(`RainbowConfig` `END_TO_END`) used the `potential` shaping (geodesic distances: privileged, in the "
+             "reward only), epsilon-greedy exploration, no guide and no demonstration loss. The same network "
+             "plays `paper3` (its observation does not depend on the number of rovers; it never trained there).",
+             "", "Task return is Table 4 alone, over all episodes: the `potential` shaping telescopes to "
+             "−Φ(start) on a success, the same for every policy on a map, so this is the return the learner is "
+             "ranked by. Agreement: share of its decisions on which the hand-written policy picks the same action "
+             "in the same state (and episodes identical action for action).", ""]
+    head = "| suite | policy | success | path | small | near-large | task return | agreement: " + " / ".join(E2E_BASELINES) + " |"
+    for suite, (preset_name, title) in E2E_SUITES.items():
+        rows = [(name, evals.get(f"{name}_{suite}")) for name in ("rainbow-e2e",) + E2E_BASELINES]
+        if rows[0][1] is None:
+            continue
+        lines += [f"**{title}**", "", head, "|---" * 8 + "|"]
+        for name, e in rows:
+            if e is None:
+                continue
+            sm = e["summary"]
+            cell = lambda k: "—" if sm[k][0] != sm[k][0] else f"{sm[k][0]:.2f}"
+            ag = e.get("agreement", {})
+            agree = " / ".join(f"{100 * ag[h]['rate']:.1f}% ({ag[h]['episodes_identical']}/{ag[h]['episodes']})"
+                               if h in ag else "—" for h in E2E_BASELINES)
+            lines.append(f"| {suite} | `{name}` | {100 * sm['success']:.1f}% | {cell('path_length')} | "
+                         f"{cell('small_crossings')} | {cell('near_large')} | {sm['mean_task_return']:.1f} | {agree} |")
+        if preset_name == "paper":
+            lines.append(f"| {suite} | paper's RL (Table 6, validation) | 91.5% | 50.68 | 4.96 | 19.47 | — | — |")
+        lines.append("")
+    lines += ["Targets (issue 11) on the validation maps, and on every suite for success and task return:", ""]
+    for suite in E2E_SUITES:
+        e = evals.get(f"rainbow-e2e_{suite}")
+        if e is None:
+            continue
+        sm = e["summary"]
+        checks = [("success >= 99%", sm["success"] >= 0.99)]
+        if suite == "validation":
+            checks += [(f"{k} < {E2E_PAPER[k]}", sm[k][0] < E2E_PAPER[k]) for k in ("path_length", "small_crossings",
+                                                                                 "near_large")]
+        for b in E2E_BASELINES:
+            be = evals.get(f"{b}_{suite}")
+            if be is not None:
+                checks.append((f"task return >= {b}'s {be['summary']['mean_task_return']:.1f}",
+                               sm["mean_task_return"] >= be["summary"]["mean_task_return"]))
+        lines.append(f"- {suite}: " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
+    lines += ["", "Waiting in the zone (successful validation episodes, per episode): decisions of a rover that has "
+              "already arrived with its material, spent moving (counted in the path) or waiting:", ""]
+    for name in ("rainbow-e2e",) + E2E_BASELINES:
+        e = evals.get(f"{name}_validation")
+        if e is not None:
+            wm = waiting_moves(e)
+            lines.append(f"- `{name}`: {wm['moves']:.1f} moves, {wm['waits']:.1f} waits; path {wm['path']:.2f}, "
+                         f"{wm['path'] - wm['moves']:.2f} without the waiting moves")
+    runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted(e2e.glob("train_s*.csv"))}
+    lines += ["", "Training runs (selection suite, seeds 2000–2199; the best selection checkpoint is the one evaluated):", ""]
+    for seed, log in runs.items():
+        b = _best_row(log)
+        val = e2e / f"eval_seed{seed}.json"
+        v = json.loads(val.read_text())["summary"] if val.exists() else None
+        lines.append(f"- seed {seed}: best selection success {100 * log['eval_success'][b]:.1f}% at "
+                     f"{int(log['decisions'][b]):,} decisions (path {log['eval_path_length'][b]:.1f}), "
+                     f"{int(log['decisions'][-1]):,} decisions in {log['wall_s'][-1] / 60:.0f} min"
+                     + (f"; that checkpoint on the validation maps: {100 * v['success']:.1f}%, path "
+                        f"{v['path_length'][0]:.2f}, task return {v['mean_task_return']:.1f}" if v else ""))
+    lines += ["", "Commands: `scripts/end_to_end.sh` (training, export, every evaluation above).", ""]
+    notes = e2e / "notes.md"
+    if notes.exists():
+        lines += [notes.read_text(), ""]
+    name = paper_curves({"end-to-end": {seed: {"log": log} for seed, log in runs.items()}}, e2e,
+                        "end_to_end_curves.png") if runs else None
+    if name:
+        lines += [f"![End to end: training curves](results/{E2E}/{name})", ""]
+    return lines
+
+
 def agreement_table(evals: list[dict]) -> list[str]:
     """Every evaluated policy that carries agreement figures: is it its own policy or a copy?"""
     rows = [e for e in evals if e.get("agreement")]
@@ -333,6 +450,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
             parts.append(f"- `{e['policy']}`: `lunarfleet eval --policy {e['policy_arg']} --preset {preset_name} "
                          f"--suite validation --json {d}/eval_{e['policy']}.json`")
         parts.append("")
+    parts += end_to_end(d)
     parts += paper_experiment(d, evals)
     parts += agreement_table(evals)
     notes = d / "notes.md"

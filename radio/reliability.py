@@ -78,6 +78,10 @@ class Resender:
     `send()` again each time the timeout passes, counting `retransmits:<name>` in the
     counters. `hold(True)` pauses it (nobody to answer: a peer's
     liveliness is gone) without forgetting the request; `hold(False)` re-sends at once.
+
+    The hot path never wakes the thread: idle, it looks every `min_s / 2`, sooner than any
+    armed deadline, so `arm` and `answered` only take the lock (a wake-up per decision cost
+    each hop a thread switch and a GIL hand-over: benchmarks/bench_fleet.py).
     """
 
     def __init__(self, counters: Counters, name: str, initial_s: float = 0.2, min_s: float = 0.02,
@@ -90,7 +94,8 @@ class Resender:
         self._sent_at = self._deadline = 0.0
         self._tries = 0
         self._held = False
-        self._wake_at = float("inf")  # when the thread will look next (inf: when woken)
+        self._wake_at = float("inf")  # when the thread will look next
+        self.poll_s = min_s / 2  # an idle thread looks this often: arming needs no wake-up
         threading.Thread(target=self._run, name=f"resend-{name}", daemon=True).start()
 
     def arm(self, tag: Any, send: Callable[[], None]) -> None:
@@ -98,8 +103,8 @@ class Resender:
             self._tag, self._send, self._tries = tag, send, 0
             self._sent_at = time.monotonic()
             self._deadline = self._sent_at + self.rto.rto
-            if self._deadline < self._wake_at:  # else it finds this deadline when it wakes: no thread
-                self._cond.notify()  # switch per decision on the hot path
+            if self._deadline < self._wake_at:  # rare: an idle thread looks again within poll_s < min_s,
+                self._cond.notify()  # so the hot path never switches threads to arm a request
 
     def answered(self, tag: Any) -> float | None:
         """The request `tag` was answered: stop re-sending; its round trip in s (None if it
@@ -119,7 +124,9 @@ class Resender:
 
     def hold(self, held: bool) -> None:
         with self._cond:
-            if self._held and not held and self._send is not None:
+            if held == self._held:
+                return  # the coordinator confirms it every decision: no thread switch for that
+            if not held and self._send is not None:
                 self._deadline = time.monotonic()  # the peer is back: re-send now
             self._held = held
             self._cond.notify()
@@ -129,8 +136,9 @@ class Resender:
             with self._cond:
                 while self._send is None or self._held or time.monotonic() < self._deadline:
                     idle = self._send is None or self._held
-                    self._wake_at = float("inf") if idle else self._deadline
-                    self._cond.wait(None if idle else max(self._deadline - time.monotonic(), 0))
+                    now = time.monotonic()
+                    self._wake_at = now + self.poll_s if idle else self._deadline
+                    self._cond.wait(self._wake_at - now if idle else max(self._deadline - now, 0))
                 self._wake_at = float("inf")
                 send, tag = self._send, self._tag
                 self._tries += 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -58,6 +59,9 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--copies", type=int, default=1, metavar="N",
                    help="send every decision-loop message N times (redundancy against loss; receivers deduplicate "
                         "by decision id)")
+    g.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                   help="poll the decision loop's messages for up to US microseconds before sleeping: lower response "
+                        "time for CPU (a fleet on a 2-core VM: -25%% at 1000; default 0: sleep at once)")
     g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
 
 
@@ -201,6 +205,23 @@ def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
         raise SessionError(f"--impair: {e}") from None
 
 
+def receive(sub: zenoh.Subscriber, spin_s: float) -> zenoh.Sample:
+    """The next sample of a decision-loop subscriber: polled for up to spin_s (yielding the CPU
+    between polls), then waited for. A process that sleeps between messages wakes slowly on a
+    VM (a round trip after 1.5 ms idle costs ~1.5x one back to back, and the policy's first
+    matrix product ~3x: bench_fleet.py), so `--spin-us` trades CPU for response time."""
+    if spin_s > 0:
+        deadline = time.perf_counter() + spin_s
+        while True:
+            sample = sub.try_recv()
+            if sample is not None:
+                return sample
+            if time.perf_counter() > deadline:
+                break
+            os.sched_yield()
+    return sub.recv()
+
+
 class Node:
     """One fleet process on Zenoh: its session, keys, counters, liveliness token and publishers."""
 
@@ -216,6 +237,9 @@ class Node:
         self.copies = args.copies
         if self.copies < 1:
             raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
+        if not 0 <= args.spin_us <= 1e6:
+            raise SessionError(f"--spin-us {args.spin_us} is invalid: must be in [0, 1e6]")
+        self.spin_s = args.spin_us / 1e6
         self._delay_line: DelayLine | None = None
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None
@@ -227,7 +251,9 @@ class Node:
         return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity), **kw)
 
     def publisher(self, key: str) -> zenoh.Publisher | ImpairedPublisher:
-        """A publisher on key; on an impaired link, one that applies the link's fate to each put."""
+        """A publisher on key; on an impaired link, one that applies the link's fate to each put.
+        Zenoh's default batching: express publishers measured no faster here (benchmarks/results/
+        fleet.json) and let the recorder miss messages under load."""
         pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
         link = self.keys.link_of(key)
         if link is None:

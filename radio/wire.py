@@ -225,6 +225,9 @@ class F:
 _ROVER = F("int", 0, "n_rovers", doc="rover id")
 _COUNT = F("int", 0, None)
 _US = F("int", 0, None, doc="microseconds")
+# the send time (time.time_ns, the envelope's `t`) of the report that completed the decision: with the
+# world's own send time of the visions it splits the response into its four hops (one host, one clock)
+_NS = F("int", 0, None, doc="ns since the epoch")
 _STATE_FIELDS = {
     "rover": _ROVER, "episode": _COUNT, "t": F("int", 0, None, doc="decision index in the episode"),
     "turn": F("int", 0, "n_rovers", doc="rover whose turn it is"), "pos": F("cell", doc="(row, col)"),
@@ -237,9 +240,11 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "vision": _STATE_FIELDS,
     "obs": _STATE_FIELDS,
     "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
-            "guard": F("bool", doc="the blender synchroniser replaced the policy's action")},
+            "guard": F("bool", doc="the blender synchroniser replaced the policy's action"),
+            "report_ns": _NS, "report_us": F("int", 0, None, doc="the report's one-way latency, us")},
     "act": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
-            "rover_us": _US, "guard": F("bool")},
+            "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _US,
+            "cmd_us": F("int", 0, None, doc="the command's one-way latency, us")},
     "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
               "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
               "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),

@@ -28,7 +28,7 @@ import zenoh
 from radio import wire
 from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
-from radio.session import Node, add_zenoh_args
+from radio.session import Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.server import add_run_args, limits_of, run_config
 
@@ -106,12 +106,12 @@ class RoverAgent:
     def run(self, start_timeout: float) -> None:
         self.node.presence.wait_for(self.expect, start_timeout, self.node.role)
         while True:
-            sample = self.inbox.recv()
+            sample = receive(self.inbox, self.node.spin_s)
             self.on_inbox(str(sample.key_expr), sample.payload.to_bytes())
 
     def on_inbox(self, key: str, data: bytes) -> str:
         """One message on this rover's keys: a vision or a command, checked; returns what happened."""
-        t0 = time.perf_counter_ns()
+        t0, t_ns = time.perf_counter_ns(), time.time_ns()
         leaf = key.rsplit("/", 1)[-1]
         if leaf not in ("vision", "cmd"):
             self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
@@ -125,7 +125,7 @@ class RoverAgent:
         if msg.body["rover"] != self.i:
             self.counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}")
             return "rover_mismatch"
-        return self.on_vision(key, msg) if leaf == "vision" else self.on_cmd(key, msg, t0)
+        return self.on_vision(key, msg) if leaf == "vision" else self.on_cmd(key, msg, t0, t_ns)
 
     def on_vision(self, key: str, msg: wire.Msg) -> str:
         b, counters = msg.body, self.counters
@@ -154,7 +154,7 @@ class RoverAgent:
                 self.resender.clear()
         return outcome
 
-    def on_cmd(self, key: str, msg: wire.Msg, t0: int) -> str:
+    def on_cmd(self, key: str, msg: wire.Msg, t0: int, t_ns: int) -> str:
         b, counters = msg.body, self.counters
         if msg.sender != COORDINATOR:
             counters.drop(key, "not_the_coordinator", f"command from {msg.sender!r:.30}")
@@ -173,7 +173,8 @@ class RoverAgent:
             return "stale"
         self.forwarded = msg.did
         body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"]}
+                "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"], "report_ns": b["report_ns"],
+                "report_us": b["report_us"], "cmd_us": max(0, t_ns - msg.ts) // 1000}
         self.last_act = wire.encode("act", msg.did, body, self.node.role)
         self._echo_act.due(msg.did)
         self.act_pub.put(self.last_act)

@@ -102,7 +102,8 @@ def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
     """Bad messages of every sort on every key expression of the run; with valid_too, also
     well-formed ones with stale, future or foreign ids (sent only once decision 5 is past, so
     that "stale" ids are stale)."""
-    act = {"rover": 0, "action": 4, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False}
+    act = {"rover": 0, "action": 4, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False, "report_ns": 0,
+           "report_us": 0, "cmd_us": 0}
     leaves = ["vision", "obs", "cmd", "act"]
     targets = [keys.rover(i, leaf) for i in range(n_rovers) for leaf in leaves] + [keys.rover(99, "act"), keys.rover(99, "obs")]
     targets += [keys.start, keys.map, keys.event, keys.result, keys.control, keys.stats("world")]
@@ -118,7 +119,8 @@ def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
         if valid_too:
             yield keys.act(i), wire.encode("act", 0, act | {"rover": i}, f"rover/{i}")  # stale
             yield keys.cmd(i), wire.encode("cmd", 0, {"rover": i, "action": 1, "policy_us": 0, "coord_us": 0,
-                                                      "guard": False}, "coordinator")  # stale
+                                                      "guard": False, "report_ns": 0, "report_us": 0},
+                                           "coordinator")  # stale
 
 
 def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):

@@ -46,8 +46,10 @@ def valid_body(kind: str, rover: int = 0) -> dict:
              "carrying": False, "mine": world.map.mines[rover].tolist(), "blender": world.map.blender.tolist(),
              "vision": world.vision(rover).tobytes(), "updated": [0, 1], "done": 0}
     return {"vision": state, "obs": state,
-            "cmd": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "guard": False},
-            "act": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "rover_us": 5, "guard": False},
+            "cmd": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "guard": False, "report_ns": 5,
+                    "report_us": 5},
+            "act": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "rover_us": 5, "guard": False,
+                    "report_ns": 5, "report_us": 5, "cmd_us": 5},
             "control": {"op": "finish", "episode": 0, "seed": 0}}[kind]
 
 

@@ -35,13 +35,17 @@ import numpy as np
 from radio import wire
 from radio.lifecycle import Shutdown, add_subcommand, main_of, run_process
 from radio.reliability import Resender
-from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args
+from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
 
 from .config import PRESETS, WorldConfig, preset
 from .engine import World
 
 ROLE = "world"
+# what the world records per decision: the response (visions out -> act in, the world's clock), the
+# policy's and the coordinator's share, the rover's handling of the command, and the four one-way hops
+RESPONSE_PARTS = ("response_us", "policy_us", "coord_us", "rover_us", "vision_us", "report_us", "cmd_us", "act_us")
+
 log = logging.getLogger("lunarfleet.world")
 
 
@@ -105,6 +109,7 @@ class WorldServer:
         self._results: list[bytes] = []  # every finished episode's result message
         self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
         self._t_pub = 0  # when the pending decision's visions went out (ns)
+        self._t_pub_ns = 0  # the same, as time.time_ns (the clock of the messages' send times)
         self._parts: dict[str, list[int]] = {}
         self._actions: list[int] = []
 
@@ -131,7 +136,7 @@ class WorldServer:
         """Send the state decision `did` is based on to `rovers` (re-sent until answered);
         returns the publish time (ns)."""
         out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers]
-        t_pub = time.perf_counter_ns()
+        t_pub, self._t_pub_ns = time.perf_counter_ns(), time.time_ns()
         self._send_visions(out)
         self.resender.arm(did, lambda: self._send_visions(out))  # final visions too: until the next control
         return t_pub
@@ -217,7 +222,7 @@ class WorldServer:
 
     def go(self, world: World) -> None:
         """Send the first decision's visions: from now on acts are taken."""
-        self._parts = {"response_us": [], "policy_us": [], "coord_us": [], "rover_us": []}
+        self._parts = {name: [] for name in RESPONSE_PARTS}
         self._actions = []
         with self._lock:
             self._world = world
@@ -231,7 +236,7 @@ class WorldServer:
         t_start = time.perf_counter()
         self.go(world)
         while not world.done:
-            sample = self.act_sub.recv()
+            sample = receive(self.act_sub, self.node.spin_s)
             self.on_act(str(sample.key_expr), sample.payload.to_bytes())
         wall_ms = (time.perf_counter() - t_start) * 1e3
         parts = self._parts
@@ -271,6 +276,9 @@ class WorldServer:
             counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
             return "not_your_turn"
         response_us = (time.perf_counter_ns() - self._t_pub) // 1000
+        # the four hops (world -> rover -> coordinator -> rover -> world), from the senders' clocks
+        hops = {"vision_us": max(0, b["report_ns"] - self._t_pub_ns) // 1000, "report_us": b["report_us"],
+                "cmd_us": b["cmd_us"], "act_us": max(0, time.time_ns() - msg.ts) // 1000}
         self.resender.answered(did)
         with self._lock:
             old = tuple(world.positions[i].tolist())
@@ -282,6 +290,8 @@ class WorldServer:
             self._t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, done)
         for name in ("policy_us", "coord_us", "rover_us"):
             self._parts[name].append(b[name])
+        for name, us in hops.items():
+            self._parts[name].append(us)
         self._parts["response_us"].append(response_us)
         self._put("event", self.keys.event, "event", did,
                   {"episode": self._episode[0], "t": int(world.t) - 1, "rover": i, "action": b["action"],

@@ -429,6 +429,7 @@ def run(args: argparse.Namespace) -> int:
         "exit_codes": {c.role: c.rc for c in everyone if c.rc},
         "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
     summary["impairment"] = impairment.describe() | {"copies": args.copies}
+    summary["spin_us"] = args.spin_us
     if args.record:
         summary["recording"] = check_recording(recordings[-1], summary["stats"].get("world", {}).get("sent", {}),
                                                prefix, impaired=impairment.active)

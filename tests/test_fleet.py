@@ -195,6 +195,7 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     (("launch", "--max-decisions", "0"), "max_decisions=0 is invalid"),
     (("launch", "--episodes", "-1"), "--episodes -1 is invalid"),
     (("launch", "--copies", "0"), "--copies 0 is invalid"),
+    (("launch", "--spin-us", "-5"), "--spin-us -5.0 is invalid"),
     (("world-demo", "--seed", "-1"), "seed=-1 is invalid"),
 ])
 def test_bad_input_gets_one_line_before_any_process_starts(argv, says):
@@ -202,3 +203,19 @@ def test_bad_input_gets_one_line_before_any_process_starts(argv, says):
     r = run_cli(*argv, timeout=60)
     assert r.returncode == 2 and says in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "launching" not in r.stdout
+
+
+def test_spinning_fleet_decides_the_same_and_times_every_hop(tmp_path):
+    """--spin-us polls instead of sleeping: the same actions as in process, and the summary splits
+    each response into its four one-way hops (each > 0, together below the response's p99)."""
+    out = tmp_path / "s.json"
+    r = run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--episodes", "1", "--seed", "1000",
+                "--spin-us", "500", "--json", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = load_json(out)
+    ref = run_in_process(resolve_policy("bfs"), run_config("paper", None), [1000])
+    assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["spin_us"] == 500
+    parts = s["response_parts_us"]
+    hops = [parts[f"hop_{h}"]["p50"] for h in ("vision", "report", "cmd", "act")]
+    assert all(h > 0 for h in hops) and parts["hop_vision"]["n"] == s["decisions"], parts
+    assert sum(hops) < s["response_us"]["p99"] + s["response_us"]["max"], (hops, s["response_us"])

@@ -55,6 +55,7 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     # learned end to end (issue 11): the egocentric belief crop, no planner features, no stall breaker;
     # its observation does not depend on N, so the same network plays paper3
     "rainbow-e2e": _shipped("rainbow_paper_e2e", pure=True),
+    "rainbow3-e2e": _shipped("rainbow_paper3_e2e", pure=True),  # the same recipe trained on paper3
     "rainbow3": _shipped("rainbow_paper3"),
     "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
     "mappo": _mappo,

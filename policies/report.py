@@ -350,8 +350,9 @@ def end_to_end(d: Path) -> list[str]:
              "in the same state (and episodes identical action for action).", ""]
     head = "| suite | policy | success | path | small | near-large | task return | agreement: " + " / ".join(E2E_BASELINES) + " |"
     for suite, (preset_name, title) in E2E_SUITES.items():
-        rows = [(name, evals.get(f"{name}_{suite}")) for name in ("rainbow-e2e",) + E2E_BASELINES]
-        if rows[0][1] is None:
+        learned = ("rainbow3-e2e", "rainbow-e2e") if suite == "paper3" else ("rainbow-e2e",)
+        rows = [(name, evals.get(f"{name}_{suite}")) for name in learned + E2E_BASELINES]
+        if all(e is None for _, e in rows[:len(learned)]):
             continue
         lines += [f"**{title}**", "", head, "|---" * 8 + "|"]
         for name, e in rows:
@@ -369,7 +370,7 @@ def end_to_end(d: Path) -> list[str]:
         lines.append("")
     lines += ["Targets (issue 11) on the validation maps, and on every suite for success and task return:", ""]
     for suite in E2E_SUITES:
-        e = evals.get(f"rainbow-e2e_{suite}")
+        e = evals.get(f"{'rainbow3-e2e' if suite == 'paper3' else 'rainbow-e2e'}_{suite}")
         if e is None:
             continue
         sm = e["summary"]
@@ -382,7 +383,7 @@ def end_to_end(d: Path) -> list[str]:
             if be is not None:
                 checks.append((f"task return >= {b}'s {be['summary']['mean_task_return']:.1f}",
                                sm["mean_task_return"] >= be["summary"]["mean_task_return"]))
-        lines.append(f"- {suite}: " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
+        lines.append(f"- {suite} (`{e['policy']}`): " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
     lines += ["", "Waiting in the zone (successful validation episodes, per episode): decisions of a rover that has "
               "already arrived with its material, spent moving (counted in the path) or waiting:", ""]
     for name in ("rainbow-e2e",) + E2E_BASELINES:
@@ -392,8 +393,9 @@ def end_to_end(d: Path) -> list[str]:
             lines.append(f"- `{name}`: {wm['moves']:.1f} moves, {wm['waits']:.1f} waits; path {wm['path']:.2f}, "
                          f"{wm['path'] - wm['moves']:.2f} without the waiting moves")
     runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted(e2e.glob("train_s*.csv"))}
+    runs3 = {int(p.stem.removeprefix("train3_s")): _read_csv(p) for p in sorted(e2e.glob("train3_s*.csv"))}
     lines += ["", "Training runs (selection suite, seeds 2000–2199; the best selection checkpoint is the one evaluated):", ""]
-    for seed, log in runs.items():
+    for seed, log in [(s, l) for s, l in runs.items()] + [(f"{s} (paper3)", l) for s, l in runs3.items()]:
         b = _best_row(log)
         val = e2e / f"eval_seed{seed}.json"
         v = json.loads(val.read_text())["summary"] if val.exists() else None
@@ -406,8 +408,10 @@ def end_to_end(d: Path) -> list[str]:
     notes = e2e / "notes.md"
     if notes.exists():
         lines += [notes.read_text(), ""]
-    name = paper_curves({"end-to-end": {seed: {"log": log} for seed, log in runs.items()}}, e2e,
-                        "end_to_end_curves.png") if runs else None
+    kinds = {"end-to-end, paper": {seed: {"log": log} for seed, log in runs.items()}}
+    if runs3:
+        kinds["end-to-end, paper3"] = {seed: {"log": log} for seed, log in runs3.items()}
+    name = paper_curves(kinds, e2e, "end_to_end_curves.png") if runs else None
     if name:
         lines += [f"![End to end: training curves](results/{E2E}/{name})", ""]
     return lines

@@ -51,17 +51,19 @@ def decision_latency(name: str, seeds, repeats: int) -> dict:
 
 
 _RSS = """
-import resource, sys
+import sys
 from policies.evaluate import run_episode
 from policies.registry import load_policy
 from worldsim.config import preset
 run_episode(load_policy(sys.argv[1]), preset("paper"), 1000)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "torch" in sys.modules, "numba" in sys.modules)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(hwm / 1024, "torch" in sys.modules, "numba" in sys.modules)
 """
 
 
 def process_memory(name: str) -> dict:
-    """Peak RSS of a fresh Python process that loads the policy and plays one validation episode."""
+    """Peak RSS (VmHWM: getrusage's maxrss keeps the parent's across exec) of a fresh Python process
+    that loads the policy and plays one validation episode."""
     r = subprocess.run([sys.executable, "-c", _RSS, name], capture_output=True, text=True, timeout=300, check=True)
     rss, torch, numba = r.stdout.split()
     return {"peak_rss_mib": round(float(rss), 1), "imports_torch": torch == "True", "imports_numba": numba == "True"}

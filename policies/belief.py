@@ -24,7 +24,7 @@ import numpy as np
 from worldsim.config import WorldConfig
 from worldsim.observation import VISION_CHANNELS, centralized_layout, vision_side
 
-from .ego import VISIT_SCALE  # visit count k enters as min(k * VISIT_SCALE, 2), in both observations
+from .ego import VISIT_SCALE, LastActions  # visit count k enters as min(k * VISIT_SCALE, 2), in both observations
 
 UNKNOWN = -1  # belief of a cell no rover has seen; planned through as free
 STEP_COST_FREE = 1.0
@@ -233,7 +233,7 @@ def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: 
         out[row, k0 + 28] = 1.0 if all_in else 0.0
 
 
-class BeliefTracker:
+class BeliefTracker(LastActions):
     """Belief maps, visit counts and last actions for B environments, fed observations only."""
 
     def __init__(self, cfg: WorldConfig, n_envs: int):
@@ -254,11 +254,6 @@ class BeliefTracker:
         self.visits[ids] = 0
         self.phase[ids] = 0
         self.last_action[ids] = -1
-
-    def record_actions(self, obs: np.ndarray, actions: np.ndarray) -> None:
-        """Remember each env's action for its acting rover (call after choosing, before stepping)."""
-        turns = np.argmax(obs[:, self._turn], axis=1)
-        self.last_action[np.arange(len(actions)), turns] = actions
 
     def features(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
         """(len(obs), obs_size) float32: the slots of `feature_layout`.

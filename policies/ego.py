@@ -42,7 +42,19 @@ def ego_size(radius: int = EGO_RADIUS) -> int:
     return len(EGO_CHANNELS) * side * side + len(EGO_SCALARS)
 
 
-class EgoTracker:
+class LastActions:
+    """Each env's last action per rover (both trackers' memory of what was done)."""
+
+    last_action: np.ndarray  # (B, N) int64, -1: none yet
+    _turn: slice  # the turn one-hot's slots in the Eq. 12 vector
+
+    def record_actions(self, obs: np.ndarray, actions: np.ndarray) -> None:
+        """Remember each env's action for its acting rover (call after choosing, before stepping)."""
+        turns = np.argmax(obs[:, self._turn], axis=1)
+        self.last_action[np.arange(len(actions)), turns] = actions
+
+
+class EgoTracker(LastActions):
     """Belief maps, visit counts and last actions of B environments, fed observations only,
     turned into egocentric crops (`features`)."""
 
@@ -79,11 +91,6 @@ class EgoTracker:
         self.visits[ids] = 0
         self.phase[ids] = 0
         self.last_action[ids] = -1
-
-    def record_actions(self, obs: np.ndarray, actions: np.ndarray) -> None:
-        """Remember each env's action for its acting rover (call after choosing, before stepping)."""
-        turns = np.argmax(obs[:, self._turn], axis=1)
-        self.last_action[np.arange(len(actions)), turns] = actions
 
     def features(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
         """(len(obs), obs_size) float32. Row k of `obs` belongs to env env_ids[k] (default: all

@@ -34,7 +34,7 @@ HANDWRITTEN = ("apf-descent", "window-planner", "belief-greedy")
 
 
 def _load_evals(d: Path) -> list[dict]:
-    order = ["rainbow", "rainbow-seed2", "rainbow-seed3", "rainbow-pure", "rainbow-paper", "rainbow-paper-none",
+    order = ["rainbow", "rainbow-e2e", "rainbow3-e2e", "rainbow-seed2", "rainbow-seed3", "rainbow-pure", "rainbow-paper", "rainbow-paper-none",
              "rainbow-paper-shaping", "rainbow-no-shaping", "rainbow-paper-obs", "mappo", "astar", "belief-greedy",
              "window-planner", "apf-descent", "bfs"]
     evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted(d.glob("eval_*.json"))}

@@ -50,6 +50,8 @@ AGREE=window-planner,belief-greedy
 "$LF" eval --policy rainbow-e2e --seeds 5000:5200 --agree-with "$AGREE" --no-progress --json "$OUT/eval_rainbow-e2e_fresh.json"
 "$LF" eval --policy rainbow-e2e --preset paper3 --agree-with "$AGREE" --no-progress --json "$OUT/eval_rainbow-e2e_paper3.json"
 "$LF" eval --policy rainbow3-e2e --preset paper3 --agree-with "$AGREE" --no-progress --json "$OUT/eval_rainbow3-e2e_paper3.json"
+cp "$OUT/eval_rainbow-e2e_validation.json" docs/results/eval_rainbow-e2e.json  # into Table 6 beside the others
+cp "$OUT/eval_rainbow3-e2e_paper3.json" docs/results/eval_rainbow3-e2e.json
 for b in window-planner belief-greedy; do
   "$LF" eval --policy "$b" --no-progress --json "$OUT/eval_${b}_validation.json"
   "$LF" eval --policy "$b" --seeds 5000:5200 --no-progress --json "$OUT/eval_${b}_fresh.json"

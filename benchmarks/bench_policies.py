@@ -69,6 +69,23 @@ def process_memory(name: str) -> dict:
     return {"peak_rss_mib": round(float(rss), 1), "imports_torch": torch == "True", "imports_numba": numba == "True"}
 
 
+def machine_speed() -> dict:
+    """Yardsticks of this machine's speed right now (a shared VM varies ~2x between hours): a fixed
+    pure-Python loop and a fixed float32 matvec of the policy's size, to read the latencies against."""
+    t = time.perf_counter()
+    s = 0
+    for i in range(1_000_000):
+        s += i
+    loop_ms = (time.perf_counter() - t) * 1e3
+    a, x = np.ones((256, 707), dtype=np.float32), np.ones((1, 256), dtype=np.float32)
+    ts = []
+    for _ in range(5000):
+        t0 = time.perf_counter_ns()
+        x @ a
+        ts.append(time.perf_counter_ns() - t0)
+    return {"python_loop_1e6_ms": round(loop_ms, 1), "matvec_256x707_p50_us": round(float(np.median(ts)) / 1e3, 2)}
+
+
 def astar_plan_time(seeds) -> dict:
     policy = load_policy("astar")
     cfg = preset("paper")
@@ -88,6 +105,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", help="also write the JSON here")
     ap.add_argument("--maps", type=int, default=200, help="validation maps to use")
+    ap.add_argument("--repeats", type=int, default=3, help="passes over the latency maps (all decisions pooled)")
     args = ap.parse_args()
     seeds = list(VALIDATION_SEEDS)[: args.maps]
     shipped = ["rainbow", "rainbow-e2e", "rainbow-guided"]
@@ -96,10 +114,12 @@ def main() -> None:
                     "cpus": os.cpu_count(), "threads": 1},
         "targets": {"decision_p50_us": 100, "decision_p99_us": 300, "peak_rss_mib": 120, "astar_plan_ms": 5,
                     "train_decisions_to_95": 2_000_000, "train_wall_s_to_95": 1800},
-        "decision": {name: decision_latency(name, seeds[:50], 1) for name in shipped + ["belief-greedy"]},
+        "machine_speed_before": machine_speed(),
+        "decision": {name: decision_latency(name, seeds[:50], args.repeats) for name in shipped + ["belief-greedy"]},
         "memory": {name: process_memory(name) for name in shipped + ["belief-greedy"]},
         "bfs_decision": decision_latency("bfs", seeds[:20], 1),
         "astar_plan": astar_plan_time(seeds),
+        "machine_speed_after": machine_speed(),
         "training": {name: {k: load_policy(name).meta["train"].get(k) for k in ("first_95", "decisions", "wall_s",
                                                                               "command", "seed")} for name in shipped},
     }

@@ -226,7 +226,7 @@ def paper_curves(runs: dict, out: Path, filename: str = "paper_experiment_curves
     axes.flat[3].axhline(0.915, color="k", ls="--", lw=1, label="paper's RL, 91.5%")
     axes.flat[3].legend(fontsize=8)
     fig.tight_layout()
-    path = out / "paper_experiment_curves.png"
+    path = out / filename
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path.name
@@ -342,8 +342,9 @@ def end_to_end(d: Path) -> list[str]:
              "target; `policies/ego.py`) plus the target offset, flags and the last action — memory, no planner "
              "output: no route hints, no distances on the belief, no stall breaker, no fallback. Training "
              "(`RainbowConfig` `END_TO_END`) used the `potential` shaping (geodesic distances: privileged, in the "
-             "reward only), epsilon-greedy exploration, no guide and no demonstration loss. The same network "
-             "plays `paper3` (its observation does not depend on the number of rovers; it never trained there).",
+             "reward only), epsilon-greedy exploration, no guide and no demonstration loss. Its observation does "
+             "not depend on the number of rovers, so the `paper` network also plays `paper3` zero-shot; "
+             "`rainbow3-e2e` is the same recipe trained on `paper3`.",
              "", "Task return is Table 4 alone, over all episodes: the `potential` shaping telescopes to "
              "−Φ(start) on a success, the same for every policy on a map, so this is the return the learner is "
              "ranked by. Agreement: share of its decisions on which the hand-written policy picks the same action "

@@ -17,7 +17,9 @@ METRICS = ("success", "decisions", "path_length", "small_crossings", "near_large
 @pytest.mark.parametrize("name, preset_name, results", [("rainbow", "paper", "eval_rainbow.json"),
                                                         ("rainbow3", "paper3", "eval_rainbow3.json"),
                                                         ("rainbow-paper", "paper", "eval_rainbow-paper.json"),
-                                                        ("rainbow-paper-none", "paper", "eval_rainbow-paper-none.json")])
+                                                        ("rainbow-paper-none", "paper", "eval_rainbow-paper-none.json"),
+                                                        ("rainbow-e2e", "paper", "eval_rainbow-e2e.json"),
+                                                        ("rainbow3-e2e", "paper3", "eval_rainbow3-e2e.json")])
 def test_shipped_policy_reproduces_committed_episodes(name, preset_name, results):
     committed = json.loads((RESULTS / results).read_text())
     policy = load_policy(name)

@@ -330,6 +330,15 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     return fleet, router
 
 
+def check_policy_fits(spec: str, cfg) -> None:
+    """Load the policy the coordinator will run and let it refuse this world (a checkpoint trained for
+    another grid or rover count) here, in one line, not after every process has started."""
+    from coordinator.coordinator import resolve_policy
+    policy = resolve_policy(spec)
+    if hasattr(policy, "check_world"):
+        policy.check_world(cfg)
+
+
 def run(args: argparse.Namespace) -> int:
     try:  # every bad input is refused here, before any process starts
         cfg = run_config(args.preset, args.rovers, args.max_decisions)
@@ -339,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"{flag} {value} is invalid: must be >= 1")
         if not 0 <= args.spin_us <= 1e6:
             raise ValueError(f"--spin-us {args.spin_us} is invalid: must be in [0, 1e6]")
+        check_policy_fits(args.policy, cfg)
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from policies.checkpoint import TRAIN_EXTRA
 from worldsim.config import ConfigError
 from worldsim.maps import MapError
 
@@ -45,7 +46,6 @@ FAST_SUBCOMMANDS = {
 
 # modules that need torch (the `train` extra), and the subcommands they register
 TRAINING_MODULES = {"policies.train": ("train", "export-policy"), "policies.mappo": ("train-mappo",)}
-TRAIN_EXTRA = "pip install 'lunarfleet[train]'"
 
 
 def _needs_torch(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> None:

@@ -41,7 +41,7 @@ from typing import Any
 from policies.registry import known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.lifecycle import add_subcommand
-from radio.session import CONFIG_DIR
+from radio.session import CONFIG_DIR, spin_seconds
 from worldsim.config import PRESETS
 from worldsim.server import run_config
 
@@ -346,8 +346,7 @@ def run(args: argparse.Namespace) -> int:
         for flag, value in (("--episodes", args.episodes), ("--copies", args.copies)):
             if value < 1:
                 raise ValueError(f"{flag} {value} is invalid: must be >= 1")
-        if not 0 <= args.spin_us <= 1e6:
-            raise ValueError(f"--spin-us {args.spin_us} is invalid: must be in [0, 1e6]")
+        spin_seconds(args.spin_us)
         check_policy_fits(args.policy, cfg)
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)

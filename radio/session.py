@@ -205,6 +205,13 @@ def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
         raise SessionError(f"--impair: {e}") from None
 
 
+def spin_seconds(spin_us: float) -> float:
+    """--spin-us as seconds; ValueError (one line) outside [0, 1e6]."""
+    if not 0 <= spin_us <= 1e6:
+        raise ValueError(f"--spin-us {spin_us} is invalid: must be in [0, 1e6]")
+    return spin_us / 1e6
+
+
 def receive(sub: zenoh.Subscriber, spin_s: float) -> zenoh.Sample:
     """The next sample of a decision-loop subscriber: polled for up to spin_s (yielding the CPU
     between polls), then waited for. A process that sleeps between messages wakes slowly on a
@@ -230,16 +237,14 @@ class Node:
                  on_presence: Callable[[str, bool], None] | None = None):
         self.role = role
         self.keys = Keys(prefix_of(args))
+        self.copies = args.copies
+        if self.copies < 1:
+            raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
+        self.spin_s = spin_seconds(args.spin_us)  # the flags are checked before the session opens
         self.conf = build_config(args, listen_default, connect_default, role=role)
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
         self.impairment = impairment_of(args)
-        self.copies = args.copies
-        if self.copies < 1:
-            raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
-        if not 0 <= args.spin_us <= 1e6:
-            raise SessionError(f"--spin-us {args.spin_us} is invalid: must be in [0, 1e6]")
-        self.spin_s = args.spin_us / 1e6
         self._delay_line: DelayLine | None = None
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None

@@ -228,6 +228,8 @@ _US = F("int", 0, None, doc="microseconds")
 # the send time (time.time_ns, the envelope's `t`) of the report that completed the decision: with the
 # world's own send time of the visions it splits the response into its four hops (one host, one clock)
 _NS = F("int", 0, None, doc="ns since the epoch")
+_REPORT_US = F("int", 0, None, doc="that report's one-way latency, us")
+_CMD_US = F("int", 0, None, doc="the command's one-way latency, us")
 _STATE_FIELDS = {
     "rover": _ROVER, "episode": _COUNT, "t": F("int", 0, None, doc="decision index in the episode"),
     "turn": F("int", 0, "n_rovers", doc="rover whose turn it is"), "pos": F("cell", doc="(row, col)"),
@@ -241,10 +243,9 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "obs": _STATE_FIELDS,
     "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
             "guard": F("bool", doc="the blender synchroniser replaced the policy's action"),
-            "report_ns": _NS, "report_us": F("int", 0, None, doc="the report's one-way latency, us")},
+            "report_ns": _NS, "report_us": _REPORT_US},
     "act": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
-            "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _US,
-            "cmd_us": F("int", 0, None, doc="the command's one-way latency, us")},
+            "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _REPORT_US, "cmd_us": _CMD_US},
     "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
               "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
               "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),

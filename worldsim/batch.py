@@ -150,6 +150,8 @@ class BatchWorld:
         if n_envs < 1:
             raise ValueError(f"n_envs={n_envs!r} is invalid: must be >= 1")
         cfg = pool.cfg
+        if cfg.task != "blend":
+            raise ValueError(f"the batch engine plays the blend task only, not task={cfg.task!r}: use worldsim.engine.World")
         self.pool, self.cfg, self.n_envs = pool, cfg, n_envs
         b, n, h, w = n_envs, cfg.n_rovers, cfg.height, cfg.width
         self._rng = np.random.default_rng(seed)

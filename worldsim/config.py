@@ -11,6 +11,9 @@ from typing import Any
 from .rewards import Rewards
 
 SHAPING_MODES = ("paper", "potential", "none")
+# blend: the paper's task (collect at the own mine, all meet in the zone, mix);
+# reach: multi-agent path finding (POGEMA's task): every rover on its own mine at once ends the episode
+TASKS = ("blend", "reach")
 
 
 class ConfigError(ValueError):
@@ -31,6 +34,7 @@ class WorldConfig:
     shaping: str = "paper"
     shaping_gamma: float = 0.99  # gamma of the potential-based shaping F = gamma*Phi(s') - Phi(s)
     max_generation_attempts: int = 1000
+    task: str = "blend"
     rewards: Rewards = field(default_factory=Rewards)
 
     def __post_init__(self) -> None:
@@ -53,10 +57,14 @@ class WorldConfig:
         need(isinstance(self.max_decisions, int) and self.max_decisions >= 1, "max_decisions", "an integer >= 1")
         need(isinstance(self.zone_radius, int) and 0 <= self.zone_radius <= 16, "zone_radius", "an integer in [0, 16]")
         zone_cells = (2 * self.zone_radius + 1) ** 2
+        need(self.task == "reach" or self.n_rovers <= zone_cells, "n_rovers",
+             f"<= {zone_cells}, the cells of a mixing zone of zone_radius={self.zone_radius} (all rovers must fit in "
+             f"it at once): raise zone_radius")
         need(isinstance(self.zone_capacity, int) and 1 <= self.zone_capacity <= zone_cells, "zone_capacity",
              f"an integer in [1, {zone_cells}] (cells of the zone)")
         need(self.n_rovers <= self.zone_capacity, "zone_capacity",
              f">= n_rovers={self.n_rovers}: N_mb (materials to mix) must not exceed N_rb (rovers the zone admits)")
+        need(self.task in TASKS, "task", f"one of {TASKS}")
         need(self.shaping in SHAPING_MODES, "shaping", f"one of {SHAPING_MODES}")
         need(isinstance(self.shaping_gamma, (int, float)) and 0.0 < self.shaping_gamma <= 1.0, "shaping_gamma", "in (0, 1]")
         need(isinstance(self.max_generation_attempts, int) and self.max_generation_attempts >= 1,

@@ -214,6 +214,9 @@ class World:
                 event, reward = Event.INVALID, rw.invalid
                 m.invalid += 1
 
+        if self.cfg.task == "reach" and all(tuple(q) == mine for q, mine in zip(pos, self._mines)):
+            self.terminated = True
+            m.success = True
         entered = carrying[i] and not self.arrived[i] and zone[r][c]
         if entered:
             self.arrived[i] = True

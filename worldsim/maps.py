@@ -58,27 +58,52 @@ class Map:
         h.update(np.int64(self.zone_radius).astype("<i8").tobytes())
         return h.hexdigest()[:16]
 
-    def check_solvable(self) -> None:
-        """Raise MapError unless every rover can reach its mine and, from it, a zone cell of its own."""
-        unreachable = self.unreachable()
+    def check_solvable(self, task: str = "blend") -> None:
+        """Raise MapError unless every rover can reach its mine and (blend) from it a zone cell of its own."""
+        unreachable = self.unreachable(task)
         if unreachable:
             raise MapError("map is not solvable without crossing large obstacles: " + "; ".join(unreachable))
 
-    def unreachable(self) -> list[str]:
-        """What cannot be reached, in words ([] for a solvable map)."""
+    def unreachable(self, task: str = "blend") -> list[str]:
+        """What cannot be reached, in words ([] for a solvable map).
+
+        blend: each rover's start, its mine and at least N passable zone cells lie in one 4-connected
+        component, so the zone can hold the whole fleet at once; reach: each start and its mine do."""
         problems: list[str] = []
-        zone = self.zone_mask() & (self.grid != LARGE)
+        label = components(self.grid)
+        zone_labels = label[self.zone_mask() & (self.grid != LARGE)]
         for i in range(self.n_rovers):
-            d = bfs_distances(self.grid, [tuple(self.starts[i])])
-            m = tuple(int(x) for x in self.mines[i])
             s = tuple(int(x) for x in self.starts[i])
-            if d[m] == UNREACHABLE:
+            m = tuple(int(x) for x in self.mines[i])
+            if label[m] != label[s]:
                 problems.append(f"rover {i} at {s} cannot reach its mine at {m}")
                 continue
-            if int(np.sum((d >= 0) & zone)) < self.n_rovers:
+            if task == "blend" and int(np.sum(zone_labels == label[s])) < self.n_rovers:
                 problems.append(f"rover {i} (mine at {m}) cannot reach the mixing zone around blender "
                                 f"{tuple(int(x) for x in self.blender)} with room for {self.n_rovers} rovers")
         return problems
+
+
+def components(grid: np.ndarray) -> np.ndarray:
+    """Label of each passable cell's 4-connected component (-1 on large obstacles): one pass for all rovers."""
+    h, w = grid.shape
+    passable = (grid != LARGE).tolist()
+    label = [[-1] * w for _ in range(h)]
+    n = 0
+    for r0 in range(h):
+        for c0 in range(w):
+            if not passable[r0][c0] or label[r0][c0] >= 0:
+                continue
+            label[r0][c0] = n
+            stack = [(r0, c0)]
+            while stack:
+                r, c = stack.pop()
+                for rr, cc in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
+                    if 0 <= rr < h and 0 <= cc < w and passable[rr][cc] and label[rr][cc] < 0:
+                        label[rr][cc] = n
+                        stack.append((rr, cc))
+            n += 1
+    return np.asarray(label, dtype=np.int32)
 
 
 def bfs_distances(grid: np.ndarray, sources: list[tuple[int, int]]) -> np.ndarray:
@@ -120,14 +145,15 @@ def generate(cfg: WorldConfig, seed: int, name: str = "") -> Map:
         free = perm[cfg.n_large + cfg.n_small:]
         special = np.stack(np.divmod(free[: 2 * n + 1], w), axis=1).astype(np.int64)
         m = Map(grid.reshape(h, w), special[:n], special[n: 2 * n], special[2 * n], cfg.zone_radius, int(seed), name)
-        if not m.unreachable():
+        if not m.unreachable(cfg.task):
             return m
     raise MapError(f"no solvable map after max_generation_attempts={cfg.max_generation_attempts} draws for "
                    f"{h}x{w} with {cfg.n_small} small + {cfg.n_large} large obstacles and {n} rovers (seed {seed}); "
                    "lower the obstacle counts or raise max_generation_attempts")
 
 
-def from_arrays(grid: np.ndarray, starts, mines, blender, zone_radius: int = 1, name: str = "") -> Map:
+def from_arrays(grid: np.ndarray, starts, mines, blender, zone_radius: int = 1, name: str = "",
+                task: str = "blend") -> Map:
     """A map from explicit cells (hand-made or DEM), validated and checked solvable."""
     grid = np.asarray(grid, dtype=np.int8)
     if grid.ndim != 2 or min(grid.shape) < 3:
@@ -152,5 +178,5 @@ def from_arrays(grid: np.ndarray, starts, mines, blender, zone_radius: int = 1, 
             raise MapError(f"{label} and {seen[(int(r), int(c))]} share cell {(int(r), int(c))}")
         seen[(int(r), int(c))] = label
     m = Map(grid, starts, mines, blender, zone_radius, None, name)
-    m.check_solvable()
+    m.check_solvable(task)
     return m

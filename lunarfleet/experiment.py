@@ -32,9 +32,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from policies.registry import known_policies
+from policies.registry import default_policy, known_policies
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand
+from worldsim.config import preset
 from worldsim.server import summarize_us
 
 HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
@@ -245,7 +246,8 @@ def replot(out: Path) -> list[Path]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="rainbow", help=f"policy (known: {', '.join(known_policies())})")
+    p.add_argument("--policy", help="policy (default: the preset's best shipped policy, as launch chooses it; "
+                                    f"known: {', '.join(known_policies())})")
     p.add_argument("--preset", default="paper")
     p.add_argument("--episodes", type=int, default=10, help="K episodes per point (the same maps at every point)")
     p.add_argument("--seed", type=int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
@@ -278,6 +280,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     try:
         points = grid(args)
+        if args.policy is None:
+            args.policy = default_policy(args.preset, preset(args.preset))
     except (ImpairmentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

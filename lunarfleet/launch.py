@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from policies.registry import known_policies
+from policies.registry import PLANNER, PRESET_DEFAULTS, check_fits, default_policy, known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
@@ -203,7 +203,9 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    p.add_argument("--policy", default="rainbow", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
+    p.add_argument("--policy", help="policy name or checkpoint path (default: the preset's best shipped policy, "
+                                    f"{PRESET_DEFAULTS}, or {PLANNER} where that does not fit the world; "
+                                    f"known: {', '.join(known_policies())})")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=1000, help="episode k runs map seed SEED + k")
     p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
@@ -332,11 +334,9 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
 
 def check_policy_fits(spec: str, cfg) -> None:
     """Load the policy the coordinator will run and let it refuse this world (a checkpoint trained for
-    another grid or rover count) here, in one line, not after every process has started."""
+    another grid or rover count) here, in one line that names the fix, not after every process has started."""
     from coordinator.coordinator import resolve_policy
-    policy = resolve_policy(spec)
-    if hasattr(policy, "check_world"):
-        policy.check_world(cfg)
+    check_fits(resolve_policy(spec), spec, cfg)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -347,6 +347,8 @@ def run(args: argparse.Namespace) -> int:
             if value < 1:
                 raise ValueError(f"{flag} {value} is invalid: must be >= 1")
         spin_seconds(args.spin_us)
+        if args.policy is None:
+            args.policy = default_policy(args.preset, cfg)
         check_policy_fits(args.policy, cfg)
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)

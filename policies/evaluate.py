@@ -23,7 +23,7 @@ from worldsim.engine import World
 from worldsim.maps import generate
 
 from .base import Policy
-from .registry import known_policies, load_policy
+from .registry import PLANNER, PRESET_DEFAULTS, check_fits, default_policy, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
@@ -108,6 +108,7 @@ def summarize(rows: list[dict]) -> dict:
 def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = ()) -> dict:
     cfg = preset(preset_name)
     policy = load_policy(policy_name)
+    check_fits(policy, policy_name, cfg)
     run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
     rows = [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=f"eval {policy_name}", disable=not progress)]
     out = {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
@@ -151,7 +152,8 @@ def parse_seeds(text: str) -> range:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a policy on a map suite and print a Table-6-style summary",
                        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--policy", default="rainbow", help=f"a name ({', '.join(known_policies())}) or a checkpoint path")
+    p.add_argument("--policy", help=f"a name ({', '.join(known_policies())}) or a checkpoint path (default: the "
+                                    f"preset's best shipped policy, {PRESET_DEFAULTS}, else {PLANNER})")
     p.add_argument("--suite", choices=sorted(SUITES), default="validation")
     p.add_argument("--seeds", type=parse_seeds, help="map seeds A:B instead of the suite")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
@@ -170,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
         unknown = [x for x in others if x not in known_policies()]
         if unknown:
             raise ValueError(f"--agree-with {','.join(unknown)}: unknown policies; known: {known_policies()}")
+        if args.policy is None:
+            args.policy = default_policy(args.preset, preset(args.preset))
         res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress, agree_with=others)
     except (ValueError, FileNotFoundError) as e:
         print(f"lunarfleet eval: {e}", file=sys.stderr)

@@ -131,11 +131,13 @@ class Pibt:
 
     # ---- one round ------------------------------------------------------------------
     def plan(self, cur: list[int], fields: list[np.ndarray], resting: list[bool], priority: list[float],
-             first: int) -> list[int]:
-        """Next cell (flat id) of every rover, executable in turn order first, first+1, … (mod N)."""
+             first: int | None) -> list[int]:
+        """Next cell (flat id) of every rover, executable in turn order first, first+1, … (mod N);
+        first=None: for simultaneous moves (POGEMA's), where any rover may follow any other."""
         n = len(cur)
         self._cur, self._fields, self._resting = cur, fields, resting
-        self._ord = [(a - first) % n for a in range(n)]
+        self._ord = [0] * n if first is None else [(a - first) % n for a in range(n)]
+        self._simultaneous = first is None
         self._occ = {c: a for a, c in enumerate(cur)}
         self._res: dict[int, int] = {}  # cell -> rover that ends the round there (-1: held empty)
         self._next: list[int | None] = [None] * n
@@ -186,11 +188,11 @@ class Pibt:
                 self._take(a, v)
                 return True
             if self._next[b] is not None:  # b already planned to leave v
-                if self._ord[b] < self._ord[a]:
+                if self._before(b, a):
                     self._take(a, v)
                     return True
                 continue
-            if self._ord[b] < self._ord[a]:  # b moves first: push it and follow
+            if self._before(b, a):  # b moves first: push it and follow
                 mark = len(self._trail)
                 self._take(a, v)
                 if self._pibt(b, a, hard=True):
@@ -202,6 +204,9 @@ class Pibt:
                 return True
         self._take(a, here)  # nowhere to go: a soft-pushed rover waits, a hard-pushed one fails
         return not hard
+
+    def _before(self, b: int, a: int) -> bool:
+        return self._simultaneous or self._ord[b] < self._ord[a]
 
     def _soft_push(self, a: int, b: int) -> None:
         """a waits this round; b is asked to leave its cell (held empty for it), and may wait too."""
@@ -253,10 +258,11 @@ class PibtPolicy:
         cur, carrying, i = self._observe(obs)
         zone = self.planner.zone_all  # (a rover stands on a passable cell)
         in_zone = [bool(zone[c]) for c in cur]
-        if all(carrying) and all(in_zone):
-            return int(Action.MIX)
-        if not carrying[i] and cur[i] == self.mines[i]:
-            return int(Action.COLLECT)
+        if self.cfg.task == "blend":
+            if all(carrying) and all(in_zone):
+                return int(Action.MIX)
+            if not carrying[i] and cur[i] == self.mines[i]:
+                return int(Action.COLLECT)
         if self._used[i] or self._plan is None:
             self._see(obs, cur)
             self._replan(cur, carrying, in_zone, i)
@@ -271,6 +277,15 @@ class PibtPolicy:
 
     def _replan(self, cur: list[int], carrying: list[bool], in_zone: list[bool], first: int) -> None:
         p = self.planner
+        if self.cfg.task == "reach":  # a rover on its target rests there, and comes back when pushed off
+            resting = [c == m for c, m in zip(cur, self.mines)]
+            fields = [p.mine_field(a, cur[a]) for a in range(len(cur))]
+            for a in range(len(cur)):
+                self.priority[a] = self.priority[a] % 1.0 if resting[a] else self.priority[a] + 1.0
+            self._plan = p.plan(cur, fields, resting, self.priority, first)
+            self._used = [False] * len(cur)
+            self.rounds += 1
+            return
         resting = [c and z for c, z in zip(carrying, in_zone)]
         to_free, rest_field = p.zone_fields(cur)
         fields = [(rest_field if resting[a] else to_free) if carrying[a] else p.mine_field(a, cur[a])

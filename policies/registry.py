@@ -32,6 +32,13 @@ def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     return make
 
 
+def _pibt(belief: bool) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from .pibt import BeliefPibtPolicy, PibtPolicy
+        return BeliefPibtPolicy() if belief else PibtPolicy()
+    return make
+
+
 def _memoryless(name: str) -> Callable[[], Policy]:
     def make() -> Policy:
         from .memoryless import ApfDescentPolicy, WindowPlannerPolicy
@@ -47,6 +54,9 @@ def _mappo() -> Policy:
 BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
+    # many rovers (issue 12): PIBT rounds on the full map, and the same planner on what the fleet has seen
+    "pibt": _pibt(belief=False),
+    "belief-pibt": _pibt(belief=True),
     "belief-greedy": _belief_greedy,
     "rainbow": _shipped("rainbow_paper"),  # the default: the guided policy below (the end-to-end one missed its targets)
     # the guided policy: a network on belief-greedy's route hints, guided by it, with the stall breaker
@@ -65,6 +75,35 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "rainbow-paper": _shipped("rainbow_paper_experiment", pure=True),
     "rainbow-paper-none": _shipped("rainbow_paper_experiment_none", pure=True),  # its no-shaping ablation
 }
+
+
+# the best shipped policy per preset (docs/results.md): the learned one where one is trained for it
+PRESET_DEFAULTS = {"paper": "rainbow", "paper3": "rainbow3-e2e", "large16": "pibt", "large64": "pibt"}
+PLANNER = "pibt"  # plays any world its memory budget admits
+
+
+def default_policy(preset_name: str, cfg) -> str:
+    """The preset's best shipped policy if it fits `cfg` (a preset with overrides may not), else the planner."""
+    name = PRESET_DEFAULTS.get(preset_name, PLANNER)
+    policy = load_policy(name)
+    try:
+        if hasattr(policy, "check_world"):
+            policy.check_world(cfg)
+    except ValueError:
+        return PLANNER
+    return name
+
+
+def check_fits(policy: Policy, spec: str, cfg) -> None:
+    """Let the policy refuse `cfg` in one line that names the fix."""
+    if not hasattr(policy, "check_world"):
+        return
+    try:
+        policy.check_world(cfg)
+    except ValueError as e:
+        fix = (f"use --policy {PLANNER} for this world" if spec != PLANNER
+               else "use fewer rovers or a smaller grid")
+        raise ValueError(f"{spec}: {e}; {fix}") from None
 
 
 def known_policies() -> list[str]:

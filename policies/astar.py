@@ -26,6 +26,7 @@ from worldsim.engine import Action
 from worldsim.maps import LARGE, SMALL, Map
 from worldsim.observation import centralized_layout
 
+from .base import MEMORY_BUDGET, PlannerBudgetError
 from .belief import cost_to_go
 
 SMALL_COST = 3.0
@@ -33,6 +34,7 @@ NEAR_LARGE_COST = 1.0
 WAIT_COST = 1.0
 MAX_ORDERS = 6
 HORIZON_SLACK = 200  # rounds beyond the static estimate before a search gives up
+STATE_BYTES = 400  # what one (cell, round) search state holds: dict entries, parent link, heap entry
 _DIRS = ((-1, 0, Action.UP), (1, 0, Action.DOWN), (0, -1, Action.LEFT), (0, 1, Action.RIGHT))
 
 
@@ -96,8 +98,12 @@ def neighbours(cost: np.ndarray) -> list[list[tuple[tuple[int, int], float]]]:
 
 
 def space_time_astar(nbrs, width: int, start: tuple[int, int], t0: int, goals: set[tuple[int, int]],
-                     heur: np.ndarray, res: Reservations, park: bool) -> list[tuple[int, int]] | None:
-    """Cells for rounds t0.. until a goal is reached, avoiding reservations (A* over (cell, round))."""
+                     heur: np.ndarray, res: Reservations, park: bool,
+                     max_states: int) -> list[tuple[int, int]] | None:
+    """Cells for rounds t0.. until a goal is reached, avoiding reservations (A* over (cell, round)).
+
+    Raises PlannerBudgetError past max_states: the space-time graph of a large world outgrows any
+    memory long before a search exhausts it."""
     hl = heur.tolist()
     h0 = hl[start[0]][start[1]]
     if h0 == float("inf"):
@@ -128,6 +134,11 @@ def space_time_astar(nbrs, width: int, start: tuple[int, int], t0: int, goals: s
             key = (nxt, t1)
             ng = g + step
             if ng < best_g.get(key, np.inf):
+                if len(best_g) >= max_states:
+                    raise PlannerBudgetError(
+                        f"astar: a space-time search from {start} went past {max_states:,} states "
+                        f"(~{max_states * STATE_BYTES / 2**20:.0f} MiB, its memory budget); it does not scale to this "
+                        "world: use --policy pibt")
                 best_g[key] = ng
                 parent[key] = (cell, t)
                 push(heap, (ng + hl[nxt[0]][nxt[1]], ng, next(counter), nxt, t1))
@@ -137,6 +148,9 @@ def space_time_astar(nbrs, width: int, start: tuple[int, int], t0: int, goals: s
 class MultiAgentAStar:
     name = "astar"
     needs_full_map = True
+
+    def __init__(self, memory_budget: int = MEMORY_BUDGET):
+        self.max_states = memory_budget // STATE_BYTES
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
         if world_map is None:
@@ -157,13 +171,13 @@ class MultiAgentAStar:
         plans = {}
         for i in order:
             start, mine = tuple(int(x) for x in self.map.starts[i]), tuple(int(x) for x in self.map.mines[i])
-            leg1 = space_time_astar(nbrs, width, start, 0, {mine}, h_mine[i], res, park=False)
+            leg1 = space_time_astar(nbrs, width, start, 0, {mine}, h_mine[i], res, False, self.max_states)
             if leg1 is None:
                 return None
             t_collect = len(leg1)  # one round standing on the mine to collect
             if not res.free(mine, t_collect):
                 return None
-            leg2 = space_time_astar(nbrs, width, mine, t_collect, zone, h_zone, res, park=True)
+            leg2 = space_time_astar(nbrs, width, mine, t_collect, zone, h_zone, res, True, self.max_states)
             if leg2 is None:
                 return None
             cells = leg1 + leg2  # leg2 starts on the mine: that round is the collect
@@ -180,7 +194,8 @@ class MultiAgentAStar:
         self._nbrs = neighbours(cost)
         # priority orders: the rover with the longest static route first, then the others in turn
         first = sorted(range(n), key=lambda i: -(h_mine[i][tuple(m.starts[i])] + h_zone[tuple(m.mines[i])]))
-        orders = [tuple(first)] + [o for o in itertools.permutations(range(n)) if o != tuple(first)][: MAX_ORDERS - 1]
+        others = (o for o in itertools.permutations(range(n)) if o != tuple(first))  # lazily: n! orders exist
+        orders = [tuple(first)] + list(itertools.islice(others, MAX_ORDERS - 1))
         for order in orders:
             plans = self._plan_order(order, cost, h_mine, h_zone, zone)
             if plans is not None:  # the first conflict-free order: the plan must exist fast (<= 5 ms)

@@ -15,6 +15,13 @@ from worldsim.config import WorldConfig
 from worldsim.maps import Map
 
 
+MEMORY_BUDGET = 1 << 30  # bytes a planner may hold; over it: PlannerBudgetError, never the machine's memory
+
+
+class PlannerBudgetError(ValueError):
+    """A planner would need more memory than its budget for this world; the message names both and the fix."""
+
+
 @runtime_checkable
 class Policy(Protocol):
     name: str

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -111,8 +112,14 @@ def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, a
     check_fits(policy, policy_name, cfg)
     run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
     rows = [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=f"eval {policy_name}", disable=not progress)]
+    summary = summarize(rows)
+    summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
+    if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
+        summary["round_ms_p50"] = float(np.median([r["round_ms_p50"] for r in rows]))
+        summary["round_ms_max"] = float(max(r["round_ms_max"] for r in rows))
+    summary["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the whole eval process
     out = {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
-           "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summarize(rows), "episodes": rows,
+           "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summary, "episodes": rows,
            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
     if agree_with:
         out["agreement"] = agreement(rows, cfg, list(agree_with))

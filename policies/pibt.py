@@ -24,6 +24,8 @@ A rover resting in the zone moves only into a free deeper cell, unless pushed.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from worldsim.config import WorldConfig
@@ -32,15 +34,12 @@ from worldsim.maps import FREE, Map
 from worldsim.observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout
 
 from .astar import step_costs
+from .base import MEMORY_BUDGET, PlannerBudgetError
 from .belief import UNKNOWN, cost_to_go
 
+STALL_ROUNDS = 4  # rounds a rover may get no closer to its goal before it yields its priority
 STAY_PENALTY = 1.5  # staying costs more than a step along an equally short route, less than a step back
 LEAVE_ZONE = 100.0  # a rover pushed in the zone leaves it only when no zone cell is left to it
-MEMORY_BUDGET = 1 << 30  # bytes the planner may hold (fields, neighbour table); over it: PlannerBudgetError
-
-
-class PlannerBudgetError(ValueError):
-    """The planner would need more memory than its budget for this world; the message names both."""
 
 
 def planner_bytes(cfg: WorldConfig) -> int:
@@ -147,14 +146,17 @@ class Pibt:
                 self._pibt(a, None)
         return self._next  # type: ignore[return-value]
 
-    def _candidates(self, a: int, voluntary_rest: bool) -> list[int]:
+    def _candidates(self, a: int, parent: int | None) -> list[int]:
+        """a's cells, best first; a pushed rover breaks ties by stepping out of its pusher's way
+        (the cell farther from the pusher's goal), so a corridor's alcove is taken, not its dead end."""
         here, f, cost = self._cur[a], self._fields[a], self.cost
-        if voluntary_rest:  # arrived: stays unless pushed
+        if self._resting[a] and parent is None:  # arrived: stays unless pushed
             return [here]
-        keyed = [(f[v] + cost[v], v) for v in self.nbrs[here]]
-        keyed.append((f[here] + STAY_PENALTY, here))
+        g = self._fields[parent] if parent is not None else None
+        keyed = [(f[v] + cost[v], -g[v] if g is not None else 0.0, v) for v in self.nbrs[here]]
+        keyed.append((f[here] + STAY_PENALTY, 0.0, here))
         keyed.sort()
-        return [v for _, v in keyed]
+        return [v for _, _, v in keyed]
 
     def _take(self, a: int, v: int) -> None:
         self._trail.append((0, a, None))
@@ -180,7 +182,7 @@ class Pibt:
         everything planned for the push is undone; pushed softly (the parent waits for a's cell) a
         may also wait. A rover that waits asks the rover on its best cell to leave (a soft push)."""
         here, res, occ = self._cur[a], self._res, self._occ
-        for v in self._candidates(a, self._resting[a] and parent is None):
+        for v in self._candidates(a, parent):
             if v in res or (parent is not None and v == self._cur[parent]):
                 continue
             b = occ.get(v)
@@ -242,11 +244,23 @@ class PibtPolicy:
         self._start_episode(seed)
 
     def _start_episode(self, seed: int) -> None:
-        rng = np.random.default_rng(seed)
-        self.priority = (rng.random(self.cfg.n_rovers) * 1e-3).tolist()  # tie-breaks, fixed per episode
+        n = self.cfg.n_rovers
+        self._rng = np.random.default_rng(seed)
+        self.priority = (self._rng.random(n) * 1e-3).tolist()  # integer part: rounds pursued; fraction: tie-break
+        self._best = [np.inf] * n  # closest to its current goal so far (cost-to-go)
+        self._stall = [0] * n  # rounds since it last got closer
+        self._goal = [False] * n  # the goal it pursues (blend: carrying or not)
+        self.yields = 0
         self._plan: list[int] | None = None
         self._used = [True] * self.cfg.n_rovers
         self.rounds = 0
+        self._round_s: list[float] = []  # wall time of each round's plan (fields included)
+
+    def episode_stats(self) -> dict[str, float]:
+        """Plan time per decision round (the planner's bounded work), for the evaluator's rows."""
+        t = np.asarray(self._round_s) * 1e3
+        return {"plan_rounds": len(t), "yields": self.yields, "round_ms_p50": float(np.median(t)) if t.size else 0.0,
+                "round_ms_max": float(t.max()) if t.size else 0.0}
 
     def _observe(self, obs: np.ndarray) -> tuple[list[int], list[bool], int]:
         """Flat cells of every rover, carrying flags, the acting rover (Eq. 12's state slots only)."""
@@ -264,8 +278,10 @@ class PibtPolicy:
             if not carrying[i] and cur[i] == self.mines[i]:
                 return int(Action.COLLECT)
         if self._used[i] or self._plan is None:
+            t = time.perf_counter()
             self._see(obs, cur)
             self._replan(cur, carrying, in_zone, i)
+            self._round_s.append(time.perf_counter() - t)
         self._used[i] = True
         nxt = self._plan[i]
         if nxt == cur[i] or nxt in cur:
@@ -276,29 +292,35 @@ class PibtPolicy:
         """The full-map planner knows the map already."""
 
     def _replan(self, cur: list[int], carrying: list[bool], in_zone: list[bool], first: int) -> None:
-        p = self.planner
+        p, n = self.planner, len(cur)
         if self.cfg.task == "reach":  # a rover on its target rests there, and comes back when pushed off
             resting = [c == m for c, m in zip(cur, self.mines)]
-            fields = [p.mine_field(a, cur[a]) for a in range(len(cur))]
-            for a in range(len(cur)):
-                self.priority[a] = self.priority[a] % 1.0 if resting[a] else self.priority[a] + 1.0
-            self._plan = p.plan(cur, fields, resting, self.priority, first)
-            self._used = [False] * len(cur)
-            self.rounds += 1
-            return
-        resting = [c and z for c, z in zip(carrying, in_zone)]
-        to_free, rest_field = p.zone_fields(cur)
-        fields = [(rest_field if resting[a] else to_free) if carrying[a] else p.mine_field(a, cur[a])
-                  for a in range(len(cur))]
-        for a in range(len(cur)):
-            if resting[a]:
-                self.priority[a] %= 1.0  # back to its tie-break
+            fields = [p.mine_field(a, cur[a]) for a in range(n)]
+        else:
+            resting = [c and z for c, z in zip(carrying, in_zone)]
+            to_free, rest_field = p.zone_fields(cur)
+            fields = [(rest_field if resting[a] else to_free) if carrying[a] else p.mine_field(a, cur[a])
+                      for a in range(n)]
+        for a in range(n):
+            d = float(fields[a][cur[a]])
+            if resting[a] or carrying[a] != self._goal[a]:  # at its goal, or a new one: back to its tie-break
+                self.priority[a] %= 1.0
+                self._best[a], self._stall[a], self._goal[a] = d, 0, carrying[a]
+            elif d < self._best[a]:
+                self._best[a], self._stall[a] = d, 0
+                self.priority[a] += 1.0
+            elif self._stall[a] + 1 >= STALL_ROUNDS:  # no closer for a while: yield, with a fresh tie-break
+                self.priority[a] = float(self._rng.random()) * 1e-3
+                self._stall[a] = 0
+                self.yields += 1
             else:
+                self._stall[a] += 1
                 self.priority[a] += 1.0
         # a rover about to collect stands still first: nobody may push it off its mine
-        prio = [1e9 if not carrying[a] and cur[a] == self.mines[a] else self.priority[a] for a in range(len(cur))]
+        prio = [1e9 if self.cfg.task == "blend" and not carrying[a] and cur[a] == self.mines[a] else self.priority[a]
+                for a in range(n)]
         self._plan = p.plan(cur, fields, resting, prio, first)
-        self._used = [False] * len(cur)
+        self._used = [False] * n
         self.rounds += 1
 
     def _move(self, here: int, there: int) -> Action:

@@ -196,7 +196,8 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     (("launch", "--episodes", "-1"), "--episodes -1 is invalid"),
     (("launch", "--copies", "0"), "--copies 0 is invalid"),
     (("launch", "--spin-us", "-5"), "--spin-us -5.0 is invalid"),
-    (("launch", "--preset", "large16", "--rovers", "16"), "trained for height=20 but the world has height=64"),
+    (("launch", "--preset", "large16", "--policy", "rainbow"),
+     "trained for height=20 but the world has height=64; use --policy pibt for this world"),
     (("world-demo", "--seed", "-1"), "seed=-1 is invalid"),
 ])
 def test_bad_input_gets_one_line_before_any_process_starts(argv, says):

@@ -9,7 +9,9 @@ it complete by searching over *configurations* (every agent's cell at once):
     grown tree of low-level constraints ("agent i goes to cell v next", added one agent at a time
     in priority order);
   * expanding a node pops its next constraint set, and PIBT completes it into a successor
-    configuration (agents under a constraint are pre-assigned; the rest plan as usual);
+    configuration (agents under a constraint are pre-assigned; the rest plan as usual), with
+    LaCAM2's swap rule: two agents that must pass each other in a corridor back off together to
+    the nearest branch (without it 64 agents on POGEMA's 20x20 maps took > 10 s, with it ~30 ms);
   * depth-first over an OPEN stack; a configuration met again is pushed again rather than
     duplicated, so every node's constraint tree is eventually enumerated — no reachable
     configuration is missed, and an exhausted search proves that there is no solution.
@@ -17,7 +19,7 @@ it complete by searching over *configurations* (every agent's cell at once):
 Moves are POGEMA's (collision_system="soft"): all agents step at once, nobody may enter a cell
 another ends the step in, nobody swaps with a neighbour; following into a cell being left is fine.
 The search is bounded: a byte estimate of the nodes held against `LacamParams.max_bytes` (over
-it: LacamBudgetError, before memory runs out) and a wall-clock limit (LacamBudgetError too).
+it: LacamBudgetError, before memory runs out) and a limit on the process's CPU time (LacamBudgetError too).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from .pibt import Pibt
 @dataclass(frozen=True)
 class LacamParams:
     max_bytes: int = 1 << 29  # estimated bytes of search state (nodes, constraints) before LacamBudgetError
-    time_limit_s: float = 30.0  # search wall time before LacamBudgetError
+    time_limit_s: float = 30.0  # search CPU seconds (this process's: fair on a shared machine) before LacamBudgetError
     seed: int = 0  # the PIBT tie-breaks and the order constraints are tried in
 
 
@@ -96,7 +98,11 @@ class ConstrainedPibt:
         here, dist, res, occ, nxt = self._cur[a], self.dist[a], self._res, self._occ, self._next
         cells = [here, *self.nbrs[here]]
         keys = self.rng.random(len(cells))  # random tie-breaks among equally short cells
-        for _, _, v in sorted(zip((dist[v] for v in cells), keys, cells)):
+        order = [v for _, _, v in sorted(zip((dist[v] for v in cells), keys, cells))]
+        partner = self._swap_partner(a, order[0])
+        if partner is not None:  # step away from the best cell instead, and pull the partner after us
+            order.reverse()
+        for v in order:
             if v in res:
                 continue
             b = occ.get(v)
@@ -104,11 +110,65 @@ class ConstrainedPibt:
                 continue
             nxt[a], res[v] = v, a
             if b is None or b == a or nxt[b] is not None or self._push(b, a):
+                if partner is not None and nxt[partner] is None and here not in res:
+                    nxt[partner], res[here] = here, partner
                 return True
             # b failed and stays on v (its claim replaced a's): a tries its next cell
         nxt[a], res[here] = here, a  # only a's pusher can hold a's cell: it moves on to another
         return False
 
+    # ---- PIBT with swap (Okumura, IJCAI 2023): two agents that must pass each other in a corridor
+    # back off together to the nearest branch instead of pushing each other back and forth
+    def _swap_partner(self, a: int, best: int) -> int | None:
+        """The agent a should swap with by backing off and pulling it along, if a swap is both needed and possible."""
+        here, occ = self._cur[a], self._occ
+        if best == here:
+            return None
+        b = occ.get(best)
+        if b is not None and self._next[b] is None and self._swap_required(a, b, here, best) \
+                and self._swap_possible(best, here):
+            return b
+        for u in self.nbrs[here]:  # clearing the way: a neighbour pushing towards a's best cell
+            k = occ.get(u)
+            if k is not None and u != best and self._swap_required(k, a, here, best) and self._swap_possible(best, here):
+                return k
+        return None
+
+    def _corridor_step(self, behind: int, ahead: int) -> tuple[int, int | None]:
+        """Ways on from `ahead` (coming from `behind`), not counting dead ends where an agent rests on its goal;
+        and the last such way."""
+        ways, last = 0, None
+        for u in self.nbrs[ahead]:
+            k = self._occ.get(u)
+            if u == behind or (len(self.nbrs[u]) == 1 and k is not None and self.goals[k] == u):
+                continue
+            ways, last = ways + 1, u
+        return ways, last
+
+    def _swap_required(self, pusher: int, puller: int, v_pusher: int, v_puller: int) -> bool:
+        """Pushing the puller along the corridor ahead reaches no branch before the pusher gets its way, and
+        the two want to pass each other."""
+        dp, dq = self.dist[pusher], self.dist[puller]
+        while dp[v_puller] < dp[v_pusher]:
+            ways, on = self._corridor_step(v_pusher, v_puller)
+            if ways >= 2:
+                return False  # a branch: pushing works
+            if ways == 0:
+                break
+            v_pusher, v_puller = v_puller, on
+        return dq[v_pusher] < dq[v_puller] and (dp[v_pusher] == 0 or dp[v_puller] < dp[v_pusher])
+
+    def _swap_possible(self, v_pusher: int, v_puller: int) -> bool:
+        """Backing off from v_puller (away from v_pusher) reaches a branch where the two can pass."""
+        origin = v_pusher
+        while v_puller != origin:
+            ways, on = self._corridor_step(v_pusher, v_puller)
+            if ways >= 2:
+                return True
+            if ways == 0:
+                return False
+            v_pusher, v_puller = v_puller, on
+        return False
 
 @dataclass(frozen=True)
 class _Constraint:
@@ -137,7 +197,7 @@ class _Node:
 class LacamResult:
     configs: list[tuple[int, ...]] | None  # flat cells of every agent per step, start to goal; None: no solution
     nodes: int  # high-level nodes made
-    seconds: float
+    seconds: float  # CPU seconds of the search
 
 
 class Lacam:
@@ -155,7 +215,7 @@ class Lacam:
 
     def solve(self) -> LacamResult:
         """Configurations from the starts to the goals; LacamBudgetError past the memory or time budget."""
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         n, goals, nbrs, rng = self.n, self.goals, self.pibt.nbrs, self.rng
         start = _Node.make(self.starts, None, self._priorities(self.starts, self._tie_breaks()))
         explored = {start.config: start}
@@ -165,7 +225,7 @@ class Lacam:
             self._check_budget(len(explored), constraints, t0)
             node = open_[-1]
             if node.config == goals:
-                return LacamResult(self._path(node), len(explored), time.perf_counter() - t0)
+                return LacamResult(self._path(node), len(explored), time.process_time() - t0)
             if not node.tree:
                 open_.pop()
                 continue
@@ -188,7 +248,7 @@ class Lacam:
             child = _Node.make(config, node, self._priorities(config, node.priority))
             explored[config] = child
             open_.append(child)
-        return LacamResult(None, len(explored), time.perf_counter() - t0)
+        return LacamResult(None, len(explored), time.process_time() - t0)
 
     def _tie_breaks(self) -> list[float]:
         """Priorities in [0, 1): the agent farther from its goal first (LaCAM's start), ties at random."""
@@ -222,7 +282,7 @@ class Lacam:
             raise LacamBudgetError(f"LaCAM would hold about {held / 2**20:.0f} MiB ({nodes} nodes, {constraints} "
                                    f"constraints) for {self.n} agents, over max_bytes={self.params.max_bytes / 2**20:.0f}"
                                    " MiB: raise it or give up on this instance")
-        spent = time.perf_counter() - t0
+        spent = time.process_time() - t0
         if spent > self.params.time_limit_s:
-            raise LacamBudgetError(f"LaCAM searched {spent:.1f} s ({nodes} nodes) for {self.n} agents without a "
+            raise LacamBudgetError(f"LaCAM searched {spent:.1f} CPU s ({nodes} nodes) for {self.n} agents without a "
                                    f"solution, over time_limit_s={self.params.time_limit_s}")

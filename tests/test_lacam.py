@@ -49,7 +49,7 @@ def test_solves_the_pocket_swap_that_pibt_livelocks_on():
     res = Lacam(obstacles, np.array(starts), np.array(targets)).solve()
     assert res.configs is not None
     _legal(obstacles, res.configs, [4, 0])
-    assert len(res.configs) - 1 == 7  # in the pocket, out, and along: the shortest joint plan here
+    assert len(res.configs) - 1 == 6  # one ducks into the pocket, the other passes: the shortest joint plan
 
 
 def test_exhausted_search_proves_there_is_no_solution():

@@ -54,12 +54,13 @@ def cells(env: Any, w: int) -> list[int]:
 
 
 def play(env: Any, obs: list, act: Callable[[list, list[int]], list[int]], w: int) -> dict:
-    """Step the env to its end with act(obs, cells) -> actions; POGEMA's metrics and the decision time per step."""
+    """Step the env to its end with act(obs, cells) -> actions; POGEMA's metrics and the deciding CPU time per step
+    (CPU, not wall, time: the machine is shared, and POGEMA's own step is not counted)."""
     spent, steps = 0.0, 0
     while True:
-        t = time.perf_counter()
+        t = time.process_time()
         actions = act(obs, cells(env, w))
-        spent += time.perf_counter() - t
+        spent += time.process_time() - t
         obs, _, term, trunc, infos = env.step(actions)
         steps += 1
         if all(term) or all(trunc):
@@ -93,13 +94,13 @@ def run_pibt(env: Any, obs: list, w: int, seed: int) -> dict:
 def run_lacam(env: Any, obs: list, w: int, seed: int, time_limit_s: float) -> dict:
     """Search once, then replay; the search time is spread over the steps played (and given whole)."""
     inst = from_env(env)
-    t = time.perf_counter()
+    t = time.process_time()
     try:
         res = Lacam(inst.obstacles, inst.starts, inst.targets, LacamParams(time_limit_s=time_limit_s, seed=seed)).solve()
         plan, note = res.configs, None
     except LacamBudgetError as e:
         plan, note = None, str(e)
-    search_s = time.perf_counter() - t
+    search_s = time.process_time() - t
     if plan is None:  # no plan in budget: everyone waits, and POGEMA scores that
         plan = [tuple(cells(env, w))]
     k = [0]
@@ -125,9 +126,9 @@ def run_cycling(env: Any, seed: int) -> dict:
     spent = 0.0
     while not world.done:
         obs = world.observe()
-        t = time.perf_counter()
+        t = time.process_time()
         a = policy.act(obs)
-        spent += time.perf_counter() - t
+        spent += time.process_time() - t
         world.step(a)
     n = cfg.n_rovers
     traj = np.stack(world.trajectory)  # positions after each decision, the start first

@@ -3,24 +3,25 @@
 Priority Inheritance with Backtracking (Okumura et al., 2022) plans one joint step for
 all rovers at a time: rovers in priority order take their best free neighbour; a rover
 whose best cell is occupied *pushes* the occupant (who inherits its priority and must
-move, recursively), and backtracks to its next cell if the push fails. A rover's
-priority grows every round it is not resting, so a blocked rover eventually outranks
-whoever blocks it. Memory is O(N·H·W) (one cost-to-go field per goal), time per round
-O(N) neighbour look-ups — 64 rovers on 128×128 is a few MiB and about a millisecond.
+move, recursively), and backtracks to its next cell if the push fails. Memory is
+O(N·H·W) (one cost-to-go field per goal), time per round O(N) neighbour look-ups plus
+one Dijkstra — 64 rovers on 128×128 is about 9 MiB and a millisecond.
 
 The cycling world moves one rover per decision (order 0, 1, …, N-1), so a joint step is
 only executable if every rover entering a cell that is occupied at the round's start
 enters it *after* its occupant has left. This adaptation keeps exactly those steps:
-  * follow: a may take b's cell only if b moves earlier in the round;
-  * soft push: if b moves later, a stays this round and b is still asked to leave, so a
-    enters next round (a rover that is itself being pushed cannot wait, and backtracks).
+  * follow (hard push): a may take b's cell only if b moves earlier in the round;
+  * soft push: if b moves later, a waits this round and b is still asked to leave, so a
+    enters next round (a softly pushed rover may wait too, and pass the request on).
 A plan made at the acting rover's turn is therefore replayed crash-free over the next N
 decisions; a rover whose planned cell is taken anyway (a safe stop in the fleet) waits.
 
-Goals: before collecting, the own mine; after, the mixing zone, as one field — the
-cost-to-go to the zone outside it and minus the *depth* (steps from the zone's
-entrances) inside, so arrivals fill it from the far side and never cork an entrance.
-A rover resting in the zone moves only into a free deeper cell, unless pushed.
+Goals: before collecting, the own mine; after, the nearest *free* cell of the mixing
+zone (a field remade every round), so arrivals head for the room that is left and a
+rover pushed inside the zone passes the push on towards it. Priorities grow each round
+a rover pursues its goal; one that gets no closer for STALL_ROUNDS yields (a fresh,
+low priority), which breaks the stand-offs plain PIBT cannot leave in dead ends.
+docs/planner.md explains each rule and what it was measured against.
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ LEAVE_ZONE = 100.0  # a rover pushed in the zone leaves it only when no zone cel
 
 
 def planner_bytes(cfg: WorldConfig) -> int:
-    """What the planner holds for a world: N+1 float64 fields, the zone depth and the neighbour table."""
+    """What the planner holds for a world: N mine fields and two zone fields (float64), the neighbour table."""
     cells = cfg.height * cfg.width
     return (cfg.n_rovers + 2) * cells * 8 + cells * 5 * 8
 

@@ -11,6 +11,8 @@ Inputs (all committed, each made by the command the report names):
   docs/results/end_to_end/   the end-to-end policy (`lunarfleet train --base end-to-end`, scripts/end_to_end.sh):
       train_s<seed>.csv, eval_<policy>_<suite>.json for the policy and the hand-written baselines on the
       validation maps, fresh maps (seeds 5000-5199) and paper3's validation maps, notes.md
+  docs/results/large/        the large presets (scripts/large_presets.sh): eval_<policy>_<preset>.json, notes.md
+  benchmarks/results/large_fleet.json   the real 16- and 64-rover fleets (benchmarks/bench_large_fleet.py)
 """
 from __future__ import annotations
 
@@ -441,6 +443,89 @@ def agreement_table(evals: list[dict]) -> list[str]:
     return lines + [""]
 
 
+LARGE = "large"
+LARGE_TARGETS = {"large16": 0.99, "large64": 0.95}  # issue 12: success of the planner on 100 / 50 validation maps
+SEES = {"pibt": "full map", "astar": "full map", "belief-pibt": "what the fleet has seen (Eq. 12)"}
+
+
+def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.json")) -> list[str]:
+    """The planners on large16 / large64 in process, the targets checked, a picture of one episode's
+    paths, and the real fleets of 16 and 64 rover processes."""
+    evals = [json.loads(p.read_text()) for p in sorted((d / LARGE).glob("eval_*.json"))]
+    if not evals:
+        return []
+    lines = ["## Many rovers: `large16` (64×64, 16 rovers) and `large64` (128×128, 64 rovers)", "",
+             "In process (`lunarfleet eval`, the scalar engine), validation seeds from 1000: 100 maps on large16, "
+             "50 on large64. Decisions, path, small, near-large and spread: mean (std) over successful "
+             "episodes; path/rover is the path length divided by N; spread is the decisions between the first "
+             "and the last arrival in the zone; plan ms is one decision round's plan (all N rovers), median of the "
+             "episodes' medians and the worst round seen; memory is the eval process's peak RSS "
+             "(interpreter and numba included).", "",
+             "| preset | policy | sees | success | decisions | path/rover | small | near-large | spread | crashes "
+             "| plan ms p50 / max | peak RSS MiB |", "|" + " --- |" * 12]
+    cell = lambda v: f"{v[0]:.1f} ({v[1]:.1f})"
+    for e in sorted(evals, key=lambda e: (e["preset"], e["policy"] != "pibt", e["policy"])):
+        s = e["summary"]
+        plan = f"{s['round_ms_p50']:.2f} / {s['round_ms_max']:.1f}" if "round_ms_p50" in s else "—"
+        lines.append(f"| {e['preset']} | `{e['policy']}` | {SEES.get(e['policy'], '')} | {100 * s['success']:.1f}% "
+                     f"({s['episodes']}) | {cell(s['decisions'])} | {cell(s['path_per_rover'])} "
+                     f"| {cell(s['small_crossings'])} | {cell(s['near_large'])} | {cell(s['arrival_spread'])} "
+                     f"| {cell(s['crashes'])} | {plan} | {s['peak_rss_mib']:.0f} |")
+    lines += ["", "Targets (issue 12, the default planner `pibt`):", ""]
+    for preset_name, target in LARGE_TARGETS.items():
+        got = [e for e in evals if e["preset"] == preset_name and e["policy"] == "pibt"]
+        if got:
+            ok = got[0]["summary"]["success"]
+            lines.append(f"- {preset_name}: success {100 * ok:.1f}% of {got[0]['summary']['episodes']} maps, target "
+                         f">= {100 * target:.0f}%: **{'met' if ok >= target else 'missed'}**")
+    lines += ["", "Commands: `scripts/large_presets.sh` (each line is `lunarfleet eval --policy P --preset large16 "
+              "--seeds 1000:1100` or `--preset large64 --seeds 1000:1050`, `--json docs/results/large/...`).", ""]
+    pic = _large_paths(d, [e for e in evals if e["preset"] == "large64" and e["policy"] == "pibt"])
+    if pic:
+        lines += [f"![paths of the 64 rovers on a large64 map](results/{pic})", ""]
+    if fleet.exists():
+        runs = json.loads(fleet.read_text())["runs"]
+        lines += ["### The real fleet: one process per rover", "",
+                  f"`python {Path('benchmarks/bench_large_fleet.py')} --out {fleet}` (the default policy over Zenoh, "
+                  f"on this {json.loads(fleet.read_text())['cpus']}-core machine):", "",
+                  "| preset | rovers | processes | episodes | success | wall s / episode | decisions/s | response p50 / p99 µs "
+                  "| RSS MiB: world / coordinator / rover mean / max |", "|" + " --- |" * 9]
+        for r in runs:
+            if "error" in r:
+                lines.append(f"| {r['preset']} | — | — | — | {r['error']} | | | | |")
+                continue
+            m = r["rss_mib"]
+            lines.append(f"| {r['preset']} | {r['n_rovers']} | {r['processes']} | {r['episodes']} "
+                         f"| {100 * r['success_rate']:.0f}% | {', '.join(f'{x:.0f}' for x in r['episode_wall_s'])} "
+                         f"| {r['decisions_per_s']:.0f} | {r['response_us']['p50']:.0f} / {r['response_us']['p99']:.0f} "
+                         f"| {m['world']:.0f} / {m['coordinator']:.0f} / {m['rover_mean']:.0f} / {m['rover_max']:.0f} |")
+        lines.append("")
+    notes = d / LARGE / "notes.md"
+    if notes.exists():
+        lines += [notes.read_text(), ""]
+    return lines
+
+
+def _large_paths(d: Path, evals: list[dict]) -> str | None:
+    """One large64 episode's paths, replayed from its recorded actions (no policy needed)."""
+    if not evals:
+        return None
+    from worldsim.config import preset
+    from worldsim.engine import World
+    from worldsim.maps import generate
+    from worldsim.render import save_png
+    row = evals[0]["episodes"][0]
+    cfg = preset("large64")
+    world = World(cfg, generate(cfg, row["seed"]))
+    for a in row["actions"]:
+        world.step(a)
+    name = "large64_paths.png"
+    save_png(world.map, world.trajectory, d / name,
+             title=f"large64 seed {row['seed']}: pibt, {'success' if world.metrics.success else 'failure'} in "
+                   f"{world.metrics.decisions} decisions")
+    return name
+
+
 def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
     evals = _load_evals(d)
     parts = ["# Results", "",
@@ -456,6 +541,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
                          f"--suite validation --json {d}/eval_{e['policy']}.json`")
         parts.append("")
     parts += end_to_end(d)
+    parts += large_presets(d)
     parts += paper_experiment(d, evals)
     parts += agreement_table(evals)
     notes = d / "notes.md"

@@ -81,12 +81,13 @@ def run_pibt(env: Any, obs: list, w: int, seed: int) -> dict:
     policy = PibtPolicy()
     policy.reset(cfg, m, seed)
     off_plan = [0]
+    planned: list[list[int]] = []
 
     def act(_: list, cur: list[int]) -> list[int]:
-        if policy._plan is not None and cur != policy._plan:
+        if planned and cur != planned[-1]:
             off_plan[0] += 1  # POGEMA refused a move we planned
-        policy._replan(cur, [False] * len(cur), [False] * len(cur), None)
-        return pogema_actions(cur, policy._plan, w)
+        planned.append(policy.joint_step(cur))
+        return pogema_actions(cur, planned[-1], w)
 
     return {**play(env, obs, act, w), "refused_steps": off_plan[0]}
 

@@ -263,6 +263,12 @@ class PibtPolicy:
         return {"plan_rounds": len(t), "yields": self.yields, "round_ms_p50": float(np.median(t)) if t.size else 0.0,
                 "round_ms_max": float(t.max()) if t.size else 0.0}
 
+    def joint_step(self, cur: list[int], first: int | None = None) -> list[int]:
+        """One round's next cells for rovers at `cur` (reach task: carrying plays no part), e.g. to drive
+        another simulator; first=None plans for simultaneous moves (POGEMA's rules)."""
+        self._replan(cur, [False] * len(cur), [False] * len(cur), first)
+        return list(self._plan)
+
     def _observe(self, obs: np.ndarray) -> tuple[list[int], list[bool], int]:
         """Flat cells of every rover, carrying flags, the acting rover (Eq. 12's state slots only)."""
         pos_sl, carry_sl, turn_sl = self._slots

@@ -260,8 +260,10 @@ class PibtPolicy:
     def episode_stats(self) -> dict[str, float]:
         """Plan time per decision round (the planner's bounded work), for the evaluator's rows."""
         t = np.asarray(self._round_s) * 1e3
-        return {"plan_rounds": len(t), "yields": self.yields, "round_ms_p50": float(np.median(t)) if t.size else 0.0,
-                "round_ms_max": float(t.max()) if t.size else 0.0}
+        if not t.size:
+            return {"plan_rounds": 0, "yields": self.yields, "round_ms_p50": 0.0, "round_ms_p99": 0.0, "round_ms_max": 0.0}
+        return {"plan_rounds": len(t), "yields": self.yields, "round_ms_p50": float(np.median(t)),
+                "round_ms_p99": float(np.percentile(t, 99)), "round_ms_max": float(t.max())}
 
     def joint_step(self, cur: list[int], first: int | None = None) -> list[int]:
         """One round's next cells for rovers at `cur` (reach task: carrying plays no part), e.g. to drive

@@ -458,15 +458,16 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
              "In process (`lunarfleet eval`, the scalar engine), validation seeds from 1000: 100 maps on large16, "
              "50 on large64. Decisions, path, small, near-large and spread: mean (std) over successful "
              "episodes; path/rover is the path length divided by N; spread is the decisions between the first "
-             "and the last arrival in the zone; plan ms is one decision round's plan (all N rovers), median of the "
-             "episodes' medians and the worst round seen; memory is the eval process's peak RSS "
+             "and the last arrival in the zone; plan ms is one decision round's plan (all N rovers): the median over "
+             "episodes of each episode's median and 99th percentile, and the worst round seen; memory is the eval process's peak RSS "
              "(interpreter and numba included).", "",
              "| preset | policy | sees | success | decisions | path/rover | small | near-large | spread | crashes "
-             "| plan ms p50 / max | peak RSS MiB |", "|" + " --- |" * 12]
+             "| plan ms p50 / p99 / max | peak RSS MiB |", "|" + " --- |" * 12]
     cell = lambda v: f"{v[0]:.1f} ({v[1]:.1f})"
     for e in sorted(evals, key=lambda e: (e["preset"], e["policy"] != "pibt", e["policy"])):
         s = e["summary"]
-        plan = f"{s['round_ms_p50']:.2f} / {s['round_ms_max']:.1f}" if "round_ms_p50" in s else "—"
+        p99 = f"{s['round_ms_p99']:.1f}" if "round_ms_p99" in s else "—"
+        plan = f"{s['round_ms_p50']:.2f} / {p99} / {s['round_ms_max']:.1f}" if "round_ms_p50" in s else "—"
         lines.append(f"| {e['preset']} | `{e['policy']}` | {SEES.get(e['policy'], '')} | {100 * s['success']:.1f}% "
                      f"({s['episodes']}) | {cell(s['decisions'])} | {cell(s['path_per_rover'])} "
                      f"| {cell(s['small_crossings'])} | {cell(s['near_large'])} | {cell(s['arrival_spread'])} "

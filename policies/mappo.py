@@ -212,11 +212,14 @@ def evaluate_net(net: ActorCritic, wcfg: WorldConfig, keep: np.ndarray, seeds: l
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train-mappo", help="train the MAPPO baseline (decentralized actors, centralized critic)",
                        description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", type=Path, default=Path("runs/mappo"))
-    p.add_argument("--total-decisions", type=int, default=MappoConfig.total_decisions)
-    p.add_argument("--seed", type=int, default=MappoConfig.seed)
-    p.add_argument("--shaping", default=MappoConfig.shaping, choices=("paper", "potential", "none"))
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", type=Path, default=Path("runs/mappo"),
+                   help="directory for best.pt, last.pt and train_log.csv")
+    p.add_argument("--total-decisions", type=int, default=MappoConfig.total_decisions,
+                   help="decisions of experience to train on (all rovers together)")
+    p.add_argument("--seed", type=int, default=MappoConfig.seed, help="seed of the networks, the maps drawn and sampling")
+    p.add_argument("--shaping", default=MappoConfig.shaping, choices=("paper", "potential", "none"),
+                   help="reward shaping: the paper's APF heuristic, potential-based, or Table 4 alone")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 

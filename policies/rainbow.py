@@ -24,63 +24,103 @@ import torch.nn.functional as F
 
 @dataclass
 class RainbowConfig:
+    """Every setting of a training run; each attribute's docstring is its `lunarfleet train --help` text."""
+
     # environment
     preset: str = "paper"
+    """the world preset trained on (worldsim.config.PRESETS)"""
     shaping: str = "potential"
-    shaping_gamma: float = 1.0  # F = Phi(s') - Phi(s): with gamma < 1 a negative Phi pays (1-gamma)|Phi| per
-    # step for standing still or oscillating (measured: greedy rovers oscillated); 1.0 keeps the
-    # shaping potential-based for the undiscounted task and adds no such bonus
-    observation: str = "belief"  # "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief features;
-    # "ego": policies.ego's egocentric belief crop (memory, no planning: the end-to-end policy)
-    engine: str = "scalar"  # "batch": worldsim.batch.BatchWorld (fast); "scalar": one engine.World per env
+    """reward shaping: "paper" (the APF heuristic added), "potential" (F = gamma Phi(s') - Phi(s)) or "none" (Table 4 alone)"""
+    shaping_gamma: float = 1.0
+    """gamma of the potential shaping; below 1 a negative Phi pays (1-gamma)|Phi| per step for standing still
+    or oscillating (measured: greedy rovers oscillated), 1.0 adds no such bonus"""
+    observation: str = "belief"
+    """the policy's input: "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief route hints; "ego": policies.ego's egocentric
+    belief crop (memory, no planning: the end-to-end policy)"""
+    engine: str = "scalar"
+    """the worlds trained in: "batch": worldsim.batch.BatchWorld (fast, NumPy); "scalar": one engine.World per env"""
     n_envs: int = 64
+    """worlds stepped side by side"""
     total_decisions: int = 2_000_000
+    """decisions of experience to train on (all envs together)"""
     seed: int = 1
-    train_seed_base: int = 100_000  # training maps use seeds >= this; never 1000-1199 or 2000-2199
+    """seed of the networks, exploration and the maps drawn"""
+    train_seed_base: int = 100_000
+    """training maps use seeds >= this; never the validation (1000-1199) or selection (2000-2199) suites"""
     n_train_maps: int = 20_000
+    """distinct training maps (seeds train_seed_base ...)"""
     # learning
     lr: float = 2.5e-4
+    """Adam learning rate"""
     adam_eps: float = 1.5e-4
+    """Adam epsilon"""
     gamma: float = 0.97
+    """discount factor"""
     batch_size: int = 128
+    """replayed transitions per gradient step"""
     hidden: tuple[int, ...] = (512, 256)
-    target_update: int = 100  # gradient steps between target-net copies (1000 learned nothing in 300k decisions)
-    updates_per_step: int = 1  # gradient steps per vector step of n_envs decisions (when replay_ratio is 0)
-    replay_ratio: float = 0.0  # replayed samples per decision: batch_size * updates / decisions; 0: updates_per_step
-    precision: str = "fp32"  # "bf16": learner and acting forward passes under bfloat16 autocast
+    """widths of the trunk's hidden layers"""
+    target_update: int = 100
+    """gradient steps between target-net copies (1000 learned nothing in 300k decisions)"""
+    updates_per_step: int = 1
+    """gradient steps per vector step of n_envs decisions (when replay_ratio is 0)"""
+    replay_ratio: float = 0.0
+    """replayed samples per decision: batch_size * updates / decisions; 0: use updates_per_step"""
+    precision: str = "fp32"
+    """"bf16": learner and acting forward passes under bfloat16 autocast, or "fp32" """
     torch_threads: int = 2
-    learning_starts: int = 20_000  # decisions before the first update
-    reward_scale: float = 0.01  # returns of ~1100 -> ~11 fit the C51 support
+    """torch intra-op threads"""
+    learning_starts: int = 20_000
+    """decisions before the first update"""
+    reward_scale: float = 0.01
+    """rewards are multiplied by this: returns of ~1100 -> ~11 fit the C51 support"""
     grad_clip: float = 10.0
+    """gradient-norm clip"""
     # Rainbow parts
     buffer_size: int = 200_000
+    """replay capacity, in transitions"""
     n_step: int = 3
-    atoms: int = 201  # 7.5 reward units apart: a blocked move (-8 vs -0.5) is one atom
+    """n of the n-step returns"""
+    atoms: int = 201
+    """C51 atoms; 201 are 7.5 reward units apart: a blocked move (-8 vs -0.5) is one atom"""
     v_min: float = -3.0
+    """lowest value of the C51 support (scaled rewards)"""
     v_max: float = 12.0
+    """highest value of the C51 support (scaled rewards)"""
     per_alpha: float = 0.5
-    per_beta0: float = 0.4  # annealed linearly to 1 over training
+    """prioritized replay: priority exponent"""
+    per_beta0: float = 0.4
+    """prioritized replay: importance-sampling exponent at the start, annealed linearly to 1"""
     per_eps: float = 1e-6
-    noisy_sigma0: float = 0.1  # 0.5 drowned the small action differences of this task
-    # exploration: "noisy" (Rainbow's noisy nets) or "epsilon" (the paper's epsilon-greedy: the noisy
-    # layers stay at their mean; epsilon decays linearly from eps_start to eps_end over eps_decay decisions)
+    """prioritized replay: added to every priority"""
+    noisy_sigma0: float = 0.1
+    """initial noise of the noisy layers (0.5 drowned the small action differences of this task)"""
     exploration: str = "noisy"
+    """exploration: "noisy" (Rainbow's noisy nets) or "epsilon" (the paper's epsilon-greedy; the noisy layers stay at
+    their mean)"""
     eps_start: float = 0.6
+    """epsilon-greedy: epsilon at the start"""
     eps_end: float = 0.05
+    """epsilon-greedy: epsilon after eps_decay decisions"""
     eps_decay: int = 2_000_000
-    # guided exploration: with probability guide_prob (annealed linearly to 0 over guide_decisions)
-    # a decision takes the belief-greedy action instead of the agent's; off-policy, so Q-learning
-    # learns from it, and successes (the +800) enter the replay from the start
+    """epsilon-greedy: decisions over which epsilon decays linearly"""
     guide_prob: float = 0.5
+    """guided exploration: the probability that a decision takes the belief-greedy action instead of the
+    agent's (off-policy, so Q-learning learns from it, and successes enter the replay from the start)"""
     guide_decisions: int = 500_000
-    # DQfD's large-margin loss (Hester et al. 2018) on guided transitions: the guide's action must
-    # beat every other by `demo_margin` in expected Q; weight 0 turns it off
+    """guided exploration: decisions over which guide_prob anneals linearly to 0"""
     demo_margin: float = 0.1
+    """DQfD's large-margin loss (Hester et al. 2018) on guided transitions: the guide's action must beat
+    every other by this margin in expected Q"""
     demo_weight: float = 1.0
+    """weight of the large-margin loss; 0 turns it off"""
     # bookkeeping
-    eval_every: int = 100_000  # decisions between selection-suite evaluations
+    eval_every: int = 100_000
+    """decisions between selection-suite evaluations"""
     eval_maps: int = 200
+    """selection maps per evaluation"""
     log_every: int = 10_000
+    """decisions between rows of train_log.csv"""
 
     def to_dict(self) -> dict:
         d = asdict(self)

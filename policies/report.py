@@ -561,6 +561,8 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="regenerate docs/results.md and its plots from the committed results",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--results", type=Path, default=RESULTS)
-    p.add_argument("--out", type=Path, default=Path("docs/results.md"))
+    p.add_argument("--results", type=Path, default=RESULTS,
+                   help="the committed results to read (eval JSONs, training CSVs, notes); plots are written here too "
+                        "(default: %(default)s)")
+    p.add_argument("--out", type=Path, default=Path("docs/results.md"), help="the report to write (default: %(default)s)")
     p.set_defaults(func=lambda a: (build(a.results, a.out), print(f"wrote {a.out}"), 0)[-1])

@@ -8,6 +8,9 @@ experiment (Eq. 12, paper shaping, epsilon-greedy, Table 3 as the start) on the 
 from __future__ import annotations
 
 import argparse
+import ast
+import inspect
+import textwrap
 import csv
 import json
 import shlex
@@ -237,6 +240,15 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     return summary
 
 
+def field_docs(cls: type) -> dict[str, str]:
+    """Each dataclass field's attribute docstring (the string right under it): the one place the
+    settings are explained, so `train --help` cannot drift from them."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -245,27 +257,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--base", choices=sorted(BASES), default="tuned",
                    help="the settings every option below changes: 'tuned' (belief observation, guided; the "
                         "shipped policy), 'paper' (Table 3 as written), 'paper-experiment' (the paper's experiment "
-                        "on the batch engine at >= 5,000 decisions/s) (default: tuned)")
+                        "on the batch engine at >= 5,000 decisions/s), 'end-to-end' (the egocentric belief crop, "
+                        "no guide: rainbow-e2e) (default: tuned)")
     p.add_argument("--resume", type=Path, help="continue from a checkpoint (its weights and optimizer; fresh replay)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    defaults = RainbowConfig()
+    defaults, meaning = RainbowConfig(), field_docs(RainbowConfig)
     for f in fields(RainbowConfig):
         v = getattr(defaults, f.name)
         flag = f"--{f.name.replace('_', '-')}"
+        shown = " ".join(map(str, v)) if isinstance(v, tuple) else v
+        text = f"{meaning[f.name]} (default: from --base; tuned: {shown})"
         if isinstance(v, tuple):
-            p.add_argument(flag, type=int, nargs="+", default=None, help=f"(tuned: {' '.join(map(str, v))})")
+            p.add_argument(flag, type=int, nargs="+", default=None, help=text)
         else:
-            p.add_argument(flag, type=type(v), default=None, help=f"(tuned: {v})")
+            p.add_argument(flag, type=type(v), default=None, help=text)
     p.set_defaults(func=run)
     register_export(sub)
 
 
 def register_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export-policy", help="slim a training checkpoint (weights + how it was trained) for shipping",
-                       description="Drops the optimizer state and the target net; the result loads with "
-                                   "torch.load(weights_only=True) like any checkpoint.")
-    p.add_argument("checkpoint", type=Path)
-    p.add_argument("out", type=Path, help="e.g. policies/shipped/rainbow_paper.pt")
+                       description="Drops the optimizer state and the target net. OUT ending in .npz is the shipped "
+                                   "format: NumPy arrays and JSON metadata, read with allow_pickle=False and run "
+                                   "without torch; .pt keeps a torch checkpoint (torch.load(weights_only=True)).")
+    p.add_argument("checkpoint", type=Path, help="a training checkpoint, e.g. runs/rainbow/best.pt")
+    p.add_argument("out", type=Path, help="where to write it, e.g. policies/shipped/rainbow_paper.npz")
     p.set_defaults(func=lambda a: (checkpoint.export(a.checkpoint, a.out), print(f"wrote {a.out}"), 0)[-1])
 
 

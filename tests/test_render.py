@@ -81,3 +81,16 @@ def test_map_only_and_bad_arrow_spacing(tmp_path, hand_map):
     assert png_size(render.save_png(hand_map, None, tmp_path / "map.png"))[0] > 200
     with pytest.raises(ValueError, match="arrow_every"):
         render.figure(hand_map, None, arrow_every=0)
+
+
+def test_map_only_picture_draws_what_its_legend_lists(hand_map):
+    """`dem --png` draws a map without a trajectory: the starts it lists are there, at their cells, and the
+    legend names nothing that is not drawn (no final positions, no direction marks)."""
+    fig = render.figure(hand_map, None)
+    ax = fig.axes[0]
+    circles = {(float(ln.get_ydata()[0]), float(ln.get_xdata()[0])) for ln in ax.lines if ln.get_marker() == "o"}
+    assert circles == {(float(r), float(c)) for r, c in STARTS}
+    labels = {t.get_text() for t in fig.legends[0].get_texts()}
+    assert "start" in labels and "final position" not in labels and "direction" not in labels
+    with_path = render.figure(hand_map, [np.array(STARTS), np.array([(0, 1), (4, 5)])])
+    assert "final position" in {t.get_text() for t in with_path.legends[0].get_texts()}

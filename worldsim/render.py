@@ -120,8 +120,12 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
     offsets = np.zeros((n, 2)) if n == 1 else np.repeat(np.linspace(-spread / 2, spread / 2, n)[:, None], 2, axis=1)
     if compare is not None and len(compare):
         _draw_paths(ax, compare, colours, offsets * np.array([1.0, -1.0]) + np.array([0.1, -0.1]), True, arrow_every, k)
-    if trajectory is not None and len(trajectory):
+    drawn = trajectory is not None and len(trajectory) > 0
+    if drawn:
         _draw_paths(ax, trajectory, colours, offsets, False, arrow_every, k)
+    else:  # the map alone (e.g. `lunarfleet dem --png`): still every rover's start, as the legend says
+        for i, (sr, sc) in enumerate(world_map.starts):
+            ax.plot(sc, sr, "o", ms=9 * k, color=colours[i], mec="black", mew=1.0, zorder=7)
 
     handles: list = []
     if n <= MAX_LEGEND_ROVERS:
@@ -129,13 +133,15 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
     if compare is not None:
         handles += [Line2D([], [], color="black", lw=2, ls="-", label=label or "trajectory"),
                     Line2D([], [], color="black", lw=2, ls="--", label=compare_label)]
-    handles += [Line2D([], [], ls="", marker="o", ms=9, color="#888888", mec="black", label="start"),
-                Line2D([], [], ls="", marker="o", ms=9, mfc="none", mec="#444444", mew=2, label="final position")]
+    handles.append(Line2D([], [], ls="", marker="o", ms=9, color="#888888", mec="black", label="start"))
+    if drawn:
+        handles.append(Line2D([], [], ls="", marker="o", ms=9, mfc="none", mec="#444444", mew=2, label="final position"))
     if compare is not None:
         handles.append(Line2D([], [], ls="", marker="D", ms=8, mfc="none", mec="#444444", mew=2,
                               label=f"final ({compare_label})"))
+    if drawn:
+        handles.append(Line2D([], [], ls="", marker=">", ms=7, color="#888888", mec="black", mew=0.5, label="direction"))
     handles += [
-        Line2D([], [], ls="", marker=">", ms=7, color="#888888", mec="black", mew=0.5, label="direction"),
         Line2D([], [], ls="", marker="s", ms=9, color="#888888", mec="black", label="mine (of rover i)"),
         Line2D([], [], ls="", marker="*", ms=13, color="black", label="blender"),
         Patch(facecolor=ZONE_COLOUR, alpha=0.6, edgecolor="black", ls="--", label="mixing zone"),

@@ -160,8 +160,14 @@ class MultiAgentAStar:
         self._turn = lay["turn"]
         t = time.perf_counter()
         self.cells = self.plan()
+        if self.cells is None:  # no order gave a conflict-free plan: every rover waits, the episode fails
+            self.cells = {i: [tuple(int(x) for x in world_map.starts[i])] for i in range(cfg.n_rovers)}
+            self.planned = False
+        else:
+            self.planned = True
         # the round a rover stands on its mine first is its collect (both legs meet there)
-        self.collect_round = [self.cells[i].index(tuple(int(x) for x in world_map.mines[i])) for i in range(cfg.n_rovers)]
+        self.collect_round = [self.cells[i].index(tuple(int(x) for x in world_map.mines[i]))
+                              if self.planned else -1 for i in range(cfg.n_rovers)]
         self.plan_ms = (time.perf_counter() - t) * 1e3
         self.round = np.zeros(cfg.n_rovers, dtype=np.int64)
 
@@ -185,7 +191,11 @@ class MultiAgentAStar:
             plans[i] = cells
         return plans
 
-    def plan(self) -> dict[int, list]:
+    def episode_stats(self) -> dict[str, float]:
+        return {"planned": self.planned, "plan_ms": self.plan_ms}
+
+    def plan(self) -> dict[int, list] | None:
+        """Conflict-free cells per rover, or None when none of the MAX_ORDERS priority orders gives one."""
         m, n = self.map, self.cfg.n_rovers
         cost = step_costs(m.grid)
         zone = {tuple(int(x) for x in p) for p in np.argwhere(m.zone_mask() & (m.grid != LARGE))}
@@ -200,7 +210,7 @@ class MultiAgentAStar:
             plans = self._plan_order(order, cost, h_mine, h_zone, zone)
             if plans is not None:  # the first conflict-free order: the plan must exist fast (<= 5 ms)
                 return self._align(plans)
-        raise RuntimeError(f"multi-agent A* found no conflict-free plan on map {m.hash()}")
+        return None
 
     def _align(self, plans: dict[int, list]) -> dict[int, list]:
         """Delay early rovers at their mine so arrivals coincide, where the delay keeps the plan conflict-free."""
@@ -223,6 +233,8 @@ class MultiAgentAStar:
         return plans
 
     def act(self, obs: np.ndarray) -> int:
+        if not self.planned:
+            return int(Action.WAIT)
         i = int(np.argmax(obs[self._turn]))
         k = int(self.round[i])
         self.round[i] += 1

@@ -131,11 +131,15 @@ class Pibt:
 
     # ---- one round ------------------------------------------------------------------
     def plan(self, cur: list[int], fields: list[np.ndarray], resting: list[bool], priority: list[float],
-             first: int | None) -> list[int]:
+             first: int | None, inward: list[bool] | None = None) -> list[int]:
         """Next cell (flat id) of every rover, executable in turn order first, first+1, … (mod N);
-        first=None: for simultaneous moves (POGEMA's), where any rover may follow any other."""
+        first=None: for simultaneous moves (POGEMA's), where any rover may follow any other.
+
+        inward: rovers heading into the zone. One of them never pushes a resting rover out of the
+        zone (a swap of who is inside gains nothing): the push can only pass on inside it."""
         n = len(cur)
         self._cur, self._fields, self._resting = cur, fields, resting
+        self._inward = inward or [False] * n
         self._ord = [0] * n if first is None else [(a - first) % n for a in range(n)]
         self._simultaneous = first is None
         self._occ = {c: a for a, c in enumerate(cur)}
@@ -154,7 +158,10 @@ class Pibt:
         if self._resting[a] and parent is None:  # arrived: stays unless pushed
             return [here]
         g = self._fields[parent] if parent is not None else None
-        keyed = [(f[v] + cost[v], -g[v] if g is not None else 0.0, v) for v in self.nbrs[here]]
+        nbrs = self.nbrs[here]
+        if parent is not None and self._resting[a] and self._inward[parent]:
+            nbrs = tuple(v for v in nbrs if self.zone_all[v])
+        keyed = [(f[v] + cost[v], -g[v] if g is not None else 0.0, v) for v in nbrs]
         keyed.append((f[here] + STAY_PENALTY, 0.0, here))
         keyed.sort()
         return [v for _, _, v in keyed]
@@ -328,7 +335,8 @@ class PibtPolicy:
         # a rover about to collect stands still first: nobody may push it off its mine
         prio = [1e9 if self.cfg.task == "blend" and not carrying[a] and cur[a] == self.mines[a] else self.priority[a]
                 for a in range(n)]
-        self._plan = p.plan(cur, fields, resting, prio, first)
+        inward = [carrying[a] and not resting[a] for a in range(n)] if self.cfg.task == "blend" else None
+        self._plan = p.plan(cur, fields, resting, prio, first, inward)
         self._used = [False] * n
         self.rounds += 1
 

@@ -15,6 +15,7 @@ import argparse
 import importlib
 import json
 import logging
+import secrets
 import sys
 import threading
 import time
@@ -28,6 +29,7 @@ import zenoh
 from policies.base import Policy
 from policies.registry import known_policies, load_policy
 from radio import wire
+from radio.cli_types import non_negative_int, positive_float, positive_int
 from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, SessionError, add_zenoh_args, receive
@@ -153,10 +155,11 @@ class Coordinator:
         self.result_sub = node.subscriber(k.result)
         self.sync_sub = node.subscriber(k.sync)
         self.map_sub = node.subscriber(k.map) if policy.needs_full_map else None
-        self.stats_sub = node.subscriber(k.all_stats)
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
         self.resender = Resender(self.counters, "cmd", *rto_s)
+        # the control plane's requests (episode, ready) are re-sent until the world's answer shows them
+        self.control_resender = Resender(self.counters, "control", *rto_s)
         self.rejoin_timeout = rejoin_timeout
         self.finishing = False
         self.lost: list[str] = []
@@ -201,9 +204,16 @@ class Coordinator:
                 request_shutdown()
                 return
 
-    def _control(self, op: str, episode: int = 0, seed: int = 0) -> None:
-        self.control_pub.put(wire.encode("control", wire.NO_DECISION, {"op": op, "episode": episode, "seed": seed}, ROLE))
-        self.counters.sent[self.keys.control] += 1
+    def _control(self, op: str, episode: int = 0, seed: int = 0, resend: bool = False) -> None:
+        """Put a control message; with `resend`, re-send it until `control_resender.answered((op, episode))`."""
+        data = wire.encode("control", wire.NO_DECISION, {"op": op, "episode": episode, "seed": seed}, ROLE)
+
+        def send() -> None:
+            self.control_pub.put(data)
+            self.counters.sent[self.keys.control] += 1
+        send()
+        if resend:
+            self.control_resender.arm((op, episode), send)
 
     def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int | None, limits: Limits = Limits()) -> Msg:
         """The next valid `kind` message (of this episode, unless None); others are counted and dropped."""
@@ -214,6 +224,9 @@ class Coordinator:
                 msg = wire.decode(sample.payload.to_bytes(), kind, limits)
             except WireError as e:
                 self.counters.drop(key, e)
+                continue
+            if msg.sender != "world":
+                self.counters.drop(key, "not_the_world", f"{kind} from {msg.sender!r:.30}")
                 continue
             self.counters.recv[kind] += 1
             if episode is None or msg.body["episode"] == episode:
@@ -243,15 +256,16 @@ class Coordinator:
     def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
         """One episode; with `resume` (a sync body), take over the running one from its pending decision."""
         if resume is None:
-            self._control("episode", episode, seed)
+            self._control("episode", episode, seed, resend=True)
         start = self._recv(self.start_sub, "start", episode)
+        self.control_resender.answered(("episode", episode))
         cfg = WorldConfig.from_dict(start.body["config"])
         if cfg.n_rovers != self.n:
             raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
         world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
         self.policy.reset(cfg, world_map, start.body["seed"])
         if resume is None:
-            self._control("ready", episode, seed)
+            self._control("ready", episode, seed, resend=True)  # answered by the first report of the episode
             self._decide_all(cfg, episode, start.body["did0"], start.body["did0"])
         else:
             log.warning("resuming episode %d at decision %d", episode, resume["pending"])
@@ -296,6 +310,10 @@ class Coordinator:
         if b["episode"] != st.episode:
             counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {st.episode}")
             return "wrong_episode"
+        if msg.sender != rover_role(i):
+            counters.drop(key, "wrong_sender", f"report of rover {i} sent by {msg.sender!r:.30}")
+            return "wrong_sender"
+        self.control_resender.answered(("ready", st.episode))  # the world has begun the episode
         if msg.did != st.did:
             if st.last_cmd is not None and msg.did == st.last_cmd[0]:
                 counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
@@ -303,7 +321,8 @@ class Coordinator:
                     counters.sent["retransmits:cmd-on-report"] += 1
                     self._send_cmd(st.last_cmd[1], st.last_cmd[2])
                 return "duplicate"
-            reason = "stale" if msg.did < st.did else "future"
+            # the world sends no vision of a decision before the one pending is applied: a later id lies
+            reason = "stale" if msg.did < st.did else "out_of_window"
             counters.drop(key, reason, f"report for decision {msg.did}, pending {st.did}")
             return reason
         if st.last_cmd is not None:
@@ -352,27 +371,59 @@ class Coordinator:
         st.did, st.need, st.got = st.did + 1, set(), set()
 
     def finish(self, roles: list[str], timeout: float) -> dict[str, Any]:
-        """Ask every process for its counters; whatever answers within timeout."""
-        self._control("finish")
+        """Every process's counters, asked for now and taken only from now: a stats message is
+        taken from the key of its role (`stats/<role>`, which only that role may put under the
+        ACL), naming that role as its body and sender, echoing this request's nonce, while that
+        role is alive. Two different answers for one role to one request: one is forged
+        (`forged_stats`, which fails the run). Re-asked once per second (a new nonce) until every
+        role has answered or `timeout` passes; the roles that never answered are listed."""
+        sub = self.node.subscriber(self.keys.all_stats)  # declared before asking: nothing older is read
         stats: dict[str, Any] = {}
-        deadline = time.monotonic() + timeout
-        while set(roles) - set(stats) and time.monotonic() < deadline:
-            sample = self.stats_sub.try_recv()
-            if sample is None:
-                time.sleep(0.002)
-                continue
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), "stats")
-            except WireError as e:
-                self.counters.drop(str(sample.key_expr), e)
-                continue
-            stats[msg.body["role"]] = msg.body["counters"]
+        deadline, nonce, asked = time.monotonic() + timeout, 0, 0.0
+        try:
+            while set(roles) - set(stats) and time.monotonic() < deadline:
+                if time.monotonic() - asked > 1.0:
+                    nonce, asked = secrets.randbits(62), time.monotonic()
+                    self._control("finish", seed=nonce)
+                sample = sub.try_recv()
+                if sample is None:
+                    time.sleep(0.002)
+                    continue
+                self.on_stats(str(sample.key_expr), sample.payload.to_bytes(), nonce, stats)
+        finally:
+            sub.undeclare()
         missing = sorted(set(roles) - set(stats))
         if missing:
             log.warning("no counters from %s within %.0f s", ", ".join(missing), timeout)
-        stats[ROLE] = self.counters.snapshot()
-        return stats
+        out = {role: c for role, (c, _) in stats.items()}
+        out[ROLE] = self.counters.snapshot()
+        return out
 
+    def on_stats(self, key: str, data: bytes, nonce: int, stats: dict[str, Any]) -> str:
+        """One answer to `finish` (see `finish`); stats maps role -> (counters, wire bytes)."""
+        try:
+            msg = wire.decode(data, "stats")
+        except WireError as e:
+            self.counters.drop(key, e)
+            return e.reason
+        role = wire.role_of_stats(self.keys, key)
+        if msg.body["role"] != role or msg.sender != role or role not in self.expect:
+            self.counters.drop(key, "forged_stats", f"stats of {msg.body['role']!r:.30} from {msg.sender!r:.30}")
+            return "forged_stats"
+        if msg.body["nonce"] != nonce:
+            self.counters.drop(key, "stale", "stats answering an earlier request")
+            return "stale"
+        if role not in self.node.presence.alive:
+            self.counters.drop(key, "forged_stats", f"stats of {role}, which is not alive")
+            return "forged_stats"
+        if role in stats:
+            if stats[role][0] != msg.body["counters"]:
+                self.counters.drop(key, "forged_stats", f"two different answers for {role}")
+                return "forged_stats"
+            self.counters.duplicates["stats"] += 1
+            return "duplicate"
+        stats[role] = (msg.body["counters"], data)
+        return "taken"
 
 
 def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
@@ -389,7 +440,8 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
 
     applied = stats.get("world", {}).get("recv", {}).get("applied")
     dropped = total("dropped")
-    return {"retransmits": total("sent", "retransmits:"), "duplicates": total("duplicates"),
+    forged = {reason: n for reason, n in dropped.items() if reason in wire.FORGED_REASONS}
+    return {"forged": forged, "retransmits": total("sent", "retransmits:"), "duplicates": total("duplicates"),
             "stale_dropped": dropped.get("stale", 0), "dropped": dropped,
             "safe_stops": total("recv", "safe_stops").get("", 0),
             "lost": total("recv", "lost:"), "rejoined": total("recv", "rejoined:"),
@@ -433,11 +485,11 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rainbow", help=f"policy name, checkpoint path or module:Class "
                                                    f"(known: {', '.join(known_policies())})")
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--seed", type=int, default=1000, help="episode k uses map and policy seed SEED + k")
+    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
-    p.add_argument("--rejoin-timeout", type=float, default=60.0,
+    p.add_argument("--rejoin-timeout", type=positive_float, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
     add_rto_args(p, "a command")
     add_run_args(p)
@@ -477,19 +529,23 @@ def run(args: argparse.Namespace) -> int:
             done[k] = coord.run_episode(k, args.seed + k, resume)
         episodes = [done[k] for k in sorted(done)]
         stats = coord.finish([r for r in expect], timeout=5.0)
+        coord.finishing = True
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
         summary = summarize(episodes, stats, meta)
-        if args.summary:
+        if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end
             args.summary.parent.mkdir(parents=True, exist_ok=True)
-            args.summary.write_text(json.dumps(summary, indent=1))
+            tmp = args.summary.with_name(args.summary.name + ".tmp")
+            tmp.write_text(json.dumps(summary, indent=1))
+            tmp.replace(args.summary)
         r = summary["response_us"]
         print(f"{len(episodes)} episodes, success {summary['success_rate']:.0%}, {summary['decisions']} decisions, "
               f"{summary['decisions_per_s']:.0f} decisions/s, response p50 {r.get('p50')} us p99 {r.get('p99')} us",
               flush=True)
-        coord.finishing = True
-        coord._control("exit")
+        for _ in range(3):  # re-sent: nothing answers an exit
+            coord._control("exit")
+            time.sleep(0.05)
 
     def on_shutdown(s: Shutdown) -> int:
         if coord is not None and coord.lost:

@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from policies.checkpoint import TRAIN_EXTRA
+from radio.cli_types import OneLineParser
 from worldsim.config import ConfigError
 from worldsim.maps import MapError
 
@@ -27,6 +28,7 @@ SUBCOMMAND_MODULES = [
     "policies.mappo",
     "policies.report",
     "lunarfleet.dem",
+    "lunarfleet.certs",
 ]
 
 # subcommand -> its module, for the commands that must start fast (the fleet's processes, which
@@ -59,7 +61,7 @@ _WITHOUT_TORCH: set[str] = set()  # training subcommands registered as placehold
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="lunarfleet",
         description="Lunar Fleet: collaborative lunar-rover planning (Rainbow DQN + APF heuristics) "
                     "as a real multi-process fleet over Zenoh. Run `lunarfleet SUBCOMMAND --help` for each.",

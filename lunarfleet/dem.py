@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from radio.cli_types import non_negative_int, positive_float, positive_int
 from worldsim import dem
 from worldsim.maps import FREE, LARGE, SMALL, MapError
 
@@ -37,11 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     p.add_argument("file", type=Path, help="the DEM file (.tif, .lbl/.img, .npy, .json)")
     p.add_argument("--grid", type=_shape, default=(20, 20), help="planning grid HxW (default 20x20), or 'native'")
-    p.add_argument("--small-deg", type=float, default=10.0, help="slope above this is a small obstacle (default 10)")
-    p.add_argument("--large-deg", type=float, default=20.0, help="slope above this is impassable (default 20)")
-    p.add_argument("--rovers", type=int, default=2, help="number of rovers (default 2)")
-    p.add_argument("--seed", type=int, default=0, help="seed for placing mines and starts (default 0)")
-    p.add_argument("--cell-size", type=float, help="metres per cell: required for .npy, overrides the file otherwise")
+    p.add_argument("--small-deg", type=positive_float, default=10.0, help="slope above this is a small obstacle (default 10)")
+    p.add_argument("--large-deg", type=positive_float, default=20.0, help="slope above this is impassable (default 20)")
+    p.add_argument("--rovers", type=positive_int, default=2, help="number of rovers (default 2)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed for placing mines and starts (default 0)")
+    p.add_argument("--cell-size", type=positive_float, help="metres per cell: required for .npy, overrides the file otherwise")
     p.add_argument("--crop", type=_window, help="window R0:R1,C0:C1 in cells, or fractions such as 0.9:1.0,0:0.25")
     p.add_argument("--fill", choices=dem.FILL_METHODS, help="fill NaN holes instead of refusing them")
     p.add_argument("--png", type=Path, help="also draw the world to this PNG")

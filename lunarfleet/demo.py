@@ -6,6 +6,7 @@ import json
 import time
 from pathlib import Path
 
+from radio.cli_types import non_negative_int
 from worldsim.config import PRESETS, preset
 from worldsim.engine import World
 
@@ -15,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                           "write a PNG of the paths and print the metrics",
                        description=__doc__)
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    p.add_argument("--seed", type=int, default=1000, help="map seed (default 1000: the first validation map)")
+    p.add_argument("--seed", type=non_negative_int, default=1000, help="map seed (default 1000: the first validation map)")
     p.add_argument("--png", type=Path, default=Path("out/world_demo.png"), help="where to write the picture")
     p.add_argument("--ascii", action="store_true", help="also print the final state as ASCII art")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON only")

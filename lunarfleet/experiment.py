@@ -33,6 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policies.registry import known_policies
+from radio.cli_types import non_negative_int, positive_float, positive_int
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand
 from worldsim.server import summarize_us
@@ -247,18 +248,18 @@ def replot(out: Path) -> list[Path]:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rainbow", help=f"policy (known: {', '.join(known_policies())})")
     p.add_argument("--preset", default="paper")
-    p.add_argument("--episodes", type=int, default=10, help="K episodes per point (the same maps at every point)")
-    p.add_argument("--seed", type=int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="K episodes per point (the same maps at every point)")
+    p.add_argument("--seed", type=non_negative_int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
     p.add_argument("--delay", default="0,10ms,20ms", help="comma-separated one-way delays per hop")
     p.add_argument("--jitter", default="0", help="comma-separated jitters")
     p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
     p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
     p.add_argument("--copies", default="1", help="comma-separated protocol redundancy settings (launch --copies)")
-    p.add_argument("--parallel", type=int, default=4, help="fleets side by side per point")
-    p.add_argument("--shard-episodes", type=int, default=5, help="most episodes per fleet run")
-    p.add_argument("--impair-seed", type=int, default=0, help="the links' seed (the same at every point)")
-    p.add_argument("--hold-s", type=float, help="rovers' safe-stop timeout (default: the rover's)")
-    p.add_argument("--timeout", type=float, default=3600.0, help="per fleet")
+    p.add_argument("--parallel", type=positive_int, default=4, help="fleets side by side per point")
+    p.add_argument("--shard-episodes", type=positive_int, default=5, help="most episodes per fleet run")
+    p.add_argument("--impair-seed", type=non_negative_int, default=0, help="the links' seed (the same at every point)")
+    p.add_argument("--hold-s", type=positive_float, help="rovers' safe-stop timeout (default: the rover's)")
+    p.add_argument("--timeout", type=positive_float, default=3600.0, help="per fleet")
     p.add_argument("--launch-arg", action="append", default=[], metavar="ARG", help="extra argument for launch")
     p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
     p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")

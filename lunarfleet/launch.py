@@ -40,6 +40,8 @@ from typing import Any
 
 from policies.registry import known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
+from radio.acl import write_fleet_configs
+from radio.cli_types import non_negative_float, non_negative_int, port, positive_float, positive_int, probability
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
 from worldsim.config import PRESETS
@@ -158,23 +160,53 @@ def wait_ready(child: Child, timeout: float) -> None:
     raise LaunchError(f"{child.role} not ready after {timeout:.0f} s:\n{child.tail()}")
 
 
-def check_recording(path: Path, world_sent: dict[str, int], prefix: str, impaired: bool = False) -> dict[str, Any]:
-    """Did the recorder keep every message the world sent? (per key expression). On impaired
-    links the recorder, like any receiver, gets what the link delivered, so only the world's
-    unimpaired keys (events, starts, maps, results) are checked then."""
+def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, impaired: bool = False) -> dict[str, Any]:
+    """Did the recorder (and its restarts: the files together) keep every message the world sent,
+    once? Counted per key expression by the world's sequence numbers. On impaired links the
+    recorder, like any receiver, gets what the link delivered, so only the world's unimpaired
+    keys (events, starts, maps, results) are checked then. The last file must be finalised,
+    every file's CRCs must hold."""
     from radio.recorder import read_recording
     from radio.wire import Keys
 
-    rec, keys = read_recording(path), Keys(prefix)
+    recs, keys = [read_recording(p) for p in paths], Keys(prefix)
+    seen: dict[tuple[str, int], int] = {}
+    for rec in recs:
+        for t, seq in rec.world_seqs():
+            seen[(t, seq)] = seen.get((t, seq), 0) + 1
     counts: dict[str, int] = {}
-    for m in rec.messages:
-        t = rec.topic(m)
+    for t, _ in seen:
         counts[t] = counts.get(t, 0) + 1
     missing = {k: n - counts.get(k, 0) for k, n in world_sent.items()
                if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
-    return {"path": str(path), "complete": rec.complete, "messages": len(rec.messages), "channels": len(rec.channels),
-            "bytes": rec.bytes_total, "world_messages_missing": missing, "ok": rec.complete and not missing,
-            "description": rec.describe()}
+    twice = sum(n - 1 for n in seen.values())
+    damaged = [r.describe() for r in recs if r.bad_chunks or r.crc_errors]
+    last = recs[-1]
+    return {"path": str(paths[-1]), "complete": last.complete, "messages": sum(len(r.messages) for r in recs),
+            "channels": len(last.channels), "bytes": sum(r.bytes_total for r in recs),
+            "world_messages_missing": missing, "world_messages_twice": twice, "damaged": damaged,
+            "ok": last.complete and not missing and not twice and not damaged,
+            "description": last.describe(),
+            "parts": [{"path": str(p), "complete": r.complete, "messages": len(r.messages), "description": r.describe()}
+                      for p, r in zip(paths, recs)]}
+
+
+def run_problems(summary: dict[str, Any]) -> list[str]:
+    """Why a finished run cannot be trusted: actions applied that were not decided (or the other
+    way), forged messages, a recording that lost something. Each one line; empty: none."""
+    pr, out = summary["protocol"], []
+    if pr["double_applied"] != 0:
+        out.append(f"the world applied {pr['applied']} actions for {summary['decisions']} decisions")
+    if pr.get("forged"):
+        out.append(f"forged messages were received and dropped: {pr['forged']}")
+    rec = summary.get("recording")
+    if rec is not None and not rec["ok"]:
+        why = [f"world messages missing {rec['world_messages_missing']}" if rec["world_messages_missing"] else "",
+               f"{rec['world_messages_twice']} recorded twice" if rec["world_messages_twice"] else "",
+               "the last file is not finalised" if not rec["complete"] else "",
+               f"damaged: {'; '.join(rec['damaged'])}" if rec["damaged"] else ""]
+        out.append("the recording is not whole: " + ", ".join(w for w in why if w))
+    return out
 
 
 def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
@@ -201,36 +233,37 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
+    p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     p.add_argument("--policy", default="rainbow", help=f"policy name or checkpoint path (known: {', '.join(known_policies())})")
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--seed", type=int, default=1000, help="episode k runs map seed SEED + k")
-    p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
+    p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
     p.add_argument("--topology", choices=("peer", "router"), default="peer",
                    help="peer: direct peer links on loopback (default); router: every process a client of a router")
     p.add_argument("--secure", type=Path, metavar="CERTS_DIR",
-                   help="mutual TLS on every link and the shipped ACL (acl_peer.json5, or acl_router.json5 + "
-                        "tls_client.json5); CERTS_DIR from scripts/make_test_certs.sh CERTS_DIR N_ROVERS (docs/security.md)")
-    p.add_argument("--port", type=int, help="loopback port of the world server (or router); default: a free one")
+                   help="mutual TLS on every link and the ACL generated for this fleet (radio/acl.py: each "
+                        "certificate speaks only for its role, a rover's only for its rover); CERTS_DIR from "
+                        "`lunarfleet certs CERTS_DIR --rovers N` (docs/security.md)")
+    p.add_argument("--port", type=port, help="loopback port of the world server (or router); default: a free one")
     p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
                                              "removed after a clean run)")
-    p.add_argument("--timeout", type=float, default=3600.0, help="abort the run after this many seconds")
-    p.add_argument("--start-timeout", type=float, help="seconds the processes wait for each other (default 30 + N/2)")
-    p.add_argument("--grace-s", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
+    p.add_argument("--timeout", type=positive_float, default=3600.0, help="abort the run after this many seconds")
+    p.add_argument("--start-timeout", type=positive_float, help="seconds the processes wait for each other (default 30 + N/2)")
+    p.add_argument("--grace-s", type=non_negative_float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
     p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every child (e.g. --child-arg=-v)")
     p.add_argument("--restart-on-crash", action="store_true",
                    help="start a child that dies (any signal or error) again; it resynchronises from the world")
-    p.add_argument("--rejoin-timeout", type=float, default=60.0,
+    p.add_argument("--rejoin-timeout", type=positive_float, default=60.0,
                    help="seconds the coordinator waits for a vanished rover before stopping the run")
-    p.add_argument("--hold-s", type=float, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
-    p.add_argument("--rto-ms", type=float, help="first retransmission timeout of the world and the coordinator "
+    p.add_argument("--hold-s", type=positive_float, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
+    p.add_argument("--rto-ms", type=positive_float, help="first retransmission timeout of the world and the coordinator "
                                               "(default 200; then adaptive, RFC 6298)")
     g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
                              "--link narrows it; durations take us/ms/s (bare numbers are ms)")
@@ -238,20 +271,20 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     g.add_argument("--jitter", help="jitter around the delay, e.g. 5ms")
     g.add_argument("--jitter-dist", choices=JITTER_DISTS,
                    help="uniform: delay +- jitter; normal: N(delay, jitter), cut at 0")
-    g.add_argument("--loss", type=float, help="independent loss probability per message")
+    g.add_argument("--loss", type=probability, help="independent loss probability per message")
     g.add_argument("--burst", metavar="P,R[,H]", help="Gilbert-Elliott bursty loss: good->bad P, bad->good R, "
                                                       "loss in the bad state H (default 1)")
-    g.add_argument("--duplicate", type=float, help="probability a message is delivered twice")
-    g.add_argument("--reorder", type=float, help="probability a message is held back and overtaken")
+    g.add_argument("--duplicate", type=probability, help="probability a message is delivered twice")
+    g.add_argument("--reorder", type=probability, help="probability a message is held back and overtaken")
     g.add_argument("--link", action="append", default=[], metavar="LINK:K=V,...",
                    help="per-link override, e.g. 'rover->world:loss=0.2' or 'coordinator->rover/1:delay=50ms' "
                         "(repeatable)")
     g.add_argument("--impair", type=Path, metavar="FILE", help="impairment config (JSON5: seed, default, links); "
                                                                 "the flags above override its default")
-    g.add_argument("--copies", type=int, default=1, metavar="N",
+    g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
-    g.add_argument("--impair-seed", type=int, help="seed of the links' random fates (default: the file's, or 0)")
-    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+    g.add_argument("--impair-seed", type=non_negative_int, help="seed of the links' random fates (default: the file's, or 0)")
+    p.add_argument("--spin-us", type=non_negative_float, default=0.0, metavar="US",
                    help="every process polls its next decision-loop message for up to US microseconds before sleeping: "
                         "lower response time for CPU (2-core VM: response p50 -25%% at 1000, benchmarks/bench_fleet.py; "
                         "default 0)")
@@ -293,8 +326,11 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
     if args.record:
         common.append("--expect-recorder")
-    secure = (lambda name: ["-c", str(CONFIG_DIR / name), "--tls-certs", str(args.secure.resolve())]) \
-        if args.secure else (lambda name: [])
+    if args.secure:  # the ACL generated for this fleet's size: rover i's certificate speaks for rover i only
+        acl_dir = logs / "acl"
+        write_fleet_configs(CONFIG_DIR, acl_dir, n_rovers)
+    secure = (lambda name: ["-c", str(acl_dir / name if name.startswith("acl_") else CONFIG_DIR / name),
+                            "--tls-certs", str(args.secure.resolve())]) if args.secure else (lambda name: [])
     if args.topology == "router":
         client = secure("tls_client.json5") or ["-m", "client"]
         world_net, net = client + ["-e", endpoint], client + ["-e", endpoint]
@@ -330,6 +366,15 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     return fleet, router
 
 
+def check_certs(certs: Path, n_rovers: int, topology: str) -> None:
+    """Every certificate the fleet's processes will present is in CERTS_DIR; ValueError naming the first missing."""
+    roles = ["world", "coordinator", "recorder"] + (["router"] if topology == "router" else []) + \
+        [f"rover-{i}" for i in range(n_rovers)]
+    for name in ["ca.pem"] + [f"{r}.{ext}" for r in roles for ext in ("pem", "key")]:
+        if not (certs / name).is_file():
+            raise ValueError(f"--secure {certs}: no {name} (make them with lunarfleet certs {certs} --rovers {n_rovers})")
+
+
 def check_policy_fits(spec: str, cfg) -> None:
     """Load the policy the coordinator will run and let it refuse this world (a checkpoint trained for
     another grid or rover count) here, in one line, not after every process has started."""
@@ -343,10 +388,9 @@ def run(args: argparse.Namespace) -> int:
     try:  # every bad input is refused here, before any process starts
         cfg = run_config(args.preset, args.rovers, args.max_decisions)
         impairment = impairment_from_args(args)
-        for flag, value in (("--episodes", args.episodes), ("--copies", args.copies)):
-            if value < 1:
-                raise ValueError(f"{flag} {value} is invalid: must be >= 1")
         spin_seconds(args.spin_us)
+        if args.secure:
+            check_certs(args.secure, cfg.n_rovers, args.topology)
         check_policy_fits(args.policy, cfg)
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)
@@ -358,6 +402,7 @@ def run(args: argparse.Namespace) -> int:
     logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
     logs.mkdir(parents=True, exist_ok=True)
     summary_path = logs / "summary.json"
+    summary_path.unlink(missing_ok=True)  # its existence is the run's end
     fleet, router = build_fleet(args, n, prefix, port, logs, summary_path, impairment)
     everyone = ([router] if router else []) + fleet.children
     fleet.children = everyone
@@ -375,6 +420,7 @@ def run(args: argparse.Namespace) -> int:
         if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
             new = args.record.with_name(f"{args.record.stem}.restart{c.restarts}{args.record.suffix}")
             c.argv[c.argv.index(str(recordings[-1]))] = str(new)
+            c.argv += ["--resume-from", str(recordings[-1])]  # what the files hold is not recorded again
             recordings.append(new)
         print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts})", file=sys.stderr, flush=True)
         c.start(env)
@@ -397,9 +443,15 @@ def run(args: argparse.Namespace) -> int:
                 c.start(env)
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
-        while coordinator.poll() != 0:
-            # rc 0 is a child leaving on the coordinator's `exit`, just before the coordinator itself
-            for c in [c for c in everyone if c.poll() not in (None, 0)]:
+        while True:
+            # the run is over once the coordinator has written the summary (it says `exit` only then):
+            # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed
+            over = summary_path.exists()
+            if over and coordinator.poll() is not None:
+                if coordinator.rc != 0:
+                    raise LaunchError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
+                break
+            for c in [c for c in everyone if c.poll() is not None and not over]:
                 if not args.restart_on_crash:
                     raise LaunchError(f"{c.role} exited with {c.rc} during the run:\n{c.tail()}")
                 restart(c)
@@ -412,7 +464,7 @@ def run(args: argparse.Namespace) -> int:
     except Interrupted as s:
         print(f"\n{s}: stopping the fleet", file=sys.stderr, flush=True)
         rc = 130
-    except LaunchError as e:
+    except (LaunchError, OSError) as e:  # OSError: a child that cannot be started
         print(f"error: {e}", file=sys.stderr, flush=True)
         rc = 2
     finally:
@@ -439,23 +491,19 @@ def run(args: argparse.Namespace) -> int:
         "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
     summary["impairment"] = impairment.describe() | {"copies": args.copies}
     summary["spin_us"] = args.spin_us
-    if args.record:
-        summary["recording"] = check_recording(recordings[-1], summary["stats"].get("world", {}).get("sent", {}),
+    if args.record:  # the files together (a restarted recorder's first)
+        summary["recording"] = check_recording(recordings, summary["stats"].get("world", {}).get("sent", {}),
                                                prefix, impaired=impairment.active)
-        if len(recordings) > 1:  # the last file misses what came before its restart; each part must read
-            from radio.recorder import read_recording
-            parts = [read_recording(p) for p in recordings]
-            summary["recording"]["parts"] = [{"path": str(p), "complete": r.complete, "messages": len(r.messages),
-                                              "description": r.describe()} for p, r in zip(recordings, parts)]
-            summary["recording"]["ok"] = parts[-1].complete and all(r.messages for r in parts)
-        if not summary["recording"]["ok"]:
-            rc = 1
+    summary["problems"] = run_problems(summary)
     if args.png:
         summary["png"] = draw_pngs(summary, cfg, args.png)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=1))
     print_summary(summary)
+    for line in summary["problems"]:
+        print(f"error: {line}", file=sys.stderr, flush=True)
+    rc = 1 if summary["problems"] else 0
     if args.logs is None and rc == 0:
         shutil.rmtree(logs, ignore_errors=True)  # kept (and named) when something went wrong
     return rc
@@ -483,7 +531,7 @@ def print_summary(s: dict[str, Any]) -> None:
     lines.append(f"  protocol: re-sent {pr['retransmits'] or 'nothing'}, duplicates {pr['duplicates'] or 'none'}, "
                  f"stale dropped {pr['stale_dropped']}, safe stops {pr['safe_stops']}, "
                  f"applied {pr['applied']} actions for {s['decisions']} decisions "
-                 f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})")
+                 f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'}), forged {pr.get('forged') or 'none'}")
     if s["impairment"]["default"]["delay_ms"] or pr["impaired"]:
         fates = {k: v for k, v in pr["impaired"].items() if not k.endswith(":ok")}
         lines.append(f"  impairment {s['impairment']['default']}: {fates or 'no message lost'}")
@@ -494,9 +542,10 @@ def print_summary(s: dict[str, Any]) -> None:
     if "recording" in s:
         rec = s["recording"]
         lines.append(f"  recording {rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
-                     f"{rec['messages']} messages on {rec['channels']} channels; "
-                     + ("every world message recorded" if not rec["world_messages_missing"]
-                        else f"MISSING world messages: {rec['world_messages_missing']}"))
+                     f"{rec['messages']} messages in {len(rec['parts'])} file(s); "
+                     + ("every world message recorded once" if rec["ok"]
+                        else f"MISSING world messages: {rec['world_messages_missing']}"
+                        if rec["world_messages_missing"] else "NOT WHOLE"))
     if s.get("png"):
         lines.append(f"  paths drawn: {', '.join(s['png'])}")
     print("\n".join(lines), flush=True)

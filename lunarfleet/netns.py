@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from radio.cli_types import non_negative_float, non_negative_int, positive_float, positive_int, probability
 from radio.lifecycle import add_subcommand, main_of
 from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
@@ -366,13 +367,13 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     r = sub.add_parser("run", help="run the fleet over impaired namespace links; print its summary")
     r.add_argument("--policy", default="bfs")
     r.add_argument("--preset", default="paper")
-    r.add_argument("--episodes", type=int, default=1)
-    r.add_argument("--seed", type=int, default=1000)
-    r.add_argument("--rovers", type=int)
+    r.add_argument("--episodes", type=positive_int, default=1)
+    r.add_argument("--seed", type=non_negative_int, default=1000)
+    r.add_argument("--rovers", type=positive_int)
     r.add_argument("--transport", choices=("tcp", "udp", "quic"), default="tcp", help="Zenoh link protocol")
-    r.add_argument("--delay-ms", type=float, default=0.0, help="egress delay of each link (one way, per hop)")
-    r.add_argument("--jitter-ms", type=float, default=0.0, help="egress delay jitter (normal, seeded; order kept)")
-    r.add_argument("--loss", type=float, default=0.0, help="egress drop probability of each link")
+    r.add_argument("--delay-ms", type=non_negative_float, default=0.0, help="egress delay of each link (one way, per hop)")
+    r.add_argument("--jitter-ms", type=non_negative_float, default=0.0, help="egress delay jitter (normal, seeded; order kept)")
+    r.add_argument("--loss", type=probability, default=0.0, help="egress drop probability of each link")
     r.add_argument("--links", help="comma-separated members the above apply to: world,coord,r0,... (default all)")
     r.add_argument("--link", action="append", default=[], type=_parse_link, metavar="NAME:key=value,...",
                    help="override one link, e.g. r0:delay_ms=20,loss=0.1 (repeatable)")
@@ -381,10 +382,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     r.add_argument("--delay-via", choices=("auto", "netem", "nfqueue"), default="auto",
                    help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
     r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto")
-    r.add_argument("--retransmit-ms", type=float, help="the world's first re-send timeout, ms (its --rto-ms; "
+    r.add_argument("--retransmit-ms", type=positive_float, help="the world's first re-send timeout, ms (its --rto-ms; "
                    "default: the world's)")
-    r.add_argument("--rto-min-ms", type=float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
-    r.add_argument("--timeout", type=float, default=120.0, help="seconds for the whole run")
+    r.add_argument("--rto-min-ms", type=positive_float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
+    r.add_argument("--timeout", type=positive_float, default=120.0, help="seconds for the whole run")
     r.add_argument("--logs", type=Path, help="keep the process logs here")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--out", type=Path, help="also write the summary JSON here")

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from radio.cli_types import non_negative_float
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import RUN_METADATA, Recording, read_recording
 from radio.session import Node, SessionError, add_zenoh_args
@@ -185,8 +186,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="an MCAP recording (finalised or cut short)")
     p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit")
     p.add_argument("--publish", action="store_true", help="re-publish the recording on Zenoh")
-    p.add_argument("--speed", type=float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
-    p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish starts")
+    p.add_argument("--speed", type=non_negative_float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
+    p.add_argument("--wait-s", type=non_negative_float, default=1.0, help="wait for subscribers before --publish starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
                    help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")

@@ -319,15 +319,15 @@ class ImpairedPublisher:
         self._pub, self._ch, self._line, self._counts = pub, channel, line, counts
         self._kind = re.sub(r"/\d+", "", link)
 
-    def put(self, data: bytes) -> None:
+    def put(self, data: bytes, attachment: bytes | None = None) -> None:
         delays, what = self._ch.fate()
         self._counts[f"{self._kind}:{what}"] += 1
         now = time.monotonic()
         for d in delays:
             if d <= 0:
-                self._pub.put(data)
+                self._pub.put(data, attachment=attachment)
             else:
-                self._line.at(now + d, lambda: self._pub.put(data))
+                self._line.at(now + d, lambda: self._pub.put(data, attachment=attachment))
 
     def undeclare(self) -> None:
         self._pub.undeclare()

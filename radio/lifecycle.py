@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 
+from .cli_types import OneLineParser
 from .session import SessionError
 
 log = logging.getLogger("lunarfleet.lifecycle")
@@ -49,7 +50,7 @@ def add_subcommand(sub: argparse._SubParsersAction, name: str, help: str, doc: s
 def main_of(prog: str, doc: str | None, configure: Callable[[argparse.ArgumentParser], None],
             argv: list[str] | None = None) -> int:
     """`python -m MODULE` (what the launchers spawn): the same command as `lunarfleet NAME`."""
-    p = argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     configure(p)
     args = p.parse_args(argv)
     return args.func(args)

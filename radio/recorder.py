@@ -8,9 +8,18 @@ metadata. Chunks are small (16 KiB) and zstd-compressed, and the open chunk is
 flushed every --flush-ms, so a SIGKILL loses at most that much; SIGINT / SIGTERM
 (or the coordinator's `exit`) finalise the file with its summary and index.
 
+Nothing of the world is lost to a recorder crash: every world message carries the world's
+sequence number (its Zenoh attachment, stored as the MCAP message's `sequence`); after each
+flush the recorder acknowledges the numbers it has put on disk (`recorder/ack`), and the
+world keeps every message until then. A restarted recorder (`--resume-from` the files of
+its predecessors) acknowledges what those files hold and asks for the rest, which the world
+re-sends as `world/backfill`; it records each under its own key, once (duplicates by
+sequence number are dropped), so the files together hold every world message once.
+
 The mcap library cannot read a file without its footer, so `read_recording` scans
 records linearly and keeps every complete one (chunks whose CRC checks), and says
-how much of the file that covers.
+how much of the file that covers; it checks the data section's and the summary's CRCs
+of a finalised file too.
 
     python -m radio.recorder out/run.mcap -e tcp/127.0.0.1:7447
 """
@@ -33,6 +42,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
+from typing import Callable
 
 import lz4.frame
 import zenoh
@@ -44,6 +54,7 @@ from mcap.writer import CompressionType, Writer
 
 from . import wire
 from .lifecycle import Shutdown, add_subcommand, main_of, run_process
+from .cli_types import non_negative_float, non_negative_int, positive_float, positive_int
 from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "recorder"
@@ -63,14 +74,28 @@ def versions() -> dict[str, str]:
     return out
 
 
-class McapSink:
-    """An MCAP writer fed from two threads (samples, liveliness) and flushed on a timer."""
+WORLD_KINDS = frozenset({"vision", "start", "map", "event", "result", "sync"})
 
-    def __init__(self, path: Path, keys: wire.Keys, run_meta: dict[str, str], chunk_size: int, flush_s: float):
+
+def is_world_key(keys: wire.Keys, key: str) -> bool:
+    """Keys the world alone puts on, numbered by its sequence (the MCAP `sequence` of their messages)."""
+    return keys.kind_of(key) in WORLD_KINDS or key == keys.stats("world")
+
+
+class McapSink:
+    """An MCAP writer fed from two threads (samples, liveliness) and flushed on a timer;
+    `on_flushed` gets the world sequence numbers each flush put on disk."""
+
+    def __init__(self, path: Path, keys: wire.Keys, run_meta: dict[str, str], chunk_size: int, flush_s: float,
+                 on_flushed: Callable[[list[int]], None] = lambda seqs: None, seen: set[int] | None = None):
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.keys, self.flush_s = keys, flush_s
+        self.keys, self.flush_s, self.on_flushed = keys, flush_s, on_flushed
+        self.seen: set[int] = set(seen or ())  # world sequence numbers on disk (this file or its predecessors')
+        self._written: list[int] = []  # ... of which not yet flushed
+        self.duplicates = 0
         self._file = open(path, "wb")  # Writer.flush() pushes it to the OS
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._writer.start(profile="", library=f"lunarfleet {versions()['lunarfleet']}")
         self._writer.add_metadata(RUN_METADATA, run_meta)
         self._schemas: dict[str, int] = {}
@@ -97,16 +122,25 @@ class McapSink:
             self._channels[key] = cid
         return cid
 
-    def write(self, key: str, data: bytes, log_time: int) -> None:
+    def write(self, key: str, data: bytes, log_time: int, world_seq: int = 0) -> None:
+        """Record one message; on a world key its sequence is the world's number (0: none, e.g. a
+        forgery), recorded once."""
         publish_time = wire.publish_time(data)
         if publish_time is None:
             publish_time = log_time  # not ours to judge: recorded as received
+        world = is_world_key(self.keys, key)
         with self._lock:
             if self._closed:
                 return
+            if world and world_seq:
+                if world_seq in self.seen:
+                    self.duplicates += 1  # a copy (--copies) or a re-sent backfill of what is on disk
+                    return
+                self.seen.add(world_seq)
+                self._written.append(world_seq)
             cid = self._channel(key)
             self._seq[cid] += 1
-            self._writer.add_message(cid, log_time, data, publish_time, self._seq[cid])
+            self._writer.add_message(cid, log_time, data, publish_time, world_seq if world else self._seq[cid])
             self.counts[key] += 1
             self._dirty = True
 
@@ -119,6 +153,9 @@ class McapSink:
                 if self._dirty:
                     self._writer.flush()
                     self._dirty = False
+                flushed, self._written = self._written, []
+            if flushed:
+                self.on_flushed(flushed)
 
     def close(self) -> None:
         with self._lock:
@@ -132,11 +169,41 @@ class McapSink:
 
 
 class Recorder:
-    def __init__(self, node: Node, sink: McapSink):
+    def __init__(self, node: Node, sink: McapSink, resumed: set[int]):
         self.node, self.sink, self.keys = node, sink, node.keys
         self.sub = node.subscriber(self.keys.everything, capacity=1 << 16)
         self.stats_pub = node.publisher(self.keys.stats(ROLE))
+        self.ack_pub = node.publisher(self.keys.recorder_ack)
+        self.counters = node.counters
+        self._resumed = sorted(resumed)
+        sink.on_flushed = self._ack
+        node.presence.on_change = self._on_presence
         self.live = node.session.liveliness().declare_subscriber(self.keys.all_alive, self._liveliness, history=True)
+
+    def _ack(self, seqs: list[int], resend: bool = False) -> None:
+        self.ack_pub.put(wire.encode("ack", wire.NO_DECISION, {"seqs": seqs, "resend": resend}, ROLE))
+        self.counters.sent[self.keys.recorder_ack] += 1
+
+    def _on_presence(self, role: str, alive: bool) -> None:
+        """The world is up (it declared its ack subscriber before its token): acknowledge what the
+        files of this recorder's predecessors hold, and ask for the rest."""
+        if role == "world" and alive:
+            self._ack(self._resumed, resend=True)
+
+    def on_sample(self, key: str, data: bytes, attachment) -> None:
+        """One sample: recorded under its key (a valid backfill under the key it carries)."""
+        if key == self.keys.backfill:
+            try:
+                msg = wire.decode(data, "backfill")
+            except wire.WireError as e:
+                self.counters.drop(key, e)
+            else:
+                if msg.sender == "world" and is_world_key(self.keys, msg.body["key"]):
+                    self.counters.recv["backfill"] += 1
+                    self.sink.write(msg.body["key"], msg.body["data"], time.time_ns(), msg.body["seq"])
+                    return
+                self.counters.drop(key, "not_the_world", f"backfill from {msg.sender!r:.30}")
+        self.sink.write(key, data, time.time_ns(), wire.seq_of_attachment(attachment))
 
     def _liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -167,17 +234,23 @@ class Recorder:
                 time.sleep(0.005)
                 continue
             key, data = str(sample.key_expr), sample.payload.to_bytes()
-            self.sink.write(key, data, time.time_ns())
+            self.on_sample(key, data, sample.attachment)
             if key == self.keys.control:
                 try:
-                    op = wire.decode(data, "control").body["op"]
+                    msg = wire.decode(data, "control")
                 except wire.WireError:
                     continue
-                if op == "finish":
-                    counters = {"recv": dict(self.sink.counts), "sent": {}, "dropped": {}, "duplicates": {}}
+                if msg.sender != "coordinator":
+                    self.counters.drop(key, "not_the_coordinator", f"control from {msg.sender!r:.30}")
+                    continue
+                if msg.body["op"] == "finish":
+                    snap = self.counters.snapshot()
+                    counters = snap | {"recv": snap["recv"] | dict(self.sink.counts),
+                                       "duplicates": {"world": self.sink.duplicates} if self.sink.duplicates else {}}
                     self.stats_pub.put(wire.encode("stats", wire.NO_DECISION,
-                                                   {"role": ROLE, "counters": counters}, ROLE))
-                elif op == "exit":
+                                                   {"role": ROLE, "counters": counters, "nonce": msg.body["seed"]},
+                                                   ROLE))
+                elif msg.body["op"] == "exit":
                     deadline = time.monotonic() + drain_s
 
 
@@ -196,6 +269,7 @@ class Recording:
     bytes_recovered: int = 0  # up to the end of the last complete record
     chunks: int = 0
     bad_chunks: int = 0
+    crc_errors: list[str] = field(default_factory=list)  # data section / summary CRC mismatches (finalised files)
     note: str = ""
 
     def topic(self, m: Message) -> str:
@@ -215,9 +289,16 @@ class Recording:
     def describe(self) -> str:
         pct = 100.0 * self.bytes_recovered / self.bytes_total if self.bytes_total else 0.0
         state = "complete" if self.complete else f"INCOMPLETE (recovered by linear scan: {self.note})"
+        crc = f"; CRC FAILED: {', '.join(self.crc_errors)}" if self.crc_errors else ""
         return (f"{self.path}: {state}; {len(self.messages)} messages on {len(self.channels)} channels, "
                 f"{self.chunks} chunks ({self.bad_chunks} bad), {self.bytes_recovered}/{self.bytes_total} bytes "
-                f"({pct:.1f}%) readable")
+                f"({pct:.1f}%) readable{crc}")
+
+    def world_seqs(self) -> list[tuple[str, int]]:
+        """(topic, world sequence number) of every numbered world message."""
+        keys = wire.Keys(self.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/default"))
+        return [(t, m.sequence) for m in self.messages
+                if m.sequence > 0 and is_world_key(keys, t := self.topic(m))]
 
 
 def _records(buf: bytes, start: int) -> tuple[list[tuple[int, bytes]], int, str]:
@@ -246,6 +327,27 @@ def _decompress(chunk: Chunk) -> bytes:
     raise ValueError(f"unknown chunk compression {chunk.compression!r}")
 
 
+FOOTER_LEN = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, summary CRC
+
+
+def _check_crcs(buf: bytes, data_end: int, data_end_body: bytes) -> list[str]:
+    """What fails of a finalised file's two whole-file CRCs: the data section's (magic to the
+    data end record: every record, metadata included) and the summary's (to the footer's CRC)."""
+    errors = []
+    (want,) = struct.unpack_from("<I", data_end_body, 0)
+    if want and zlib.crc32(buf[:data_end]) != want:
+        errors.append("data section")
+    footer = len(buf) - len(MAGIC) - FOOTER_LEN
+    if footer < data_end or buf[footer] != Opcode.FOOTER:
+        return errors + ["footer"]
+    summary_start, _, want = struct.unpack_from("<QQI", buf, footer + 9)
+    if summary_start and not data_end <= summary_start <= footer:
+        return errors + ["footer"]
+    if want and zlib.crc32(buf[summary_start or footer: footer + FOOTER_LEN - 4]) != want:
+        errors.append("summary")
+    return errors
+
+
 def read_recording(path: str | Path) -> Recording:
     """Every complete record of an MCAP file, in file order, whether or not it was finalised."""
     buf = Path(path).read_bytes()
@@ -269,6 +371,7 @@ def read_recording(path: str | Path) -> Recording:
             rec.metadata[md.name] = md.metadata
 
     records, end, why = _records(buf, 8)
+    data_end = 8 + sum(9 + len(body) for _, body in records[:-1]) if records else 8
     for op, body in records:
         if op != Opcode.CHUNK:
             take(op, body)
@@ -292,6 +395,7 @@ def read_recording(path: str | Path) -> Recording:
     rec.complete = bool(not why and records and records[-1][0] == Opcode.DATA_END and buf.endswith(MAGIC))
     if rec.complete:
         rec.bytes_recovered = len(buf)
+        rec.crc_errors = _check_crcs(buf, data_end, records[-1][1])
     rec.note = why or ("" if rec.complete else "no data end record")
     return rec
 
@@ -300,10 +404,14 @@ def read_recording(path: str | Path) -> Recording:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("output", type=Path, help="the .mcap file to write")
     p.add_argument("--meta", default="{}", help="JSON object of run metadata to store (config, seeds, policy, ...)")
-    p.add_argument("--chunk-kib", type=int, default=16, help="chunk size before compression (KiB)")
-    p.add_argument("--flush-ms", type=float, default=200.0, help="close the open chunk at least this often")
-    p.add_argument("--drain-ms", type=float, default=500.0, help="keep recording this long after the run's exit")
-    p.add_argument("--nice", type=int, default=5,
+    p.add_argument("--resume-from", action="append", default=[], type=Path, metavar="FILE.mcap",
+                   help="a crashed predecessor's file (repeatable): what it holds is not recorded again, the world "
+                        "re-sends the rest")
+    p.add_argument("--chunk-kib", type=positive_int, default=16, help="chunk size before compression (KiB)")
+    p.add_argument("--flush-ms", type=positive_float, default=200.0, help="close the open chunk at least this often")
+    p.add_argument("--drain-ms", type=non_negative_float, default=500.0,
+                   help="keep recording this long after the run's exit")
+    p.add_argument("--nice", type=non_negative_int, default=5,
                    help="lower the recorder's CPU priority by this much: it is off the decision path and its "
                         "ring buffer lets it catch up, so on a busy machine the fleet gets the CPU first")
     add_zenoh_args(p)
@@ -324,15 +432,20 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--meta is not a JSON object: {e}") from None
         if not isinstance(extra, dict):
             raise ValueError("--meta must be a JSON object")
+        resumed: set[int] = set()
+        for prev in args.resume_from:
+            if not prev.is_file():
+                raise ValueError(f"--resume-from {prev}: no such file")
+            resumed |= {seq for _, seq in read_recording(prev).world_seqs()}
         node = Node(args, ROLE)
         closing.callback(node.close)
         run_meta = {"prefix": node.keys.prefix, "argv": json.dumps(sys.argv), "versions": json.dumps(versions()),
                     "zenoh_config": str(node.conf), "schema_version": str(wire.SCHEMA_VERSION),
                     "started_ns": str(time.time_ns())}
         run_meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()})
-        sink = McapSink(args.output, node.keys, run_meta, args.chunk_kib * 1024, args.flush_ms / 1e3)
+        sink = McapSink(args.output, node.keys, run_meta, args.chunk_kib * 1024, args.flush_ms / 1e3, seen=resumed)
         closing.callback(sink.close)
-        recorder = Recorder(node, sink)
+        recorder = Recorder(node, sink, resumed)
         node.announce()
         print(f"READY {ROLE}", flush=True)
         recorder.run(args.drain_ms / 1e3)

@@ -20,6 +20,7 @@ from pathlib import Path
 import json5
 import zenoh
 
+from .cli_types import non_negative_float, positive_int
 from .impairment import NO_IMPAIRMENT, DelayLine, ImpairedPublisher, ImpairmentConfig, ImpairmentError, LinkChannel
 from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 
@@ -56,10 +57,10 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
     g.add_argument("--impair", metavar="JSON|FILE", help="link impairment of what this process sends: a JSON5 "
                    "file or inline JSON (see radio/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
-    g.add_argument("--copies", type=int, default=1, metavar="N",
+    g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="send every decision-loop message N times (redundancy against loss; receivers deduplicate "
                         "by decision id)")
-    g.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+    g.add_argument("--spin-us", type=non_negative_float, default=0.0, metavar="US",
                    help="poll the decision loop's messages for up to US microseconds before sleeping: lower response "
                         "time for CPU (a fleet on a 2-core VM: -25%% at 1000; default 0: sleep at once)")
     g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
@@ -186,9 +187,9 @@ class RepeatingPublisher:
     def __init__(self, pub: zenoh.Publisher | ImpairedPublisher, copies: int):
         self._pub, self._copies = pub, copies
 
-    def put(self, data: bytes) -> None:
+    def put(self, data: bytes, attachment: bytes | None = None) -> None:
         for _ in range(self._copies):
-            self._pub.put(data)
+            self._pub.put(data, attachment=attachment)
 
     def undeclare(self) -> None:
         self._pub.undeclare()

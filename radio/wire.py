@@ -19,6 +19,8 @@ Key expressions, under one per-run prefix P (default ``lunar/<run>``)::
     P/world/event        world: one applied decision and the state after it
     P/world/result       world: an episode's metrics, applied actions and response times
     P/world/sync         world: where the run stands (answer to control `sync` from a (re)started coordinator)
+    P/world/backfill     world -> recorder: a message the recorder has not acknowledged, re-sent to a restarted one
+    P/recorder/ack       recorder -> world: the world messages it has written to disk (by sequence number)
     P/coord/control      coordinator: sync / episode / ready (policy reset, go) / finish / exit
     P/stats/<role>       every process: its counters, on finish
     P/alive/<role>       liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
@@ -44,6 +46,10 @@ N_ACTIONS = 7  # worldsim.engine.Action; repeated here so that the rover process
 N_EVENTS = 8  # worldsim.engine.Event
 DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
 CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
+# drop reasons that only a message that lies can earn (a well-formed envelope naming the wrong sender,
+# rover or an id no run can reach): any of them makes `launch` fail, loudly
+FORGED_REASONS = frozenset({"rover_mismatch", "not_the_coordinator", "not_the_world", "not_the_recorder",
+                            "wrong_sender", "out_of_window", "forged_stats", "wrong_turn"})
 
 log = logging.getLogger("lunarfleet.wire")
 
@@ -131,6 +137,14 @@ class Keys:
         return f"{self.prefix}/world/sync"
 
     @property
+    def backfill(self) -> str:
+        return f"{self.prefix}/world/backfill"
+
+    @property
+    def recorder_ack(self) -> str:
+        return f"{self.prefix}/recorder/ack"
+
+    @property
     def control(self) -> str:
         return f"{self.prefix}/coord/control"
 
@@ -180,8 +194,10 @@ class Keys:
         rest = key[len(self.prefix) + 1:].split("/")
         if len(rest) == 3 and rest[0] == "rover" and rest[2] in ("vision", "obs", "cmd", "act"):
             return rest[2]
-        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result", "sync"):
+        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result", "sync", "backfill"):
             return rest[1]
+        if rest == ["recorder", "ack"]:
+            return "ack"
         if rest == ["coord", "control"]:
             return "control"
         if rest[0] == "stats" and len(rest) >= 2:
@@ -193,6 +209,25 @@ class Keys:
 
 def rover_role(i: int) -> str:
     return f"rover/{i}"
+
+
+def role_of_stats(keys: Keys, key: str) -> str | None:
+    """The role whose key P/stats/<role> is (None elsewhere)."""
+    head = f"{keys.prefix}/stats/"
+    return key[len(head):] if key.startswith(head) else None
+
+
+# ---- the world's sequence numbers (the recorder's proof that nothing of the world is lost) ----
+def seq_attachment(seq: int) -> bytes:
+    return seq.to_bytes(8, "little")
+
+
+def seq_of_attachment(att: Any) -> int:
+    """The world sequence number a sample's attachment carries; 0 where it carries none."""
+    if att is None:
+        return 0
+    data = att.to_bytes() if hasattr(att, "to_bytes") else bytes(att)
+    return int.from_bytes(data, "little") if len(data) == 8 else 0
 
 
 # ---- schemas -------------------------------------------------------------------------------
@@ -262,7 +297,12 @@ SCHEMAS: dict[str, dict[str, F]] = {
              "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
              "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
     "control": {"op": F("str"), "episode": _COUNT, "seed": _COUNT},
-    "stats": {"role": F("str"), "counters": F("map")},
+    "stats": {"role": F("str"), "counters": F("map"),
+              "nonce": F("int", 0, None, doc="the `finish` request's nonce (its seed field), echoed")},
+    "backfill": {"key": F("str"), "seq": F("int", 1, None, doc="the world's sequence number of the message"),
+                 "data": F("bytes", doc="the message's wire bytes, as first sent")},
+    "ack": {"seqs": F("ints", 1, None, doc="world sequence numbers written to disk since the last ack"),
+            "resend": F("bool", doc="a (re)started recorder: re-send everything not acknowledged")},
     "liveliness": {"key": F("str"), "alive": F("bool")},
 }
 KINDS = tuple(SCHEMAS)

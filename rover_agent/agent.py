@@ -2,10 +2,14 @@
 observation to the coordinator, and executes the commands addressed to it by
 forwarding them to the world.
 
-It moves only on a command that is the coordinator's, for this rover, and for the
-decision the rover knows is pending (or the one it just forwarded, re-sent: forwarded
-again, the world applies it once); everything else is counted and dropped, stale
-commands included. When its turn has come and no command follows within --hold-s,
+It moves only on a command that is the coordinator's, for this rover, and for a
+decision inside the live window: not older than the decision it knows is pending, and
+less than one cycle of the fleet (n_rovers decisions) ahead of it — the coordinator
+cannot command a decision whose state this rover has not been sent, and it is sent its
+state at least once a cycle (after each of its own decisions). A re-sent command of the
+one it just forwarded is forwarded again (the world applies it once). Everything else is
+counted and dropped and moves no state: an id from far in the future (`out_of_window`)
+cannot make it drop the real commands that follow. Visions take the same window. When its turn has come and no command follows within --hold-s,
 or the coordinator's liveliness is gone, it holds position (safe stop), says so in
 its log and counters, and re-sends its report until a command comes.
 
@@ -26,6 +30,7 @@ from contextlib import ExitStack
 import zenoh
 
 from radio import wire
+from radio.cli_types import non_negative_int, positive_float
 from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, add_zenoh_args, receive
@@ -39,6 +44,7 @@ COORDINATOR = "coordinator"
 class RoverAgent:
     def __init__(self, node: Node, rover: int, limits: Limits, expect: list[str], hold_s: float):
         self.node, self.i, self.limits, self.expect, self.hold_s = node, rover, limits, expect, hold_s
+        self.window = limits.n_rovers or 1  # one cycle: how far ahead of its known state a command may be
         self.keys, self.counters = node.keys, node.counters
         k = self.keys
         self.obs_key, self.act_key = k.obs(rover), k.act(rover)
@@ -66,11 +72,14 @@ class RoverAgent:
         except WireError as e:
             self.counters.drop(str(sample.key_expr), e)
             return
+        if msg.sender != COORDINATOR:
+            self.counters.drop(str(sample.key_expr), "not_the_coordinator", f"control from {msg.sender!r:.30}")
+            return
         self.counters.recv["control"] += 1
         if msg.body["op"] == "finish":
             self.stats_pub.put(wire.encode("stats", wire.NO_DECISION,
-                                           {"role": self.node.role, "counters": self.counters.snapshot()},
-                                           self.node.role))
+                                           {"role": self.node.role, "counters": self.counters.snapshot(),
+                                            "nonce": msg.body["seed"]}, self.node.role))
         elif msg.body["op"] == "exit":
             request_shutdown()
 
@@ -135,6 +144,9 @@ class RoverAgent:
         if msg.did < self.decision:
             counters.drop(key, "stale", f"vision for decision {msg.did} after {self.decision}")
             return "stale"
+        if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
+            counters.drop(key, "out_of_window", f"vision for decision {msg.did}, {self.decision} is known")
+            return "out_of_window"
         outcome = "reported"
         if msg.did == self.decision:
             counters.duplicates["vision"] += 1  # the world re-sent it: report again (once per copy burst)
@@ -171,6 +183,9 @@ class RoverAgent:
         if msg.did < max(self.decision, self.forwarded + 1):
             counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is pending")
             return "stale"
+        if msg.did >= self.decision + self.window:
+            counters.drop(key, "out_of_window", f"command for decision {msg.did}; decision {self.decision} is known")
+            return "out_of_window"
         self.forwarded = msg.did
         body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
                 "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"], "report_ns": b["report_ns"],
@@ -188,9 +203,9 @@ class RoverAgent:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rover", type=int, required=True, help="this rover's id (0-based)")
+    p.add_argument("--rover", type=non_negative_int, required=True, help="this rover's id (0-based)")
     add_run_args(p)
-    p.add_argument("--hold-s", type=float, default=0.5,
+    p.add_argument("--hold-s", type=positive_float, default=0.5,
                    help="safe stop (hold position, say so, re-send the report) after this long without the command "
                         "of this rover's turn")
     add_zenoh_args(p)

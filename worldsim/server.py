@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from radio import wire
+from radio.cli_types import positive_float, positive_int
 from radio.lifecycle import Shutdown, add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
@@ -98,6 +99,14 @@ class WorldServer:
         self.act_sub = node.subscriber(k.all_act)
         self._controls: queue.Queue[wire.Msg] = queue.Queue()
         self.control_sub = node.session.declare_subscriber(k.control, self._on_control)
+        # every message is numbered; with a recorder in the run, kept until the recorder says it is on disk
+        self._seq_lock = threading.Lock()
+        self.seq = 0
+        self.retain = "recorder" in expect
+        self._unacked: dict[int, tuple[str, bytes]] = {}
+        self.backfill_pub = node.publisher(k.backfill)
+        self.ack_sub = node.session.declare_subscriber(k.recorder_ack, self._on_ack)
+        self.finished = False  # `finish` answered: the coordinator's `exit` may follow
         self.next_did = 0
         self.resender = Resender(self.counters, "vision", *rto_s)
         # guarded by _lock: what a resynchronising process needs, shared with Zenoh's threads
@@ -114,11 +123,52 @@ class WorldServer:
         self._actions: list[int] = []
 
     # ---- publishing ----------------------------------------------------------------------
+    def _emit(self, pub: Any, key: str, data: bytes) -> None:
+        """Every put of the world: numbered (the attachment), counted, and kept for the recorder
+        until it acknowledges it, so that a recorder that dies loses nothing (`_on_ack`)."""
+        with self._seq_lock:
+            self.seq += 1
+            seq = self.seq
+            if self.retain:
+                self._unacked[seq] = (key, data)
+            pub.put(data, attachment=wire.seq_attachment(seq))
+        self.counters.sent[key] += 1
+
     def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> bytes:
         data = wire.encode(kind, did, body, ROLE)
-        self.pubs[name].put(data)
-        self.counters.sent[key] += 1
+        self._emit(self.pubs[name], key, data)
         return data
+
+    def _reput(self, name: str, data: bytes) -> None:
+        """A message sent before, sent again (a resynchronising process asked for it)."""
+        key = {"result": self.keys.result, "map": self.keys.map, "start": self.keys.start}[name]
+        self._emit(self.pubs[name], key, data)
+
+    def _on_ack(self, sample: Any) -> None:
+        self.on_ack(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_ack(self, key: str, data: bytes) -> str:
+        """The recorder has these world messages on disk: forget them. A (re)started recorder
+        asks for everything not acknowledged (`resend`): re-sent to it alone, as backfill."""
+        try:
+            msg = wire.decode(data, "ack")
+        except WireError as e:
+            self.counters.drop(key, e)
+            return e.reason
+        if msg.sender != "recorder":
+            self.counters.drop(key, "not_the_recorder", f"ack from {msg.sender!r:.30}")
+            return "not_the_recorder"
+        self.counters.recv["ack"] += 1
+        with self._seq_lock:
+            for seq in msg.body["seqs"]:
+                self._unacked.pop(seq, None)
+            todo = sorted(self._unacked.items()) if msg.body["resend"] else []
+        for seq, (k, d) in todo:
+            self.backfill_pub.put(wire.encode("backfill", wire.NO_DECISION, {"key": k, "seq": seq, "data": d}, ROLE))
+            self.counters.sent["backfill"] += 1
+        if todo:
+            log.warning("a (re)started recorder: re-sent %d world messages it had not acknowledged", len(todo))
+        return "resend" if msg.body["resend"] else "acked"
 
     def _vision_msg(self, world: World, j: int, did: int, updated: list[int], done: int) -> bytes:
         m = world.map
@@ -129,8 +179,7 @@ class WorldServer:
 
     def _send_visions(self, out: list[tuple[int, bytes]]) -> None:
         for j, data in out:
-            self.vision_pubs[j].put(data)
-            self.counters.sent[self.keys.vision(j)] += 1
+            self._emit(self.vision_pubs[j], self.keys.vision(j), data)
 
     def _publish_visions(self, world: World, rovers: list[int], did: int, done: int) -> int:
         """Send the state decision `did` is based on to `rovers` (re-sent until answered);
@@ -169,6 +218,9 @@ class WorldServer:
         except WireError as e:
             self.counters.drop(key, e)
             return e.reason
+        if msg.sender != "coordinator":
+            self.counters.drop(key, "not_the_coordinator", f"control from {msg.sender!r:.30}")
+            return "not_the_coordinator"
         self.counters.recv["control"] += 1
         if msg.body["op"] == "sync":
             self._answer_sync()
@@ -183,10 +235,10 @@ class WorldServer:
             world, (episode, seed, did0), did = self._world, self._episode, self._did
             running = world is not None and not world.done
             for data in self._results:
-                self.pubs["result"].put(data)
+                self._reput("result", data)
             if running:
                 for name, key, data in self._announce:
-                    self.pubs[name].put(data)
+                    self._reput(name, data)
                 n = self.cfg.n_rovers
                 out = [(j, self._vision_msg(world, j, did, list(range(n)), DONE_RUNNING)) for j in range(n)]
             completed = list(range(len(self._results)))
@@ -268,8 +320,8 @@ class WorldServer:
         if msg.did == did - 1 and did > did0:
             counters.duplicates["act"] += 1  # a re-sent act for the decision just applied
             return "duplicate"
-        if msg.did != did:
-            reason = "stale" if msg.did < did else "future"
+        if msg.did != did:  # no act can name a decision whose visions were not sent yet: that one lies
+            reason = "stale" if msg.did < did else "out_of_window"
             counters.drop(key, reason, f"decision {msg.did}, pending {did}")
             return reason
         if i != world.turn:
@@ -321,12 +373,11 @@ class WorldServer:
             op = msg.body["op"]
             if op == "ready" and msg.body["episode"] == episode:
                 return
-            if op == "episode" and msg.body["episode"] == episode:  # a restarted coordinator asks again
+            if op == "episode" and msg.body["episode"] == episode:  # re-sent, or a restarted coordinator asks again
+                self.counters.duplicates["control"] += 1
                 for name, _, data in self._announce:
-                    self.pubs[name].put(data)
+                    self._reput(name, data)
                 continue
-            if op == "exit":
-                raise Shutdown("exit")
             self.counters.drop(self.keys.control, "unexpected", f"control {op} while episode {episode} starts")
 
     def serve(self, start_timeout: float) -> None:
@@ -336,17 +387,26 @@ class WorldServer:
             msg = self._control()
             op = msg.body["op"]
             if op == "episode":
+                if msg.body["episode"] < len(self._results):  # a re-sent request for an episode run already
+                    self.counters.duplicates["control"] += 1
+                    continue
                 if msg.body["episode"] != len(self._results):
                     self.counters.drop(self.keys.control, "unexpected",
                                        f"episode {msg.body['episode']} asked, {len(self._results)} is next")
                     continue
+                self.finished = False
                 self.run_episode(msg.body["episode"], msg.body["seed"])
             elif op == "finish":
                 snap = self.counters.snapshot()
                 snap["recv"]["applied"] = self.applied
-                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION, {"role": ROLE, "counters": snap})
-            elif op == "exit":
+                snap["sent"]["seq"] = self.seq
+                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION,
+                          {"role": ROLE, "counters": snap, "nonce": msg.body["seed"]})
+                self.finished = True
+            elif op == "exit" and self.finished:
                 return
+            elif op == "ready" and msg.body["episode"] < len(self._results):
+                self.counters.duplicates["control"] += 1  # re-sent after the episode had started
             else:
                 self.counters.drop(self.keys.control, "unexpected", f"control {op} between episodes")
 
@@ -354,16 +414,16 @@ class WorldServer:
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """What every fleet process must agree on."""
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    p.add_argument("--rovers", type=int, help="number of rovers (default: the preset's)")
+    p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     p.add_argument("--expect-recorder", action="store_true", help="wait for the recorder before sending anything")
-    p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other processes")
+    p.add_argument("--start-timeout", type=positive_float, default=30.0, help="seconds to wait for the other processes")
 
 
 def add_rto_args(p: argparse.ArgumentParser, what: str) -> None:
     """The retransmission timeout's bounds (RFC 6298 estimate in between)."""
-    p.add_argument("--rto-ms", type=float, default=200.0, help=f"first timeout before re-sending {what}")
-    p.add_argument("--rto-min-ms", type=float, default=50.0, help="the adaptive timeout never goes below this")
-    p.add_argument("--rto-max-ms", type=float, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
+    p.add_argument("--rto-ms", type=positive_float, default=200.0, help=f"first timeout before re-sending {what}")
+    p.add_argument("--rto-min-ms", type=positive_float, default=50.0, help="the adaptive timeout never goes below this")
+    p.add_argument("--rto-max-ms", type=positive_float, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
 
 
 def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
@@ -381,7 +441,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     add_run_args(p)
-    p.add_argument("--max-decisions", type=int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
     add_rto_args(p, "visions")
     add_zenoh_args(p)
     p.set_defaults(func=run)

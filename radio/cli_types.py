@@ -1,0 +1,44 @@
+"""Argument types that check a value's range where argparse parses it, so that a bad value is
+refused in one line (`error: argument --x: ...`, exit 2) before anything starts, and one
+parser class that prints argparse's errors as that one line, without the usage block."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Callable
+from typing import NoReturn
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but an error is one line on stderr (usage is what --help is for)."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _number(parse: Callable[[str], float], lo: float | None, hi: float | None, lo_open: bool,
+            what: str) -> Callable[[str], float]:
+    def check(text: str):
+        try:
+            x = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if isinstance(x, float) and not math.isfinite(x):
+            raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+        if lo is not None and (x < lo or (lo_open and x == lo)):
+            raise argparse.ArgumentTypeError(f"{text} is invalid: must be {'>' if lo_open else '>='} {lo:g}")
+        if hi is not None and x > hi:
+            raise argparse.ArgumentTypeError(f"{text} is invalid: must be <= {hi:g}")
+        return x
+    check.__name__ = what  # argparse names the type in its messages
+    return check
+
+
+positive_int = _number(int, 1, None, False, "an integer")
+non_negative_int = _number(int, 0, None, False, "an integer")
+port = _number(int, 1, 65535, False, "a port number")
+positive_float = _number(float, 0, None, True, "a number")
+non_negative_float = _number(float, 0, None, False, "a number")
+probability = _number(float, 0, 1, False, "a probability")

@@ -180,7 +180,7 @@ def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, 
     missing = {k: n - counts.get(k, 0) for k, n in world_sent.items()
                if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
     twice = sum(n - 1 for n in seen.values())
-    damaged = [r.describe() for r in recs if r.bad_chunks or r.crc_errors]
+    damaged = [r.describe() for r in recs if r.bad_chunks or r.crc_errors or r.orphans]
     last = recs[-1]
     return {"path": str(paths[-1]), "complete": last.complete, "messages": sum(len(r.messages) for r in recs),
             "channels": len(last.channels), "bytes": sum(r.bytes_total for r in recs),

@@ -1,11 +1,15 @@
-"""`lunarfleet replay FILE.mcap`: summarise a recording; --verify re-simulates the recorded
+"""`lunarfleet replay FILE.mcap [FILE.restart1.mcap ...]`: summarise a recording (a crashed
+recorder's file and its restarts' together, as one); --verify re-simulates the recorded
 actions from the recorded seeds and checks every recorded state bit for bit; --publish
 re-publishes it on Zenoh at the recorded pace; --png draws the paths; --foxglove writes
 a copy in Foxglove's schemas.
 
-Works on a cut-short file too (a killed recorder): it is read by a linear scan of its
-complete chunks, and the summary says how much was recovered. --verify then checks
-what is there and reports the episodes the file ends in the middle of.
+--verify also fails on any loss: a file that is cut (not finalised), an episode of the run
+missing or cut short, a world message missing (the world numbers them), a chunk whose CRC
+fails, a finalised file whose data-section or summary CRC fails or whose recorder counts
+differ from what it holds (altered metadata). `--allow-partial` accepts a recovered prefix
+of a run (cut file, episodes missing at its end) and still says what is missing; a damaged
+file is never accepted.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ import numpy as np
 
 from radio.cli_types import non_negative_float
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
-from radio.recorder import RUN_METADATA, Recording, read_recording
+from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
 from radio.session import Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
@@ -72,6 +76,51 @@ def summarize(rec: Recording) -> dict[str, Any]:
                                 "recorded_decisions": len(ep["events"]),
                                 "outcome": ("success" if r["metrics"]["success"] else "failure") if r else "cut short"})
     return out
+
+
+def _meta_json(rec: Recording, name: str) -> Any:
+    try:
+        return json.loads(rec.metadata.get(RUN_METADATA, {}).get(name, "null"))
+    except json.JSONDecodeError:
+        return None
+
+
+def losses(recs: list[Recording], merged: Recording) -> tuple[list[str], list[str]]:
+    """(damage, gaps): what makes the files untrustworthy (CRC failures, altered counts) and what
+    of the run is not in them (cut, episodes, world messages). Each item one line."""
+    damage, gaps = [], []
+    for rec in recs:
+        if rec.bad_chunks or rec.crc_errors or rec.orphans:
+            damage.append(rec.describe())
+        counts = rec.metadata.get(END_METADATA, {}).get("counts")
+        if rec.complete:
+            try:
+                written = json.loads(counts) if counts is not None else None
+            except json.JSONDecodeError:
+                written = "unreadable"
+            held = dict(Counter(rec.topic(m) for m in rec.messages))
+            if written != held:
+                damage.append(f"{rec.path}: the recorder's counts in its metadata do not match the messages held")
+    if not merged.complete:
+        gaps.append(f"the recording is cut: {recs[-1].describe()}")
+    eps = {ep["start"]["episode"]: ep for ep in episodes_of(merged).values()}
+    want = _meta_json(merged, "episodes")
+    expected = range(want) if isinstance(want, int) and want > 0 else range(max(eps, default=-1) + 1)
+    missing = [k for k in expected if k not in eps]
+    if missing:
+        gaps.append(f"episodes {missing[:10]} of {len(expected)} are not in the recording")
+    cut = [k for k, ep in sorted(eps.items()) if ep["result"] is None]
+    if cut:
+        gaps.append(f"episodes {cut[:10]} are cut short (no result)")
+    impairment = _meta_json(merged, "impairment") or {}
+    lossy = any((spec or {}).get("mean_loss") or (spec or {}).get("delay_ms") or (spec or {}).get("jitter_ms")
+                for spec in [impairment.get("default")] + list(impairment.get("links", {}).values()))
+    seqs = {seq for _, seq in merged.world_seqs()}
+    if seqs and not lossy:  # the world numbers every message: a gap is a message lost (links that lose excepted)
+        holes = sorted(set(range(1, max(seqs) + 1)) - seqs)
+        if holes:
+            gaps.append(f"{len(holes)} world messages missing (sequence numbers {holes[:8]}...)")
+    return damage, gaps
 
 
 def verify(rec: Recording) -> tuple[bool, list[str]]:
@@ -183,8 +232,13 @@ def draw(rec: Recording, png: Path) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="an MCAP recording (finalised or cut short)")
-    p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit")
+    p.add_argument("file", type=Path, nargs="+", help="an MCAP recording (finalised or cut short); several: a crashed "
+                                                      "recorder's file, then its restarts', read as one")
+    p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit, "
+                                                         "and that nothing of the run is lost")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="with --verify: accept a recovered prefix of the run (a cut file, episodes missing at the end), "
+                        "still reporting what is missing")
     p.add_argument("--publish", action="store_true", help="re-publish the recording on Zenoh")
     p.add_argument("--speed", type=non_negative_float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
     p.add_argument("--wait-s", type=non_negative_float, default=1.0, help="wait for subscribers before --publish starts")
@@ -201,13 +255,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.file.exists():
-        print(f"error: {args.file} does not exist", file=sys.stderr)
-        return 2
-    rec = read_recording(args.file)
-    if not rec.messages and not rec.channels:
-        print(f"error: {rec.describe()}", file=sys.stderr)
-        return 2
+    for f in args.file:
+        if not f.is_file():
+            print(f"error: {f} does not exist", file=sys.stderr)
+            return 2
+    recs = [read_recording(f) for f in args.file]
+    for r in recs:
+        if not r.messages and not r.channels:
+            print(f"error: {r.describe()}", file=sys.stderr)
+            return 2
+    rec = recs[0] if len(recs) == 1 else merge_recordings(recs)
     s = summarize(rec)
     if args.json:
         print(json.dumps(s, indent=1))
@@ -222,9 +279,17 @@ def run(args: argparse.Namespace) -> int:
     rc = 0
     if args.verify:
         ok, lines = verify(rec)
-        print("\n".join(lines))
-        print("verify: " + ("every recorded state matches the re-simulation" if ok else "MISMATCH"))
-        rc = 0 if ok else 1
+        damage, gaps = losses(recs, rec)
+        print("\n".join(lines + [f"DAMAGED {d}" for d in damage] + [f"MISSING {g}" for g in gaps]))
+        if not ok or damage:
+            print("verify: " + ("MISMATCH" if not ok else "DAMAGED"))
+            rc = 1
+        elif gaps:
+            print("verify: every recorded state matches, but the recording is not whole"
+                  + (" (accepted: --allow-partial)" if args.allow_partial else ""))
+            rc = 0 if args.allow_partial else 1
+        else:
+            print("verify: every recorded state matches the re-simulation, and nothing is missing")
     if args.png:
         print("drew " + ", ".join(draw(rec, args.png)))
     if args.foxglove:

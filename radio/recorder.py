@@ -270,6 +270,7 @@ class Recording:
     chunks: int = 0
     bad_chunks: int = 0
     crc_errors: list[str] = field(default_factory=list)  # data section / summary CRC mismatches (finalised files)
+    orphans: int = 0  # messages whose channel record was lost (in a bad chunk): dropped
     note: str = ""
 
     def topic(self, m: Message) -> str:
@@ -290,6 +291,7 @@ class Recording:
         pct = 100.0 * self.bytes_recovered / self.bytes_total if self.bytes_total else 0.0
         state = "complete" if self.complete else f"INCOMPLETE (recovered by linear scan: {self.note})"
         crc = f"; CRC FAILED: {', '.join(self.crc_errors)}" if self.crc_errors else ""
+        crc += f"; {self.orphans} messages of unknown channels" if self.orphans else ""
         return (f"{self.path}: {state}; {len(self.messages)} messages on {len(self.channels)} channels, "
                 f"{self.chunks} chunks ({self.bad_chunks} bad), {self.bytes_recovered}/{self.bytes_total} bytes "
                 f"({pct:.1f}%) readable{crc}")
@@ -299,6 +301,38 @@ class Recording:
         keys = wire.Keys(self.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/default"))
         return [(t, m.sequence) for m in self.messages
                 if m.sequence > 0 and is_world_key(keys, t := self.topic(m))]
+
+
+def merge_recordings(recs: list[Recording]) -> Recording:
+    """Several files of one run (a crashed recorder's and its restarts') as one recording: channels
+    renumbered, a world message held by two files kept once (the first), metadata of the first
+    file, complete if the last file is."""
+    out = Recording(" + ".join(r.path for r in recs), complete=bool(recs) and recs[-1].complete)
+    topics: dict[str, int] = {}
+    seen: set[tuple[str, int]] = set()
+    for rec in recs:
+        for name, md in rec.metadata.items():
+            out.metadata.setdefault(name, md)
+        keys = wire.Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/default"))
+        for m in rec.messages:
+            ch = rec.channels[m.channel_id]
+            if m.sequence > 0 and is_world_key(keys, ch.topic):
+                if (ch.topic, m.sequence) in seen:
+                    continue
+                seen.add((ch.topic, m.sequence))
+            if ch.topic not in topics:
+                topics[ch.topic] = len(topics) + 1
+                out.channels[topics[ch.topic]] = Channel(id=topics[ch.topic], topic=ch.topic, schema_id=ch.schema_id,
+                                                         message_encoding=ch.message_encoding, metadata=ch.metadata)
+            out.messages.append(Message(channel_id=topics[ch.topic], log_time=m.log_time, data=m.data,
+                                        publish_time=m.publish_time, sequence=m.sequence))
+        out.bytes_total += rec.bytes_total
+        out.bytes_recovered += rec.bytes_recovered
+        out.chunks += rec.chunks
+        out.bad_chunks += rec.bad_chunks
+        out.crc_errors += rec.crc_errors
+        out.orphans += rec.orphans
+    return out
 
 
 def _records(buf: bytes, start: int) -> tuple[list[tuple[int, bytes]], int, str]:
@@ -391,6 +425,8 @@ def read_recording(path: str | Path) -> Recording:
             rec.bad_chunks += 1
         for iop, ibody in inner:
             take(iop, ibody)
+    known = [m for m in rec.messages if m.channel_id in rec.channels]
+    rec.orphans, rec.messages = len(rec.messages) - len(known), known
     rec.bytes_recovered = end
     rec.complete = bool(not why and records and records[-1][0] == Opcode.DATA_END and buf.endswith(MAGIC))
     if rec.complete:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
 import time
 import uuid
 
@@ -15,7 +16,7 @@ from mcap.writer import Writer
 
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire
-from radio.recorder import RUN_METADATA, read_recording
+from radio.recorder import END_METADATA, RUN_METADATA, read_recording
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +69,9 @@ def _rewrite(src, dst, change):
         cids = {cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), c.metadata)
                 for cid, c in rec.channels.items()}
         for m in rec.messages:
-            w.add_message(cids[m.channel_id], m.log_time, change(rec.topic(m), m.data), m.publish_time, m.sequence)
+            data = change(rec.topic(m), m.data)
+            if data is not None:
+                w.add_message(cids[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
 
 
@@ -109,8 +112,11 @@ def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     assert time.monotonic() - signal_sent < 30
     r = run_cli("replay", str(path), "--verify")
     assert "INCOMPLETE (recovered by linear scan" in r.stdout and "readable" in r.stdout
-    assert r.returncode == 0, r.stdout  # what was recovered is a true prefix of the run
-    assert "recording ends inside this episode" in r.stdout
+    assert r.returncode == 1 and "MISSING the recording is cut" in r.stdout, r.stdout  # a loss is loud
+    r = run_cli("replay", str(path), "--verify", "--allow-partial")
+    assert r.returncode == 0, r.stdout  # what was recovered is a true prefix of the run, and says what is missing
+    assert "recording ends inside this episode" in r.stdout and "are not in the recording" in r.stdout
+    assert "accepted: --allow-partial" in r.stdout
 
 
 def test_replay_publish_reaches_a_subscriber(recording):
@@ -142,3 +148,72 @@ def test_foxglove_export(recording, tmp_path):
     assert names == {"/map": "foxglove.Grid", "/scene": "foxglove.SceneUpdate", "/events": "foxglove.Log"}
     decisions = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
     assert s.statistics.message_count == len(summary["episodes"]) + 2 * decisions
+
+
+def _verify(path, *extra) -> subprocess.CompletedProcess:
+    return run_cli("replay", str(path), "--verify", *extra)
+
+
+def test_verify_fails_on_a_truncated_recording(recording, tmp_path):
+    """Cut to 60%: the file is not finalised and the second episode is missing or cut short."""
+    data = recording[0].read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.6)])
+    r = _verify(tmp_path / "cut.mcap")
+    assert r.returncode == 1 and "MISSING the recording is cut" in r.stdout, r.stdout
+    assert "episodes [1]" in r.stdout, r.stdout
+    assert _verify(tmp_path / "cut.mcap", "--allow-partial").returncode == 0
+
+
+def test_verify_fails_on_a_missing_episode(recording, tmp_path):
+    """A finalised file with every message of episode 1 removed: the run metadata says 2 episodes."""
+    rec = read_recording(recording[0])
+    did0 = {m.body["episode"]: m.body["did0"] for _, m in rec.by_kind("start")}[1]
+
+    def drop_episode_1(topic, data):
+        kind, did, _, _, body = wire.decode_header(data)
+        return None if (did >= did0 and kind in ("vision", "event", "obs", "cmd", "act", "start")) or \
+            (isinstance(body, dict) and body.get("episode") == 1 and kind in ("result", "map")) else data
+
+    _rewrite(recording[0], tmp_path / "gone.mcap", drop_episode_1)
+    r = _verify(tmp_path / "gone.mcap")
+    assert r.returncode == 1 and "episodes [1] of 2 are not in the recording" in r.stdout, r.stdout
+
+
+def test_verify_fails_on_a_flipped_bit(recording, tmp_path):
+    """One bit flipped inside a chunk, in the recorder's trailing metadata record, in the summary."""
+    data = recording[0].read_bytes()
+    rec = read_recording(recording[0])
+    assert rec.complete and not rec.crc_errors and rec.bad_chunks == 0
+    at_metadata = data.index(b"lunarfleet.recorder") + 30  # the data section's record (the summary indexes it later)
+    at_summary = len(data) - 60
+    at_chunk = data.index(b"zstd") + 200
+    for name, at in (("chunk", at_chunk), ("metadata", at_metadata), ("summary", at_summary)):
+        flipped = bytearray(data)
+        flipped[at] ^= 0x10
+        (tmp_path / f"{name}.mcap").write_bytes(bytes(flipped))
+        r = _verify(tmp_path / f"{name}.mcap")
+        assert r.returncode == 1 and ("DAMAGED" in r.stdout or "MISMATCH" in r.stdout), (name, r.stdout)
+        assert _verify(tmp_path / f"{name}.mcap", "--allow-partial").returncode == 1, name
+
+
+def test_verify_fails_on_altered_metadata(recording, tmp_path):
+    """The recorder's counts rewritten (the file re-finalised, so every CRC holds): they no longer
+    match the messages the file holds."""
+    rec = read_recording(recording[0])
+    with open(tmp_path / "altered.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        for name, md in rec.metadata.items():
+            if name == END_METADATA:
+                counts = json.loads(md["counts"])
+                counts[next(iter(counts))] += 1
+                md = md | {"counts": json.dumps(counts)}
+            w.add_metadata(name, md)
+        sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in rec.schemas.items()}
+        cids = {cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), c.metadata)
+                for cid, c in rec.channels.items()}
+        for m in rec.messages:
+            w.add_message(cids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    r = _verify(tmp_path / "altered.mcap")
+    assert r.returncode == 1 and "counts in its metadata do not match" in r.stdout, r.stdout

@@ -27,6 +27,7 @@ import pytest
 import zenoh
 
 from tests.fleet_helpers import ROOT, free_port
+from radio.acl import fleet_acl, with_fleet_acl, write_fleet_configs
 from radio.wire import Keys
 
 CONFIGS = ROOT / "radio" / "zenoh_configs"
@@ -54,7 +55,7 @@ def config(name: str, certs: Path, role: str | None, *, listen: list[str] | None
            connect: list[str] | None = None, acl: bool | None = None, ca: bool = True,
            connect_timeout_ms: int | None = None) -> zenoh.Config:
     """A shipped config from disk, with this test's endpoints and certificate paths."""
-    conf = zenoh.Config.from_json5((CONFIGS / name).read_text())
+    conf = zenoh.Config.from_json5((CONFIGS / name).read_text() if "/" not in name else Path(name).read_text())
 
     def put(key: str, value) -> None:
         conf.insert_json5(key, json.dumps(value))
@@ -123,17 +124,26 @@ def drive(session: zenoh.Session, who: str, attempts: dict[str, str], sentinel: 
     assert inbox.wait(lambda p: p == f"{who}|sentinel|{n + 1}", timeout), f"{who}: last round lost"
 
 
+def fleet_config(name: str, certs: Path, role: str | None, **kw) -> zenoh.Config:
+    """A shipped ACL config with the ACL generated for the test fleet (2 rovers), as launch writes it."""
+    out = certs.parent / f"{certs.name}-acl"
+    if not (out / name).exists():
+        write_fleet_configs(CONFIGS, out, 2)
+    return config(str(out / name), certs, role, **kw)
+
+
 @pytest.mark.parametrize("topology", ["peer", "router"])
 @pytest.mark.parametrize("acl", [True, False], ids=["acl", "no-acl"])
-def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, topology, acl):
-    """Under the shipped ACL, rover 0 gets the coordinator's command and the world's vision,
-    and none from sessions of other roles holding valid certificates (another rover's, the
-    recorder's) nor the coordinator's vision or the world's command; nor does it see another
-    rover's session claim the coordinator's or the world's liveliness token. Without the ACL
-    (the same configs, access_control off) all of them arrive."""
+def test_each_certificate_speaks_only_for_its_own_role_and_rover(certs, topology, acl):
+    """Under the generated ACL, the recorder's session (it subscribes to everything) gets from the
+    coordinator only its command and control, from the world only its vision, and from a rogue
+    holding rover 1's certificate (its own ACL off) only rover 1's act and stats: not rover 0's act
+    or report, no command, vision, control or the world's stats. Rover 0's session is not sent
+    rover 1's vision. The rogue's liveliness tokens claiming the coordinator, the world or rover 0
+    do not arrive. Without the ACL (access_control off) all of them arrive."""
     k = Keys(f"lunar/security/t{os.getpid()}-{topology}-{int(acl)}")
     ep = f"tls/127.0.0.1:{free_port()}"
-    inbox = Inbox()
+    inbox, rover_inbox = Inbox(), Inbox()
     with ExitStack() as stack:
         def open_(conf: zenoh.Config) -> zenoh.Session:
             return stack.enter_context(zenoh.open(conf))
@@ -141,33 +151,39 @@ def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, t
         if topology == "peer":
             # every fleet session carries the ACL and enforces it on what comes in
             def member(role: str, *, rogue: bool = False, **kw) -> zenoh.Session:
-                return open_(config("acl_peer.json5", certs, role, acl=False if rogue else acl, **kw))
+                return open_(fleet_config("acl_peer.json5", certs, role, acl=False if rogue else acl, **kw))
 
             # the world listens on the well-known endpoint; the others find each other by gossip
             world = member("world", listen=[ep])
         else:
             # the router carries the ACL; clients (tls_client.json5, no ACL) listen on nothing
-            open_(config("acl_router.json5", certs, "router", listen=[ep], acl=acl))
+            open_(fleet_config("acl_router.json5", certs, "router", listen=[ep], acl=acl))
 
             def member(role: str, *, rogue: bool = False, **kw) -> zenoh.Session:
                 return open_(config("tls_client.json5", certs, role, **kw))
 
             world = member("world", connect=[ep])
+        recorder = member("recorder", connect=[ep])
+        stack.enter_context(recorder.declare_subscriber(k.everything, inbox))
         rover = member("rover-0", connect=[ep])
-        stack.enter_context(rover.declare_subscriber(k.everything, inbox))
+        stack.enter_context(rover.declare_subscriber(k.everything, rover_inbox))
         # (a rogue runs whatever config it likes: its own ACL is off)
         senders = {
             "coordinator": (member("coordinator", connect=[ep]), k.control),
             "world": (world, k.event),
             "rover-1": (member("rover-1", rogue=True, connect=[ep]), k.obs(1)),
-            "recorder": (member("recorder", rogue=True, connect=[ep]), k.stats("recorder")),
         }
-        attempts = {"cmd": k.cmd(0), "vision": k.vision(0)}
+        attempts = {"cmd": k.cmd(0), "vision": k.vision(0), "act0": k.act(0), "obs0": k.obs(0), "act1": k.act(1),
+                    "control": k.control, "stats-world": k.stats("world"), "stats-rover1": k.stats("rover/1")}
         for who, (session, sentinel) in senders.items():
             drive(session, who, attempts, sentinel, inbox)
-        # presence: the rogue rover claims to be the coordinator and the world, then itself.
-        # Its own token is seen live or in the history answer; a put sent after that comes
-        # behind either on the same link, so when it is in, every token that passed is too.
+        # rover 1's vision then rover 0's, from the world: rover 0's arrives behind the other on the same link
+        world.put(k.vision(1), "world|vision1|0")
+        deadline = time.monotonic() + 10
+        while not rover_inbox.wait(lambda p: p == "world|vision0|x", 0.1):
+            assert time.monotonic() < deadline, "rover 0 never got its own vision"
+            world.put(k.vision(0), "world|vision0|x")
+        # presence: the rogue rover claims the coordinator, the world and rover 0, then itself.
         alive: set[str] = set()
         seen = threading.Event()
 
@@ -177,17 +193,19 @@ def test_only_the_coordinator_commands_and_only_the_world_sends_visions(certs, t
                 if str(sample.key_expr) == k.alive("rover/1"):
                     seen.set()
 
-        stack.enter_context(rover.liveliness().declare_subscriber(k.all_alive, on_token, history=True))
+        stack.enter_context(recorder.liveliness().declare_subscriber(k.all_alive, on_token, history=True))
         rogue = senders["rover-1"][0]
-        for role in ("coordinator", "world", "rover/1"):
+        for role in ("coordinator", "world", "rover/0", "rover/1"):
             stack.enter_context(rogue.liveliness().declare_token(k.alive(role)))
         assert seen.wait(10), "the rogue's own liveliness token never arrived"
         rogue.put(k.obs(1), "rover-1|sentinel|tokens")
         assert inbox.wait(lambda p: p == "rover-1|sentinel|tokens", 10)
-    allowed = {("coordinator", "cmd"), ("world", "vision")}
+    allowed = {("coordinator", "cmd"), ("coordinator", "control"), ("world", "vision"), ("world", "stats-world"),
+               ("rover-1", "act1"), ("rover-1", "stats-rover1")}
     everything = {(who, kind) for who in senders for kind in attempts}
-    assert inbox.tried() == (allowed if acl else everything)
-    claimed = {k.alive(role) for role in ("coordinator", "world")}
+    assert {t for t in inbox.tried() if t[1] in attempts} == (allowed if acl else everything)
+    assert ("world", "vision1") not in rover_inbox.tried() if acl else ("world", "vision1") in rover_inbox.tried()
+    claimed = {k.alive(role) for role in ("coordinator", "world", "rover/0")}
     assert alive == {k.alive("rover/1")} | (set() if acl else claimed)
 
 
@@ -238,34 +256,48 @@ def test_tls_refuses_who_cannot_prove_it_belongs(certs, tmp_path):
             assert list(ok.info.routers_zid()) == [router.zid()]
 
 
-def test_acl_configs_agree_and_cover_the_fleet_keys():
-    """acl_peer and acl_router carry the same ACL; its rules' key expressions include the
-    keys wire.Keys spells (any run name), and rover-0..63 are all subjects."""
+@pytest.mark.parametrize("n_rovers", [2, 100])
+def test_generated_acl_binds_each_role_and_rover_to_its_own_keys(n_rovers):
+    """fleet_acl(N) for any N (no upper bound): each rover's subject may put only its own rover's
+    obs, act, liveliness and stats, and is sent only its own vision and command; the fixed roles
+    put only their own keys; the shipped files carry the same transport and the ACL for no rover."""
     peer, router = shipped("acl_peer.json5"), shipped("acl_router.json5")
-    assert peer["access_control"] == router["access_control"]
-    acl = peer["access_control"]
+    assert peer["access_control"] == router["access_control"] == fleet_acl(0)
+    acl = json5.loads(with_fleet_acl((CONFIGS / "acl_peer.json5").read_text(), n_rovers))["access_control"]
     assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert not any(r["permission"] == "deny" for r in acl["rules"])  # nothing to override: only allows
     rules = {r["id"]: r for r in acl["rules"]}
-    subjects = {s["id"]: s for s in acl["subjects"]}
-    assert subjects["rovers"]["cert_common_names"] == [f"rover-{i}" for i in range(64)]
+
+    def puts(subject: str) -> list[str]:
+        return [e for p in acl["policies"] if subject in p["subjects"] for r in p["rules"]
+                if "ingress" in rules[r]["flows"] and "put" in rules[r]["messages"] for e in rules[r]["key_exprs"]]
+
+    def gets(subject: str) -> list[str]:
+        return [e for p in acl["policies"] if subject in p["subjects"] for r in p["rules"]
+                if "egress" in rules[r]["flows"] and "put" in rules[r]["messages"] for e in rules[r]["key_exprs"]]
+
+    def covered(exprs: list[str], key: str) -> bool:
+        return any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in exprs)
+
+    assert {s["id"] for s in acl["subjects"]} == {"coordinator", "world", "recorder"} | {
+        f"rover-{i}" for i in range(n_rovers)}
     for prefix in ("lunar/default", "lunar/security/deep/run"):
         k = Keys(prefix)
-        owned = {"coordinator-only": [k.cmd(0), k.cmd(63), k.control, k.alive("coordinator")],
-                 "world-only": [k.vision(0), k.vision(63), k.start, k.map, k.event, k.result, k.alive("world")],
-                 "rovers-only": [k.obs(5), k.act(5), k.alive("rover/5")]}
-        for rule, keys in owned.items():
-            for key in keys:
-                assert any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in rules[rule]["key_exprs"]), (rule, key)
-        for key in [k.everything, k.all_alive, k.stats("rover/1"), k.alive("recorder")] + owned["world-only"]:
-            assert zenoh.KeyExpr(rules["fleet"]["key_exprs"][0]).includes(zenoh.KeyExpr(key))
-        # nothing of the fleet's own traffic is denied to the role that sends it
-        assert not any(zenoh.KeyExpr(e).intersects(zenoh.KeyExpr(k.stats("world")))
-                       for r in ("coordinator-only", "world-only", "rovers-only") for e in rules[r]["key_exprs"])
-    policies = {p["id"]: p for p in acl["policies"]}
-    assert set(policies["members"]["subjects"]) == set(subjects)
-    for rule, owner in (("coordinator-only", "coordinator"), ("world-only", "world"), ("rovers-only", "rovers")):
-        (policy,) = [p for p in acl["policies"] if rule in p["rules"]]
-        assert set(policy["subjects"]) == set(subjects) - {owner}
+        owned = {"coordinator": [k.cmd(0), k.cmd(n_rovers - 1), k.control, k.alive("coordinator"), k.stats("coordinator")],
+                 "world": [k.vision(0), k.vision(n_rovers - 1), k.start, k.map, k.event, k.result, k.sync, k.backfill,
+                           k.alive("world"), k.stats("world")],
+                 "recorder": [k.recorder_ack, k.alive("recorder"), k.stats("recorder")]}
+        for i in (0, n_rovers - 1):
+            owned[f"rover-{i}"] = [k.obs(i), k.act(i), k.alive(f"rover/{i}"), k.stats(f"rover/{i}")]
+        every = [key for keys in owned.values() for key in keys]
+        for subject, mine in owned.items():
+            for key in every:
+                assert covered(puts(subject), key) == (key in mine), (subject, key)
+        for i in (0, n_rovers - 1):
+            other = (i + 1) % n_rovers
+            assert covered(gets(f"rover-{i}"), k.vision(i)) and covered(gets(f"rover-{i}"), k.cmd(i))
+            assert not covered(gets(f"rover-{i}"), k.vision(other)) and not covered(gets(f"rover-{i}"), k.obs(other))
+            assert covered(gets("recorder"), k.vision(other)) and covered(gets("world"), k.act(i))
 
 
 def test_cert_script_is_idempotent_and_names_the_roles(certs):

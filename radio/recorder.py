@@ -178,6 +178,8 @@ class Recorder:
         self._resumed = sorted(resumed)
         sink.on_flushed = self._ack
         node.presence.on_change = self._on_presence
+        if "world" in node.presence.alive:  # seen before the callback was set (a second ask is harmless)
+            self._on_presence("world", True)
         self.live = node.session.liveliness().declare_subscriber(self.keys.all_alive, self._liveliness, history=True)
 
     def _ack(self, seqs: list[int], resend: bool = False) -> None:

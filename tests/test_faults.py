@@ -59,11 +59,11 @@ def test_pure_delay_appears_in_the_response_time(tmp_path):
     assert s["protocol"]["retransmits"] == {} or sum(s["protocol"]["retransmits"].values()) <= 2
 
 
-def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = ()):
-    """Launch 6 episodes with --restart-on-crash, kill -9 the process whose command line has
-    role_marker after 3 s; return (summary, launcher output)."""
+def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = (), episodes: int = 6):
+    """Launch `episodes` episodes with --restart-on-crash, kill -9 the process whose command line
+    has role_marker after 3 s; return (summary, launcher output)."""
     run = fresh_run()
-    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "6", "--delay", "4ms",
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", str(episodes), "--delay", "4ms",
                       "--restart-on-crash", "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"),
                       *extra)
     marker = role_marker
@@ -108,24 +108,35 @@ def test_kill9_coordinator_restarted_rebuilds_from_rovers_and_world(tmp_path):
     _recording_is_whole(s, tmp_path / "r.mcap")
 
 
-def test_kill9_recorder_leaves_the_recording_up_to_the_crash(tmp_path):
-    s, out = _kill_mid_run(tmp_path, "radio.recorder")
+def test_kill9_recorder_loses_no_world_message(tmp_path):
+    """kill -9 of the recorder in a 5-episode run, restarted: the crashed file is a true prefix, the
+    restarted one (`--resume-from` it) gets from the world everything not acknowledged, and the two
+    files together hold every message the world sent (its sequence numbers 1..N), each once;
+    `replay --verify` passes on the two together, not on the crashed file alone."""
+    s, out = _kill_mid_run(tmp_path, "radio.recorder", episodes=5)
     assert s["processes"]["restarts"] == {"recorder": 1}
-    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))
-    first, second = (read_recording(p) for p in (tmp_path / "r.mcap", tmp_path / "r.restart1.mcap"))
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1005)))
+    files = [tmp_path / "r.mcap", tmp_path / "r.restart1.mcap"]
+    first, second = (read_recording(p) for p in files)
     assert not first.complete and second.complete and s["recording"]["ok"], s["recording"]
-    for rec in (first, second):
-        ok, lines = verify(rec)
-        assert ok, lines
-    # up to the crash nothing is missing: episodes from 0, each one's decisions without a gap,
-    # every episode but the one cut short whole
+    world = s["stats"]["world"]["sent"]
+    held = [(t, seq) for rec in (first, second) for t, seq in rec.world_seqs()]
+    seqs = sorted(seq for _, seq in held)
+    assert len(seqs) == len(set(seqs)), "a world message recorded twice"
+    assert set(range(1, world["seq"] + 1)) <= set(seqs), sorted(set(range(1, world["seq"] + 1)) - set(seqs))[:10]
+    per_key = {}
+    for t, _ in held:
+        per_key[t] = per_key.get(t, 0) + 1
+    assert all(per_key.get(key, 0) >= n for key, n in world.items() if "/" in key), (per_key, world)
+    assert s["stats"]["world"]["sent"].get("backfill", 0) > 0  # the restarted recorder was sent what it missed
+    ok, lines = verify(first)
+    assert ok, lines  # what the crashed file holds is true
+    r = run_cli("replay", *map(str, files), "--verify")
+    assert r.returncode == 0 and "nothing is missing" in r.stdout, r.stdout
+    r = run_cli("replay", str(files[0]), "--verify")
+    assert r.returncode == 1 and "MISSING" in r.stdout, r.stdout
     eps = [ep for _, ep in sorted(episodes_of(first).items())]
-    assert [ep["start"]["episode"] for ep in eps] == list(range(len(eps)))
-    for ep in eps:
-        did0, dids = ep["start"]["did0"], sorted(ep["events"])
-        assert dids == list(range(did0, did0 + len(dids)))
-    assert all(ep["result"] is not None for ep in eps[:-1])
-    assert sum(len(ep["events"]) for ep in eps) > 50
+    assert [ep["start"]["episode"] for ep in eps] == list(range(len(eps))) and sum(len(ep["events"]) for ep in eps) > 20
 
 
 def test_experiment_writes_csv_json_and_plots(tmp_path):

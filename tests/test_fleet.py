@@ -124,46 +124,56 @@ def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):
 
 
 def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
+    """A flood of garbage and well-formed lies on every key, from before the first decision to the
+    end: the episodes are the in-process ones, every process counted drops, and launch fails in one
+    line for the forged messages it saw. Deterministic under load: every process waits for a
+    recorder (--expect-recorder, none started), whose liveliness token the flooder declares only
+    once it is connected and flooding; it answers `finish` for the recorder too."""
+    from tests.test_trust import Gate, plain_config
+
     run, port = fresh_run(), free_port()
     keys = wire.Keys(f"lunar/{run}")
-    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--port", str(port), "--episodes", "3", "--json", str(tmp_path / "s.json"))
-    wait_for(lambda: processes_with(f"lunar/{run}") and proc.poll() is None, 30, "the world")
-    time.sleep(1.0)  # the world listens
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    stop, past5, sent = threading.Event(), threading.Event(), [0]
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--port", str(port), "--episodes", "3",
+                      "--child-arg=--expect-recorder", "--json", str(tmp_path / "s.json"))
+    wait_for(lambda: any("worldsim.server" in c for _, c in processes_with(f"lunar/{run}")), 60, "the world")
+    stop, past5, flooding, sent = threading.Event(), threading.Event(), threading.Event(), [0]
 
     def on_event(sample):
         if wire.decode(sample.payload.to_bytes(), "event").did >= 5:
             past5.set()
 
     def flood():
-        with zenoh.open(conf) as s:
+        with zenoh.open(plain_config(port)) as s:
             sub = s.declare_subscriber(keys.event, on_event, allowed_origin=zenoh.Locality.REMOTE)
             while not stop.is_set():
                 for key, data in _garbage(keys, 2, past5.is_set()):
                     s.put(key, data)
                     sent[0] += 1
+                flooding.set()
                 time.sleep(0.002)
             sub.undeclare()
 
     t = threading.Thread(target=flood, daemon=True)
     t.start()
-    out, _ = proc.communicate(timeout=120)
+    with zenoh.open(plain_config(port)) as gate_session:
+        gate = Gate(gate_session, keys)
+        assert flooding.wait(60)
+        gate.open()
+        out, _ = proc.communicate(timeout=180)
     stop.set()
     t.join(5)
-    assert proc.returncode == 0, out
+    assert proc.returncode == 1 and "error: forged messages were received and dropped" in out, out
     s = load_json(tmp_path / "s.json")
     assert s["success_rate"] == 1.0 and sent[0] > 100
     ref = run_in_process(resolve_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
+    assert s["protocol"]["double_applied"] == 0 and s["problems"] == [out.split("error: ", 1)[1].strip()]
     dropped = s["dropped"]
     for role in ("world", "coordinator", "rover/0", "rover/1"):
         assert sum(dropped.get(role, {}).values()) > 0, (role, dropped)
     reasons = {reason for d in dropped.values() for reason in d}
-    assert {"not_msgpack", "bad_version", "out_of_range", "unknown_rover", "future", "stale"} <= reasons, reasons
+    assert {"not_msgpack", "bad_version", "out_of_range", "unknown_rover", "out_of_window", "stale",
+            "rover_mismatch"} <= reasons, reasons
     assert not processes_with(f"lunar/{run}")
 
 
@@ -191,13 +201,29 @@ def test_a_rover_that_dies_stops_the_run_by_name():
 
 
 @pytest.mark.parametrize("argv, says", [
-    (("launch", "--rovers", "0"), "n_rovers=0 is invalid"),
-    (("launch", "--max-decisions", "0"), "max_decisions=0 is invalid"),
-    (("launch", "--episodes", "-1"), "--episodes -1 is invalid"),
-    (("launch", "--copies", "0"), "--copies 0 is invalid"),
-    (("launch", "--spin-us", "-5"), "--spin-us -5.0 is invalid"),
+    (("launch", "--rovers", "0"), "argument --rovers: 0 is invalid: must be >= 1"),
+    (("launch", "--rovers", "2000"), "n_rovers=2000 is invalid"),
+    (("launch", "--max-decisions", "0"), "argument --max-decisions: 0 is invalid"),
+    (("launch", "--episodes", "-1"), "argument --episodes: -1 is invalid"),
+    (("launch", "--copies", "0"), "argument --copies: 0 is invalid"),
+    (("launch", "--spin-us", "-5"), "argument --spin-us: -5 is invalid"),
+    (("launch", "--spin-us", "2e6"), "--spin-us 2000000.0 is invalid"),
+    (("launch", "--port", "99999"), "argument --port: 99999 is invalid: must be <= 65535"),
+    (("launch", "--rto-ms", "-3"), "argument --rto-ms: -3 is invalid"),
+    (("launch", "--timeout", "-1"), "argument --timeout: -1 is invalid"),
+    (("launch", "--seed", "-5"), "argument --seed: -5 is invalid"),
+    (("launch", "--loss", "2"), "argument --loss: 2 is invalid: must be <= 1"),
+    (("launch", "--hold-s", "nan"), "argument --hold-s: 'nan' is not finite"),
+    (("launch", "--secure", "/nonexistent-certs"), "--secure /nonexistent-certs: no ca.pem"),
     (("launch", "--preset", "large16", "--rovers", "16"), "trained for height=20 but the world has height=64"),
-    (("world-demo", "--seed", "-1"), "seed=-1 is invalid"),
+    (("experiment", "--out", "x", "--copies", "0"), "--copies"),
+    (("experiment", "--out", "x", "--episodes", "-1"), "argument --episodes: -1 is invalid"),
+    (("coordinator", "--episodes", "-1"), "argument --episodes: -1 is invalid"),
+    (("rover", "--rover", "5"), "--rover 5 is invalid: the run has rovers 0..1"),
+    (("record", "x.mcap", "--flush-ms", "0"), "argument --flush-ms: 0 is invalid"),
+    (("replay", "x.mcap", "--speed", "-1"), "argument --speed: -1 is invalid"),
+    (("certs", "x", "--rovers", "0"), "argument --rovers: 0 is invalid"),
+    (("world-demo", "--seed", "-1"), "argument --seed: -1 is invalid"),
 ])
 def test_bad_input_gets_one_line_before_any_process_starts(argv, says):
     from tests.fleet_helpers import run_cli

@@ -3,13 +3,16 @@ observation to the coordinator, and executes the commands addressed to it by
 forwarding them to the world.
 
 It moves only on a command that is the coordinator's, for this rover, and for a
-decision inside the live window: not older than the decision it knows is pending, and
-less than one cycle of the fleet (n_rovers decisions) ahead of it — the coordinator
-cannot command a decision whose state this rover has not been sent, and it is sent its
-state at least once a cycle (after each of its own decisions). A re-sent command of the
-one it just forwarded is forwarded again (the world applies it once). Everything else is
-counted and dropped and moves no state: an id from far in the future (`out_of_window`)
-cannot make it drop the real commands that follow. Visions take the same window. When its turn has come and no command follows within --hold-s,
+decision inside the live window: within one cycle of the fleet (n_rovers decisions) of
+the newest decision it has seen the state of — the coordinator cannot command a decision
+whose state this rover has not been sent, and it is sent its state at least once a cycle
+(after each of its own decisions). Visions take the same window. Anything outside it is
+counted (`stale`, `out_of_window`) and dropped, and moves no state: an id from far in the
+future cannot make it drop the real messages that follow. Inside the window a message
+older than the newest is still taken (a report, a forwarded command not forwarded yet),
+so that one forged id inside the window cannot make the real ones look stale either; the
+world applies only the pending decision, once. A re-sent command is forwarded again (the
+world applies it once). When its turn has come and no command follows within --hold-s,
 or the coordinator's liveliness is gone, it holds position (safe stop), says so in
 its log and counters, and re-sends its report until a command comes.
 
@@ -25,6 +28,7 @@ import logging
 import sys
 import threading
 import time
+from collections import OrderedDict
 from contextlib import ExitStack
 
 import zenoh
@@ -54,8 +58,8 @@ class RoverAgent:
         self.inbox = node.subscriber(k.rover_inbox(rover), allowed_origin=zenoh.Locality.REMOTE)
         self.control = node.session.declare_subscriber(k.control, self._on_control)
         self.decision = wire.NO_DECISION  # the newest decision whose state this rover has seen
-        self.forwarded = wire.NO_DECISION  # the decision of the last command forwarded
-        self.last_act: bytes | None = None
+        self.forwarded = wire.NO_DECISION  # the newest decision whose command was forwarded
+        self.acts: OrderedDict[int, bytes] = OrderedDict()  # the acts of the commands forwarded last, by decision
         self._echo_obs, self._echo_act = Echo(), Echo()
         self._lock = threading.Lock()
         self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
@@ -141,17 +145,18 @@ class RoverAgent:
         if msg.sender != "world":
             counters.drop(key, "not_the_world", f"vision from {msg.sender!r:.30}")
             return "not_the_world"
-        if msg.did < self.decision:
+        synced = self.decision != wire.NO_DECISION
+        if synced and msg.did < self.decision - self.window:
             counters.drop(key, "stale", f"vision for decision {msg.did} after {self.decision}")
             return "stale"
-        if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
+        if synced and msg.did > self.decision + self.window:
             counters.drop(key, "out_of_window", f"vision for decision {msg.did}, {self.decision} is known")
             return "out_of_window"
         outcome = "reported"
-        if msg.did == self.decision:
+        if msg.did <= self.decision:
             counters.duplicates["vision"] += 1  # the world re-sent it: report again (once per copy burst)
             outcome = "duplicate"
-        self.decision = msg.did
+        self.decision = max(self.decision, msg.did)
         data = wire.encode("obs", msg.did, b, self.node.role)
         if self._echo_obs.due(msg.did):
             self.obs_pub.put(data)
@@ -174,25 +179,27 @@ class RoverAgent:
         if self.decision == wire.NO_DECISION:
             counters.drop(key, "unsynced", f"command for decision {msg.did} before any state from the world")
             return "unsynced"
-        if msg.did == self.forwarded:
+        if msg.did in self.acts:
             counters.duplicates["cmd"] += 1  # the coordinator re-sent it: its act may be lost, forward again
             if self._echo_act.due(msg.did):
-                self.act_pub.put(self.last_act)
+                self.act_pub.put(self.acts[msg.did])
                 counters.sent[self.act_key] += 1
             return "duplicate"
-        if msg.did < max(self.decision, self.forwarded + 1):
-            counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is pending")
+        if msg.did < self.decision - self.window:
+            counters.drop(key, "stale", f"command for decision {msg.did}; decision {self.decision} is known")
             return "stale"
         if msg.did >= self.decision + self.window:
             counters.drop(key, "out_of_window", f"command for decision {msg.did}; decision {self.decision} is known")
             return "out_of_window"
-        self.forwarded = msg.did
+        self.forwarded = max(self.forwarded, msg.did)
         body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
                 "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"], "report_ns": b["report_ns"],
                 "report_us": b["report_us"], "cmd_us": max(0, t_ns - msg.ts) // 1000}
-        self.last_act = wire.encode("act", msg.did, body, self.node.role)
+        act = self.acts[msg.did] = wire.encode("act", msg.did, body, self.node.role)
+        while len(self.acts) > 2 * self.window + 2:  # older ones are outside the window: stale anyway
+            self.acts.popitem(last=False)
         self._echo_act.due(msg.did)
-        self.act_pub.put(self.last_act)
+        self.act_pub.put(act)
         counters.sent[self.act_key] += 1
         self.resender.answered(msg.did)
         with self._lock:

@@ -176,9 +176,10 @@ def test_rover_takes_anything_and_never_moves_backwards(rover, key, data):
     outcome = rover.on_inbox(key, data)
     check_counted(rover.counters, before, outcome)
     assert rover.forwarded >= forwarded and rover.decision >= decision
-    if outcome == "forwarded":  # a new command: from the coordinator, for a decision not yet past
+    assert rover.decision <= decision + rover.window and rover.forwarded < decision + rover.window  # no far jump
+    if outcome == "forwarded":  # a new command: from the coordinator, for a decision inside the window
         msg = wire.decode(data, "cmd", rover.limits)
-        assert msg.sender == "coordinator" and msg.did >= decision and msg.did > forwarded
+        assert msg.sender == "coordinator" and decision - rover.window <= msg.did < decision + rover.window
 
 
 @FUZZ
@@ -215,5 +216,83 @@ def test_a_rogue_command_is_ignored_by_the_rover(rover):
     d = rover.decision
     assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d + 1, cmd, "rogue")) == "not_the_coordinator"
     assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d + 1, cmd | {"rover": 1}, "coordinator")) == "rover_mismatch"
-    if d > 0:
-        assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d - 1, cmd, "coordinator")) == "stale"
+    assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d + 2**40, cmd, "coordinator")) == "out_of_window"
+    assert rover.decision == d
+    if d > rover.window:
+        assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", d - rover.window - 1, cmd, "coordinator")) == "stale"
+
+
+# ---- well-formed lies: valid envelopes and bodies, wrong senders and ids ---------------------
+SENDERS = st.sampled_from(["world", "coordinator", "recorder", "rover/0", "rover/1", "rover/9", "", "x"])
+
+
+OFFSETS = st.one_of(st.integers(-40, 3), st.integers(4, 2**62), st.just(2**40), st.just(-2**62))
+
+
+def around(pending: int, offset: int) -> int:
+    """A decision id from the past, the present, just ahead or the far future of `pending`
+    (drawn as an offset: the strategy must not depend on the receiver's state)."""
+    return max(wire.NO_DECISION, pending + offset)
+
+
+@FUZZ
+@given(data=st.data())
+def test_world_applies_no_forged_act(world, data):
+    """A valid act on any rover's key, naming any rover, any sender, any id: applied only when the
+    envelope names the key's rover, the id is the pending one and it is that rover's turn; the
+    pending id moves by one, only then; a rejection is counted once."""
+    key_rover, body_rover = data.draw(st.integers(0, 1)), data.draw(st.integers(0, 1))
+    sender, did = data.draw(SENDERS), around(world._did, data.draw(OFFSETS))
+    msg = wire.encode("act", did, valid_body("act", body_rover) | {"action": data.draw(st.integers(0, 5))}, sender)
+    before, applied, pending, turn = world.counters.snapshot(), world.applied, world._did, world._world.turn
+    done = world._world.done
+    outcome = world.on_act(KEYS.act(key_rover), msg)
+    check_counted(world.counters, before, outcome)
+    legit = sender == f"rover/{key_rover}" and body_rover == key_rover and did == pending and turn == key_rover
+    assert (outcome == "applied") == (legit and not done), (outcome, sender, did, pending)
+    assert world.applied == applied + (outcome == "applied") and world._did == pending + (outcome == "applied")
+
+
+@FUZZ
+@given(data=st.data())
+def test_one_lie_never_wedges_a_rover(rover, data):
+    """After any one well-formed lie (a vision or a command, any sender, any id, this rover's or
+    another's), the world's vision of the pending decision is still reported and the
+    coordinator's command for it still forwarded (or, if the lie guessed it exactly, forwarded
+    already): no id can make the real ones look stale."""
+    pending = 10_000
+    rover.decision, rover.forwarded, rover.awaiting = pending, pending - rover.window, None
+    rover.acts.clear()
+    kind = data.draw(st.sampled_from(["vision", "cmd"]))
+    body = valid_body(kind, data.draw(st.integers(0, 1)))
+    lie = wire.encode(kind, around(pending, data.draw(OFFSETS)), body, data.draw(SENDERS))
+    before = rover.counters.snapshot()
+    check_counted(rover.counters, before, rover.on_inbox(KEYS.rover(0, kind), lie))
+    assert rover.on_inbox(KEYS.vision(0), wire.encode("vision", pending, valid_body("vision"), "world")) in (
+        "reported", "duplicate")
+    assert rover.on_inbox(KEYS.cmd(0), wire.encode("cmd", pending, valid_body("cmd"), "coordinator")) in (
+        "forwarded", "duplicate")
+
+
+@FUZZ
+@given(data=st.data())
+def test_forged_control_and_stats_are_refused_and_counted(world, coordinator, data):
+    """Controls not from the coordinator are refused by the world; stats on another role's key,
+    naming another role or sender, or for a role that is not in the run are refused by the
+    coordinator as forged; every refusal counted."""
+    sender = data.draw(SENDERS)
+    op = data.draw(st.sampled_from(wire.CONTROL_OPS))
+    before = world.counters.snapshot()
+    outcome = world.on_control(KEYS.control, wire.encode("control", wire.NO_DECISION,
+                                                         {"op": op, "episode": 0, "seed": 0}, sender))
+    check_counted(world.counters, before, outcome)
+    assert (outcome in ("queued", "sync")) == (sender == "coordinator")
+    while not world._controls.empty():
+        world._controls.get()
+    key_role, body_role = data.draw(SENDERS), data.draw(SENDERS)
+    stats = wire.encode("stats", wire.NO_DECISION, {"role": body_role, "counters": {"recv": {"applied": 12345}},
+                                                     "nonce": 7}, sender)
+    before, taken = coordinator.counters.snapshot(), {}
+    outcome = coordinator.on_stats(KEYS.stats(key_role or "x"), stats, 7, taken)
+    check_counted(coordinator.counters, before, outcome)
+    assert outcome == "forged_stats" and not taken  # no role is expected in this run, none alive: all forged

@@ -14,12 +14,15 @@ import json
 import subprocess
 import sys
 import threading
+import time
 import uuid
 from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
 import zenoh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from coordinator.coordinator import resolve_policy, run_in_process
 from radio import wire
@@ -201,3 +204,79 @@ def test_far_future_ids_do_not_stall_and_a_forged_exit_is_a_crash_restarted(tmp_
     pr = s["protocol"]
     assert pr["double_applied"] == 0 and pr["forged"]["out_of_window"] > 0, pr
     assert s["dropped"]["world"]["out_of_window"] > 0 and s["processes"]["restarts"] == {"rover/0": 1, "rover/1": 1}
+
+
+# ---- the same lies, generated, against the world's real session under the ACL ------------------
+@pytest.fixture(scope="module")
+def secure_world(fleet_certs):
+    """A world server on the generated ACL (its own certificate), an episode begun, and a rogue
+    session with rover 1's certificate (its own ACL off) connected to it."""
+    import argparse
+
+    from radio.session import Node, add_zenoh_args
+    from worldsim.server import WorldServer
+
+    port = free_port()
+    p = argparse.ArgumentParser()
+    add_zenoh_args(p)
+    args = p.parse_args(["--prefix", "lunar/trustfuzz", "-c", str(fleet_certs / "acl" / "acl_peer.json5"),
+                         "--tls-certs", str(fleet_certs), "-l", f"tls/127.0.0.1:{port}"])
+    server = WorldServer(Node(args, "world"), run_config("paper"), "paper", [], (0.2, 0.05, 1.0))
+    server.go(server.begin_episode(0, 1000))
+    rogue = zenoh.open(config(str(fleet_certs / "acl" / "acl_peer.json5"), fleet_certs, "rover-1",
+                              connect=[f"tls/127.0.0.1:{port}"], acl=False))
+    yield server, rogue
+    rogue.close()
+    server.node.close()
+
+
+def test_generated_lies_from_a_rover_certificate_never_reach_the_world(secure_world):
+    """Hypothesis draws acts for rover 0 (any sender, the pending id or any other), controls and
+    stats; the rogue with rover 1's certificate puts each, then a sentinel on its own act key (a
+    put it may make, counted by the world as `not_msgpack`). When the sentinel is in, the lie
+    would be too: none is ever received, none applied, the pending decision never moves."""
+    server, rogue = secure_world
+    keys = server.keys
+    senders = st.sampled_from(["rover/0", "rover/1", "coordinator", "world", "x"])
+    lies = st.one_of(
+        st.tuples(st.just(keys.act(0)), senders, st.integers(-1, 3), st.just("act")),
+        st.tuples(st.just(keys.control), senders, st.just(-1), st.just("control")),
+        st.tuples(st.just(keys.stats("world")), senders, st.just(-1), st.just("stats")),
+        st.tuples(st.just(keys.recorder_ack), senders, st.just(-1), st.just("ack")))
+    bodies = {"act": ACT, "control": {"op": "exit", "episode": 0, "seed": 0},
+              "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
+              "ack": {"seqs": [1, 2, 3], "resend": True}}
+    sentinel = [0]
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(lie=lies)
+    def check(lie):
+        key, sender, offset, kind = lie
+        pending, applied = server._did, server.applied
+        rogue.put(key, wire.encode(kind, pending + offset if kind == "act" else -1, bodies[kind], sender))
+        sentinel[0] += 1
+        mark = b"sentinel %d" % sentinel[0]
+        while True:  # every act the world's session took, handled as the world does, until the sentinel
+            sample = server.act_sub.recv()
+            data = sample.payload.to_bytes()
+            if data == mark:
+                break
+            server.on_act(str(sample.key_expr), data)
+        assert server.applied == applied and server._did == pending
+        snap = server.counters.snapshot()
+        assert not any(r in wire.FORGED_REASONS for r in snap["dropped"]), snap["dropped"]
+        assert snap["recv"].get("control", 0) == 0 and snap["recv"].get("ack", 0) == 0 and server._controls.empty()
+
+    def put_sentinels():
+        while not stop.is_set():
+            rogue.put(keys.act(1), b"sentinel %d" % sentinel[0])
+            time.sleep(0.01)
+
+    stop = threading.Event()
+    t = threading.Thread(target=put_sentinels, daemon=True)
+    t.start()
+    try:
+        check()
+    finally:
+        stop.set()
+        t.join(2)

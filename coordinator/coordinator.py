@@ -411,8 +411,8 @@ class Coordinator:
             self.counters.drop(key, "forged_stats", f"stats of {msg.body['role']!r:.30} from {msg.sender!r:.30}")
             return "forged_stats"
         if msg.body["nonce"] != nonce:
-            self.counters.drop(key, "stale", "stats answering an earlier request")
-            return "stale"
+            self.counters.drop(key, "stale_answer", "stats answering an earlier request")
+            return "stale_answer"
         if role not in self.node.presence.alive:
             self.counters.drop(key, "forged_stats", f"stats of {role}, which is not alive")
             return "forged_stats"
@@ -528,7 +528,7 @@ def run(args: argparse.Namespace) -> int:
             resume = sync if sync["running"] and k == sync["episode"] else None
             done[k] = coord.run_episode(k, args.seed + k, resume)
         episodes = [done[k] for k in sorted(done)]
-        stats = coord.finish([r for r in expect], timeout=5.0)
+        stats = coord.finish([r for r in expect], timeout=15.0)  # it waits only as long as the answers take
         coord.finishing = True
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,

@@ -44,6 +44,7 @@ from radio.acl import write_fleet_configs
 from radio.cli_types import non_negative_float, non_negative_int, port, positive_float, positive_int, probability
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
+from radio.wire import Keys
 from worldsim.config import PRESETS
 from worldsim.server import run_config
 
@@ -195,7 +196,9 @@ def run_problems(summary: dict[str, Any]) -> list[str]:
     """Why a finished run cannot be trusted: actions applied that were not decided (or the other
     way), forged messages, a recording that lost something. Each one line; empty: none."""
     pr, out = summary["protocol"], []
-    if pr["double_applied"] != 0:
+    if pr["applied"] is None:
+        out.append("the world's counters never came: its applied actions cannot be checked")
+    elif pr["double_applied"] != 0:
         out.append(f"the world applied {pr['applied']} actions for {summary['decisions']} decisions")
     if pr.get("forged"):
         out.append(f"forged messages were received and dropped: {pr['forged']}")
@@ -366,6 +369,19 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     return fleet, router
 
 
+def check_writable(flag: str, path: Path | None) -> None:
+    """An output file the run will write can be: its folder exists (or can be made) and is writable,
+    and it is not a folder; ValueError in one line otherwise, before anything starts."""
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot make its folder: {e.strerror}") from None
+    if path.is_dir() or not os.access(path.parent, os.W_OK):
+        raise ValueError(f"{flag} {path}: {'is a folder' if path.is_dir() else 'its folder is not writable'}")
+
+
 def check_certs(certs: Path, n_rovers: int, topology: str) -> None:
     """Every certificate the fleet's processes will present is in CERTS_DIR; ValueError naming the first missing."""
     roles = ["world", "coordinator", "recorder"] + (["router"] if topology == "router" else []) + \
@@ -391,6 +407,10 @@ def run(args: argparse.Namespace) -> int:
         spin_seconds(args.spin_us)
         if args.secure:
             check_certs(args.secure, cfg.n_rovers, args.topology)
+        if args.run is not None:
+            Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
+        for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):
+            check_writable(flag, path)
         check_policy_fits(args.policy, cfg)
     except ValueError as e:  # ConfigError, ImpairmentError and the checks above
         print(f"error: {e}", file=sys.stderr)
@@ -420,7 +440,8 @@ def run(args: argparse.Namespace) -> int:
         if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
             new = args.record.with_name(f"{args.record.stem}.restart{c.restarts}{args.record.suffix}")
             c.argv[c.argv.index(str(recordings[-1]))] = str(new)
-            c.argv += ["--resume-from", str(recordings[-1])]  # what the files hold is not recorded again
+            if recordings[-1].exists():  # what the files hold is not recorded again (it may have died before writing)
+                c.argv += ["--resume-from", str(recordings[-1])]
             recordings.append(new)
         print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts})", file=sys.stderr, flush=True)
         c.start(env)

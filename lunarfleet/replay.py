@@ -255,11 +255,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    for f in args.file:
-        if not f.is_file():
-            print(f"error: {f} does not exist", file=sys.stderr)
-            return 2
-    recs = [read_recording(f) for f in args.file]
+    try:
+        recs = [read_recording(f) for f in args.file]
+    except OSError as e:
+        print(f"error: cannot read {e.filename}: {e.strerror}", file=sys.stderr)
+        return 2
     for r in recs:
         if not r.messages and not r.channels:
             print(f"error: {r.describe()}", file=sys.stderr)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 import uuid
 
 import pytest
@@ -67,8 +66,15 @@ def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = (), episo
                       "--restart-on-crash", "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"),
                       *extra)
     marker = role_marker
-    wait_for(lambda: [p for p in processes_with(f"lunar/{run}") if marker in p[1]], 60, role_marker)
-    time.sleep(3.0)
+
+    def mid_run() -> bool:  # a condition, not a time: the fleet is deciding, whatever the machine's load
+        path = tmp_path / "r.mcap"
+        if not path.exists():
+            return False
+        rec = read_recording(path)
+        return sum(1 for m in rec.messages if rec.topic(m).endswith("/world/event")) >= 40
+
+    wait_for(mid_run, 120, "40 decisions recorded")
     victims = [pid for pid, cmd in processes_with(f"lunar/{run}") if marker in cmd]
     assert len(victims) == 1, victims
     os.kill(victims[0], signal.SIGKILL)

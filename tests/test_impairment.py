@@ -153,6 +153,8 @@ def test_rto_follows_the_median_round_trip_and_backs_off():
 def test_launch_refuses_a_bad_impairment_at_start():
     from tests.fleet_helpers import run_cli
     r = run_cli("launch", "--loss", "2", "--episodes", "1", timeout=60)
-    assert r.returncode == 2 and "loss=2.0 is not a probability" in r.stderr
+    assert r.returncode == 2 and "argument --loss: 2 is invalid: must be <= 1" in r.stderr
+    r = run_cli("launch", "--link", "rover->world:loss=1.5", timeout=60)
+    assert r.returncode == 2 and "loss=1.5 is not a probability" in r.stderr
     r = run_cli("launch", "--link", "rover->moon:loss=0.1", timeout=60)
     assert r.returncode == 2 and "expected LINK:KEY=VALUE" in r.stderr

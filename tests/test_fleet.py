@@ -2,6 +2,8 @@
 stops on signals, and garbage on every key expression counted and survived."""
 from __future__ import annotations
 
+import argparse
+import collections
 import os
 import signal
 import threading
@@ -246,3 +248,15 @@ def test_spinning_fleet_decides_the_same_and_times_every_hop(tmp_path):
     hops = [parts[f"hop_{h}"]["p50"] for h in ("vision", "report", "cmd", "act")]
     assert all(h > 0 for h in hops) and parts["hop_vision"]["n"] == s["decisions"], parts
     assert sum(hops) < s["response_us"]["p99"] + s["response_us"]["max"], (hops, s["response_us"])
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_in_one_line_without_unsafe_advice(tmp_path):
+    """A .pt whose unpickling needs a global (code) is refused before any process starts; torch's
+    own message (re-run with weights_only=False, i.e. run the file's code) is not passed on."""
+    torch = pytest.importorskip("torch")
+    bad = tmp_path / "bad.pt"
+    torch.save({"model": collections.OrderedDict(w=1), "run": argparse.Namespace(x=1)}, bad)
+    r = run_cli("launch", "--policy", str(bad), timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "weights_only" not in r.stderr and "Re-running" not in r.stderr, r.stderr  # torch's words, none of them
+    assert str(bad) in r.stderr and "launching" not in r.stdout

@@ -145,6 +145,27 @@ def test_kill9_recorder_loses_no_world_message(tmp_path):
     assert [ep["start"]["episode"] for ep in eps] == list(range(len(eps))) and sum(len(ep["events"]) for ep in eps) > 20
 
 
+def test_kill9_world_ends_the_run_with_exit_2(tmp_path):
+    """The world holds the only true state: killed, it is not restarted, and launch exits 2 naming
+    it (docs/faults.md), even with --restart-on-crash."""
+    run, path = fresh_run(), tmp_path / "r.mcap"
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--restart-on-crash",
+                      "--record", str(path))
+
+    def deciding() -> bool:
+        if not path.exists():
+            return False
+        rec = read_recording(path)
+        return sum(1 for m in rec.messages if rec.topic(m).endswith("/world/event")) >= 20
+
+    wait_for(deciding, 120, "20 decisions recorded")
+    (pid,) = [pid for pid, cmd in processes_with(f"lunar/{run}") if "worldsim.server" in cmd]
+    os.kill(pid, signal.SIGKILL)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and "world exited with -9 and is not restarted" in out, out
+    assert not processes_with(f"lunar/{run}")
+
+
 def test_experiment_writes_csv_json_and_plots(tmp_path):
     out = tmp_path / "sweep"
     r = run_cli("experiment", "--policy", "bfs", "--episodes", "2", "--parallel", "2", "--delay", "0,3ms",

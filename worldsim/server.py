@@ -34,7 +34,7 @@ import numpy as np
 
 from radio import wire
 from radio.cli_types import positive_float, positive_int
-from radio.lifecycle import Shutdown, add_subcommand, main_of, run_process
+from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
@@ -139,11 +139,6 @@ class WorldServer:
         self._emit(self.pubs[name], key, data)
         return data
 
-    def _reput(self, name: str, data: bytes) -> None:
-        """A message sent before, sent again (a resynchronising process asked for it)."""
-        key = {"result": self.keys.result, "map": self.keys.map, "start": self.keys.start}[name]
-        self._emit(self.pubs[name], key, data)
-
     def _on_ack(self, sample: Any) -> None:
         self.on_ack(str(sample.key_expr), sample.payload.to_bytes())
 
@@ -235,10 +230,10 @@ class WorldServer:
             world, (episode, seed, did0), did = self._world, self._episode, self._did
             running = world is not None and not world.done
             for data in self._results:
-                self._reput("result", data)
+                self._emit(self.pubs["result"], self.keys.result, data)
             if running:
                 for name, key, data in self._announce:
-                    self._reput(name, data)
+                    self._emit(self.pubs[name], key, data)
                 n = self.cfg.n_rovers
                 out = [(j, self._vision_msg(world, j, did, list(range(n)), DONE_RUNNING)) for j in range(n)]
             completed = list(range(len(self._results)))
@@ -367,7 +362,7 @@ class WorldServer:
 
     def _await_ready(self, episode: int) -> None:
         """Wait for the coordinator's `ready` (its policy is reset: planning time is not response
-        time); Shutdown on `exit`."""
+        time). `exit` is not taken here: it comes only after `finish`."""
         while True:
             msg = self._control()
             op = msg.body["op"]
@@ -375,8 +370,11 @@ class WorldServer:
                 return
             if op == "episode" and msg.body["episode"] == episode:  # re-sent, or a restarted coordinator asks again
                 self.counters.duplicates["control"] += 1
-                for name, _, data in self._announce:
-                    self._reput(name, data)
+                for name, key, data in self._announce:
+                    self._emit(self.pubs[name], key, data)
+                continue
+            if op in ("episode", "ready") and msg.body["episode"] < episode:  # a late copy of a re-sent request
+                self.counters.duplicates["control"] += 1
                 continue
             self.counters.drop(self.keys.control, "unexpected", f"control {op} while episode {episode} starts")
 

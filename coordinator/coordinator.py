@@ -158,8 +158,9 @@ class Coordinator:
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
         self.resender = Resender(self.counters, "cmd", *rto_s)
-        # the control plane's requests (episode, ready) are re-sent until the world's answer shows them
-        self.control_resender = Resender(self.counters, "control", *rto_s)
+        # the control plane's requests (episode, ready) are re-sent until the world's answer shows them; it is
+        # never impaired, so its timeout is a patient one (a re-send is only a counted duplicate, though)
+        self.control_resender = Resender(self.counters, "control", 1.0, 0.5, 2.0)
         self.rejoin_timeout = rejoin_timeout
         self.finishing = False
         self.lost: list[str] = []

@@ -486,7 +486,7 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="rainbow", help=f"policy name, checkpoint path or module:Class "
                                                    f"(known: {', '.join(known_policies())})")
-    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
@@ -496,6 +496,19 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     add_run_args(p)
     add_zenoh_args(p)
     p.set_defaults(func=run)
+
+
+def progress_path(summary: Path) -> Path:
+    """Where the coordinator counts the episodes it has finished (beside the run's summary)."""
+    return summary.with_name(summary.name + ".progress")
+
+
+def write_whole(path: Path, text: str) -> None:
+    """Write by rename, so a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -528,6 +541,8 @@ def run(args: argparse.Namespace) -> int:
         for k in range(sync["episode"], args.episodes):
             resume = sync if sync["running"] and k == sync["episode"] else None
             done[k] = coord.run_episode(k, args.seed + k, resume)
+            if args.summary:  # episodes done so far, for the launcher's progress bar
+                write_whole(progress_path(args.summary), str(len(done)))
         episodes = [done[k] for k in sorted(done)]
         stats = coord.finish([r for r in expect], timeout=15.0)  # it waits only as long as the answers take
         coord.finishing = True
@@ -536,10 +551,7 @@ def run(args: argparse.Namespace) -> int:
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
         summary = summarize(episodes, stats, meta)
         if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end
-            args.summary.parent.mkdir(parents=True, exist_ok=True)
-            tmp = args.summary.with_name(args.summary.name + ".tmp")
-            tmp.write_text(json.dumps(summary, indent=1))
-            tmp.replace(args.summary)
+            write_whole(args.summary, json.dumps(summary, indent=1))
         r = summary["response_us"]
         print(f"{len(episodes)} episodes, success {summary['success_rate']:.0%}, {summary['decisions']} decisions, "
               f"{summary['decisions_per_s']:.0f} decisions/s, response p50 {r.get('p50')} us p99 {r.get('p99')} us",

@@ -7,7 +7,7 @@ import importlib
 import sys
 
 from policies.checkpoint import TRAIN_EXTRA
-from radio.cli_types import OneLineParser
+from radio.cli_types import OneLineParser, SubcommandParser
 from worldsim.config import ConfigError
 from worldsim.maps import MapError
 
@@ -60,13 +60,27 @@ def _needs_torch(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> Non
 _WITHOUT_TORCH: set[str] = set()  # training subcommands registered as placeholders (torch missing)
 
 
+def version_text() -> str:
+    """`lunarfleet --version`: this package's version and what it runs on, for bug reports."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def of(dist: str) -> str:
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            return "not installed"
+    return f"lunarfleet {of('lunarfleet')} (python {sys.version.split()[0]}, eclipse-zenoh {of('eclipse-zenoh')})"
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="lunarfleet",
         description="Lunar Fleet: collaborative lunar-rover planning (Rainbow DQN + APF heuristics) "
                     "as a real multi-process fleet over Zenoh. Run `lunarfleet SUBCOMMAND --help` for each.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
+    parser.add_argument("--version", action="version", version=version_text(),
+                        help="print the version (and Python's and Zenoh's) and exit")
+    sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=SubcommandParser)
     for mod in [only] if only else SUBCOMMAND_MODULES:
         try:
             module = importlib.import_module(mod)
@@ -81,6 +95,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv == ["--version"]:  # without importing every subcommand
+        print(version_text())
+        return 0
     parser = build_parser(FAST_SUBCOMMANDS.get(argv[0]) if argv else None)
     if argv and argv[0] in _WITHOUT_TORCH:
         print(f"lunarfleet {argv[0]}: training needs torch, which is not installed: {TRAIN_EXTRA} "

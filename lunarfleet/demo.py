@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world-demo", help="generate a map, drive it with the built-in BFS controller, "
                                           "write a PNG of the paths and print the metrics",
                        description=__doc__)
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="map seed (default 1000: the first validation map)")
     p.add_argument("--png", type=Path, default=Path("out/world_demo.png"), help="where to write the picture")
     p.add_argument("--ascii", action="store_true", help="also print the final state as ASCII art")

@@ -224,6 +224,19 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def text_table(rows: list[dict[str, Any]]) -> str:
+    """The sweep for the terminal: one aligned row per point under a header row."""
+    head = ("delay", "jitter", "loss", "burst", "copies", "success", "episodes", "path", "dec/s", "p50 ms", "floor ms",
+            "p99 ms", "re-sent", "safe stops", "twice")
+    body = [(str(r["delay"]), str(r["jitter"]), f"{r['loss']:g}", str(r["burst"] or "-"), str(r["copies"]),
+             f"{100 * r['success_rate']:.1f}%", f"{r['episodes']}/{r['episodes_planned']}", f"{r['path_mean'] or 0:.2f}",
+             f"{r['decisions_per_s_per_fleet']:.1f}", f"{r['response_ms'].get('p50', 0):.1f}", f"{r['floor_ms']:.0f}",
+             f"{r['response_ms'].get('p99', 0):.1f}", str(r["retransmits"]), str(r["safe_stops"]),
+             str(r["double_applied"])) for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *body)]
+    return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in [head, *body])
+
+
 def table(rows: list[dict[str, Any]], out: Path) -> Path:
     """points.md: the sweep as a Markdown table, for the docs."""
     lines = ["| delay | jitter | loss | burst | copies | success | path | decisions/s per fleet | response p50 (ms) "
@@ -249,7 +262,7 @@ def replot(out: Path) -> list[Path]:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", help="policy (default: the preset's best shipped policy, as launch chooses it; "
                                     f"known: {', '.join(known_policies())})")
-    p.add_argument("--preset", default="paper")
+    p.add_argument("--preset", default="paper", help="the world (worldsim/config.py)")
     p.add_argument("--episodes", type=positive_int, default=10, help="K episodes per point (the same maps at every point)")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
     p.add_argument("--delay", default="0,10ms,20ms", help="comma-separated one-way delays per hop")
@@ -266,7 +279,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
     p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")
     p.add_argument("--json", action="store_true", help="print the points as JSON on stdout")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -314,12 +327,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows], indent=1))
     else:
-        for r in rows:
-            rm = r["response_ms"]
-            print(f"{r['delay']:>6} {r['jitter']:>5} loss {r['loss']:<5g} {r['burst'] or '':<10} x{r['copies']} "
-                  f"success {100 * r['success_rate']:5.1f}% ({r['episodes']}/{r['episodes_planned']}) "
-                  f"path {r['path_mean'] or 0:6.2f}  {r['decisions_per_s_per_fleet']:7.1f} dec/s  "
-                  f"p50 {rm.get('p50', 0):7.1f} ms (floor {r['floor_ms']:.0f}) p99 {rm.get('p99', 0):7.1f}  "
-                  f"re-sent {r['retransmits']} stops {r['safe_stops']} twice {r['double_applied']}")
+        print(text_table(rows))
         print("wrote " + ", ".join(str(f) for f in files))
     return 0 if all(not r["fleet_errors"] for r in rows) else 1

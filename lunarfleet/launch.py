@@ -38,7 +38,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from policies.registry import PLANNER, PRESET_DEFAULTS, check_fits, default_policy, known_policies
+from tqdm import tqdm
+
+from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
 from radio.cli_types import non_negative_float, non_negative_int, port, positive_float, positive_int, probability
@@ -201,7 +203,7 @@ def run_problems(summary: dict[str, Any]) -> list[str]:
     elif pr["double_applied"] != 0:
         out.append(f"the world applied {pr['applied']} actions for {summary['decisions']} decisions")
     if pr.get("forged"):
-        out.append(f"forged messages were received and dropped: {pr['forged']}")
+        out.append(f"forged messages were received and dropped: {counts(pr['forged'])}")
     rec = summary.get("recording")
     if rec is not None and not rec["ok"]:
         why = [f"world messages missing {rec['world_messages_missing']}" if rec["world_messages_missing"] else "",
@@ -237,13 +239,15 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--policy", help="policy name or checkpoint path (default: the preset's best shipped policy, "
-                                    f"{PRESET_DEFAULTS}, or {PLANNER} where that does not fit the world; "
+                                    f"{defaults_text()}, or {PLANNER} where that does not fit the world; "
                                     f"known: {', '.join(known_policies())})")
-    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
     p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (there is one for several episodes, on a terminal)")
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
@@ -425,6 +429,11 @@ def run(args: argparse.Namespace) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     summary_path = logs / "summary.json"
     summary_path.unlink(missing_ok=True)  # its existence is the run's end
+    from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
+    progress = progress_path(summary_path)
+    progress.unlink(missing_ok=True)
+    bar = tqdm(total=args.episodes, unit="episode", desc="launch",
+               disable=args.no_progress or args.episodes < 2 or not sys.stderr.isatty())
     fleet, router = build_fleet(args, n, prefix, port, logs, summary_path, impairment)
     everyone = ([router] if router else []) + fleet.children
     fleet.children = everyone
@@ -467,6 +476,8 @@ def run(args: argparse.Namespace) -> int:
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
         while True:
+            if progress.exists():
+                bar.update(int(progress.read_text() or 0) - bar.n)
             # the run is over once the coordinator has written the summary (it says `exit` only then):
             # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed
             over = summary_path.exists()
@@ -491,6 +502,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr, flush=True)
         rc = 2
     finally:
+        bar.close()
         fleet.stop(args.grace_s)
         for s, h in old.items():
             signal.signal(s, h)
@@ -532,43 +544,73 @@ def run(args: argparse.Namespace) -> int:
     return rc
 
 
+def plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def counts(d: dict[str, Any]) -> str:
+    """{'cmd': 10, 'vision': 3} as 'cmd 10, vision 3'; 'none' when empty or all zero."""
+    items = [(k, v) for k, v in d.items() if v]
+    return ", ".join(f"{k} {v}" for k, v in items) if items else "none"
+
+
+def link_text(link: dict[str, Any]) -> str:
+    """An impairment setting as launch's own flags spell it: delay 20ms, jitter 5ms (normal), loss 10%, ..."""
+    parts = [f"delay {link['delay_ms']:g}ms"]
+    if link["jitter_ms"]:
+        parts.append(f"jitter {link['jitter_ms']:g}ms ({link['jitter_dist']})")
+    if link.get("burst"):
+        parts.append(f"bursty loss {link['burst']} (mean {100 * link['mean_loss']:.1f}%)")
+    else:
+        parts.append(f"loss {100 * link['loss']:g}%")
+    parts += [f"{k} {100 * link[k]:g}%" for k in ("duplicate", "reorder") if link.get(k)]
+    return ", ".join(parts)
+
+
 def print_summary(s: dict[str, Any]) -> None:
+    """The run as aligned text for people (`--json` writes the same figures for scripts)."""
     r, parts = s["response_us"], s["response_parts_us"]
-    lines = [f"{s['n_rovers']} rovers, preset {s['preset']}, policy {s['policy']}: "
-             f"{len(s['episodes'])} episodes, success {s['success_rate']:.0%}"]
+    rows: list[tuple[str, str]] = []
+    lines = [f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}: "
+             f"{plural(len(s['episodes']), 'episode')}, success {s['success_rate']:.0%}"]
     for ep in s["episodes"]:
         m = ep["metrics"]
-        lines.append(f"  episode {ep['episode']} seed {ep['seed']}: {'success' if m['success'] else 'failure'}, "
-                     f"{m['decisions']} decisions, path {m['path_length']}, small {m['small_crossings']}, "
-                     f"near-large {m['near_large']}, crashes {m['crashes']}")
-    lines.append(f"  {s['decisions']} decisions, {s['decisions_per_s']:.0f} decisions/s")
+        rows.append((f"episode {ep['episode']}", f"seed {ep['seed']}: {'success' if m['success'] else 'failure'} in "
+                     f"{m['decisions']} decisions; path {m['path_length']}, small {m['small_crossings']}, "
+                     f"near-large {m['near_large']}, crashes {m['crashes']}"))
+    rows.append(("decisions", f"{s['decisions']} at {s['decisions_per_s']:.0f}/s"))
     if r.get("n"):
-        lines.append(f"  response p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "
-                     f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})")
+        rows.append(("response", f"p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "
+                                 f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})"))
         if parts.get("hop_vision", {}).get("n"):
-            lines.append("  one-way hops p50: " + ", ".join(f"{h} {parts['hop_' + h]['p50']:.0f} us"
-                                                         for h in ("vision", "report", "cmd", "act")))
-    drops = {f"{role}:{reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
-    lines.append(f"  dropped: {drops or 'none'}; blender guard overrides: {s['guard_overrides']}")
+            rows.append(("one-way hops", "p50 " + ", ".join(f"{h} {parts['hop_' + h]['p50']:.0f} us"
+                                                            for h in ("vision", "report", "cmd", "act"))))
+    drops = {f"{role} {reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
+    rows.append(("dropped", f"{counts(drops)}; blender guard overrides {s['guard_overrides']}"))
     pr = s["protocol"]
-    lines.append(f"  protocol: re-sent {pr['retransmits'] or 'nothing'}, duplicates {pr['duplicates'] or 'none'}, "
-                 f"stale dropped {pr['stale_dropped']}, safe stops {pr['safe_stops']}, "
-                 f"applied {pr['applied']} actions for {s['decisions']} decisions "
-                 f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'}), forged {pr.get('forged') or 'none'}")
+    rows.append(("protocol", f"re-sent {counts(pr['retransmits']).replace('none', 'nothing')}; duplicates "
+                             f"{counts(pr['duplicates'])}; stale dropped {pr['stale_dropped']}; safe stops "
+                             f"{pr['safe_stops']}; forged {counts(pr.get('forged') or {})}"))
+    rows.append(("applied", f"{pr['applied']} actions for {s['decisions']} decisions "
+                            f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})"))
     if s["impairment"]["default"]["delay_ms"] or pr["impaired"]:
         fates = {k: v for k, v in pr["impaired"].items() if not k.endswith(":ok")}
-        lines.append(f"  impairment {s['impairment']['default']}: {fates or 'no message lost'}")
+        rows.append(("impairment", f"{link_text(s['impairment']['default'])}: "
+                                   f"{counts(fates) if fates else 'no message lost'}"))
     if pr["lost"] or s["processes"]["restarts"]:
-        lines.append(f"  processes lost {pr['lost']}, rejoined {pr['rejoined']}, restarted {s['processes']['restarts']}")
+        rows.append(("processes", f"lost {counts(pr['lost'])}, rejoined {counts(pr['rejoined'])}, "
+                                  f"restarted {counts(s['processes']['restarts'])}"))
     rss = s["processes"]["rss_mib"]
-    lines.append("  memory (peak RSS, MiB): " + ", ".join(f"{k} {v}" for k, v in rss.items()))
+    rows.append(("memory", "peak RSS " + ", ".join(f"{k.replace('_', ' ')} {v} MiB" for k, v in rss.items())))
     if "recording" in s:
         rec = s["recording"]
-        lines.append(f"  recording {rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
-                     f"{rec['messages']} messages in {len(rec['parts'])} file(s); "
-                     + ("every world message recorded once" if rec["ok"]
-                        else f"MISSING world messages: {rec['world_messages_missing']}"
-                        if rec["world_messages_missing"] else "NOT WHOLE"))
+        rows.append(("recording", f"{rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
+                                  f"{rec['messages']} messages in {plural(len(rec['parts']), 'file')}; "
+                                  + ("every world message recorded once" if rec["ok"]
+                                     else f"MISSING world messages: {rec['world_messages_missing']}"
+                                     if rec["world_messages_missing"] else "NOT WHOLE")))
     if s.get("png"):
-        lines.append(f"  paths drawn: {', '.join(s['png'])}")
+        rows.append(("paths drawn", ", ".join(s["png"])))
+    width = max(len(k) for k, _ in rows)
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
     print("\n".join(lines), flush=True)

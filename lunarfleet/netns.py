@@ -6,7 +6,7 @@ packet filter's, delay is netem's or the NFQUEUE daemon's (`lunarfleet netns nfq
 by `run`), so the fleet's transport reacts as it would on a real lossy, slow radio link.
 
     lunarfleet netns probe                       # what this machine permits
-    lunarfleet netns run --delay-ms 10 --json    # one bfs episode over 10 ms links
+    lunarfleet netns run --delay 10ms --json    # one bfs episode over 10 ms links
     lunarfleet netns run --loss 0.05 --retransmit-ms 200
     lunarfleet netns run --partition r1@1.0+2.0  # cut rover 1 off for 2 s after 1 s
     lunarfleet netns cleanup                     # remove namespaces left by a killed run
@@ -31,7 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from radio.cli_types import non_negative_float, non_negative_int, positive_float, positive_int, probability
+from radio.cli_types import non_negative_int, positive_float, positive_int, probability
+from radio.impairment import ImpairmentError, parse_duration
 from radio.lifecycle import add_subcommand, main_of
 from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
@@ -342,16 +343,28 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # the command
 
+def duration_ms(text: str) -> float:
+    """A duration as launch spells it (20ms, 1.5s, 300us; a bare number is ms), in ms."""
+    try:
+        return parse_duration(text) * 1e3
+    except ImpairmentError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _parse_link(spec: str) -> tuple[str, dict[str, float]]:
+    """NAME:delay=20ms,jitter=5ms,loss=0.1 -> (NAME, {delay_ms: 20, jitter_ms: 5, loss: 0.1})."""
     name, sep, rest = spec.partition(":")
     if not sep:
-        raise argparse.ArgumentTypeError(f"--link {spec!r}: expected NAME:key=value,... e.g. r0:delay_ms=20,loss=0.1")
+        raise argparse.ArgumentTypeError(f"--link {spec!r}: expected NAME:key=value,... e.g. r0:delay=20ms,loss=0.1")
     vals = {}
     for kv in rest.split(","):
         k, _, v = kv.partition("=")
-        if k not in ("delay_ms", "jitter_ms", "loss"):
-            raise argparse.ArgumentTypeError(f"--link {spec!r}: unknown key {k!r} (delay_ms, jitter_ms, loss)")
-        vals[k] = float(v)
+        if k in ("delay", "jitter"):
+            vals[f"{k}_ms"] = duration_ms(v)
+        elif k == "loss":
+            vals[k] = probability(v)
+        else:
+            raise argparse.ArgumentTypeError(f"--link {spec!r}: unknown key {k!r} (delay, jitter, loss)")
     return name, vals
 
 
@@ -365,26 +378,30 @@ def _parse_partition(spec: str) -> tuple[str, float, float]:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run the fleet over impaired namespace links; print its summary")
-    r.add_argument("--policy", default="bfs")
-    r.add_argument("--preset", default="paper")
-    r.add_argument("--episodes", type=positive_int, default=1)
-    r.add_argument("--seed", type=non_negative_int, default=1000)
-    r.add_argument("--rovers", type=positive_int)
+    r.add_argument("--policy", default="bfs", help="policy name or checkpoint path, as for launch")
+    r.add_argument("--preset", default="paper", help="the world (worldsim/config.py)")
+    r.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
+    r.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
+    r.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     r.add_argument("--transport", choices=("tcp", "udp", "quic"), default="tcp", help="Zenoh link protocol")
-    r.add_argument("--delay-ms", type=non_negative_float, default=0.0, help="egress delay of each link (one way, per hop)")
-    r.add_argument("--jitter-ms", type=non_negative_float, default=0.0, help="egress delay jitter (normal, seeded; order kept)")
+    r.add_argument("--delay", type=duration_ms, default=0.0, metavar="DURATION",
+                   help="egress delay of each link (one way, per hop), e.g. 20ms (default: 0)")
+    r.add_argument("--jitter", type=duration_ms, default=0.0, metavar="DURATION",
+                   help="egress delay jitter (normal, seeded; order kept), e.g. 5ms (default: 0)")
     r.add_argument("--loss", type=probability, default=0.0, help="egress drop probability of each link")
     r.add_argument("--links", help="comma-separated members the above apply to: world,coord,r0,... (default all)")
     r.add_argument("--link", action="append", default=[], type=_parse_link, metavar="NAME:key=value,...",
-                   help="override one link, e.g. r0:delay_ms=20,loss=0.1 (repeatable)")
+                   help="override one link, e.g. r0:delay=20ms,loss=0.1 (repeatable)")
     r.add_argument("--partition", action="append", default=[], type=_parse_partition, metavar="NAME@START+DUR",
                    help="drop everything on NAME's link from START s after launch for DUR s (repeatable)")
     r.add_argument("--delay-via", choices=("auto", "netem", "nfqueue"), default="auto",
                    help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
-    r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto")
-    r.add_argument("--retransmit-ms", type=positive_float, help="the world's first re-send timeout, ms (its --rto-ms; "
-                   "default: the world's)")
-    r.add_argument("--rto-min-ms", type=positive_float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
+    r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto",
+                   help="the packet filter for loss and partitions (auto: whichever the kernel has)")
+    r.add_argument("--retransmit", type=duration_ms, metavar="DURATION", help="the world's first re-send timeout, "
+                   "e.g. 100ms (its --rto-ms; default: the world's)")
+    r.add_argument("--rto-min", type=duration_ms, metavar="DURATION",
+                   help="TCP rto_min on the namespace routes, e.g. 50ms (default: Linux's, 200ms)")
     r.add_argument("--timeout", type=positive_float, default=120.0, help="seconds for the whole run")
     r.add_argument("--logs", type=Path, help="keep the process logs here")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -392,9 +409,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     sub.add_parser("probe", help="say what this machine permits (JSON)")
     sub.add_parser("cleanup", help="delete namespaces left behind by killed runs")
     d = sub.add_parser("nfqueue", help="the delaying NFQUEUE daemon (started by `run`)")
-    d.add_argument("--queue", action="append", required=True, metavar="NETNS=DELAY_MS[:JITTER_MS]")
-    d.add_argument("--queue-num", type=int, default=0)
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--queue", action="append", required=True, metavar="NETNS=DELAY_MS[:JITTER_MS]",
+                   help="delay this namespace's queued packets (repeatable; `run` passes one per member)")
+    d.add_argument("--queue-num", type=non_negative_int, default=0, help="the NFQUEUE number to bind")
+    d.add_argument("--seed", type=non_negative_int, default=0, help="seed of the jitter")
     p.set_defaults(func=run)
 
 
@@ -441,10 +459,10 @@ def run(args: argparse.Namespace) -> int:
         print("STATS " + json.dumps(stats), flush=True)
         return 0
     opt = RunOptions(policy=args.policy, preset=args.preset, episodes=args.episodes, seed=args.seed,
-                     rovers=args.rovers, transport=args.transport, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
+                     rovers=args.rovers, transport=args.transport, delay_ms=args.delay, jitter_ms=args.jitter,
                      loss=args.loss, links=args.links.split(",") if args.links else None,
                      link_overrides=dict(args.link), partitions=list(args.partition), delay_via=args.delay_via,
-                     filter=args.filter, retransmit_ms=args.retransmit_ms, rto_min_ms=args.rto_min_ms,
+                     filter=args.filter, retransmit_ms=args.retransmit, rto_min_ms=args.rto_min,
                      timeout_s=args.timeout, logs=args.logs)
     try:
         summary = run_fleet(opt)

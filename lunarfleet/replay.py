@@ -26,7 +26,7 @@ import numpy as np
 from radio.cli_types import non_negative_float
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
-from radio.session import Node, SessionError, add_zenoh_args
+from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
 from worldsim.engine import World
@@ -183,10 +183,24 @@ def _check_event(world: World, res, e: dict[str, Any], did: int) -> list[str]:
     return [f"decision {did}: {k} recorded {e[k]!r:.60} vs re-simulated {x!r:.60}" for k, x in want.items() if e[k] != x]
 
 
+def open_publisher(args: argparse.Namespace) -> Node:
+    """The replay's Zenoh session. Given no endpoint or config and finding no router to connect to,
+    it becomes the router itself (listening where the fleet's router would), so subscribers connect to it."""
+    try:
+        return Node(args, "replay")
+    except SessionError:
+        if args.connect or args.listen or args.config or args.mode:
+            raise
+        print(f"note: no router at {DEFAULT_ENDPOINT}: serving as the router there "
+              f"(subscribe with -m client -e {DEFAULT_ENDPOINT})", file=sys.stderr, flush=True)
+        args.mode, args.listen = "router", [DEFAULT_ENDPOINT]
+        return Node(args, "replay")
+
+
 def publish(rec: Recording, args: argparse.Namespace) -> int:
     """Put every recorded message back on Zenoh at the recorded pace (x --speed; 0: no pacing)."""
     install_shutdown_handlers()
-    node = Node(args, "replay")
+    node = open_publisher(args)
     old_prefix = rec.metadata.get(RUN_METADATA, {}).get("prefix")
     new_prefix = node.keys.prefix
     time.sleep(args.wait_s)  # let subscribers be discovered: a put before that is lost

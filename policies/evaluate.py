@@ -24,7 +24,7 @@ from worldsim.engine import World
 from worldsim.maps import generate
 
 from .base import Policy
-from .registry import PLANNER, PRESET_DEFAULTS, check_fits, default_policy, known_policies, load_policy
+from .registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
@@ -160,17 +160,18 @@ def parse_seeds(text: str) -> range:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a policy on a map suite and print a Table-6-style summary",
-                       description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       description=__doc__)
     p.add_argument("--policy", help=f"a name ({', '.join(known_policies())}) or a checkpoint path (default: the "
-                                    f"preset's best shipped policy, {PRESET_DEFAULTS}, else {PLANNER})")
-    p.add_argument("--suite", choices=sorted(SUITES), default="validation")
+                                    f"preset's best shipped policy, {defaults_text()}, else {PLANNER})")
+    p.add_argument("--suite", choices=sorted(SUITES), default="validation",
+                   help="the map seeds: validation (1000-1199, for reporting) or selection (2000-2199, for tuning)")
     p.add_argument("--seeds", type=parse_seeds, help="map seeds A:B instead of the suite")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--json", type=Path, help="write the summary and one row per episode here")
     p.add_argument("--agree-with", default="", metavar="P1,P2",
                    help="hand-written policies to compare with, decision by decision, on the evaluated policy's own "
                         "trajectories (e.g. belief-greedy,window-planner,apf-descent)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 

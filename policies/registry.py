@@ -82,6 +82,11 @@ PRESET_DEFAULTS = {"paper": "rainbow", "paper3": "rainbow3-e2e", "large16": "pib
 PLANNER = "pibt"  # plays any world its memory budget admits
 
 
+def defaults_text() -> str:
+    """PRESET_DEFAULTS for --help: 'paper: rainbow, paper3: ...'."""
+    return ", ".join(f"{k}: {v}" for k, v in PRESET_DEFAULTS.items())
+
+
 def default_policy(preset_name: str, cfg) -> str:
     """The preset's best shipped policy if it fits `cfg` (a preset with overrides may not), else the planner."""
     name = PRESET_DEFAULTS.get(preset_name, PLANNER)

@@ -560,7 +560,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="regenerate docs/results.md and its plots from the committed results",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("--results", type=Path, default=RESULTS,
                    help="the committed results to read (eval JSONs, training CSVs, notes); plots are written here too "
                         "(default: %(default)s)")

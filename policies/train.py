@@ -251,7 +251,7 @@ def field_docs(cls: type) -> dict[str, str]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__)
     p.add_argument("--out", type=Path, default=Path("runs/rainbow"),
                    help="directory for best.pt, last.pt, train_log.csv (default: runs/rainbow)")
     p.add_argument("--base", choices=sorted(BASES), default="tuned",

@@ -18,6 +18,26 @@ class OneLineParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written, and every option's default after its help — unless the help already
+    says what the default is, or there is none to say (None, False of a switch, an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        d = action.default
+        if "default" in text or d in (None, False, [], argparse.SUPPRESS) or not action.option_strings:
+            return text
+        shown = " ".join(map(str, d)) if isinstance(d, (list, tuple)) else d
+        return f"{text} (default: {str(shown).replace('%', '%%')})".lstrip()
+
+
+class SubcommandParser(OneLineParser):
+    """A subcommand's parser: one-line errors, and HelpFormatter unless it asks for another."""
+
+    def __init__(self, *args, formatter_class: type[argparse.HelpFormatter] = HelpFormatter, **kwargs):
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
+
+
 def _number(parse: Callable[[str], float], lo: float | None, hi: float | None, lo_open: bool,
             what: str) -> Callable[[str], float]:
     def check(text: str):

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 
-from .cli_types import OneLineParser
+from .cli_types import HelpFormatter, OneLineParser
 from .session import SessionError
 
 log = logging.getLogger("lunarfleet.lifecycle")
@@ -44,13 +44,13 @@ def setup_logging(verbose: int = 0) -> None:
 def add_subcommand(sub: argparse._SubParsersAction, name: str, help: str, doc: str | None,
                    configure: Callable[[argparse.ArgumentParser], None]) -> None:
     """`lunarfleet NAME`: `configure` adds the flags and sets `func`."""
-    configure(sub.add_parser(name, help=help, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter))
+    configure(sub.add_parser(name, help=help, description=doc, formatter_class=HelpFormatter))
 
 
 def main_of(prog: str, doc: str | None, configure: Callable[[argparse.ArgumentParser], None],
             argv: list[str] | None = None) -> int:
     """`python -m MODULE` (what the launchers spawn): the same command as `lunarfleet NAME`."""
-    p = OneLineParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(prog=prog, description=doc, formatter_class=HelpFormatter)
     configure(p)
     args = p.parse_args(argv)
     return args.func(args)

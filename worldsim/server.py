@@ -411,7 +411,7 @@ class WorldServer:
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """What every fleet process must agree on."""
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     p.add_argument("--expect-recorder", action="store_true", help="wait for the recorder before sending anything")
     p.add_argument("--start-timeout", type=positive_float, default=30.0, help="seconds to wait for the other processes")

@@ -1,0 +1,92 @@
+"""The console feels finished (issue 14): --version, help that explains every option with its default,
+summaries as aligned text, progress for many episodes, one duration syntax, replay --publish alone."""
+import argparse
+import json
+import re
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from lunarfleet.cli import build_parser
+from lunarfleet.experiment import text_table
+from tests.fleet_helpers import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def fresh_run() -> str:
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def all_options():
+    def walk(name, parser):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for n, sp in a.choices.items():
+                    yield from walk(f"{name} {n}".strip(), sp)
+            elif a.option_strings and a.dest not in ("help", "version"):
+                yield name, parser, a
+    yield from walk("", build_parser())
+
+
+def test_version():
+    r = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("lunarfleet 0.") and "eclipse-zenoh 1.10" in r.stdout, r.stdout
+
+
+def test_every_option_says_what_it_means_and_its_default():
+    seen = 0
+    for name, parser, action in all_options():
+        seen += 1
+        assert (action.help or "").strip() and not action.help.startswith("("), f"{name} {action.option_strings}"
+        shown = parser.formatter_class("x")._get_help_string(action)
+        if action.default not in (None, False, [], argparse.SUPPRESS):
+            assert "default" in shown, f"{name} {action.option_strings}: {shown}"
+    assert seen > 150
+    for command in ("launch", "train", "eval", "experiment", "netns"):
+        text = subprocess.run([sys.executable, "-m", "lunarfleet.cli", *command.split(), "--help"], capture_output=True,
+                              text=True, timeout=120).stdout
+        assert "default: None" not in text and "(default: False)" not in text and "{'" not in text, command
+
+
+def test_summary_is_aligned_text_and_many_episodes_report_progress(tmp_path):
+    logs = tmp_path / "logs"
+    r = run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--episodes", "2", "--seed", "1000",
+                "--logs", str(logs), "--json", str(tmp_path / "s.json"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = r.stdout[r.stdout.index("\n2 rovers on paper") + 1:]
+    assert "2 episodes, success 100%" in summary
+    for bad in ("{", "}", "None", "'"):
+        assert bad not in summary, summary
+    rows = [re.match(r"^  (\S.*?)\s{2,}(\S.*)$", line) for line in summary.splitlines()[1:] if line.strip()]
+    assert len(rows) >= 8 and all(rows) and len({m.start(2) for m in rows}) == 1  # label, then values in one column
+    assert (logs / "summary.json.progress").read_text() == "2"  # what the launcher's bar follows
+    one = run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--episodes", "1", "--seed", "1000")
+    assert one.returncode == 0 and "1 episode, success" in one.stdout
+
+
+def test_experiment_table_has_its_headers():
+    points = json.loads((ROOT / "docs/results/faults/sweep/points.json").read_text())["points"][:3]
+    lines = text_table(points).splitlines()
+    assert lines[0].split()[:5] == ["delay", "jitter", "loss", "burst", "copies"] and len(lines) == 4
+    assert len({len(line) for line in lines}) == 1  # aligned columns
+
+
+def test_netns_takes_durations_as_launch_does():
+    from lunarfleet import netns
+    parser = build_parser()
+    args = parser.parse_args(["netns", "run", "--delay", "20ms", "--jitter", "1.5s", "--rto-min", "300us"])
+    assert (args.delay, args.jitter, args.rto_min) == (20.0, 1500.0, 0.3)
+    assert netns._parse_link("r0:delay=30ms,loss=0.2") == ("r0", {"delay_ms": 30.0, "loss": 0.2})
+    r = run_cli("netns", "run", "--delay-ms", "20")
+    assert r.returncode == 2 and "unrecognized arguments: --delay-ms" in r.stderr
+
+
+def test_replay_publish_needs_no_router(tmp_path):
+    rec = tmp_path / "r.mcap"
+    assert run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--record", str(rec)).returncode == 0
+    r = run_cli("replay", str(rec), "--publish", "--speed", "0", "--wait-s", "0.2", timeout=120)
+    assert r.returncode == 0 and "serving as the router" in r.stderr and "re-published" in r.stdout, r.stderr

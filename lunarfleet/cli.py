@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = [
     "rover_agent.agent",
     "coordinator.coordinator",
     "radio.recorder",
+    "radio.viewer",
     "radio.router",
     "lunarfleet.netns",
     "lunarfleet.demo",
@@ -39,6 +40,7 @@ FAST_SUBCOMMANDS = {
     "rover": "rover_agent.agent",
     "coordinator": "coordinator.coordinator",
     "record": "radio.recorder",
+    "view": "radio.viewer",
     "router": "radio.router",
     "netns": "lunarfleet.netns",
 }

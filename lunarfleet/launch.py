@@ -42,6 +42,7 @@ from policies.registry import PLANNER, PRESET_DEFAULTS, check_fits, default_poli
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
+from radio.viewer import parse_address
 from worldsim.config import PRESETS
 from worldsim.server import run_config
 
@@ -130,8 +131,8 @@ class Fleet:
 
     def stop(self, grace_s: float) -> None:
         """SIGTERM the fleet (the recorder last, so it records the others' goodbyes), then SIGKILL."""
-        first = [c for c in self.children if c.role != "recorder"]
-        last = [c for c in self.children if c.role == "recorder"]
+        first = [c for c in self.children if c.role != "recorder" and c.proc is not None]
+        last = [c for c in self.children if c.role == "recorder" and c.proc is not None]
         for group in (first, last):
             for c in group:
                 if c.poll() is None:
@@ -212,6 +213,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
     p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
+    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the run to the Foxglove app over WebSocket while it runs "
+                                                        "(a viewer process of its own; docs/live.md)")
     p.add_argument("--topology", choices=("peer", "router"), default="peer",
                    help="peer: direct peer links on loopback (default); router: every process a client of a router")
     p.add_argument("--secure", type=Path, metavar="CERTS_DIR",
@@ -311,6 +314,9 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     if args.max_decisions:
         world_argv += ["--max-decisions", str(args.max_decisions)]
     fleet.children.append(Child("world", world_argv, logs / "world.log"))
+    if args.live:
+        fleet.children.append(Child("viewer", py + ["radio.viewer", args.live, "--prefix", prefix] + args.child_arg
+                                    + net, logs / "viewer.log"))
     if args.record:
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
@@ -347,6 +353,11 @@ def run(args: argparse.Namespace) -> int:
             if value < 1:
                 raise ValueError(f"{flag} {value} is invalid: must be >= 1")
         spin_seconds(args.spin_us)
+        if args.live:
+            try:
+                parse_address(args.live)
+            except ValueError as e:
+                raise ValueError(f"--live {e}") from None
         if args.policy is None:
             args.policy = default_policy(args.preset, cfg)
         check_policy_fits(args.policy, cfg)
@@ -390,10 +401,13 @@ def run(args: argparse.Namespace) -> int:
           f"logs in {logs}" + (f"; impairment {impairment.describe()['default']}" if impairment.active else ""),
           flush=True)
     try:
-        first = [c for c in everyone if c.role in ("router", "world")]
-        for c in first:  # the others connect to it
+        first = [c for c in everyone if c.role in ("router", "world", "viewer")]
+        for c in first:  # the others connect to it (and the viewer sees the run from its start)
             c.start(env)
             wait_ready(c, 30.0)
+        if args.live:
+            print(next(ln for ln in first[-1].log.read_text().splitlines() if ln.startswith("READY viewer"))
+                  .replace("READY viewer", "live view on"), flush=True)
         for c in everyone:
             if c.proc is None:
                 c.start(env)

@@ -4,7 +4,9 @@ that gets back what a killed recorder left.
 One channel per key expression (topic = the key), message encoding `msgpack`, the
 wire bytes untouched (bad input too: it is evidence), log time = receive time and
 publish time = the sender's timestamp, a JSON Schema per message kind, and run
-metadata. Chunks are small (16 KiB) and zstd-compressed, and the open chunk is
+metadata; beside them the same run in Foxglove's schemas (`radio.foxglove_channels`:
+/map, /scene, /decision, /response, /events), so the file opens in the Foxglove app as it
+is (`replay --verify` reads only the wire channels). Chunks are small (16 KiB) and zstd-compressed, and the open chunk is
 flushed every --flush-ms, so a SIGKILL loses at most that much; SIGINT / SIGTERM
 (or the coordinator's `exit`) finalise the file with its summary and index.
 
@@ -43,6 +45,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from . import wire
+from .foxglove_channels import TOPICS, FoxgloveView
 from .lifecycle import Shutdown, add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
 
@@ -77,6 +80,9 @@ class McapSink:
         self._channels: dict[str, int] = {}
         self._seq: Counter[int] = Counter()
         self.counts: Counter[str] = Counter()
+        self._view = FoxgloveView(keys)  # Foxglove's channels beside the wire's: the file opens in Foxglove as it is
+        self._fox = {t.name: self._writer.register_channel(t.name, t.message_encoding, self._writer.register_schema(
+            t.schema.name, t.schema.encoding, t.schema.data)) for t in TOPICS.values()}
         self._lock = threading.Lock()
         self._dirty = False
         self._closed = False
@@ -108,6 +114,9 @@ class McapSink:
             self._seq[cid] += 1
             self._writer.add_message(cid, log_time, data, publish_time, self._seq[cid])
             self.counts[key] += 1
+            for topic, payload in self._view.feed(key, data, log_time):
+                self._seq[self._fox[topic]] += 1
+                self._writer.add_message(self._fox[topic], log_time, payload, log_time, self._seq[self._fox[topic]])
             self._dirty = True
 
     def _flusher(self) -> None:

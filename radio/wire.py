@@ -42,6 +42,10 @@ ZENOH_ENCODING = "application/msgpack"
 NO_DECISION = -1
 N_ACTIONS = 7  # worldsim.engine.Action; repeated here so that the rover process needs no numpy
 N_EVENTS = 8  # worldsim.engine.Event
+# the names of those codes, for what draws or logs a message (radio.foxglove_channels); tests/test_live.py
+# holds them equal to worldsim.engine's enums
+ACTION_NAMES = ("up", "down", "left", "right", "wait", "collect", "mix")
+EVENT_NAMES = ("moved", "moved_small", "blocked", "crash", "waited", "collected", "invalid", "mixed")
 DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
 CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
 

@@ -1,0 +1,165 @@
+"""The live viewer: a run served over Foxglove's WebSocket protocol while it happens
+(`lunarfleet launch --live [HOST:]PORT` starts it; `lunarfleet replay FILE --live` serves a recording).
+
+Its own process with its own Zenoh session, subscribed to the run's keys (`radio.wire`) like the
+recorder, and invisible to the fleet: it declares no liveliness token, sends nothing on the
+radio, and runs at a lower CPU priority, so a viewer never slows a decision. What it serves
+is `radio.foxglove_channels` (/map, /scene, /decision, /response, /events); a client that reads
+too slowly loses the oldest frames (the server's per-client backlog, --backlog), never the
+fleet's time. A client that subscribes to /map late gets the running episode's grid and last
+scene at once. It leaves --linger-s after the coordinator's `exit`.
+
+    python -m radio.viewer 8765 -e tcp/127.0.0.1:7447 --prefix lunar/demo
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from contextlib import ExitStack
+
+import foxglove
+import zenoh
+from foxglove.websocket import ChannelView, Client
+
+from . import wire
+from .foxglove_channels import TOPICS, FoxgloveView
+from .lifecycle import add_subcommand, main_of, run_process
+from .session import Node, SessionError, add_zenoh_args
+
+ROLE = "viewer"
+SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 accepts (the app's successor of foxglove.websocket.v1)
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """[HOST:]PORT (HOST default 127.0.0.1; PORT 0 picks a free one); ValueError says what is wrong."""
+    host, _, port = text.rpartition(":")
+    if not port.isdigit() or not 0 <= int(port) <= 65535 or host.startswith("[") != host.endswith("]"):
+        raise ValueError(f"{text!r} is not an address to serve on: use [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765")
+    return host.strip("[]") or "127.0.0.1", int(port)
+
+
+class LiveServer:
+    """A Foxglove WebSocket server fed with wire messages; `feed` is thread-safe and never blocks
+    on a client (the SDK queues per client and drops the oldest frames of a slow one)."""
+
+    def __init__(self, host: str, port: int, keys: wire.Keys, backlog: int = 256):
+        self.host = host
+        self._ctx = foxglove.Context()
+        self._view = FoxgloveView(keys)
+        self._lock = threading.Lock()
+        self._late = threading.Event()
+        self.subscribed = threading.Event()
+        self._channels = {t.name: foxglove.Channel(t.name, schema=t.schema, message_encoding=t.message_encoding,
+                                                   context=self._ctx) for t in TOPICS.values()}
+        self.server = foxglove.start_server(name="lunarfleet", host=host, port=port, context=self._ctx,
+                                            server_listener=self, message_backlog_size=backlog)
+        threading.Thread(target=self._late_joiners, name="late", daemon=True).start()
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.host}:{self.server.port}"
+
+    def feed(self, key: str, data: bytes) -> None:
+        now = time.time_ns()
+        with self._lock:
+            for topic, payload in self._view.feed(key, data, now):
+                self._channels[topic].log(payload, log_time=now)
+
+    # foxglove.websocket.ServerListener
+    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+        self.subscribed.set()
+        if channel.topic == "/map":
+            self._late.set()
+
+    def _late_joiners(self) -> None:
+        """Re-log the running episode's grid and scene for whoever subscribed since: the grid comes once per episode."""
+        while True:
+            self._late.wait()
+            self._late.clear()
+            with self._lock:
+                if self._view.map is not None:
+                    now = time.time_ns()
+                    self._channels["/map"].log(self._view.grid(now), log_time=now)
+                    self._channels["/scene"].log(self._view.last_scene, log_time=now)
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+def serve(address: str, keys: wire.Keys, backlog: int = 256) -> LiveServer:
+    """A LiveServer on [HOST:]PORT; SessionError if it cannot listen there."""
+    host, port = parse_address(address)
+    try:
+        return LiveServer(host, port, keys, backlog)
+    except RuntimeError as e:  # the SDK's bind error
+        raise SessionError(f"cannot serve the live view on {host}:{port}: {e}") from None
+
+
+class Viewer:
+    def __init__(self, node: Node, server: LiveServer):
+        self.node, self.server, self.keys = node, server, node.keys
+        self.sub = node.subscriber(self.keys.everything, capacity=1 << 16)
+        self.live = node.session.liveliness().declare_subscriber(self.keys.all_alive, self._liveliness, history=True)
+
+    def _liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        body = {"key": key, "alive": sample.kind == zenoh.SampleKind.PUT}
+        self.server.feed(key, wire.encode("liveliness", wire.NO_DECISION, body, ROLE))
+
+    def run(self, linger_s: float) -> None:
+        deadline = None
+        while deadline is None or time.monotonic() < deadline:
+            sample = self.sub.recv() if deadline is None else self.sub.try_recv()
+            if sample is None:
+                time.sleep(0.01)
+                continue
+            key, data = str(sample.key_expr), sample.payload.to_bytes()
+            self.server.feed(key, data)
+            if key == self.keys.control:
+                try:
+                    if wire.decode(data, "control").body["op"] == "exit":
+                        deadline = time.monotonic() + linger_s
+                except wire.WireError:
+                    pass
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("address", metavar="[HOST:]PORT", help="where to serve Foxglove's WebSocket protocol "
+                                                          "(HOST default 127.0.0.1; the app's default port is 8765)")
+    p.add_argument("--backlog", type=int, default=256, help="frames queued per client before its oldest are dropped")
+    p.add_argument("--linger-s", type=float, default=1.0, help="keep serving this long after the run's exit")
+    p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")
+    add_zenoh_args(p)
+    p.set_defaults(func=run)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    add_subcommand(sub, "view", "serve a running fleet live to the Foxglove app (WebSocket)", __doc__,
+                   configure_parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    def work(closing: ExitStack) -> None:
+        parse_address(args.address)
+        if args.nice > 0:
+            os.nice(args.nice)
+        node = Node(args, ROLE)
+        closing.callback(node.close)
+        server = serve(args.address, node.keys, args.backlog)
+        closing.callback(server.close)
+        viewer = Viewer(node, server)
+        print(f"READY {ROLE} {server.url}", flush=True)
+        viewer.run(args.linger_s)
+
+    return run_process(ROLE, args.verbose, work, errors=(SessionError, ValueError, OSError))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return main_of("python -m radio.viewer", __doc__, configure_parser, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,7 +1,7 @@
 """`lunarfleet replay FILE.mcap`: summarise a recording; --verify re-simulates the recorded
 actions from the recorded seeds and checks every recorded state bit for bit; --publish
-re-publishes it on Zenoh at the recorded pace; --png draws the paths; --foxglove writes
-a copy in Foxglove's schemas.
+re-publishes it on Zenoh at the recorded pace; --live serves it to the Foxglove app over
+WebSocket at that pace; --png draws the paths; --foxglove writes a copy in Foxglove's schemas.
 
 Works on a cut-short file too (a killed recorder): it is read by a linear scan of its
 complete chunks, and the summary says how much was recovered. --verify then checks
@@ -14,15 +14,17 @@ import json
 import sys
 import time
 from collections import Counter, defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.records import Message
 
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import RUN_METADATA, Recording, read_recording
 from radio.session import Node, SessionError, add_zenoh_args
-from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, MESSAGE_ENCODING, Keys
 from worldsim.config import WorldConfig
 from worldsim.engine import World
 from worldsim.server import summarize_us
@@ -133,6 +135,20 @@ def _check_event(world: World, res, e: dict[str, Any], did: int) -> list[str]:
     return [f"decision {did}: {k} recorded {e[k]!r:.60} vs re-simulated {x!r:.60}" for k, x in want.items() if e[k] != x]
 
 
+def paced(rec: Recording, speed: float) -> Iterator[Message]:
+    """The recorded wire messages (not the Foxglove channels beside them) in receive order, each
+    released at its recorded time x speed from the first (0: no pacing)."""
+    msgs = sorted((m for m in rec.messages if rec.channels[m.channel_id].message_encoding == MESSAGE_ENCODING),
+                  key=lambda m: m.log_time)
+    t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
+    for m in msgs:
+        if speed > 0:
+            delay = (m.log_time - t_rec0) / 1e9 / speed - (time.perf_counter() - t0)
+            if delay > 0:
+                time.sleep(delay)
+        yield m
+
+
 def publish(rec: Recording, args: argparse.Namespace) -> int:
     """Put every recorded message back on Zenoh at the recorded pace (x --speed; 0: no pacing)."""
     install_shutdown_handlers()
@@ -141,18 +157,13 @@ def publish(rec: Recording, args: argparse.Namespace) -> int:
     new_prefix = node.keys.prefix
     time.sleep(args.wait_s)  # let subscribers be discovered: a put before that is lost
     pubs: dict[str, Any] = {}
-    msgs = sorted(rec.messages, key=lambda m: m.log_time)
-    t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
+    t0 = time.perf_counter()
     n = 0
     try:
-        for m in msgs:
+        for m in paced(rec, args.speed):
             topic = rec.topic(m)
             if old_prefix and topic.startswith(old_prefix + "/"):
                 topic = new_prefix + topic[len(old_prefix):]
-            if args.speed > 0:
-                delay = (m.log_time - t_rec0) / 1e9 / args.speed - (time.perf_counter() - t0)
-                if delay > 0:
-                    time.sleep(delay)
             if topic not in pubs:
                 pubs[topic] = node.publisher(topic)
             pubs[topic].put(m.data)
@@ -162,6 +173,30 @@ def publish(rec: Recording, args: argparse.Namespace) -> int:
     finally:
         node.close()
     print(f"re-published {n} messages under {new_prefix} in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def serve_live(rec: Recording, args: argparse.Namespace) -> int:
+    """Serve the recording to Foxglove over WebSocket (radio.viewer), paced from the first subscription."""
+    from radio.viewer import serve
+
+    install_shutdown_handlers()
+    server = serve(args.live, Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")))
+    n = 0
+    try:
+        print(f"live view on {server.url}: waiting for a Foxglove client to subscribe", flush=True)
+        while not server.subscribed.wait(0.2):
+            pass
+        time.sleep(args.wait_s)  # the client's other subscriptions follow its first
+        for m in paced(rec, args.speed):
+            server.feed(rec.topic(m), m.data)
+            n += 1
+        time.sleep(args.wait_s)  # let the server's queues drain to the client
+    except Shutdown:
+        pass
+    finally:
+        server.close()
+    print(f"served {n} recorded messages live")
     return 0
 
 
@@ -185,8 +220,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, help="an MCAP recording (finalised or cut short)")
     p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit")
     p.add_argument("--publish", action="store_true", help="re-publish the recording on Zenoh")
-    p.add_argument("--speed", type=float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
-    p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish starts")
+    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the recording to the Foxglove app over WebSocket "
+                                                        "(docs/live.md), from the first client's subscription")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="pace factor for --publish and --live (0: as fast as possible)")
+    p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish or --live starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
                    help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")
@@ -232,6 +270,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
         except ImportError:
             print("error: --foxglove needs the foxglove-sdk package (pip install foxglove-sdk)", file=sys.stderr)
+            return 2
+    if args.live:
+        try:
+            rc = serve_live(rec, args) or rc
+        except (ValueError, SessionError) as e:
+            print(f"error: --live {e}", file=sys.stderr)
             return 2
     if args.publish:
         try:

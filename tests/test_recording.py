@@ -1,5 +1,6 @@
 """MCAP recording and replay: layout, bit-for-bit verification (and its failure on a tampered
-file), recovery of what a SIGKILLed recorder left, and re-publishing on Zenoh."""
+file), recovery of what a SIGKILLed recorder left, re-publishing on Zenoh, and the Foxglove
+channels beside the wire's."""
 from __future__ import annotations
 
 import json
@@ -14,8 +15,11 @@ import zenoh
 from mcap.writer import Writer
 
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
+from tests.foxglove_client import proto_class
 from radio import wire
 from radio.recorder import RUN_METADATA, read_recording
+from worldsim.engine import World
+from worldsim.server import run_config
 
 
 @pytest.fixture(scope="module")
@@ -38,13 +42,16 @@ def test_layout_channels_schemas_metadata(recording):
         msgs = list(reader.iter_messages())
     assert {f"{prefix}/world/event", f"{prefix}/rover/0/vision", f"{prefix}/rover/1/act", f"{prefix}/coord/control",
             f"{prefix}/rover/0/obs", f"{prefix}/rover/1/cmd", f"{prefix}/world/result"} <= set(topics)
-    assert all(c.message_encoding == "msgpack" for c in topics.values())
-    for c in topics.values():
+    wire_topics = {t: c for t, c in topics.items() if t.startswith(prefix + "/")}
+    assert all(c.message_encoding == "msgpack" for c in wire_topics.values())
+    for c in wire_topics.values():
         sc = s.schemas[c.schema_id]
         assert sc.encoding == "jsonschema" and json.loads(sc.data)["title"] == f"lunarfleet.{c.metadata['kind']}"
     assert json.loads(meta[RUN_METADATA]["config"])["height"] == 20 and "zenoh_config" in meta[RUN_METADATA]
     assert {c.compression for c in s.chunk_indexes} == {"zstd"} and s.statistics.chunk_count > 1
     for _, ch, m in msgs:  # wire bytes as sent: the publish time is the sender's stamp
+        if ch.message_encoding != "msgpack":
+            continue
         kind, did, ts, sender, _ = wire.decode_header(m.data)
         assert m.publish_time == ts and m.log_time >= ts - 10**9
     assert summary["recording"]["ok"]
@@ -93,10 +100,15 @@ def test_verify_fails_on_a_tampered_recording(recording, tmp_path):
     assert "FAIL episode 0" in r.stdout and "decision 7: positions" in r.stdout
 
 
+def wire_messages(rec) -> list:
+    """The recording's wire messages (not the Foxglove channels beside them)."""
+    return [m for m in rec.messages if rec.channels[m.channel_id].message_encoding == wire.MESSAGE_ENCODING]
+
+
 def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     run, path = f"k{uuid.uuid4().hex[:10]}", tmp_path / "killed.mcap"
     proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(path))
-    wait_for(lambda: path.exists() and len(read_recording(path).messages) > 300, 60, "messages in the recording")
+    wait_for(lambda: path.exists() and len(wire_messages(read_recording(path))) > 300, 60, "messages in the recording")
     (pid, _), = [p for p in processes_with(f"lunar/{run}") if "radio.recorder" in p[1]]
     signal_sent = time.monotonic()
     os.kill(pid, signal.SIGKILL)
@@ -105,7 +117,7 @@ def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     assert proc.returncode == 2 and ("recorder exited with -9" in out or "recorder disappeared" in out), out
     assert not processes_with(f"lunar/{run}")
     rec = read_recording(path)
-    assert not rec.complete and len(rec.messages) > 300 and rec.chunks > 1 and rec.bad_chunks == 0
+    assert not rec.complete and len(wire_messages(rec)) > 300 and rec.chunks > 1 and rec.bad_chunks == 0
     assert time.monotonic() - signal_sent < 30
     r = run_cli("replay", str(path), "--verify")
     assert "INCOMPLETE (recovered by linear scan" in r.stdout and "readable" in r.stdout
@@ -131,14 +143,51 @@ def test_replay_publish_reaches_a_subscriber(recording):
     assert len(got) == events and wire.decode(got[0], "event").did == 0
 
 
+FOXGLOVE_SCHEMAS = {"/map": "foxglove.Grid", "/scene": "foxglove.SceneUpdate", "/events": "foxglove.Log",
+                    "/decision": "lunarfleet.Decision", "/response": "lunarfleet.Response"}
+
+
+def foxglove_channels(path) -> tuple[dict[str, str], dict[str, list]]:
+    """The Foxglove channels of an MCAP file, read with the mcap library: topic -> schema name, and
+    topic -> messages decoded with the schema the file carries."""
+    with open(path, "rb") as f:
+        reader = mcap.reader.make_reader(f)
+        s = reader.get_summary()
+        fox = {c.id: c for c in s.channels.values() if c.message_encoding in ("protobuf", "json")}
+        decode = {cid: proto_class(s.schemas[c.schema_id].name, s.schemas[c.schema_id].data).FromString
+                  if c.message_encoding == "protobuf" else json.loads for cid, c in fox.items()}
+        msgs: dict[str, list] = {c.topic: [] for c in fox.values()}
+        for _, ch, m in reader.iter_messages():
+            if ch.id in fox:
+                msgs[ch.topic].append(decode[ch.id](m.data))
+    return {c.topic: s.schemas[c.schema_id].name for c in fox.values()}, msgs
+
+
+def test_recording_opens_in_foxglove_as_it_is(recording):
+    """--record writes Foxglove's channels beside the wire's: the map, every rover after every decision."""
+    path, summary = recording
+    names, msgs = foxglove_channels(path)
+    assert names == FOXGLOVE_SCHEMAS
+    grids, scenes = msgs["/map"], msgs["/scene"]
+    first = World.from_seed(run_config("paper"), summary["episodes"][0]["seed"])
+    assert len(grids) == len(summary["episodes"]) and grids[0].column_count == 20
+    assert grids[0].data == first.map.grid.astype("uint8").tobytes()
+    decisions = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
+    assert len(scenes) == len(summary["episodes"]) + decisions == len(msgs["/response"]) + len(grids)
+    rovers = {e.id: e for e in scenes[0].entities}
+    for i, (row, col) in enumerate(first.positions.tolist()):
+        p = rovers[f"rover/{i}"].cubes[0].pose.position
+        assert (p.x, p.y) == (col + 0.5, row + 0.5)
+    assert {e.id for e in scenes[0].entities} == {"site", "rover/0", "rover/1"}
+
+
 def test_foxglove_export(recording, tmp_path):
-    pytest.importorskip("foxglove")
     path, summary = recording
     r = run_cli("replay", str(path), "--foxglove", str(tmp_path / "fg.mcap"))
     assert r.returncode == 0, r.stdout + r.stderr
-    with open(tmp_path / "fg.mcap", "rb") as f:
-        s = mcap.reader.make_reader(f).get_summary()
-    names = {c.topic: s.schemas[c.schema_id].name for c in s.channels.values()}
-    assert names == {"/map": "foxglove.Grid", "/scene": "foxglove.SceneUpdate", "/events": "foxglove.Log"}
-    decisions = sum(ep["metrics"]["decisions"] for ep in summary["episodes"])
-    assert s.statistics.message_count == len(summary["episodes"]) + 2 * decisions
+    names, msgs = foxglove_channels(tmp_path / "fg.mcap")
+    assert names == FOXGLOVE_SCHEMAS
+    _, recorded = foxglove_channels(path)  # the same conversion the recorder ran
+    assert {t: len(m) for t, m in msgs.items()} == {t: len(m) for t, m in recorded.items()}
+    assert msgs["/scene"][-1].entities[1].cubes[0].SerializeToString() == \
+        recorded["/scene"][-1].entities[1].cubes[0].SerializeToString()

@@ -17,6 +17,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
 
     python benchmarks/bench_fleet.py --out benchmarks/results/fleet.json   # a few minutes
     python benchmarks/bench_fleet.py --quick                               # smoke run
+    python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --repeats 5 \
+        --out benchmarks/results/fleet_live.json                           # a live viewer + client vs none
 """
 from __future__ import annotations
 
@@ -130,6 +132,14 @@ def zenoh_round_trip(pings: int = 3000, payload: int = 200, express: bool = Fals
 
 def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str], record: bool,
            timeout: float, env: dict[str, str] | None = None) -> dict:
+    """One `lunarfleet launch` run; `--live` in extra gets a free port and a real Foxglove WebSocket
+    client (tests/foxglove_client.py) subscribed to every channel and reading every frame."""
+    live = "--live" in extra
+    if live:
+        from tests.fleet_helpers import free_port
+        from tests.foxglove_client import Client
+        port = free_port()
+        extra = [x for a in extra for x in (("--live", str(port)) if a == "--live" else (a,))]
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "s.json"
         cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--policy", POLICY[policy],
@@ -137,10 +147,15 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
         if record:
             cmd += ["--record", str(Path(d) / "r.mcap")]
         t0 = time.perf_counter()
-        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout + 120,
-                           env={**os.environ, **(env or {})})
-        if r.returncode != 0:
-            return {"case": name, "error": (r.stdout + r.stderr)[-2000:]}
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env={**os.environ, **(env or {})})
+        viewer = Client(f"ws://127.0.0.1:{port}", timeout=60) if live else None
+        reader = viewer.read(decode=False) if viewer else None
+        stdout, _ = proc.communicate(timeout=timeout + 120)
+        if reader:
+            reader.join(timeout=10)
+        if proc.returncode != 0:
+            return {"case": name, "error": stdout[-2000:]}
         s = json.loads(out.read_text())
     result = {"case": name, "preset": preset, "policy": policy, "n_rovers": s["n_rovers"], "record": record,
               "env": env or {},
@@ -151,6 +166,8 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
               "launch_wall_s": round(time.perf_counter() - t0, 1)}
     if record:
         result["recording_ok"] = s["recording"]["ok"]
+    if viewer:
+        result["viewer_frames_received"] = viewer.frames
     print(json.dumps(result), file=sys.stderr, flush=True)
     return result
 
@@ -188,6 +205,8 @@ def main() -> None:
         ("paper-playback", "paper", "playback", eps, [], False, None),
         ("paper-playback-recorded", "paper", "playback", eps, [], True, None),
         ("paper-playback-router", "paper", "playback", eps, ["--topology", "router"], False, None),
+        # a live viewer (its own process) with a connected WebSocket client, against paper-rainbow-e2e
+        ("paper-rainbow-e2e-live", "paper", "rainbow-e2e", eps, ["--live"], False, None),
     ]
     scale = [(2, "paper"), (16, "large16")] if args.quick else [(2, "paper"), (16, "large16"), (64, "large64")]
     cap = 300 if args.quick else args.scale_decisions

@@ -17,7 +17,7 @@ one-way hops (vision, report, command, action), two round trips at the least.
 
     python benchmarks/bench_fleet.py --out benchmarks/results/fleet.json   # a few minutes
     python benchmarks/bench_fleet.py --quick                               # smoke run
-    python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --repeats 5 \
+    python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --interleave --repeats 6 \
         --out benchmarks/results/fleet_live.json                           # a live viewer + client vs none
 """
 from __future__ import annotations
@@ -176,7 +176,21 @@ def repeated(repeats: int, *case, timeout: float) -> dict:
     """A case run `repeats` times: the first run's details, every run's headline, their medians
     (this machine is shared, so single runs vary)."""
     *case, env = case
-    runs = [launch(*case, timeout=timeout, env=env) for _ in range(repeats)]
+    return summarized([launch(*case, timeout=timeout, env=env) for _ in range(repeats)])
+
+
+def interleaved(repeats: int, cases: list[tuple], timeout: float) -> list[dict]:
+    """The cases run in turn, `repeats` rounds (A B A B ...): a comparison that the shared machine's
+    drift between rounds does not bias."""
+    runs: list[list[dict]] = [[] for _ in cases]
+    for _ in range(repeats):
+        for i, (*case, env) in enumerate(cases):
+            runs[i].append(launch(*case, timeout=timeout, env=env))
+    return [summarized(r) for r in runs]
+
+
+def summarized(runs: list[dict]) -> dict:
+    """The first good run's details, every run's headline (response p50, p99, decisions/s) and their medians."""
     ok = [r for r in runs if "error" not in r]
     if not ok:
         return runs[0]
@@ -194,6 +208,8 @@ def main() -> None:
     p.add_argument("--scale-decisions", type=int, default=1500, help="decision cap of each scale episode")
     p.add_argument("--repeats", type=int, default=3, help="runs of each 2-rover paper case")
     p.add_argument("--only", help="comma-separated case names to run (default: all)")
+    p.add_argument("--interleave", action="store_true",
+                   help="run the (--only) cases in turn, --repeats rounds, instead of each case's runs back to back")
     args = p.parse_args()
     eps = 2 if args.quick else 20
     cases = [
@@ -218,8 +234,11 @@ def main() -> None:
     t0 = time.perf_counter()
     repeats = 1 if args.quick else args.repeats
     rtt = [zenoh_round_trip(), zenoh_round_trip(express=True)]
-    results = [repeated(repeats if c[1] == "paper" and not c[0].startswith("scale") else 1, *c, timeout=900)
-               for c in cases]
+    if args.interleave:
+        results = interleaved(repeats, cases, timeout=900)
+    else:
+        results = [repeated(repeats if c[1] == "paper" and not c[0].startswith("scale") else 1, *c, timeout=900)
+                   for c in cases]
     # before and after the cases: the yardstick (the fleet's settings, back to back) drifts with the machine;
     # express publishers and a round trip after 1.5 ms idle (a fleet process's wait) beside it
     rtt += [zenoh_round_trip(), zenoh_round_trip(express=True), zenoh_round_trip(pings=1000, gap_s=0.0015)]

@@ -181,7 +181,8 @@ def serve_live(rec: Recording, args: argparse.Namespace) -> int:
     from radio.viewer import serve
 
     install_shutdown_handlers()
-    server = serve(args.live, Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")))
+    # every decision's scene: no fleet shares the CPU here
+    server = serve(args.live, Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")), scene_hz=None)
     n = 0
     try:
         print(f"live view on {server.url}: waiting for a Foxglove client to subscribe", flush=True)

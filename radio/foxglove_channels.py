@@ -89,11 +89,16 @@ def _square(cell: list[int], radius: int, rgb: tuple[float, float, float], z: fl
 class FoxgloveView:
     """One run's Foxglove channels, folded from its wire messages; `feed` says what to log now.
 
-    Bad input is skipped (the recorder keeps it on its wire channel). Not thread-safe: the viewer
-    feeds it under a lock."""
+    `scene_hz` caps the scenes per second of log time (None: one per decision, as the recorder
+    keeps them): the live viewer draws at a screen's pace, not the fleet's 500 decisions/s, and
+    spends its CPU accordingly; an episode's first and last scenes always go out. Bad input is
+    skipped (the recorder keeps it on its wire channel). Not thread-safe: the viewer feeds it
+    under a lock."""
 
-    def __init__(self, keys: wire.Keys):
+    def __init__(self, keys: wire.Keys, scene_hz: float | None = None):
         self.keys = keys
+        self.scene_gap_ns = int(1e9 / scene_hz) if scene_hz else 0
+        self.scene_at = 0  # log time of the last scene
         self.map: dict[str, Any] | None = None
         self.positions: list[list[int]] = []
         self.carrying: list[bool] = []
@@ -152,12 +157,13 @@ class FoxgloveView:
             if trail[-1] != p:
                 trail.append(p)
                 del trail[:-TRAIL]
+        out = [] if (log_time - self.scene_at < self.scene_gap_ns and not e["terminated"] and not e["truncated"]) \
+            else [self._scene(log_time)]
         response = {"episode": e["episode"], "decision": did, **{p: e[p] for p in _RESPONSE_PARTS},
                     "transport_us": e["response_us"] - e["coord_us"]}
         line = (f"episode {e['episode']} decision {did}: rover {e['rover']} {wire.ACTION_NAMES[e['action']]} -> "
                 f"{wire.EVENT_NAMES[e['event']]}, reward {e['reward']:.2f}, response {e['response_us']} us")
-        return [self._scene(log_time), ("/response", json.dumps(response).encode()),
-                self._log(log_time, "decision", line)]
+        return out + [("/response", json.dumps(response).encode()), self._log(log_time, "decision", line)]
 
     def _on_hop(self, kind: str, b: dict[str, Any], did: int, log_time: int) -> list[tuple[str, bytes]]:
         k = b["rover"]
@@ -203,7 +209,7 @@ class FoxgloveView:
                        data=b["grid"]).encode()
 
     def _scene(self, log_time: int) -> tuple[str, bytes]:
-        b, ts = self.map, _stamp(log_time)
+        b, ts, self.scene_at = self.map, _stamp(log_time), log_time
         meta = [fm.KeyValuePair(key="episode", value=str(b["episode"])), fm.KeyValuePair(key="t", value=str(self.t))]
         site = fm.SceneEntity(
             timestamp=ts, frame_id=FRAME, id="site", metadata=meta,

@@ -30,7 +30,7 @@ from .lifecycle import add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "viewer"
-SUBPROTOCOL = "foxglove.sdk.v1"  # what foxglove-sdk 0.30 accepts (the app's successor of foxglove.websocket.v1)
+SCENE_HZ = 30.0  # scenes per second served: a screen's pace (the fleet makes ~500 decisions/s)
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -45,10 +45,10 @@ class LiveServer:
     """A Foxglove WebSocket server fed with wire messages; `feed` is thread-safe and never blocks
     on a client (the SDK queues per client and drops the oldest frames of a slow one)."""
 
-    def __init__(self, host: str, port: int, keys: wire.Keys, backlog: int = 256):
+    def __init__(self, host: str, port: int, keys: wire.Keys, backlog: int = 256, scene_hz: float | None = None):
         self.host = host
         self._ctx = foxglove.Context()
-        self._view = FoxgloveView(keys)
+        self._view = FoxgloveView(keys, scene_hz)
         self._lock = threading.Lock()
         self._late = threading.Event()
         self.subscribed = threading.Event()
@@ -89,11 +89,11 @@ class LiveServer:
         self.server.stop()
 
 
-def serve(address: str, keys: wire.Keys, backlog: int = 256) -> LiveServer:
+def serve(address: str, keys: wire.Keys, backlog: int = 256, scene_hz: float | None = SCENE_HZ) -> LiveServer:
     """A LiveServer on [HOST:]PORT; SessionError if it cannot listen there."""
     host, port = parse_address(address)
     try:
-        return LiveServer(host, port, keys, backlog)
+        return LiveServer(host, port, keys, backlog, scene_hz)
     except RuntimeError as e:  # the SDK's bind error
         raise SessionError(f"cannot serve the live view on {host}:{port}: {e}") from None
 
@@ -130,6 +130,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("address", metavar="[HOST:]PORT", help="where to serve Foxglove's WebSocket protocol "
                                                           "(HOST default 127.0.0.1; the app's default port is 8765)")
     p.add_argument("--backlog", type=int, default=256, help="frames queued per client before its oldest are dropped")
+    p.add_argument("--scene-hz", type=float, default=SCENE_HZ,
+                   help="most scenes per second (0: one per decision; the other channels carry every decision)")
     p.add_argument("--linger-s", type=float, default=1.0, help="keep serving this long after the run's exit")
     p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")
     add_zenoh_args(p)
@@ -148,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
             os.nice(args.nice)
         node = Node(args, ROLE)
         closing.callback(node.close)
-        server = serve(args.address, node.keys, args.backlog)
+        server = serve(args.address, node.keys, args.backlog, args.scene_hz or None)
         closing.callback(server.close)
         viewer = Viewer(node, server)
         print(f"READY {ROLE} {server.url}", flush=True)

@@ -64,7 +64,8 @@ def test_live_view_of_a_real_fleet(tmp_path):
     live = json.loads((tmp_path / "live.json").read_text())
     episodes = {ep["episode"]: ep for ep in live["episodes"]}
 
-    # the scenes of each episode come in order and put every rover where the world had it
+    # the scenes of each episode come in order (at most --scene-hz of them, the first and the last
+    # always) and put every rover where the world had it
     scenes = [positions_of(m) for m in client.topic("/scene")]
     by_episode: dict[int, list[tuple[int, dict[int, list[int]]]]] = {}
     for ep, t, rovers in scenes:
@@ -76,8 +77,9 @@ def test_live_view_of_a_real_fleet(tmp_path):
         truth = world_positions(episodes[ep]["seed"], episodes[ep]["actions"])
         for t, rovers in seq:
             assert [rovers[i] for i in range(len(rovers))] == truth[t], f"episode {ep} after {t} decisions"
-        complete += ts == list(range(len(truth)))
-    assert complete >= EPISODES - 2, f"only {complete} episodes seen whole: {sorted(by_episode)}"
+        complete += ts[0] == 0 and ts[-1] == len(truth) - 1
+    assert complete >= EPISODES - 2, f"only {complete} episodes seen from start to end: {sorted(by_episode)}"
+    assert len(client.topic("/response")) >= sum(len(episodes[ep]["actions"]) for ep in by_episode if ep)
 
     # the grids are the worlds' terrain
     grids = client.topic("/map")

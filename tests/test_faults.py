@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 import uuid
 
 import pytest
@@ -61,14 +60,17 @@ def test_pure_delay_appears_in_the_response_time(tmp_path):
 
 def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = ()):
     """Launch 6 episodes with --restart-on-crash, kill -9 the process whose command line has
-    role_marker after 3 s; return (summary, launcher output)."""
+    role_marker once the run is well under way (60 decisions recorded: a fixed wait is not enough
+    on a loaded machine, where starting the processes alone can take longer); return (summary,
+    launcher output)."""
     run = fresh_run()
     proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "6", "--delay", "4ms",
                       "--restart-on-crash", "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"),
                       *extra)
     marker = role_marker
-    wait_for(lambda: [p for p in processes_with(f"lunar/{run}") if marker in p[1]], 60, role_marker)
-    time.sleep(3.0)
+    recording = tmp_path / "r.mcap"
+    wait_for(lambda: recording.exists() and len(episodes_events(read_recording(recording))) >= 60, 120,
+             "60 decisions in the recording")
     victims = [pid for pid, cmd in processes_with(f"lunar/{run}") if marker in cmd]
     assert len(victims) == 1, victims
     os.kill(victims[0], signal.SIGKILL)
@@ -76,6 +78,10 @@ def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = ()):
     assert proc.returncode == 0, out
     assert not processes_with(f"lunar/{run}")
     return load_json(tmp_path / "s.json"), out
+
+
+def episodes_events(rec) -> list:
+    return [e for ep in episodes_of(rec).values() for e in ep["events"]]
 
 
 def _recording_is_whole(s, path) -> None:

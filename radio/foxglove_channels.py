@@ -189,10 +189,10 @@ class FoxgloveView:
                                             f"(re-sent){lost}", fm.LogLevel.Warning)]
 
     def _on_stats(self, b: dict[str, Any], log_time: int) -> list[tuple[str, bytes]]:
-        c = b["counters"]
-        notable = {f"{part}:{name}": n for part in ("dropped", "duplicates") for name, n in c.get(part, {}).items()}
-        notable |= {f"{part}:{name}": n for part in ("sent", "recv") for name, n in c.get(part, {}).items()
-                    if name.startswith(("retransmits", "safe_stops"))}
+        parts = {part: b["counters"].get(part) for part in ("dropped", "duplicates", "sent", "recv")}
+        notable = {f"{part}:{name}": n for part, counts in parts.items() if isinstance(counts, dict)  # any sender's map
+                   for name, n in counts.items()
+                   if part in ("dropped", "duplicates") or str(name).startswith(("retransmits", "safe_stops"))}
         if not notable:
             return []
         return [self._log(log_time, "link", f"{b['role']} on finish: " + ", ".join(

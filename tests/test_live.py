@@ -13,6 +13,7 @@ import pytest
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli
 from tests.foxglove_client import Client
 from radio import wire
+from radio.foxglove_channels import FoxgloveView
 from worldsim.engine import Action, Event, World
 from worldsim.server import run_config
 
@@ -43,6 +44,21 @@ def world_positions(seed: int, actions: list[int]) -> list[list[list[int]]]:
 def test_names_on_the_wire_are_the_engines():
     assert wire.ACTION_NAMES == tuple(a.name.lower() for a in Action)
     assert wire.EVENT_NAMES == tuple(e.name.lower() for e in Event)
+
+
+def test_the_view_skips_what_does_not_fit():
+    """The recorder and the viewer feed it every message, garbage too: it must never raise."""
+    keys = wire.Keys("lunar/t")
+    view = FoxgloveView(keys)
+    assert view.feed(keys.event, b"\xc1garbage", 1) == []
+    assert view.feed(keys.event, wire.encode("map", 0, {"x": 1}, "world"), 1) == []  # wrong kind for the key
+    odd = {"role": "rover/0", "counters": {"recv": [1, 2], "sent": {"retransmits:obs": 2, "x": "y"}, "dropped": "x"}}
+    (topic, _), = view.feed(keys.stats("rover/0"), wire.encode("stats", wire.NO_DECISION, odd, "rover/0"), 1)
+    assert topic == "/events"
+    event = {"episode": 0, "t": 0, "rover": 0, "action": 1, "event": 0, "entered": False, "reward": 0.0,
+             "positions": [[1, 1]], "carrying": [False], "arrived": [False], "turn": 0, "terminated": False,
+             "truncated": False, "response_us": 5, "policy_us": 1, "coord_us": 2, "rover_us": 1}
+    assert view.feed(keys.event, wire.encode("event", 0, event, "world"), 1) == []  # no map yet: nothing to draw on
 
 
 def test_live_view_of_a_real_fleet(tmp_path):

@@ -87,6 +87,10 @@ def _kill_mid_run(tmp_path, role_marker: str, extra: tuple[str, ...] = (), episo
     return load_json(tmp_path / "s.json"), out
 
 
+def episodes_events(rec) -> list:
+    return [e for ep in episodes_of(rec).values() for e in ep["events"]]
+
+
 def _recording_is_whole(s, path) -> None:
     rec = read_recording(path)
     assert rec.complete and s["recording"]["ok"] and not s["recording"]["world_messages_missing"], s["recording"]

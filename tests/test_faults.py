@@ -56,8 +56,9 @@ def test_pure_delay_appears_in_the_response_time(tmp_path):
     p50_ms = s["response_us"]["p50"] / 1e3
     assert 4 * d_ms <= p50_ms < 4 * d_ms + 20, s["response_us"]
     # none on a quiet machine (the timeout adapts to the round trip: docs/faults.md); a process starved
-    # of CPU on a shared 2-core machine can be late past a timeout now and then, never every decision
-    assert sum(s["protocol"]["retransmits"].values()) <= 2 + s["decisions"] // 3, s["protocol"]["retransmits"]
+    # of CPU on a shared 2-core machine can be late past a timeout now and then (measured under load:
+    # 6-8 per link in 49 decisions), never on every other decision of a link
+    assert max(s["protocol"]["retransmits"].values(), default=0) <= s["decisions"] // 2, s["protocol"]["retransmits"]
     assert s["protocol"]["double_applied"] == 0
 
 

@@ -29,7 +29,7 @@ from radio.cli_types import non_negative_float
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
 from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
-from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, MESSAGE_ENCODING, Keys
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Keys
 from worldsim.config import WorldConfig
 from worldsim.engine import World
 from worldsim.server import summarize_us
@@ -100,7 +100,7 @@ def losses(recs: list[Recording], merged: Recording) -> tuple[list[str], list[st
                 written = json.loads(counts) if counts is not None else None
             except json.JSONDecodeError:
                 written = "unreadable"
-            held = dict(Counter(rec.topic(m) for m in rec.messages))
+            held = dict(Counter(rec.topic(m) for m in rec.wire_messages()))
             if written != held:
                 damage.append(f"{rec.path}: the recorder's counts in its metadata do not match the messages held")
     if not merged.complete:
@@ -202,8 +202,7 @@ def open_publisher(args: argparse.Namespace) -> Node:
 def paced(rec: Recording, speed: float) -> Iterator[Message]:
     """The recorded wire messages (not the Foxglove channels beside them) in receive order, each
     released at its recorded time x speed from the first (0: no pacing)."""
-    msgs = sorted((m for m in rec.messages if rec.channels[m.channel_id].message_encoding == MESSAGE_ENCODING),
-                  key=lambda m: m.log_time)
+    msgs = sorted(rec.wire_messages(), key=lambda m: m.log_time)
     t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
     for m in msgs:
         if speed > 0:

@@ -287,6 +287,11 @@ class Recording:
     def topic(self, m: Message) -> str:
         return self.channels[m.channel_id].topic
 
+    def wire_messages(self) -> list[Message]:
+        """The fleet's own messages (msgpack wire channels), not the Foxglove view written beside them:
+        what the recorder counts and what verification checks."""
+        return [m for m in self.messages if self.channels[m.channel_id].message_encoding == wire.MESSAGE_ENCODING]
+
     def by_kind(self, kind: str) -> list[tuple[Message, wire.Msg]]:
         """The valid messages of one kind (channel metadata names the kind), decoded."""
         out = []

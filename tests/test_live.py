@@ -52,7 +52,8 @@ def test_the_view_skips_what_does_not_fit():
     view = FoxgloveView(keys)
     assert view.feed(keys.event, b"\xc1garbage", 1) == []
     assert view.feed(keys.event, wire.encode("map", 0, {"x": 1}, "world"), 1) == []  # wrong kind for the key
-    odd = {"role": "rover/0", "counters": {"recv": [1, 2], "sent": {"retransmits:obs": 2, "x": "y"}, "dropped": "x"}}
+    odd = {"role": "rover/0", "counters": {"recv": [1, 2], "sent": {"retransmits:obs": 2, "x": "y"}, "dropped": "x"},
+           "nonce": 7}
     (topic, _), = view.feed(keys.stats("rover/0"), wire.encode("stats", wire.NO_DECISION, odd, "rover/0"), 1)
     assert topic == "/events"
     event = {"episode": 0, "t": 0, "rover": 0, "action": 1, "event": 0, "entered": False, "reward": 0.0,

@@ -65,7 +65,8 @@ def test_verify_passes_on_a_fresh_recording(recording):
 
 
 def _rewrite(src, dst, change):
-    """Copy an MCAP file message by message, passing each (topic, data) through change."""
+    """Copy an MCAP file message by message, passing each wire message's (topic, data) through change
+    (the Foxglove channels beside them are copied as they are)."""
     rec = read_recording(src)
     with open(dst, "wb") as f:
         w = Writer(f)
@@ -76,7 +77,8 @@ def _rewrite(src, dst, change):
         cids = {cid: w.register_channel(c.topic, c.message_encoding, sids.get(c.schema_id, 0), c.metadata)
                 for cid, c in rec.channels.items()}
         for m in rec.messages:
-            data = change(rec.topic(m), m.data)
+            wire_channel = rec.channels[m.channel_id].message_encoding == wire.MESSAGE_ENCODING
+            data = change(rec.topic(m), m.data) if wire_channel else m.data
             if data is not None:
                 w.add_message(cids[m.channel_id], m.log_time, data, m.publish_time, m.sequence)
         w.finish()
@@ -127,8 +129,8 @@ def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     assert r.returncode == 1 and "MISSING the recording is cut" in r.stdout, r.stdout  # a loss is loud
     r = run_cli("replay", str(path), "--verify", "--allow-partial")
     assert r.returncode == 0, r.stdout  # what was recovered is a true prefix of the run, and says what is missing
-    assert "recording ends inside this episode" in r.stdout and "are not in the recording" in r.stdout
-    assert "accepted: --allow-partial" in r.stdout
+    # (the cut may fall inside an episode or, on a loaded machine, between two: the rest is missing either way)
+    assert "are not in the recording" in r.stdout and "accepted: --allow-partial" in r.stdout, r.stdout
 
 
 def test_replay_publish_reaches_a_subscriber(recording):

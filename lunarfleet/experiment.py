@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,18 +90,79 @@ def shards(k: int, parallel: int, seed: int, most: int) -> list[tuple[int, int]]
     return [(seed + int(s), z) for s, z in zip(starts, sizes)]
 
 
-def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
+def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path,
+              preexec_fn: Callable[[], None] | None = None) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", args.policy, "--preset", args.preset,
            "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--impair-seed", str(args.impair_seed),
            "--timeout", str(args.timeout), "--start-timeout", "300",  # fleets start side by side: slow on few cores
            *point.flags(), *args.launch_arg]
     if args.hold_s:
         cmd += ["--hold-s", str(args.hold_s)]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                       preexec_fn=preexec_fn)
     if r.returncode != 0 or not out.exists():
         return {"error": f"launch exited {r.returncode}: {(r.stdout + r.stderr)[-2000:]}", "seed": seed,
                 "episodes": episodes}
     return json.loads(out.read_text())
+
+
+def run_shard_on_node(args: argparse.Namespace, point: Point, seed: int, episodes: int) -> dict[str, Any]:
+    """One Ray task: the fleet on the node it landed on, its summary back; the fleet dies with the
+    task's worker (a node that dies leaves no fleet behind to compete with the retry)."""
+    from .launch import _die_with_parent
+
+    with tempfile.TemporaryDirectory(prefix="lunarfleet-shard-") as tmp:
+        return run_shard(args, point, seed, episodes, Path(tmp) / "summary.json", preexec_fn=_die_with_parent)
+
+
+def fleet_processes(args: argparse.Namespace) -> int:
+    """The processes one fleet runs (world, coordinator, rovers, recorder and router where asked):
+    the CPUs it keeps busy, so a Ray node never gets more fleets than it has cores."""
+    from .launch import configure_parser as launch_parser
+
+    p = argparse.ArgumentParser(add_help=False)
+    launch_parser(p)
+    la, _ = p.parse_known_args(args.launch_arg)
+    rovers = la.rovers or preset(args.preset).n_rovers
+    return rovers + 2 + bool(la.record) + (la.topology == "router")
+
+
+def run_on_ray(args: argparse.Namespace, points: list[Point],
+               plan: list[tuple[int, int]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every (point, shard) as one Ray task, all submitted at once; the rows as a local run makes them."""
+    from policies.cluster import connect, fit_cpus, run_shards, Shard
+
+    t0 = time.perf_counter()
+    ray = connect(args.ray)
+    try:
+        connect_s = time.perf_counter() - t0
+        cpus, note = fit_cpus(ray, args.ray_cpus_per_fleet or fleet_processes(args))
+        if note:
+            print(note, file=sys.stderr)
+        jobs = [Shard((k, i), (args, point, s, n), n) for k, point in enumerate(points) for i, (s, n) in enumerate(plan)]
+
+        def report_error(o) -> None:
+            err = o.error or (o.value or {}).get("error")
+            if err:
+                tqdm.write(f"{points[o.key[0]].label} shard {o.key[1]} on {o.node or '?'}: {err[-600:]}")
+
+        outcomes, report = run_shards(ray, run_shard_on_node, jobs, cpus, args.ray or "auto", retries=args.ray_retries,
+                                      progress=not args.no_progress, desc="experiment", unit="episode",
+                                      on_done=report_error)
+        report.connect_s = connect_s
+    finally:
+        ray.shutdown()
+    rows = []
+    for k, point in enumerate(points):
+        parts = []
+        for o in outcomes[k * len(plan):(k + 1) * len(plan)]:
+            seed, n = plan[o.key[1]]
+            part = o.value if o.error is None else {"error": o.error, "seed": seed, "episodes": n}
+            if "error" in part:
+                part = {**part, "error": f"on {o.node or '?'}: {part['error']}"}
+            parts.append(part)
+        rows.append(combine(point, parts))
+    return rows, report.to_dict()
 
 
 def combine(point: Point, parts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -266,6 +328,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")
     p.add_argument("--json", action="store_true", help="print the points as JSON on stdout")
     p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("Ray cluster", "every (point, shard) a Ray task: its fleet on one node (docs/cluster.md)")
+    g.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="run the shards on a Ray cluster (bare: RAY_ADDRESS, else the cluster `ray start` began on "
+                        "this machine, else a local one); needs the ray extra; --parallel is then unused")
+    g.add_argument("--ray-cpus-per-fleet", type=float, metavar="N",
+                   help="CPUs each fleet declares (default: its process count, capped to the largest node)")
+    g.add_argument("--ray-retries", type=int, default=3, metavar="N",
+                   help="resubmissions of a shard whose node or worker died (its own failures are not retried)")
     p.set_defaults(func=run)
 
 
@@ -288,27 +358,43 @@ def run(args: argparse.Namespace) -> int:
     if min(args.episodes, args.parallel, args.shard_episodes) < 1:
         print("error: --episodes, --parallel and --shard-episodes must be >= 1", file=sys.stderr)
         return 2
+    if args.ray is not None and ((args.ray_cpus_per_fleet is not None and args.ray_cpus_per_fleet <= 0)
+                                 or args.ray_retries < 0):
+        print("error: --ray-cpus-per-fleet must be > 0 and --ray-retries >= 0", file=sys.stderr)
+        return 2
     plan = shards(args.episodes, args.parallel, args.seed, args.shard_episodes)
     t0 = time.perf_counter()
     rows = []
-    with tempfile.TemporaryDirectory(prefix="lunarfleet-experiment-") as tmp, \
-            tqdm(total=len(points) * args.episodes, unit="episode", disable=args.no_progress) as bar:
-        for k, point in enumerate(points):
-            bar.set_description(point.label)
-            with ThreadPoolExecutor(args.parallel) as pool:
-                futs = {pool.submit(run_shard, args, point, s, n, Path(tmp) / f"p{k}s{i}.json"): n
-                        for i, (s, n) in enumerate(plan)}
-                parts = []
-                for f in as_completed(futs):
-                    parts.append(f.result())
-                    bar.update(futs[f])
-            rows.append(combine(point, parts))
-            for err in rows[-1]["fleet_errors"]:
-                tqdm.write(f"{point.label}: {err[-600:]}")
+    cluster = None
+    if args.ray is not None:
+        from policies.cluster import ClusterError
+        try:
+            rows, cluster = run_on_ray(args, points, plan)
+        except ClusterError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    else:
+        with tempfile.TemporaryDirectory(prefix="lunarfleet-experiment-") as tmp, \
+                tqdm(total=len(points) * args.episodes, unit="episode", disable=args.no_progress) as bar:
+            for k, point in enumerate(points):
+                bar.set_description(point.label)
+                with ThreadPoolExecutor(args.parallel) as pool:
+                    futs = {pool.submit(run_shard, args, point, s, n, Path(tmp) / f"p{k}s{i}.json"): n
+                            for i, (s, n) in enumerate(plan)}
+                    parts = []
+                    for f in as_completed(futs):
+                        parts.append(f.result())
+                        bar.update(futs[f])
+                rows.append(combine(point, parts))
+                for err in rows[-1]["fleet_errors"]:
+                    tqdm.write(f"{point.label}: {err[-600:]}")
     meta = {"command": shlex.join(["lunarfleet", *sys.argv[1:]]),  # also when run as python -m lunarfleet.cli
             "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,
             "parallel": args.parallel, "impair_seed": args.impair_seed, "hops": HOPS,
             "wall_s": round(time.perf_counter() - t0, 1), "cpu_count": os.cpu_count()}
+    if cluster:  # where the shards ran, how many were retried
+        meta["ray"] = cluster
+        print(cluster["summary"], file=sys.stderr if args.json else sys.stdout)
     files = write_outputs(rows, meta, args.out)
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows], indent=1))

@@ -24,6 +24,7 @@ from worldsim.engine import World
 from worldsim.maps import generate
 
 from .base import Policy
+from .cluster import ClusterError
 from .registry import PLANNER, PRESET_DEFAULTS, check_fits, default_policy, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
@@ -106,12 +107,52 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
-def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = ()) -> dict:
+def play(policy: Policy, cfg, seeds, progress: bool = False, desc: str = "") -> list[dict]:
+    run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
+    return [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=desc, disable=not progress)]
+
+
+def play_block(policy_name: str, preset_name: str, seeds: list[int]) -> dict:
+    """One Ray task of `eval --ray`: a block of maps, played as a local eval plays them."""
+    cfg = preset(preset_name)
+    rows = play(load_policy(policy_name), cfg, seeds)
+    return {"rows": rows, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: int,
+                progress: bool) -> tuple[list[dict], dict]:
+    """The maps in blocks of `block`, one Ray task (1 CPU) each; the rows in seed order, and where they ran."""
+    from .cluster import ClusterError, Shard, connect, fit_cpus, run_shards
+
+    t0 = time.perf_counter()
+    ray = connect(address)
+    try:
+        connect_s = time.perf_counter() - t0
+        seeds = [int(s) for s in seeds]
+        jobs = [Shard(i, (policy_name, preset_name, seeds[i:i + block]), len(seeds[i:i + block]))
+                for i in range(0, len(seeds), block)]
+        outcomes, report = run_shards(ray, play_block, jobs, fit_cpus(ray, 1.0)[0], address or "auto",
+                                      progress=progress, desc=f"eval {policy_name}", unit="map")
+    finally:
+        ray.shutdown()
+    failed = [o for o in outcomes if o.error]
+    if failed:
+        raise ClusterError(f"maps {failed[0].key}..: shard on {failed[0].node or '?'} {failed[0].error}")
+    report.connect_s = connect_s
+    info = report.to_dict() | {"peak_rss_mib_per_shard": max(o.value["peak_rss_mib"] for o in outcomes)}
+    return [r for o in outcomes for r in o.value["rows"]], info
+
+
+def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = (),
+             ray: str | None = None, ray_block: int = 20) -> dict:
+    """The evaluation; with `ray` (an address, "" for Ray's default) the maps run as Ray tasks."""
     cfg = preset(preset_name)
     policy = load_policy(policy_name)
     check_fits(policy, policy_name, cfg)
-    run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
-    rows = [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=f"eval {policy_name}", disable=not progress)]
+    if ray is None:
+        rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}"), None
+    else:
+        rows, cluster = play_on_ray(policy_name, preset_name, seeds, ray, ray_block, progress)
     summary = summarize(rows)
     summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
     if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
@@ -123,6 +164,8 @@ def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, a
            "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
     if agree_with:
         out["agreement"] = agreement(rows, cfg, list(agree_with))
+    if cluster:
+        out["ray"] = cluster
     return out
 
 
@@ -169,6 +212,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="hand-written policies to compare with, decision by decision, on the evaluated policy's own "
                         "trajectories (e.g. belief-greedy,window-planner,apf-descent)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="play the maps as Ray tasks, in blocks of --ray-block (bare: RAY_ADDRESS, else the cluster "
+                        "`ray start` began on this machine, else a local one); needs the ray extra (docs/cluster.md)")
+    p.add_argument("--ray-block", type=int, default=20, metavar="N", help="maps per Ray task")
     p.set_defaults(func=run)
 
 
@@ -179,14 +226,19 @@ def run(args: argparse.Namespace) -> int:
         unknown = [x for x in others if x not in known_policies()]
         if unknown:
             raise ValueError(f"--agree-with {','.join(unknown)}: unknown policies; known: {known_policies()}")
+        if args.ray_block < 1:
+            raise ValueError(f"--ray-block {args.ray_block}: must be >= 1")
         if args.policy is None:
             args.policy = default_policy(args.preset, preset(args.preset))
-        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress, agree_with=others)
-    except (ValueError, FileNotFoundError) as e:
+        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress, agree_with=others,
+                       ray=args.ray, ray_block=args.ray_block)
+    except (ValueError, FileNotFoundError, ClusterError) as e:
         print(f"lunarfleet eval: {e}", file=sys.stderr)
         return 2
     res["suite"] = None if args.seeds is not None else args.suite
     print(format_table([res], with_paper=args.preset == "paper"))
+    if "ray" in res:
+        print(res["ray"]["summary"])
     for name, a in res.get("agreement", {}).items():
         print(f"agreement with {name}: {100 * a['rate']:.2f}% of {a['decisions']} decisions; "
               f"{a['episodes_identical']} of {a['episodes']} episodes identical action for action")

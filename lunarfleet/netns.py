@@ -9,6 +9,7 @@ by `run`), so the fleet's transport reacts as it would on a real lossy, slow rad
     lunarfleet netns run --delay-ms 10 --json    # one bfs episode over 10 ms links
     lunarfleet netns run --loss 0.05 --retransmit-ms 200
     lunarfleet netns run --partition r1@1.0+2.0  # cut rover 1 off for 2 s after 1 s
+    lunarfleet netns run --two-hosts --episodes 2  # world + router | rovers + coordinator (docs/cluster.md)
     lunarfleet netns cleanup                     # remove namespaces left by a killed run
 
 Needs root, `ip` (iproute2) with netns and veth, and iptables or nft; where something is
@@ -130,6 +131,7 @@ class RunOptions:
     jitter_seed: int = 0
     logs: Path | None = None
     extra_world: list[str] = field(default_factory=list)
+    two_hosts: bool = False  # world + router in one namespace, rovers + coordinator in another (docs/cluster.md)
 
 
 def count_retransmits(summary: dict[str, Any]) -> dict[str, int]:
@@ -181,7 +183,9 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
 
     from worldsim.config import PRESETS  # here, not at the top: probe and the daemon stay stdlib-only
     n = opt.rovers or PRESETS[opt.preset].n_rovers
-    topo = Topology(n, filter_kind=filt)
+    if opt.two_hosts and opt.transport != "tcp":
+        raise ValueError("--two-hosts joins the hosts with the shipped router and client configs, which are tcp")
+    topo = Topology(0 if opt.two_hosts else n, filter_kind=filt)
     for m in _members_for(opt.links or list(topo.members), topo):
         m.impairment = Impairment(opt.delay_ms, opt.jitter_ms, opt.loss)
     for name, o in opt.link_overrides.items():
@@ -214,20 +218,26 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     if opt.rovers:
         common += ["--rovers", str(n)]
     py = [sys.executable, "-m"]
-    world_argv = py + ["worldsim.server"] + common + ["-l", world_ep] + net_cfg + opt.extra_world
+    world_net = ["-c", "client"] if opt.two_hosts else ["-l", world_ep]  # a client of the router beside it
+    world_argv = py + ["worldsim.server"] + common + world_net + net_cfg + opt.extra_world
     if opt.retransmit_ms is not None:
         world_argv += ["--rto-ms", f"{opt.retransmit_ms:g}", "--rto-min-ms", f"{min(50.0, opt.retransmit_ms):g}"]
     procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
-    for i in range(n):
-        m = topo.members[f"r{i}"]
-        procs.append(Proc(f"rover/{i}", m.ns, py + ["rover_agent.agent", "--rover", str(i)] + common +
-                          ["-e", world_ep, "-l", f"{proto}/{m.addr}:0"] + net_cfg, logs / f"rover{i}.log"))
+    if opt.two_hosts:  # as on two machines: the shipped configs unchanged, every process a client of the router
+        procs.insert(0, Proc("router", world.ns, py + ["radio.router", "-c", "router", "--prefix", prefix],
+                             logs / "router.log"))
     cm = topo.members["coord"]
+    for i in range(n):
+        m = cm if opt.two_hosts else topo.members[f"r{i}"]
+        net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{proto}/{m.addr}:0"]
+        procs.append(Proc(f"rover/{i}", m.ns, py + ["rover_agent.agent", "--rover", str(i)] + common + net + net_cfg,
+                          logs / f"rover{i}.log"))
+    net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{proto}/{cm.addr}:0"]
     coord = Proc("coordinator", cm.ns, py + ["coordinator.coordinator", "--policy", opt.policy, "--episodes",
                                             str(opt.episodes), "--seed", str(opt.seed), "--summary",
-                                            str(summary_path)] + common +
-                 ["-e", world_ep, "-l", f"{proto}/{cm.addr}:0"] + net_cfg, logs / "coordinator.log")
+                                            str(summary_path)] + common + net + net_cfg, logs / "coordinator.log")
     procs.append(coord)
+    first = procs[:-n - 1]  # the router (two hosts) and the world: the others connect to them
 
     def interrupt(signum, _frame):
         raise Interrupted(signal.Signals(signum).name)
@@ -255,15 +265,16 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             if not line.startswith("READY"):
                 err = daemon.stderr.read()
                 raise NotPermitted(f"the NFQUEUE delay daemon did not start: {line.strip()} {err.strip()}")
-        procs[0].start(env)
-        deadline = time.monotonic() + 30.0
-        while "READY world" not in procs[0].text():
-            if procs[0].poll() is not None:
-                raise RunFailed(f"world exited with {procs[0].poll()} at start:\n{procs[0].tail()}")
-            if time.monotonic() > deadline:
-                raise RunFailed(f"world not ready after 30 s:\n{procs[0].tail()}")
-            time.sleep(0.02)
-        for p in procs[1:]:
+        for p in first:
+            p.start(env)
+            deadline = time.monotonic() + 30.0
+            while f"READY {p.role}" not in p.text():
+                if p.poll() is not None:
+                    raise RunFailed(f"{p.role} exited with {p.poll()} at start:\n{p.tail()}")
+                if time.monotonic() > deadline:
+                    raise RunFailed(f"{p.role} not ready after 30 s:\n{p.tail()}")
+                time.sleep(0.02)
+        for p in procs[len(first):]:
             p.start(env)
         t_start = time.monotonic()
         events = sorted([(t_start + s, m, True) for m in topo.members.values() for s, _ in m.impairment.partitions]
@@ -292,7 +303,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
         if coord.poll() != 0:
             raise RunFailed(f"coordinator exited with {coord.poll()}:\n{coord.tail()}")
         end = time.monotonic() + 5.0
-        while any(p.poll() is None for p in procs) and time.monotonic() < end:
+        while any(p.poll() is None for p in procs if p.role != "router") and time.monotonic() < end:
             time.sleep(0.02)
         counters = topo.counters()
     except RunFailed as e:
@@ -327,7 +338,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     total = {k: sum(c["counters"].get(k, 0) for c in members.values())
              for k in ("loss_dropped", "partition_dropped", "tcp_retrans_segs", "tcp_timeouts", "tcp_loss_probes")}
     summary["netns"] = {
-        "transport": proto, "world_endpoint": world_ep, "filter": filt,
+        "transport": proto, "world_endpoint": world_ep, "filter": filt, "two_hosts": opt.two_hosts,
         "delay_via": delay_via if need_delay else None, "retransmit_ms": opt.retransmit_ms,
         "rto_min_ms": opt.rto_min_ms, "hops_per_decision": HOPS_PER_DECISION, "links": members, "totals": total,
         "world_retransmits": count_retransmits(summary).get("world", 0),
@@ -385,6 +396,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "default: the world's)")
     r.add_argument("--rto-min-ms", type=float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
     r.add_argument("--timeout", type=float, default=120.0, help="seconds for the whole run")
+    r.add_argument("--two-hosts", action="store_true",
+                   help="two namespaces as two hosts: world and a router (shipped router.json5) in one, rovers and "
+                        "coordinator in the other, every process a client (client.json5) of the router (docs/cluster.md)")
     r.add_argument("--logs", type=Path, help="keep the process logs here")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--out", type=Path, help="also write the summary JSON here")
@@ -444,7 +458,7 @@ def run(args: argparse.Namespace) -> int:
                      loss=args.loss, links=args.links.split(",") if args.links else None,
                      link_overrides=dict(args.link), partitions=list(args.partition), delay_via=args.delay_via,
                      filter=args.filter, retransmit_ms=args.retransmit_ms, rto_min_ms=args.rto_min_ms,
-                     timeout_s=args.timeout, logs=args.logs)
+                     timeout_s=args.timeout, logs=args.logs, two_hosts=args.two_hosts)
     try:
         summary = run_fleet(opt)
     except NotPermitted as e:

@@ -65,7 +65,7 @@ def test_a_shard_whose_node_dies_is_retried_elsewhere(tmp_path, cluster):
         while time.monotonic() < deadline and not killed.is_set():
             worker_pids = _descendants(worker.all_processes)
             if any(pid in worker_pids for pid, _ in processes_with(marker)):
-                time.sleep(1.0)  # mid-episode
+                time.sleep(0.3)  # its fleet is starting: the shard is under way, far from done
                 c.remove_node(worker, allow_graceful=False)
                 killed.set()
                 return

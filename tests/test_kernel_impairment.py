@@ -14,6 +14,7 @@ import pytest
 
 from lunarfleet import netns as netns_cmd
 from radio import netns
+from tests.fleet_helpers import load_json, run_cli
 
 DELAY_MS = 10.0
 LOSS = 0.05
@@ -67,6 +68,27 @@ def test_kernel_delay_and_loss_reach_the_fleet(kernel):
     t = lossy["netns"]
     recovered = t["totals"]["tcp_retrans_segs"] + t["retransmits_total"] + t["duplicates_total"]
     assert recovered > 0, "loss left no trace in TCP's or the fleet's retransmission counters"
+
+
+def test_a_fleet_over_two_hosts_joined_by_the_shipped_router_config(kernel, tmp_path):
+    """docs/cluster.md's two-machine fleet, with namespaces as the machines: the world and a router
+    (router.json5) on one, the rovers and the coordinator on the other, all clients (client.json5)
+    of the router. The episodes must be those of the loopback fleet, and the second host must talk
+    to the first only through the router."""
+    split = netns_cmd.run_fleet(netns_cmd.RunOptions(policy="bfs", preset="paper", episodes=2, seed=1000,
+                                                     timeout_s=90, two_hosts=True))
+    assert _leftover(split) == [], "namespaces left behind"
+    r = run_cli("launch", "--policy", "bfs", "--episodes", "2", "--seed", "1000", "--json", str(tmp_path / "lo.json"),
+                timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    loopback = load_json(tmp_path / "lo.json")
+    assert split["success_rate"] == 1.0
+    assert [(e["seed"], e["metrics"], e["actions"]) for e in split["episodes"]] == \
+        [(e["seed"], e["metrics"], e["actions"]) for e in loopback["episodes"]]
+    assert set(split["netns"]["links"]) == {"world", "coord"}  # two hosts, not one namespace per process
+    rover_host = [ln.split() for ln in split["netns"]["sockets"]["coord"].splitlines() if "ESTAB" in ln]
+    assert len(rover_host) == 3, rover_host  # coordinator and 2 rovers: one connection each
+    assert {cols[5] for cols in rover_host} == {f"{split['netns']['links']['world']['addr']}:{netns_cmd.WORLD_PORT}"}
 
 
 # ---- no privileges needed: the pieces that run everywhere --------------------------------------

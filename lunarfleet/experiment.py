@@ -146,7 +146,7 @@ def run_on_ray(args: argparse.Namespace, points: list[Point],
             if err:
                 tqdm.write(f"{points[o.key[0]].label} shard {o.key[1]} on {o.node or '?'}: {err[-600:]}")
 
-        outcomes, report = run_shards(ray, run_shard_on_node, jobs, cpus, args.ray or "auto", retries=args.ray_retries,
+        outcomes, report = run_shards(ray, run_shard_on_node, jobs, cpus, retries=args.ray_retries,
                                       progress=not args.no_progress, desc="experiment", unit="episode",
                                       on_done=report_error)
         report.connect_s = connect_s

@@ -56,7 +56,7 @@ class Outcome:
     error: str | None = None  # why it failed: its own exception's traceback tail, or the system failure
     node: str = ""  # where its last attempt ran: "ip/node-id prefix"
     attempts: int = 0
-    task_s: float = 0.0  # fn's own wall time on the node (the last attempt)
+    span: tuple[float, float] = (0.0, 0.0)  # fn's start and end on the node (the last attempt), s after submission
 
 
 @dataclass
@@ -71,9 +71,11 @@ class Report:
     connect_s: float = 0.0  # ray.init
     wall_s: float = 0.0  # first submission to last result
     task_s_sum: float = 0.0  # the shards' own time on their nodes, summed
+    spans: list[tuple[str, float, float]] = field(default_factory=list)  # (node, start, end) per shard, s after submission
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: round(v, 3) if isinstance(v, float) else v for k, v in self.__dict__.items()} | {"summary": self.line()}
+        out = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.__dict__.items()}
+        return out | {"spans": [(n, round(a, 3), round(b, 3)) for n, a, b in self.spans], "summary": self.line()}
 
     def line(self) -> str:
         where = ", ".join(f"{n}: {k}" for n, k in sorted(self.nodes.items()))
@@ -85,13 +87,14 @@ def _node_name(ray) -> str:
     return f"{ray.util.get_node_ip_address()}/{ray.get_runtime_context().get_node_id()[:8]}"
 
 
-def _run_on_node(fn: Callable[..., Any], args: tuple) -> tuple[Any, str, float]:
-    """The task's body: fn on this node, timed, with the node's name."""
+def _run_on_node(fn: Callable[..., Any], args: tuple) -> tuple[Any, str, float, float]:
+    """The task's body: fn on this node, with the node's name and when it ran (epoch s: what Ray adds
+    between shards is the gap between one's end and the next one's start)."""
     import ray
 
-    t0 = time.perf_counter()
+    t0 = time.time()
     value = fn(*args)
-    return value, _node_name(ray), time.perf_counter() - t0
+    return value, _node_name(ray), t0, time.time()
 
 
 def connect(address: str | None):
@@ -127,7 +130,7 @@ def fit_cpus(ray, wanted: float) -> tuple[float, str | None]:
     return wanted, None
 
 
-def run_shards(ray, fn: Callable[..., Any], shards: list[Shard], cpus: float, address: str, *,
+def run_shards(ray, fn: Callable[..., Any], shards: list[Shard], cpus: float, *,
                retries: int = DEFAULT_RETRIES, progress: bool = True, desc: str = "ray", unit: str = "shard",
                on_done: Callable[[Outcome], None] | None = None) -> tuple[list[Outcome], Report]:
     """Run every shard as a task of `cpus` CPUs; outcomes in the order of `shards`.
@@ -138,9 +141,9 @@ def run_shards(ray, fn: Callable[..., Any], shards: list[Shard], cpus: float, ad
 
     system = (WorkerCrashedError, NodeDiedError, LocalRayletDiedError, ObjectLostError, OutOfMemoryError)
     task = ray.remote(_run_on_node).options(num_cpus=cpus, max_retries=0, name=desc)
-    report = Report(address=address, cpus_per_task=cpus, shards=len(shards))
+    report = Report(address=ray.get_runtime_context().gcs_address, cpus_per_task=cpus, shards=len(shards))
     outcomes = [Outcome(s.key) for s in shards]
-    t0 = time.perf_counter()
+    t0, epoch0 = time.perf_counter(), time.time()
     pending = {}
     for i, s in enumerate(shards):
         pending[task.remote(fn, s.args)] = i
@@ -152,7 +155,8 @@ def run_shards(ray, fn: Callable[..., Any], shards: list[Shard], cpus: float, ad
             i = pending.pop(ref)
             o = outcomes[i]
             try:
-                o.value, o.node, o.task_s = ray.get(ref)
+                o.value, o.node, start, end = ray.get(ref)
+                o.span = (start - epoch0, end - epoch0)
             except system as e:
                 if o.attempts <= retries:
                     o.attempts += 1
@@ -169,7 +173,8 @@ def run_shards(ray, fn: Callable[..., Any], shards: list[Shard], cpus: float, ad
                 report.failed += 1
             else:
                 report.nodes[o.node] = report.nodes.get(o.node, 0) + 1
-                report.task_s_sum += o.task_s
+                report.task_s_sum += o.span[1] - o.span[0]
+                report.spans.append((o.node, *o.span))
             if on_done:
                 on_done(o)
     report.wall_s = time.perf_counter() - t0

@@ -129,15 +129,15 @@ def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: 
     try:
         connect_s = time.perf_counter() - t0
         seeds = [int(s) for s in seeds]
-        jobs = [Shard(i, (policy_name, preset_name, seeds[i:i + block]), len(seeds[i:i + block]))
+        jobs = [Shard(seeds[i], (policy_name, preset_name, seeds[i:i + block]), len(seeds[i:i + block]))
                 for i in range(0, len(seeds), block)]
-        outcomes, report = run_shards(ray, play_block, jobs, fit_cpus(ray, 1.0)[0], address or "auto",
-                                      progress=progress, desc=f"eval {policy_name}", unit="map")
+        outcomes, report = run_shards(ray, play_block, jobs, fit_cpus(ray, 1.0)[0], progress=progress,
+                                      desc=f"eval {policy_name}", unit="map")
     finally:
         ray.shutdown()
     failed = [o for o in outcomes if o.error]
     if failed:
-        raise ClusterError(f"maps {failed[0].key}..: shard on {failed[0].node or '?'} {failed[0].error}")
+        raise ClusterError(f"the maps from seed {failed[0].key} (shard on {failed[0].node or '?'}): {failed[0].error}")
     report.connect_s = connect_s
     info = report.to_dict() | {"peak_rss_mib_per_shard": max(o.value["peak_rss_mib"] for o in outcomes)}
     return [r for o in outcomes for r in o.value["rows"]], info

@@ -6,12 +6,14 @@ not a result. Skipped, saying so, only where Ray is not installed."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 
 import pytest
 
-from tests.fleet_helpers import load_json, processes_with, run_cli
+from tests.fleet_helpers import ROOT, load_json, processes_with, run_cli
 
 ray = pytest.importorskip("ray", reason="Ray is not installed here (pip install 'lunarfleet[ray]')")
 from ray.cluster_utils import Cluster  # noqa: E402
@@ -126,6 +128,15 @@ def _without_timings(res: dict) -> dict:
     return {"summary": {k: v for k, v in res["summary"].items() if k not in EVAL_TIMINGS},
             "episodes": [{k: v for k, v in e.items() if k not in EVAL_TIMINGS} for e in res["episodes"]],
             **{k: v for k, v in res.items() if k not in ("summary", "episodes")}}
+
+
+def test_nothing_imports_ray_without_the_flag():
+    code = ("import sys; from lunarfleet.cli import build_parser; build_parser(); "
+            "import lunarfleet.experiment, lunarfleet.launch, policies.evaluate as e; "
+            "from worldsim.config import preset; e.evaluate('bfs', 'paper', range(1000, 1001), progress=False); "
+            "print('ray' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stdout + r.stderr
 
 
 def test_bad_ray_settings_are_refused_before_anything_starts(tmp_path):

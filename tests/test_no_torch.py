@@ -49,6 +49,10 @@ def test_fleet_runs_the_shipped_policy_without_torch(tmp_path):
     got = json.loads(inproc.stdout.strip().splitlines()[-1])
     assert got["success"] and not got["torch"], got
 
+    noray = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "eval", "--policy", "bfs", "--seeds", "1000:1001",
+                            "--no-progress", "--ray"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert noray.returncode == 2 and "lunarfleet[ray]" in noray.stderr and "Traceback" not in noray.stderr, noray.stderr
+
     train = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "train", "--seed", "1"], capture_output=True, text=True,
                            timeout=120, cwd=tmp_path)
     assert train.returncode == 2 and "lunarfleet[train]" in train.stderr and "Traceback" not in train.stderr

@@ -130,7 +130,7 @@ def fleet_processes(args: argparse.Namespace) -> int:
 def run_on_ray(args: argparse.Namespace, points: list[Point],
                plan: list[tuple[int, int]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every (point, shard) as one Ray task, all submitted at once; the rows as a local run makes them."""
-    from policies.cluster import connect, fit_cpus, run_shards, Shard
+    from policies.cluster import Outcome, Shard, connect, fit_cpus, run_shards
 
     t0 = time.perf_counter()
     ray = connect(args.ray)
@@ -141,7 +141,7 @@ def run_on_ray(args: argparse.Namespace, points: list[Point],
             print(note, file=sys.stderr)
         jobs = [Shard((k, i), (args, point, s, n), n) for k, point in enumerate(points) for i, (s, n) in enumerate(plan)]
 
-        def report_error(o) -> None:
+        def report_error(o: Outcome) -> None:
             err = o.error or (o.value or {}).get("error")
             if err:
                 tqdm.write(f"{points[o.key[0]].label} shard {o.key[1]} on {o.node or '?'}: {err[-600:]}")
@@ -150,6 +150,7 @@ def run_on_ray(args: argparse.Namespace, points: list[Point],
                                       progress=not args.no_progress, desc="experiment", unit="episode",
                                       on_done=report_error)
         report.connect_s = connect_s
+        report.failed = sum(bool(o.error or "error" in o.value) for o in outcomes)  # fleets that failed count too
     finally:
         ray.shutdown()
     rows = []

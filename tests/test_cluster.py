@@ -91,6 +91,23 @@ def test_a_shard_whose_node_dies_is_retried_elsewhere(tmp_path, cluster):
     assert not processes_with(marker), "a fleet outlived its dead node"
 
 
+def test_a_shard_that_fails_its_own_way_is_reported_not_retried(tmp_path, cluster):
+    """A fleet that cannot start (99 rovers do not fit the paper world) fails the same way on every
+    node: not retried; the point names the node and the fleet's own error; the exit code is 1. Its
+    CPU demand (101 processes) is capped to the largest node, with a note, so it can be placed."""
+    c, _ = cluster
+    r = run_cli("experiment", "--policy", "bfs", "--episodes", "1", "--delay", "0", "--loss", "0",
+                "--launch-arg=--rovers=99", "--ray", c.address, "--no-progress", "--json",
+                "--out", str(tmp_path / "ray"), timeout=200)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "note: 101 CPUs per shard wanted, the largest node has 4" in r.stderr
+    (p,) = _points(tmp_path / "ray")
+    (err,) = p["fleet_errors"]
+    assert err.startswith("on ") and "launch exited 2" in err and "n_rovers=99 is invalid" in err, err
+    meta = load_json(tmp_path / "ray" / "points.json")["ray"]
+    assert meta["retried"] == 0 and meta["shards"] == 1 and meta["failed"] == 1
+
+
 def _descendants(procs: dict) -> set[int]:
     """Every pid below a node's processes (its raylet's workers and what they started)."""
     roots = {info.process.pid for infos in procs.values() for info in infos}

@@ -7,7 +7,8 @@ own key prefix and port. Per point it reports success rate, path length, decisio
 response-time percentiles against the physical floor (4 one-way hops x delay), and
 what the protocol did (re-sends, duplicates, stale drops, safe stops, actions applied
 against decisions made). Writes points.csv, points.json (with every response sample),
-points.md and plots into --out; --replot redraws them from points.json.
+points.md and plots into --out; --replot redraws them from points.json. With --ray ADDRESS
+every (point, shard) is a Ray task instead, its fleet on one node of a cluster (docs/cluster.md).
 
     lunarfleet experiment --policy rainbow --episodes 10 --parallel 4 \\
         --delay 0,10ms,20ms --jitter 0 --loss 0,0.05,0.1 --copies 1,2 --out docs/results/sweep

@@ -38,6 +38,7 @@ def _points(out) -> list[dict]:
     return load_json(out / "points.json")["points"]
 
 
+@pytest.mark.timeout(600)  # two sweeps, one after the other, on a loaded 2-core machine
 def test_experiment_on_ray_matches_the_local_run(tmp_path, cluster):
     c, _ = cluster
     local = run_cli("experiment", *SWEEP, "--parallel", "2", "--out", str(tmp_path / "local"), timeout=280)
@@ -55,6 +56,7 @@ def test_experiment_on_ray_matches_the_local_run(tmp_path, cluster):
         assert (tmp_path / "ray" / name).stat().st_size > 0
 
 
+@pytest.mark.timeout(400)
 def test_a_shard_whose_node_dies_is_retried_elsewhere(tmp_path, cluster):
     """The worker node is killed while a fleet runs on it: the shard runs again on the head (and
     a fresh node), and the point's metrics are those of an undisturbed run."""

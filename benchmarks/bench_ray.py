@@ -89,7 +89,8 @@ def main() -> int:
         "dispatch_gap_s_max": round(max(g for r in ray for g in gaps(r["ray"]["spans"])), 3),
         "first_shard_start_s": [round(min(a for _, a, _ in r["ray"]["spans"]), 2) for r in ray],
         "ray_connect_s": [r["ray"]["connect_s"] for r in ray],
-        "ray_fixed_s": [round(r["wall_s"] - r["ray"]["wall_s"], 2) for r in ray],  # process start to submission + outputs
+        # the driver outside the shards: process start to submission, and the outputs
+        "ray_fixed_s": [round(r["wall_s"] - r["ray"]["wall_s"], 2) for r in ray],
         "ray_task_s_mean": [round(r["ray"]["task_s_sum"] / shards, 2) for r in ray],
         "ray_nodes": [r["ray"]["nodes"] for r in ray], "ray_retried": [r["ray"]["retried"] for r in ray],
         "same_metrics": all(r["metrics"] == local[0]["metrics"] for r in local + ray),

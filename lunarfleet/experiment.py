@@ -140,7 +140,8 @@ def run_on_ray(args: argparse.Namespace, points: list[Point],
         cpus, note = fit_cpus(ray, args.ray_cpus_per_fleet or fleet_processes(args))
         if note:
             print(note, file=sys.stderr)
-        jobs = [Shard((k, i), (args, point, s, n), n) for k, point in enumerate(points) for i, (s, n) in enumerate(plan)]
+        jobs = [Shard((k, i), (args, point, s, n), n)
+                for k, point in enumerate(points) for i, (s, n) in enumerate(plan)]
 
         def report_error(o: Outcome) -> None:
             err = o.error or (o.value or {}).get("error")

@@ -71,7 +71,8 @@ class Report:
     connect_s: float = 0.0  # ray.init
     wall_s: float = 0.0  # first submission to last result
     task_s_sum: float = 0.0  # the shards' own time on their nodes, summed
-    spans: list[tuple[str, float, float]] = field(default_factory=list)  # (node, start, end) per shard, s after submission
+    # (node, start, end) per shard, s after submission (the nodes' clocks; one machine's in the tests)
+    spans: list[tuple[str, float, float]] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         out = {k: round(v, 3) if isinstance(v, float) else v for k, v in self.__dict__.items()}

@@ -21,7 +21,7 @@ from ray.cluster_utils import Cluster  # noqa: E402
 SWEEP = ("--policy", "bfs", "--episodes", "2", "--shard-episodes", "1", "--delay", "0,3ms", "--loss", "0.05",
          "--no-progress", "--json")
 SAME = ("success_rate", "path_mean", "applied", "decisions", "episodes", "double_applied")
-EVAL_TIMINGS = {"calculating_ms", "responding_ms", "decision_p50_ms", "round_ms_p50", "round_ms_max",
+EVAL_TIMINGS = {"calculating_ms", "responding_ms", "decision_p50_ms", "round_ms_p50", "round_ms_p99", "round_ms_max",
                 "peak_rss_mib"}
 
 

@@ -396,13 +396,13 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    "default: the world's)")
     r.add_argument("--rto-min-ms", type=float, help="TCP rto_min on the namespace routes (Linux default 200 ms)")
     r.add_argument("--timeout", type=float, default=120.0, help="seconds for the whole run")
+    r.add_argument("--logs", type=Path, help="keep the process logs here")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--out", type=Path, help="also write the summary JSON here")
     r.add_argument("--two-hosts", action="store_true",
                    help="two namespaces as two hosts: world and a router (shipped router.json5) in one, rovers and "
                         "coordinator in the other, every process a client (client.json5) of the router "
                         "(docs/cluster.md)")
-    r.add_argument("--logs", type=Path, help="keep the process logs here")
-    r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.add_argument("--out", type=Path, help="also write the summary JSON here")
     sub.add_parser("probe", help="say what this machine permits (JSON)")
     sub.add_parser("cleanup", help="delete namespaces left behind by killed runs")
     d = sub.add_parser("nfqueue", help="the delaying NFQUEUE daemon (started by `run`)")

@@ -86,12 +86,12 @@ def test_a_fleet_over_two_hosts_joined_by_the_shipped_router_config(kernel, tmp_
     assert [(e["seed"], e["metrics"], e["actions"]) for e in split["episodes"]] == \
         [(e["seed"], e["metrics"], e["actions"]) for e in loopback["episodes"]]
     assert set(split["netns"]["links"]) == {"world", "coord"}  # two hosts, not one namespace per process
-    # the sockets are sampled during the run (every 0.5 s), so a short run may show fewer than all three
-    # (coordinator, 2 rovers): what every sample must show is that each goes to the router, none listens
-    rover_host = split["netns"]["sockets"]["coord"]
-    peers = [ln.split()[5] for ln in rover_host.splitlines() if "ESTAB" in ln]
-    assert 1 <= len(peers) <= 3 and "LISTEN" not in rover_host, rover_host
-    assert set(peers) == {f"{split['netns']['links']['world']['addr']}:{netns_cmd.WORLD_PORT}"}
+    # the sockets are sampled during the run (every 0.5 s, the fullest sample of both hosts kept), so a short
+    # run may show fewer than the three connections (coordinator, 2 rovers), or one closing: what every sample
+    # must show is that each socket of the second host goes to the router, and none listens
+    router = f"{split['netns']['links']['world']['addr']}:{netns_cmd.WORLD_PORT}"
+    rover_host = [ln.split() for ln in split["netns"]["sockets"]["coord"].splitlines()[1:] if ln.strip()]
+    assert rover_host and all(cols[1] != "LISTEN" and cols[5] == router for cols in rover_host), rover_host
 
 
 # ---- no privileges needed: the pieces that run everywhere --------------------------------------

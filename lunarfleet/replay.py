@@ -1,11 +1,15 @@
-"""`lunarfleet replay FILE.mcap`: summarise a recording; --verify re-simulates the recorded
+"""`lunarfleet replay FILE.mcap [FILE.restart1.mcap ...]`: summarise a recording (a crashed
+recorder's file and its restarts' together, as one); --verify re-simulates the recorded
 actions from the recorded seeds and checks every recorded state bit for bit; --publish
-re-publishes it on Zenoh at the recorded pace; --png draws the paths; --foxglove writes
-a copy in Foxglove's schemas.
+re-publishes it on Zenoh at the recorded pace; --live serves it to the Foxglove app over
+WebSocket at that pace; --png draws the paths; --foxglove writes a copy in Foxglove's schemas.
 
-Works on a cut-short file too (a killed recorder): it is read by a linear scan of its
-complete chunks, and the summary says how much was recovered. --verify then checks
-what is there and reports the episodes the file ends in the middle of.
+--verify also fails on any loss: a file that is cut (not finalised), an episode of the run
+missing or cut short, a world message missing (the world numbers them), a chunk whose CRC
+fails, a finalised file whose data-section or summary CRC fails or whose recorder counts
+differ from what it holds (altered metadata). `--allow-partial` accepts a recovered prefix
+of a run (cut file, episodes missing at its end) and still says what is missing; a damaged
+file is never accepted.
 """
 from __future__ import annotations
 
@@ -14,15 +18,18 @@ import json
 import sys
 import time
 from collections import Counter, defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.records import Message
 
+from radio.cli_types import non_negative_float
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
-from radio.recorder import RUN_METADATA, Recording, read_recording
-from radio.session import Node, SessionError, add_zenoh_args
-from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
+from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
+from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, MESSAGE_ENCODING, Keys
 from worldsim.config import WorldConfig
 from worldsim.engine import World
 from worldsim.server import summarize_us
@@ -71,6 +78,51 @@ def summarize(rec: Recording) -> dict[str, Any]:
                                 "recorded_decisions": len(ep["events"]),
                                 "outcome": ("success" if r["metrics"]["success"] else "failure") if r else "cut short"})
     return out
+
+
+def _meta_json(rec: Recording, name: str) -> Any:
+    try:
+        return json.loads(rec.metadata.get(RUN_METADATA, {}).get(name, "null"))
+    except json.JSONDecodeError:
+        return None
+
+
+def losses(recs: list[Recording], merged: Recording) -> tuple[list[str], list[str]]:
+    """(damage, gaps): what makes the files untrustworthy (CRC failures, altered counts) and what
+    of the run is not in them (cut, episodes, world messages). Each item one line."""
+    damage, gaps = [], []
+    for rec in recs:
+        if rec.bad_chunks or rec.crc_errors or rec.orphans:
+            damage.append(rec.describe())
+        counts = rec.metadata.get(END_METADATA, {}).get("counts")
+        if rec.complete:
+            try:
+                written = json.loads(counts) if counts is not None else None
+            except json.JSONDecodeError:
+                written = "unreadable"
+            held = dict(Counter(rec.topic(m) for m in rec.messages))
+            if written != held:
+                damage.append(f"{rec.path}: the recorder's counts in its metadata do not match the messages held")
+    if not merged.complete:
+        gaps.append(f"the recording is cut: {recs[-1].describe()}")
+    eps = {ep["start"]["episode"]: ep for ep in episodes_of(merged).values()}
+    want = _meta_json(merged, "episodes")
+    expected = range(want) if isinstance(want, int) and want > 0 else range(max(eps, default=-1) + 1)
+    missing = [k for k in expected if k not in eps]
+    if missing:
+        gaps.append(f"episodes {missing[:10]} of {len(expected)} are not in the recording")
+    cut = [k for k, ep in sorted(eps.items()) if ep["result"] is None]
+    if cut:
+        gaps.append(f"episodes {cut[:10]} are cut short (no result)")
+    impairment = _meta_json(merged, "impairment") or {}
+    lossy = any((spec or {}).get("mean_loss") or (spec or {}).get("delay_ms") or (spec or {}).get("jitter_ms")
+                for spec in [impairment.get("default")] + list(impairment.get("links", {}).values()))
+    seqs = {seq for _, seq in merged.world_seqs()}
+    if seqs and not lossy:  # the world numbers every message: a gap is a message lost (links that lose excepted)
+        holes = sorted(set(range(1, max(seqs) + 1)) - seqs)
+        if holes:
+            gaps.append(f"{len(holes)} world messages missing (sequence numbers {holes[:8]}...)")
+    return damage, gaps
 
 
 def verify(rec: Recording) -> tuple[bool, list[str]]:
@@ -133,26 +185,49 @@ def _check_event(world: World, res, e: dict[str, Any], did: int) -> list[str]:
     return [f"decision {did}: {k} recorded {e[k]!r:.60} vs re-simulated {x!r:.60}" for k, x in want.items() if e[k] != x]
 
 
+def open_publisher(args: argparse.Namespace) -> Node:
+    """The replay's Zenoh session. Given no endpoint or config and finding no router to connect to,
+    it becomes the router itself (listening where the fleet's router would), so subscribers connect to it."""
+    try:
+        return Node(args, "replay")
+    except SessionError:
+        if args.connect or args.listen or args.config or args.mode:
+            raise
+        print(f"note: no router at {DEFAULT_ENDPOINT}: serving as the router there "
+              f"(subscribe with -m client -e {DEFAULT_ENDPOINT})", file=sys.stderr, flush=True)
+        args.mode, args.listen = "router", [DEFAULT_ENDPOINT]
+        return Node(args, "replay")
+
+
+def paced(rec: Recording, speed: float) -> Iterator[Message]:
+    """The recorded wire messages (not the Foxglove channels beside them) in receive order, each
+    released at its recorded time x speed from the first (0: no pacing)."""
+    msgs = sorted((m for m in rec.messages if rec.channels[m.channel_id].message_encoding == MESSAGE_ENCODING),
+                  key=lambda m: m.log_time)
+    t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
+    for m in msgs:
+        if speed > 0:
+            delay = (m.log_time - t_rec0) / 1e9 / speed - (time.perf_counter() - t0)
+            if delay > 0:
+                time.sleep(delay)
+        yield m
+
+
 def publish(rec: Recording, args: argparse.Namespace) -> int:
     """Put every recorded message back on Zenoh at the recorded pace (x --speed; 0: no pacing)."""
     install_shutdown_handlers()
-    node = Node(args, "replay")
+    node = open_publisher(args)
     old_prefix = rec.metadata.get(RUN_METADATA, {}).get("prefix")
     new_prefix = node.keys.prefix
     time.sleep(args.wait_s)  # let subscribers be discovered: a put before that is lost
     pubs: dict[str, Any] = {}
-    msgs = sorted(rec.messages, key=lambda m: m.log_time)
-    t_rec0, t0 = (msgs[0].log_time if msgs else 0), time.perf_counter()
+    t0 = time.perf_counter()
     n = 0
     try:
-        for m in msgs:
+        for m in paced(rec, args.speed):
             topic = rec.topic(m)
             if old_prefix and topic.startswith(old_prefix + "/"):
                 topic = new_prefix + topic[len(old_prefix):]
-            if args.speed > 0:
-                delay = (m.log_time - t_rec0) / 1e9 / args.speed - (time.perf_counter() - t0)
-                if delay > 0:
-                    time.sleep(delay)
             if topic not in pubs:
                 pubs[topic] = node.publisher(topic)
             pubs[topic].put(m.data)
@@ -162,6 +237,31 @@ def publish(rec: Recording, args: argparse.Namespace) -> int:
     finally:
         node.close()
     print(f"re-published {n} messages under {new_prefix} in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def serve_live(rec: Recording, args: argparse.Namespace) -> int:
+    """Serve the recording to Foxglove over WebSocket (radio.viewer), paced from the first subscription."""
+    from radio.viewer import serve
+
+    install_shutdown_handlers()
+    # every decision's scene: no fleet shares the CPU here
+    server = serve(args.live, Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")), scene_hz=None)
+    n = 0
+    try:
+        print(f"live view on {server.url}: waiting for a Foxglove client to subscribe", flush=True)
+        while not server.subscribed.wait(0.2):
+            pass
+        time.sleep(args.wait_s)  # the client's other subscriptions follow its first
+        for m in paced(rec, args.speed):
+            server.feed(rec.topic(m), m.data)
+            n += 1
+        time.sleep(args.wait_s)  # let the server's queues drain to the client
+    except Shutdown:
+        pass
+    finally:
+        server.close()
+    print(f"served {n} recorded messages live")
     return 0
 
 
@@ -182,11 +282,19 @@ def draw(rec: Recording, png: Path) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, help="an MCAP recording (finalised or cut short)")
-    p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit")
+    p.add_argument("file", type=Path, nargs="+", help="an MCAP recording (finalised or cut short); several: a crashed "
+                                                      "recorder's file, then its restarts', read as one")
+    p.add_argument("--verify", action="store_true", help="re-simulate and check every recorded state bit for bit, "
+                                                         "and that nothing of the run is lost")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="with --verify: accept a recovered prefix of the run (a cut file, episodes missing at the end), "
+                        "still reporting what is missing")
     p.add_argument("--publish", action="store_true", help="re-publish the recording on Zenoh")
-    p.add_argument("--speed", type=float, default=1.0, help="pace factor for --publish (0: as fast as possible)")
-    p.add_argument("--wait-s", type=float, default=1.0, help="wait for subscribers before --publish starts")
+    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the recording to the Foxglove app over WebSocket "
+                                                        "(docs/live.md), from the first client's subscription")
+    p.add_argument("--speed", type=non_negative_float, default=1.0,
+                   help="pace factor for --publish and --live (0: as fast as possible)")
+    p.add_argument("--wait-s", type=non_negative_float, default=1.0, help="wait for subscribers before --publish or --live starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
                    help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")
@@ -200,13 +308,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if not args.file.exists():
-        print(f"error: {args.file} does not exist", file=sys.stderr)
+    try:
+        recs = [read_recording(f) for f in args.file]
+    except OSError as e:
+        print(f"error: cannot read {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
-    rec = read_recording(args.file)
-    if not rec.messages and not rec.channels:
-        print(f"error: {rec.describe()}", file=sys.stderr)
-        return 2
+    for r in recs:
+        if not r.messages and not r.channels:
+            print(f"error: {r.describe()}", file=sys.stderr)
+            return 2
+    rec = recs[0] if len(recs) == 1 else merge_recordings(recs)
     s = summarize(rec)
     if args.json:
         print(json.dumps(s, indent=1))
@@ -221,9 +332,17 @@ def run(args: argparse.Namespace) -> int:
     rc = 0
     if args.verify:
         ok, lines = verify(rec)
-        print("\n".join(lines))
-        print("verify: " + ("every recorded state matches the re-simulation" if ok else "MISMATCH"))
-        rc = 0 if ok else 1
+        damage, gaps = losses(recs, rec)
+        print("\n".join(lines + [f"DAMAGED {d}" for d in damage] + [f"MISSING {g}" for g in gaps]))
+        if not ok or damage:
+            print("verify: " + ("MISMATCH" if not ok else "DAMAGED"))
+            rc = 1
+        elif gaps:
+            print("verify: every recorded state matches, but the recording is not whole"
+                  + (" (accepted: --allow-partial)" if args.allow_partial else ""))
+            rc = 0 if args.allow_partial else 1
+        else:
+            print("verify: every recorded state matches the re-simulation, and nothing is missing")
     if args.png:
         print("drew " + ", ".join(draw(rec, args.png)))
     if args.foxglove:
@@ -232,6 +351,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
         except ImportError:
             print("error: --foxglove needs the foxglove-sdk package (pip install foxglove-sdk)", file=sys.stderr)
+            return 2
+    if args.live:
+        try:
+            rc = serve_live(rec, args) or rc
+        except (ValueError, SessionError) as e:
+            print(f"error: --live {e}", file=sys.stderr)
             return 2
     if args.publish:
         try:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import PAPER_TABLE6, format_table
+from .evaluate import format_table
 
 RESULTS = Path("docs/results")
 PAPER_EXP = "paper_experiment"

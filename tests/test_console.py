@@ -8,7 +8,6 @@ import sys
 import uuid
 from pathlib import Path
 
-import pytest
 
 from lunarfleet.cli import build_parser
 from lunarfleet.experiment import text_table

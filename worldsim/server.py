@@ -139,21 +139,30 @@ class WorldServer:
         self._emit(self.pubs[name], key, data)
         return data
 
+    def _from(self, key: str, data: bytes, kind: str, sender: str) -> wire.Msg | str:
+        """A message of `kind` that only `sender` may send, decoded and counted; else the reason it
+        was dropped (counted and logged)."""
+        try:
+            msg = wire.decode(data, kind)
+        except WireError as e:
+            self.counters.drop(key, e)
+            return e.reason
+        if msg.sender != sender:
+            reason = f"not_the_{sender}"
+            self.counters.drop(key, reason, f"{kind} from {msg.sender!r:.30}")
+            return reason
+        self.counters.recv[kind] += 1
+        return msg
+
     def _on_ack(self, sample: Any) -> None:
         self.on_ack(str(sample.key_expr), sample.payload.to_bytes())
 
     def on_ack(self, key: str, data: bytes) -> str:
         """The recorder has these world messages on disk: forget them. A (re)started recorder
         asks for everything not acknowledged (`resend`): re-sent to it alone, as backfill."""
-        try:
-            msg = wire.decode(data, "ack")
-        except WireError as e:
-            self.counters.drop(key, e)
-            return e.reason
-        if msg.sender != "recorder":
-            self.counters.drop(key, "not_the_recorder", f"ack from {msg.sender!r:.30}")
-            return "not_the_recorder"
-        self.counters.recv["ack"] += 1
+        msg = self._from(key, data, "ack", "recorder")
+        if isinstance(msg, str):
+            return msg
         with self._seq_lock:
             for seq in msg.body["seqs"]:
                 self._unacked.pop(seq, None)
@@ -208,15 +217,9 @@ class WorldServer:
     def on_control(self, key: str, data: bytes) -> str:
         """A control message: `sync` answered at once (from Zenoh's thread), the rest queued
         for the main loop."""
-        try:
-            msg = wire.decode(data, "control")
-        except WireError as e:
-            self.counters.drop(key, e)
-            return e.reason
-        if msg.sender != "coordinator":
-            self.counters.drop(key, "not_the_coordinator", f"control from {msg.sender!r:.30}")
-            return "not_the_coordinator"
-        self.counters.recv["control"] += 1
+        msg = self._from(key, data, "control", "coordinator")
+        if isinstance(msg, str):
+            return msg
         if msg.body["op"] == "sync":
             self._answer_sync()
             return "sync"

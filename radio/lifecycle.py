@@ -23,8 +23,18 @@ class Shutdown(Exception):
 
 
 def install_shutdown_handlers() -> None:
-    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too."""
+    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too — once.
+
+    A second signal must not interrupt the cleanup the first one started: a launcher killed
+    with SIGKILL sends PR_SET_PDEATHSIG once per exiting thread (the kernel re-parents a child
+    to the next live thread and signals it again), so a child can get a burst of SIGTERMs."""
+    fired: list[int] = []
+
     def handler(signum, _frame):
+        if fired:
+            log.info("%s ignored: already shutting down", signal.Signals(signum).name)
+            return
+        fired.append(signum)
         raise Shutdown(signal.Signals(signum).name)
 
     signal.signal(signal.SIGINT, handler)

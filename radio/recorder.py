@@ -224,12 +224,15 @@ class Recorder:
     def run(self, drain_s: float) -> None:
         """Record until SIGINT / SIGTERM, or until drain_s after the coordinator's `exit`.
 
-        A signal interrupts only the wait for a sample, never a write, so the writer's
-        state is whole when the file is finalised.
+        A signal interrupts only the wait for a sample, never a write nor the finalising of
+        the file (a second signal is ignored: see `install_shutdown_handlers`), so the
+        writer's state is whole when the file is finalised.
         """
         stop, waiting = [False], [False]
 
         def on_signal(signum, _frame):
+            if stop[0]:
+                return
             stop[0] = True
             if waiting[0]:
                 raise Shutdown(signal.Signals(signum).name)
@@ -239,8 +242,10 @@ class Recorder:
         deadline = None
         while not stop[0] and (deadline is None or time.monotonic() < deadline):
             waiting[0] = True
-            sample = self.sub.recv() if deadline is None else self.sub.try_recv()
-            waiting[0] = False
+            try:
+                sample = self.sub.recv() if deadline is None else self.sub.try_recv()
+            finally:
+                waiting[0] = False
             if sample is None:
                 time.sleep(0.005)
                 continue

@@ -82,22 +82,38 @@ def test_fleet_equals_in_process(tmp_path, kind):
     assert not processes_with(f"lunar/{run}")
 
 
-@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "Ctrl-C", "SIGKILL"])
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "Ctrl-C", "SIGKILL", "SIGKILL+burst"])
 def test_stopping_the_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, how):
     """SIGINT / SIGTERM to the launcher; Ctrl-C in a terminal (SIGINT to the whole process
-    group); SIGKILL of the launcher itself (the children get SIGTERM from PR_SET_PDEATHSIG)."""
-    run, mcap = fresh_run(), tmp_path / "r.mcap"
-    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(mcap), start_new_session=True)
+    group); SIGKILL of the launcher itself (the children get SIGTERM from PR_SET_PDEATHSIG).
+    The kernel sends that signal again each time a child is re-parented to another of the dying
+    launcher's threads, so "+burst" keeps signalling every child until it is gone: a second
+    SIGTERM must not cut the cleanup the first one started (it once left the MCAP unfinished)."""
+    run, mcap, logs = fresh_run(), tmp_path / "r.mcap", tmp_path / "logs"
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(mcap),
+                      "--logs", str(logs), start_new_session=True)
     wait_for(lambda: mcap.exists() and len(read_recording(mcap).messages) > 50, 60, "the fleet to run")
+    children = [pid for pid, _ in processes_with(f"lunar/{run}")]
     if how == "Ctrl-C":
         os.killpg(proc.pid, signal.SIGINT)
     else:
-        proc.send_signal(getattr(signal, how))
+        proc.send_signal(getattr(signal, how.split("+")[0]))
+    if how.endswith("+burst"):
+        deadline = time.monotonic() + 15
+        while children and time.monotonic() < deadline:
+            for pid in list(children):
+                try:
+                    os.kill(pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    children.remove(pid)
+            time.sleep(0.002)
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == (-9 if how == "SIGKILL" else 130), out
+    assert proc.returncode == (-9 if how.startswith("SIGKILL") else 130), out
     wait_for(lambda: not processes_with(f"lunar/{run}"), 15, "every child to exit")
     rec = read_recording(mcap)
     assert rec.complete and len(rec.messages) > 50, rec.describe()
+    for log in sorted(logs.glob("*.log")):
+        assert "Traceback" not in log.read_text(errors="replace"), f"{log.name}:\n{log.read_text()[-2000:]}"
 
 
 def _garbage(keys: wire.Keys, n_rovers: int, valid_too: bool):

@@ -52,3 +52,21 @@ def test_an_error_outside_the_listed_ones_is_not_swallowed() -> None:
         run_process("world", 0, _work(closed, OSError("disk full")))
     assert closed == ["sink", "node"]
     assert run_process("recorder", 0, _work([], OSError("disk full")), errors=(OSError,)) == 2
+
+
+def test_a_second_signal_does_not_cut_the_cleanup_the_first_started() -> None:
+    """A burst of SIGTERMs (PR_SET_PDEATHSIG repeats as a killed launcher's threads exit) is one Shutdown."""
+    import os
+
+    closed: list[str] = []
+
+    def work(closing: ExitStack) -> None:
+        def close_sink() -> None:
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs here, inside the cleanup
+            closed.append("sink")
+        closing.callback(closed.append, "node")
+        closing.callback(close_sink)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    assert run_process("recorder", 0, work) == 0
+    assert closed == ["sink", "node"]

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from policies.base import Policy
+from policies.base import Policy, action_values
 from policies.registry import known_policies, load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_float, positive_int
@@ -157,6 +157,7 @@ class Coordinator:
         self.map_sub = node.subscriber(k.map) if policy.needs_full_map else None
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
+        self.values_pub = node.publisher(k.values)
         self.resender = Resender(self.counters, "cmd", *rto_s)
         # the control plane's requests (episode, ready) are re-sent until the world's answer shows them; it is
         # never impaired, so its timeout is a patient one (a re-send is only a counted duplicate, though)
@@ -369,7 +370,19 @@ class Coordinator:
         self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
         self.resender.hold(rover_role(turn) in self.down)  # its rover away: re-send when it is back
         st.last_cmd = (st.did, turn, data)
+        self._send_values(st, turn, action)
         st.did, st.need, st.got = st.did + 1, set(), set()
+
+    def _send_values(self, st: "DecisionState", turn: int, action: int) -> None:
+        """The policy's value per action behind this decision, after its command (off the decision
+        path, never re-sent: it is for the live view and the recording, not for the fleet)."""
+        found = action_values(self.policy)
+        if found is None or len(found[1]) != wire.N_ACTIONS or not np.isfinite(found[1]).all():
+            return
+        body = {"episode": st.episode, "rover": turn, "action": action, "meaning": found[0],
+                "values": [float(v) for v in found[1]]}
+        self.values_pub.put(wire.encode("values", st.did, body, ROLE))
+        self.counters.sent[self.keys.values] += 1
 
     def finish(self, roles: list[str], timeout: float) -> dict[str, Any]:
         """Every process's counters, asked for now and taken only from now: a stats message is

@@ -3,7 +3,7 @@
 A recording made now carries these channels already, beside the wire's; this export rebuilds
 them from the wire messages (`radio.foxglove_channels`, the same conversion the recorder and the
 live viewer use), for older recordings and for a small file to share: /map, /scene, /decision,
-/response, /events.
+/values, /response, /events.
 """
 from __future__ import annotations
 

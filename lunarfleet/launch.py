@@ -394,10 +394,10 @@ def check_writable(flag: str, path: Path | None) -> None:
         raise ValueError(f"{flag} {path}: {'is a folder' if path.is_dir() else 'its folder is not writable'}")
 
 
-def check_certs(certs: Path, n_rovers: int, topology: str) -> None:
+def check_certs(certs: Path, n_rovers: int, topology: str, live: bool = False) -> None:
     """Every certificate the fleet's processes will present is in CERTS_DIR; ValueError naming the first missing."""
     roles = ["world", "coordinator", "recorder"] + (["router"] if topology == "router" else []) + \
-        [f"rover-{i}" for i in range(n_rovers)]
+        (["viewer"] if live else []) + [f"rover-{i}" for i in range(n_rovers)]
     for name in ["ca.pem"] + [f"{r}.{ext}" for r in roles for ext in ("pem", "key")]:
         if not (certs / name).is_file():
             raise ValueError(f"--secure {certs}: no {name} (make them with lunarfleet certs {certs} --rovers {n_rovers})")
@@ -423,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
         if args.policy is None:
             args.policy = default_policy(args.preset, cfg)
         if args.secure:
-            check_certs(args.secure, cfg.n_rovers, args.topology)
+            check_certs(args.secure, cfg.n_rovers, args.topology, bool(args.live))
         if args.run is not None:
             Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
         for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):

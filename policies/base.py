@@ -32,3 +32,17 @@ class Policy(Protocol):
 
     def act(self, obs: np.ndarray) -> int:
         """The action (0..6) of the rover whose turn it is in `obs`."""
+
+
+# Optional, for policies that rank actions by numbers (the live view shows them, SPEC-free):
+#   last_values: np.ndarray | None   one number per action behind the last `act`, None before the first
+#   values_meaning: str              what they are: "q" (expected return) or "logit" (radio.wire.VALUE_MEANINGS)
+# Read with `action_values(policy)`; planners have none.
+
+
+def action_values(policy: object) -> tuple[str, np.ndarray] | None:
+    """(meaning, one value per action) behind the policy's last action, where it has them."""
+    values = getattr(policy, "last_values", None)
+    if values is None:
+        return None
+    return getattr(policy, "values_meaning", "q"), values

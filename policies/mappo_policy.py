@@ -42,6 +42,8 @@ class MappoPolicy:
     """The actor MLP (Linear-Tanh ... Linear) of a MAPPO checkpoint, greedy."""
 
     needs_full_map = False
+    values_meaning = "logit"  # last_values: policies.base.action_values
+    last_values: np.ndarray | None = None
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
@@ -71,6 +73,7 @@ class MappoPolicy:
             x = x @ w + b
             if k < len(self.layers) - 1:
                 x = np.tanh(x)
-        a = int(np.argmax(x[0]))
+        self.last_values = x[0]
+        a = int(np.argmax(self.last_values))
         self.tracker.record_actions(o, np.array([a]))
         return a

@@ -49,6 +49,8 @@ def _expected_q(logits: np.ndarray, support: np.ndarray) -> np.ndarray:
 
 class RainbowPolicy:
     needs_full_map = False
+    values_meaning = "q"  # last_values: policies.base.action_values
+    last_values: np.ndarray | None = None
 
     def __init__(self, path: Path | str, stall_limit: int | None = STALL_LIMIT):
         self.path = Path(path)
@@ -128,7 +130,8 @@ class RainbowPolicy:
     def act(self, obs: np.ndarray) -> int:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)
         feats = self.tracker.features(o) if self.tracker is not None else o
-        a = int(np.argmax(self.q_values(feats)[0]))
+        self.last_values = self.q_values(feats)[0]
+        a = int(np.argmax(self.last_values))
         if self.slots and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
             from .belief_greedy import greedy_actions
             hint = int(greedy_actions(feats, self.slots)[0])

@@ -7,7 +7,7 @@ put only what a rover sends, on its own keys (`…/rover/i/obs|act`, `…/alive/
 command, the control plane, the world's announcements, liveliness). Everything else falls to
 `default_permission: deny`: there is no blanket allow for a deny to override, so adding a
 role or a key means adding an allow here. The coordinator, the world and the recorder are
-bound to their own keys alike (`ROLE_PUTS`).
+bound to their own keys alike (`ROLE_PUTS`); the live viewer may only listen.
 
 The shipped `acl_peer.json5` / `acl_router.json5` carry the transport (mutual TLS) and the
 ACL for the roles without rovers; `with_fleet_acl` fills in the ACL for N rovers, which is
@@ -24,10 +24,11 @@ import json5
 
 # the key expressions each fixed role may put on (ingress), for any run name; "{i}" is a rover id
 ROLE_PUTS: dict[str, tuple[str, ...]] = {
-    "coordinator": ("lunar/**/rover/*/cmd", "lunar/**/coord/control", "lunar/**/alive/coordinator",
+    "coordinator": ("lunar/**/rover/*/cmd", "lunar/**/coord/control", "lunar/**/coord/values", "lunar/**/alive/coordinator",
                     "lunar/**/stats/coordinator"),
     "world": ("lunar/**/rover/*/vision", "lunar/**/world/*", "lunar/**/alive/world", "lunar/**/stats/world"),
     "recorder": ("lunar/**/recorder/*", "lunar/**/alive/recorder", "lunar/**/stats/recorder"),
+    "viewer": (),  # the live view (radio.viewer) only listens: it declares subscribers and puts nothing
 }
 ROVER_PUTS = ("lunar/**/rover/{i}/obs", "lunar/**/rover/{i}/act", "lunar/**/alive/rover/{i}", "lunar/**/stats/rover/{i}")
 # what a rover's session is sent (egress, checked against the receiver's subject): nothing of another rover
@@ -57,6 +58,8 @@ def fleet_acl(n_rovers: int) -> dict[str, Any]:
     policies = [{"id": "members", "rules": ["declare"], "subjects": roles + rovers},
                 {"id": "deliver-to-roles", "rules": ["deliver"], "subjects": roles}]
     for role, keys in ROLE_PUTS.items():
+        if not keys:
+            continue
         rules.append(_rule(f"put-{role}", PUT_MESSAGES, ["ingress"], keys))
         policies.append({"id": f"{role}-puts", "rules": [f"put-{role}"], "subjects": [role]})
     for i, cn in enumerate(rovers):

@@ -8,6 +8,7 @@ Pure wire: it reads only what `radio.wire` decodes, so the recorder needs nothin
     /map       foxglove.Grid         the terrain (0 free, 1 small, 2 large obstacle), one per episode
     /scene     foxglove.SceneUpdate  mines, blender, zone; each rover's position, trail and vision window
     /decision  JSON                  the decision: whose turn, the action, the blender guard, policy time
+    /values    JSON                  the policy's value per action behind it (Q or logits), where it has them
     /response  JSON                  response time and its parts, per applied decision
     /events    foxglove.Log          episodes, decisions, and link events: repeats (re-sends or copies),
                                      the hop a re-send says was lost, processes gone, counters on finish
@@ -55,11 +56,25 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     Topic("/decision", _json_schema("lunarfleet.Decision", {
         "episode": "integer", "decision": "integer", "rover": "integer", "action": "string", "action_id": "integer",
         "guard": "boolean", "policy_us": "integer"}), "json"),
+    Topic("/values", _json_schema("lunarfleet.ActionValues", {
+        "episode": "integer", "decision": "integer", "rover": "integer", "action": "string", "meaning": "string",
+        "best": "string", "margin": "number", "values": "object"}), "json"),
     Topic("/response", _json_schema("lunarfleet.Response", {
         "episode": "integer", "decision": "integer", **{p: "integer" for p in _RESPONSE_PARTS},
         "transport_us": "integer"}), "json"),
     Topic("/events", fm.Log.get_schema(), "protobuf"),
 )}
+
+
+def action_values(b: dict[str, Any], did: int) -> dict[str, Any]:
+    """A `values` message as the view shows it: per action by name, the policy's favourite and its
+    lead over the runner-up (a small margin: a near tie), and the action commanded (the blender
+    guard or a stall breaker may have overruled the favourite)."""
+    ranked = sorted(range(wire.N_ACTIONS), key=lambda a: -b["values"][a])
+    return {"episode": b["episode"], "decision": did, "rover": b["rover"], "action": wire.ACTION_NAMES[b["action"]],
+            "meaning": b["meaning"], "best": wire.ACTION_NAMES[ranked[0]],
+            "margin": b["values"][ranked[0]] - b["values"][ranked[1]],
+            "values": dict(zip(wire.ACTION_NAMES, b["values"]))}
 
 
 def _stamp(ns: int) -> fm.Timestamp:
@@ -135,6 +150,8 @@ class FoxgloveView:
                 f"{k} {v}" for k, v in m.items()))]
         if kind == "stats":
             return self._on_stats(b, log_time)
+        if kind == "values":
+            return [("/values", json.dumps(action_values(b, did)).encode())]
         if kind == "liveliness" and not b["alive"]:
             role = self.keys.role_of_alive(b["key"]) or b["key"]
             return [self._log(log_time, "link", f"{role} is gone (liveliness lost)", fm.LogLevel.Warning)]

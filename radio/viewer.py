@@ -4,7 +4,7 @@
 Its own process with its own Zenoh session, subscribed to the run's keys (`radio.wire`) like the
 recorder, and invisible to the fleet: it declares no liveliness token, sends nothing on the
 radio, and runs at a lower CPU priority: no fleet process ever waits for it. What it serves
-is `radio.foxglove_channels` (/map, /scene, /decision, /response, /events), scenes at most
+is `radio.foxglove_channels` (/map, /scene, /decision, /values, /response, /events), scenes at most
 --scene-hz a second (a screen's pace, not the fleet's 500 decisions/s); a client that reads
 too slowly loses the oldest frames (the server's per-client backlog, --backlog), never the
 fleet's time. A client that subscribes to /map late gets the running episode's grid and last

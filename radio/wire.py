@@ -22,6 +22,8 @@ Key expressions, under one per-run prefix P (default ``lunar/<run>``)::
     P/world/backfill     world -> recorder: a message the recorder has not acknowledged, re-sent to a restarted one
     P/recorder/ack       recorder -> world: the world messages it has written to disk (by sequence number)
     P/coord/control      coordinator: sync / episode / ready (policy reset, go) / finish / exit
+    P/coord/values       coordinator: the policy's value per action behind decision d (policies that have them),
+                         sent after the command, off the decision path, for the live view and the recording
     P/stats/<role>       every process: its counters, on finish
     P/alive/<role>       liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
 """
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import re
 import threading
 import time
@@ -50,6 +53,7 @@ ACTION_NAMES = ("up", "down", "left", "right", "wait", "collect", "mix")
 EVENT_NAMES = ("moved", "moved_small", "blocked", "crash", "waited", "collected", "invalid", "mixed")
 DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
 CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
+VALUE_MEANINGS = ("q", "logit")  # a `values` message's numbers: expected returns (DQN) or an actor's logits
 # drop reasons that only a message that lies can earn (a well-formed envelope naming the wrong sender,
 # rover or an id no run can reach): any of them makes `launch` fail, loudly
 FORGED_REASONS = frozenset({"rover_mismatch", "not_the_coordinator", "not_the_world", "not_the_recorder",
@@ -152,6 +156,10 @@ class Keys:
     def control(self) -> str:
         return f"{self.prefix}/coord/control"
 
+    @property
+    def values(self) -> str:
+        return f"{self.prefix}/coord/values"
+
     def stats(self, role: str) -> str:
         return f"{self.prefix}/stats/{role}"
 
@@ -204,6 +212,8 @@ class Keys:
             return "ack"
         if rest == ["coord", "control"]:
             return "control"
+        if rest == ["coord", "values"]:
+            return "values"
         if rest[0] == "stats" and len(rest) >= 2:
             return "stats"
         if rest[0] == "alive" and len(rest) >= 2:
@@ -254,7 +264,7 @@ class Limits:
 class F:
     """One body field: its type, and bounds (ints or a Limits attribute name; hi is exclusive)."""
 
-    type: str  # int | float | bool | str | bytes | map | cell | cells | ints | bools
+    type: str  # int | float | bool | str | bytes | map | cell | cells | ints | bools | floats
     lo: int | None = None
     hi: int | str | None = None
     size: int | str | None = None  # length of bytes / list fields
@@ -301,6 +311,9 @@ SCHEMAS: dict[str, dict[str, F]] = {
              "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
              "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
     "control": {"op": F("str"), "episode": _COUNT, "seed": _COUNT},
+    "values": {"episode": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS, doc="the action commanded"),
+               "meaning": F("str", doc="what the values are: 'q' (expected return) or 'logit'"),
+               "values": F("floats", size=N_ACTIONS, doc="finite, per action in ACTION_NAMES order")},
     "stats": {"role": F("str"), "counters": F("map"),
               "nonce": F("int", 0, None, doc="the `finish` request's nonce (its seed field), echoed")},
     "backfill": {"key": F("str"), "seq": F("int", 1, None, doc="the world's sequence number of the message"),
@@ -357,6 +370,12 @@ def _compile_field(name: str, f: F, limits: Limits) -> Check:
                 raise WireError("bad_type", f"{name} must be {t}, got {type(x).__name__}")
     elif t == "cell":
         inner = _cell_check(name, limits)
+    elif t == "floats":
+        def inner(x: Any) -> None:
+            if type(x) is not list or any(type(e) is not float and type(e) is not int for e in x):
+                raise WireError("bad_type", f"{name} must be a list of numbers, got {x!r:.60}")
+            if not all(math.isfinite(e) for e in x):
+                raise WireError("out_of_range", f"{name} holds a NaN or an infinity")
     else:  # cells, ints, bools: lists
         elem = (_cell_check(f"{name}[]", limits) if t == "cells" else
                 _int_check(f"{name}[]", f.lo, _bound(f.hi, limits), "unknown_rover" if f.hi == "n_rovers" else "out_of_range")
@@ -400,6 +419,8 @@ def _validator(kind: str, limits: Limits) -> Check:
             raise WireError("bad_size", f"grid has {len(body['grid'])} cells, expected height*width")
         if kind == "control" and body["op"] not in CONTROL_OPS:
             raise WireError("out_of_range", f"op={body['op']!r:.30} not in {CONTROL_OPS}")
+        if kind == "values" and body["meaning"] not in VALUE_MEANINGS:
+            raise WireError("out_of_range", f"meaning={body['meaning']!r:.30} not in {VALUE_MEANINGS}")
     return check
 
 
@@ -486,6 +507,7 @@ def json_schema(kind: str) -> dict[str, Any]:
     json_types["cells"] = {"type": "array", "items": json_types["cell"]}
     json_types["ints"] = {"type": "array", "items": {"type": "integer"}}
     json_types["bools"] = {"type": "array", "items": {"type": "boolean"}}
+    json_types["floats"] = {"type": "array", "items": {"type": "number"}}
     props = {}
     for name, f in SCHEMAS[kind].items():
         p = dict(json_types[f.type])

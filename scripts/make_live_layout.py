@@ -19,7 +19,7 @@ OUT = ROOT / "docs" / "live_layout.json"
 
 
 def layout() -> fl.Layout:
-    assert {"/map", "/scene", "/decision", "/response", "/events"} == set(TOPICS)
+    assert {"/map", "/scene", "/decision", "/values", "/response", "/events"} == set(TOPICS)
     scene = fl.ThreeDeePanel(title="map, rovers, trails, vision windows", config=fl.ThreeDeeConfig(
         fixed_frame=FRAME, follow_mode="follow-none",
         camera_state=fl.ThreeDeeCameraState(distance=30.0, perspective=False, phi=0.0, target=(10.0, 10.0, 0.0)),
@@ -30,9 +30,12 @@ def layout() -> fl.Layout:
         fl.PlotSeries(value=f"/response.{part}") for part in ("response_us", "transport_us", "policy_us", "rover_us")],
         show_legend=True))
     decision = fl.RawMessagesPanel(title="the decision", config=fl.RawMessagesConfig(topic_path="/decision"))
+    values = fl.RawMessagesPanel(title="the policy's value per action (Q or logits)",
+                                 config=fl.RawMessagesConfig(topic_path="/values"))
     log = fl.LogPanel(title="episodes, decisions, link events", config=fl.LogConfig(topic_to_render="/events"))
     right = fl.SplitContainer(direction="column", items=[
-        fl.SplitItem(proportion=1, content=decision), fl.SplitItem(proportion=1, content=plot),
+        fl.SplitItem(proportion=1, content=decision), fl.SplitItem(proportion=1, content=values),
+        fl.SplitItem(proportion=1, content=plot),
         fl.SplitItem(proportion=1, content=log)])
     return fl.Layout(content=fl.SplitContainer(direction="row", items=[
         fl.SplitItem(proportion=3, content=scene), fl.SplitItem(proportion=2, content=right)]))

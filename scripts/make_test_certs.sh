@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Test certificates for a Lunar Fleet over Zenoh TLS (docs/security.md): a private CA and one
-# key + certificate per role, CN = the role (coordinator, world, recorder, router, rover-<i>),
+# key + certificate per role, CN = the role (coordinator, world, recorder, router, viewer, rover-<i>),
 # each usable as a TLS server and client (mTLS), with subjectAltName DNS:localhost, IP:127.0.0.1
 # and every name in $LUNAR_CERT_SANS (e.g. LUNAR_CERT_SANS="DNS:router.lan,IP:10.0.0.5").
 #
@@ -46,7 +46,7 @@ extendedKeyUsage=serverAuth,clientAuth
 subjectAltName=$sans
 EXT
 
-roles="coordinator world recorder router"
+roles="coordinator world recorder router viewer"
 for ((i = 0; i < n_rovers; i++)); do roles="$roles rover-$i"; done
 for role in $roles; do
   if [ -s "$dir/$role.pem" ] && [ -s "$dir/$role.key" ]; then

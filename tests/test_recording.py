@@ -11,10 +11,12 @@ import time
 import uuid
 
 import mcap.reader
+import numpy as np
 import pytest
 import zenoh
 from mcap.writer import Writer
 
+from coordinator.coordinator import resolve_policy
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
 from tests.foxglove_client import proto_class
 from radio import wire
@@ -152,7 +154,8 @@ def test_replay_publish_reaches_a_subscriber(recording):
 
 
 FOXGLOVE_SCHEMAS = {"/map": "foxglove.Grid", "/scene": "foxglove.SceneUpdate", "/events": "foxglove.Log",
-                    "/decision": "lunarfleet.Decision", "/response": "lunarfleet.Response"}
+                    "/decision": "lunarfleet.Decision", "/response": "lunarfleet.Response",
+                    "/values": "lunarfleet.ActionValues"}
 
 
 def foxglove_channels(path) -> tuple[dict[str, str], dict[str, list]]:
@@ -187,6 +190,43 @@ def test_recording_opens_in_foxglove_as_it_is(recording):
         p = rovers[f"rover/{i}"].cubes[0].pose.position
         assert (p.x, p.y) == (col + 0.5, row + 0.5)
     assert {e.id for e in scenes[0].entities} == {"site", "rover/0", "rover/1"}
+
+
+def test_the_policys_values_are_recorded_and_are_the_networks(recording):
+    """The default policy (Rainbow) has a Q per action: the coordinator sends them for every
+    decision (`coord/values`), the recording keeps them, and they are what the network computes
+    for that decision's observation, re-simulated here in process from the applied actions."""
+    path, summary = recording
+    rec = read_recording(path)
+    values = {msg.did: msg.body for _, msg in rec.by_kind("values")}
+    starts = {msg.body["episode"]: msg.body for _, msg in rec.by_kind("start")}
+    policy = resolve_policy(summary["policy"])
+    cfg = run_config(summary["preset"])
+    checked = 0
+    for ep in summary["episodes"]:
+        world, did0 = World.from_seed(cfg, ep["seed"]), starts[ep["episode"]]["did0"]
+        policy.reset(cfg, None, ep["seed"])
+        for k, applied in enumerate(ep["actions"]):
+            policy.act(world.observe())
+            v = values[did0 + k]
+            assert v["meaning"] == "q" and v["rover"] == world.turn and v["action"] == applied
+            assert np.allclose(v["values"], policy.last_values, rtol=1e-5, atol=1e-6), (did0 + k, v, policy.last_values)
+            world.step(applied)
+            checked += 1
+    assert checked == len(values) == summary["decisions"]
+    # ... and the Foxglove view names them by action, with the favourite and its lead
+    shown = foxglove_channels(path)[1]["/values"]
+    assert len(shown) == checked
+    first = values[shown[0]["decision"]]["values"]
+    assert shown[0]["values"] == dict(zip(wire.ACTION_NAMES, first))
+    assert shown[0]["best"] == wire.ACTION_NAMES[int(np.argmax(first))] and shown[0]["margin"] >= 0
+
+
+def test_a_planner_sends_no_values(tmp_path):
+    r = run_cli("launch", "--policy", "bfs", "--episodes", "1", "--record", str(tmp_path / "bfs.mcap"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    rec = read_recording(tmp_path / "bfs.mcap")
+    assert rec.by_kind("event") and not rec.by_kind("values")
 
 
 def test_foxglove_export(recording, tmp_path):

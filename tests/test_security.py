@@ -26,7 +26,7 @@ import json5
 import pytest
 import zenoh
 
-from tests.fleet_helpers import ROOT, free_port
+from tests.fleet_helpers import ROOT, free_port, run_cli
 from radio.acl import fleet_acl, with_fleet_acl, write_fleet_configs
 from radio.wire import Keys
 
@@ -279,14 +279,16 @@ def test_generated_acl_binds_each_role_and_rover_to_its_own_keys(n_rovers):
     def covered(exprs: list[str], key: str) -> bool:
         return any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in exprs)
 
-    assert {s["id"] for s in acl["subjects"]} == {"coordinator", "world", "recorder"} | {
+    assert {s["id"] for s in acl["subjects"]} == {"coordinator", "world", "recorder", "viewer"} | {
         f"rover-{i}" for i in range(n_rovers)}
     for prefix in ("lunar/default", "lunar/security/deep/run"):
         k = Keys(prefix)
-        owned = {"coordinator": [k.cmd(0), k.cmd(n_rovers - 1), k.control, k.alive("coordinator"), k.stats("coordinator")],
+        owned = {"coordinator": [k.cmd(0), k.cmd(n_rovers - 1), k.control, k.values, k.alive("coordinator"),
+                                 k.stats("coordinator")],
                  "world": [k.vision(0), k.vision(n_rovers - 1), k.start, k.map, k.event, k.result, k.sync, k.backfill,
                            k.alive("world"), k.stats("world")],
-                 "recorder": [k.recorder_ack, k.alive("recorder"), k.stats("recorder")]}
+                 "recorder": [k.recorder_ack, k.alive("recorder"), k.stats("recorder")],
+                 "viewer": []}  # it only listens
         for i in (0, n_rovers - 1):
             owned[f"rover-{i}"] = [k.obs(i), k.act(i), k.alive(f"rover/{i}"), k.stats(f"rover/{i}")]
         every = [key for keys in owned.values() for key in keys]
@@ -298,12 +300,13 @@ def test_generated_acl_binds_each_role_and_rover_to_its_own_keys(n_rovers):
             assert covered(gets(f"rover-{i}"), k.vision(i)) and covered(gets(f"rover-{i}"), k.cmd(i))
             assert not covered(gets(f"rover-{i}"), k.vision(other)) and not covered(gets(f"rover-{i}"), k.obs(other))
             assert covered(gets("recorder"), k.vision(other)) and covered(gets("world"), k.act(i))
+            assert covered(gets("viewer"), k.vision(other)) and covered(gets("viewer"), k.values)
 
 
 def test_cert_script_is_idempotent_and_names_the_roles(certs):
     """A second run keeps every file; each certificate's CN is its role, signed by the CA."""
     before = {p.name: p.read_bytes() for p in certs.iterdir()}
-    roles = ["coordinator", "world", "recorder", "router", "rover-0", "rover-1"]
+    roles = ["coordinator", "world", "recorder", "router", "viewer", "rover-0", "rover-1"]
     assert set(before) == {"ca.pem", "ca.key"} | {f"{r}.{ext}" for r in roles for ext in ("pem", "key")}
     make_certs(certs)
     assert {p.name: p.read_bytes() for p in certs.iterdir()} == before
@@ -332,3 +335,36 @@ def test_launch_secure_runs_a_whole_fleet_over_tls_and_acl(certs, topology, tmp_
     s = load_json(tmp_path / "s.json")
     ref = run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])
     assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["recording"]["ok"]
+
+
+def test_live_view_of_a_secure_fleet(certs, tmp_path):
+    """`launch --secure --live`: the viewer presents its own certificate and the ACL lets it listen
+    and nothing more; a Foxglove client sees the map, the scenes and the policy's values, and the
+    recording under the same ACL holds the coordinator's values (its `coord/values` is allowed)."""
+    import uuid
+
+    from radio.recorder import read_recording
+    from tests.fleet_helpers import load_json, lunarfleet
+    from tests.foxglove_client import Client
+
+    port = free_port()
+    proc = lunarfleet("launch", "--run", f"s{uuid.uuid4().hex[:10]}", "--episodes", "2", "--secure", str(certs),
+                      "--live", str(port), "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"))
+    client = Client(f"ws://127.0.0.1:{port}")
+    reader = client.read()
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, out
+    reader.join(timeout=30)
+    s = load_json(tmp_path / "s.json")
+    assert s["recording"]["ok"] and not s["problems"]
+    assert client.topic("/map") and client.topic("/scene")
+    assert len(client.topic("/values")) >= s["episodes"][-1]["metrics"]["decisions"]  # the last episode whole, at least
+    assert len(read_recording(tmp_path / "r.mcap").by_kind("values")) == s["decisions"]
+
+
+def test_secure_live_needs_the_viewers_certificate(certs, tmp_path):
+    partial = tmp_path / "old-certs"
+    shutil.copytree(certs, partial)
+    (partial / "viewer.pem").unlink()
+    r = run_cli("launch", "--secure", str(partial), "--live", "0", timeout=60)
+    assert r.returncode == 2 and "no viewer.pem" in r.stderr and "lunarfleet certs" in r.stderr, r.stderr

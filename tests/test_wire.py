@@ -117,3 +117,20 @@ def test_unreachable_endpoint_fails_at_start():
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "cannot open the Zenoh session" in r.stderr and endpoint in r.stderr
+
+
+@pytest.mark.parametrize("values, meaning, reason", [
+    ([0.5] * 6, "q", "bad_size"),
+    ([0.5] * 6 + ["x"], "q", "bad_type"),
+    ([0.5] * 6 + [float("nan")], "q", "out_of_range"),
+    ([0.5] * 6 + [float("inf")], "q", "out_of_range"),
+    ([0.5] * 7, "advantage", "out_of_range"),
+])
+def test_a_values_message_holds_one_finite_number_per_action(values, meaning, reason):
+    good = {"episode": 0, "rover": 1, "action": 2, "meaning": "q", "values": [0.5, -1, 2.5, 0.0, 1e3, -7.25, 3.0]}
+    assert wire.decode(wire.encode("values", 4, good, "coordinator"), "values", LIMITS).body == good
+    k = Keys("lunar/t1")
+    assert k.kind_of(k.values) == "values" and k.link_of(k.values) is None
+    with pytest.raises(WireError) as e:
+        wire.decode(wire.encode("values", 4, good | {"values": values, "meaning": meaning}, "coordinator"), "values", LIMITS)
+    assert e.value.reason == reason

@@ -38,7 +38,7 @@ class ApfDescentPolicy:
         self.cfg, self.rng, self.c = cfg, np.random.default_rng(seed), apf.APF_PAPER
 
     def act(self, obs: np.ndarray) -> int:
-        cfg, c = self.cfg, self.c
+        cfg = self.cfg
         d = decode(np.asarray(obs, dtype=np.float32), cfg)
         i, pos, carrying, blender = d["turn"], d["positions"], d["carrying"], d["blender"]
         in_zone = [_in_zone(p, blender, cfg.zone_radius) for p in pos]

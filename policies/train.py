@@ -124,13 +124,13 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     obs = vec.observe()
     feats = enc(obs)
     agent = Agent(cfg, feats.shape[1])
-    decisions, start_decisions = 0, 0
+    decisions = 0
     if resume is not None:
         ck = checkpoint.load(resume)
         agent.online.load_state_dict(ck["state_dict"])
         agent.target.load_state_dict(ck["target_state_dict"])
         agent.optim.load_state_dict(ck["optimizer"])
-        decisions = start_decisions = int(ck["train"]["decisions"])
+        decisions = int(ck["train"]["decisions"])
         agent.updates = int(ck["train"]["updates"])
     buf = PrioritizedReplay(cfg.buffer_size, feats.shape[1], cfg.per_alpha, cfg.per_eps, rng)
     nstep = NStepAccumulator(cfg.n_envs, cfg.n_step, cfg.gamma)

@@ -8,8 +8,6 @@ import os
 import signal
 import uuid
 
-import pytest
-
 from coordinator.coordinator import resolve_policy, run_in_process
 from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import load_json, lunarfleet, processes_with, run_cli, wait_for

@@ -87,7 +87,7 @@ def hub():
     conf = zenoh.Config()
     conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf) as s:
+    with zenoh.open(conf):
         yield port
 
 

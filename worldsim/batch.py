@@ -308,7 +308,7 @@ class BatchWorld:
                                      f"must be integers in [0, {N_ACTIONS}) "
                                      f"({', '.join(x.name.lower() for x in Action)})")
         a = a.astype(np.int64, copy=False)
-        cfg, n, p = self.cfg, self.cfg.n_rovers, self._p
+        cfg, n = self.cfg, self.cfg.n_rovers
         ar, i, map_cell = self._ar, self.turn.copy(), self._map_cell
         acting = self._ar_n + i  # flat (env, rover) index of the acting rover
         cells = self._cells_flat

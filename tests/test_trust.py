@@ -280,3 +280,66 @@ def test_generated_lies_from_a_rover_certificate_never_reach_the_world(secure_wo
     finally:
         stop.set()
         t.join(2)
+
+
+# ---- ... and against the coordinator's, a rover's and the recorder's sessions under the ACL -------
+VISION = {"rover": 0, "episode": 0, "t": 0, "turn": 0, "pos": [0, 0], "carrying": False, "mine": [0, 0],
+          "blender": [0, 0], "vision": bytes(5 * 9 * 9), "updated": [0], "done": 0}
+LIE_BODIES = {"cmd": CMD, "act": ACT, "vision": VISION, "obs": VISION,
+              "control": {"op": "exit", "episode": 0, "seed": 0},
+              "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
+              "ack": {"seqs": [1, 2, 3], "resend": True},
+              "values": {"episode": 0, "rover": 0, "action": 1, "meaning": "q", "values": [0.0] * 7}}
+
+
+@pytest.mark.parametrize("role", ["coordinator", "rover-0", "recorder"])
+def test_generated_lies_from_a_rover_certificate_never_reach_any_role(fleet_certs, role):
+    """The receiving role's session on the generated ACL (its own certificate), subscribed to every
+    key of the run; a rogue with rover 1's certificate puts hypothesis-drawn, well-formed lies on
+    every key that is not rover 1's own (commands, visions, reports and acts of rover 0, the
+    control plane, values, every role's stats, the recorder's acks, the world's announcements),
+    each followed by a sentinel on rover 1's own report key. When the sentinel is in, the lie
+    would be too: none ever arrives, while rover 1's own puts do."""
+    keys, port = wire.Keys("lunar/trustfuzz2"), free_port()
+    acl = str(fleet_certs / "acl" / "acl_peer.json5")
+    victim = zenoh.open(config(acl, fleet_certs, role, listen=[f"tls/127.0.0.1:{port}"]))
+    rogue = zenoh.open(config(acl, fleet_certs, "rover-1", connect=[f"tls/127.0.0.1:{port}"], acl=False))
+    got = victim.declare_subscriber(keys.everything)
+    lie_keys = [(keys.cmd(0), "cmd"), (keys.vision(0), "vision"), (keys.obs(0), "obs"), (keys.act(0), "act"),
+                (keys.cmd(1), "cmd"), (keys.vision(1), "vision"), (keys.control, "control"), (keys.values, "values"),
+                (keys.stats("world"), "stats"), (keys.stats("coordinator"), "stats"), (keys.stats("rover/0"), "stats"),
+                (keys.recorder_ack, "ack"), (keys.event, "control"), (keys.result, "control"),
+                (keys.backfill, "control"), (keys.start, "control")]
+    senders = st.sampled_from(["rover/0", "rover/1", "coordinator", "world", "recorder"])
+    sentinel = [0]
+
+    def own_report_arrives() -> None:
+        mark = b"sentinel %d" % sentinel[0]
+        deadline = time.monotonic() + 20
+        while True:  # re-put until it is in: the first puts may precede the rogue's link being up
+            rogue.put(keys.obs(1), mark)
+            sample = got.try_recv()
+            while sample is not None:
+                data = sample.payload.to_bytes()
+                if data == mark:
+                    return
+                assert data.startswith(b"sentinel"), f"{role} received a lie on {sample.key_expr}: {data[:60]!r}"
+                sample = got.try_recv()
+            assert time.monotonic() < deadline, f"{role} never received rover 1's own report"
+            time.sleep(0.01)
+
+    @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(lie=st.sampled_from(lie_keys), sender=senders, did=st.sampled_from([-1, 0, 1, 5, FAR]))
+    def check(lie, sender, did):
+        key, kind = lie
+        rogue.put(key, wire.encode(kind, did, LIE_BODIES[kind], sender))
+        sentinel[0] += 1
+        own_report_arrives()
+
+    try:
+        own_report_arrives()  # the link is up
+        check()
+        assert sentinel[0] > 20
+    finally:
+        rogue.close()
+        victim.close()

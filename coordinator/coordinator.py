@@ -29,7 +29,7 @@ import zenoh
 from policies.base import Policy, action_values
 from policies.registry import known_policies, load_policy
 from radio import wire
-from radio.cli_types import non_negative_int, positive_float, positive_int
+from radio.cli_types import non_negative_int, positive_int, positive_s
 from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, SessionError, add_zenoh_args, receive
@@ -503,7 +503,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
-    p.add_argument("--rejoin-timeout", type=positive_float, default=60.0,
+    p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
     add_rto_args(p, "a command")
     add_run_args(p)

@@ -35,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policies.registry import default_policy, known_policies
-from radio.cli_types import non_negative_int, positive_float, positive_int
+from radio.cli_types import non_negative_int, positive_float, positive_int, positive_s
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand
 from worldsim.config import preset
@@ -338,8 +338,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parallel", type=positive_int, default=4, help="fleets side by side per point")
     p.add_argument("--shard-episodes", type=positive_int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=non_negative_int, default=0, help="the links' seed (the same at every point)")
-    p.add_argument("--hold-s", type=positive_float, help="rovers' safe-stop timeout (default: the rover's)")
-    p.add_argument("--timeout", type=positive_float, default=3600.0, help="per fleet")
+    p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's)")
+    p.add_argument("--timeout", type=positive_s, default=3600.0, help="per fleet")
     p.add_argument("--launch-arg", action="append", default=[], metavar="ARG", help="extra argument for launch")
     p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
     p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")

@@ -43,7 +43,7 @@ from tqdm import tqdm
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
-from radio.cli_types import non_negative_float, non_negative_int, port, positive_float, positive_int, probability
+from radio.cli_types import non_negative_int, non_negative_s, non_negative_us, port, positive_int, positive_ms, positive_s, probability
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
@@ -265,17 +265,17 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
                                              "removed after a clean run)")
-    p.add_argument("--timeout", type=positive_float, default=3600.0, help="abort the run after this many seconds")
-    p.add_argument("--start-timeout", type=positive_float, help="seconds the processes wait for each other (default 30 + N/2)")
-    p.add_argument("--grace-s", type=non_negative_float, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
+    p.add_argument("--timeout", type=positive_s, default=3600.0, help="abort the run after this many seconds")
+    p.add_argument("--start-timeout", type=positive_s, help="seconds the processes wait for each other (default 30 + N/2)")
+    p.add_argument("--grace-s", type=non_negative_s, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
     p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every child (e.g. --child-arg=-v)")
     p.add_argument("--restart-on-crash", action="store_true",
                    help="start a child that dies (any signal or error) again; it resynchronises from the world")
-    p.add_argument("--rejoin-timeout", type=positive_float, default=60.0,
+    p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds the coordinator waits for a vanished rover before stopping the run")
-    p.add_argument("--hold-s", type=positive_float, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
-    p.add_argument("--rto-ms", type=positive_float, help="first retransmission timeout of the world and the coordinator "
+    p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
+    p.add_argument("--rto-ms", type=positive_ms, help="first retransmission timeout of the world and the coordinator "
                                               "(default 200; then adaptive, RFC 6298)")
     g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
                              "--link narrows it; durations take us/ms/s (bare numbers are ms)")
@@ -296,7 +296,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
     g.add_argument("--impair-seed", type=non_negative_int, help="seed of the links' random fates (default: the file's, or 0)")
-    p.add_argument("--spin-us", type=non_negative_float, default=0.0, metavar="US",
+    p.add_argument("--spin-us", type=non_negative_us, default=0.0, metavar="US",
                    help="every process polls its next decision-loop message for up to US microseconds before sleeping: "
                         "lower response time for CPU (2-core VM: response p50 -25%% at 1000, benchmarks/bench_fleet.py; "
                         "default 0)")

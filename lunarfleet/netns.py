@@ -32,8 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from radio.cli_types import non_negative_int, positive_float, positive_int, probability
-from radio.impairment import ImpairmentError, parse_duration
+from radio.cli_types import non_negative_int, non_negative_ms, positive_int, positive_s, probability
 from radio.lifecycle import add_subcommand, main_of
 from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
@@ -354,14 +353,6 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # the command
 
-def duration_ms(text: str) -> float:
-    """A duration as launch spells it (20ms, 1.5s, 300us; a bare number is ms), in ms."""
-    try:
-        return parse_duration(text) * 1e3
-    except ImpairmentError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
 def _parse_link(spec: str) -> tuple[str, dict[str, float]]:
     """NAME:delay=20ms,jitter=5ms,loss=0.1 -> (NAME, {delay_ms: 20, jitter_ms: 5, loss: 0.1})."""
     name, sep, rest = spec.partition(":")
@@ -371,7 +362,7 @@ def _parse_link(spec: str) -> tuple[str, dict[str, float]]:
     for kv in rest.split(","):
         k, _, v = kv.partition("=")
         if k in ("delay", "jitter"):
-            vals[f"{k}_ms"] = duration_ms(v)
+            vals[f"{k}_ms"] = non_negative_ms(v)
         elif k == "loss":
             vals[k] = probability(v)
         else:
@@ -395,9 +386,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     r.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
     r.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     r.add_argument("--transport", choices=("tcp", "udp", "quic"), default="tcp", help="Zenoh link protocol")
-    r.add_argument("--delay", type=duration_ms, default=0.0, metavar="DURATION",
+    r.add_argument("--delay", type=non_negative_ms, default=0.0, metavar="DURATION",
                    help="egress delay of each link (one way, per hop), e.g. 20ms (default: 0)")
-    r.add_argument("--jitter", type=duration_ms, default=0.0, metavar="DURATION",
+    r.add_argument("--jitter", type=non_negative_ms, default=0.0, metavar="DURATION",
                    help="egress delay jitter (normal, seeded; order kept), e.g. 5ms (default: 0)")
     r.add_argument("--loss", type=probability, default=0.0, help="egress drop probability of each link")
     r.add_argument("--links", help="comma-separated members the above apply to: world,coord,r0,... (default all)")
@@ -409,11 +400,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
     r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto",
                    help="the packet filter for loss and partitions (auto: whichever the kernel has)")
-    r.add_argument("--retransmit", type=duration_ms, metavar="DURATION", help="the world's first re-send timeout, "
+    r.add_argument("--retransmit", type=non_negative_ms, metavar="DURATION", help="the world's first re-send timeout, "
                    "e.g. 100ms (its --rto-ms; default: the world's)")
-    r.add_argument("--rto-min", type=duration_ms, metavar="DURATION",
+    r.add_argument("--rto-min", type=non_negative_ms, metavar="DURATION",
                    help="TCP rto_min on the namespace routes, e.g. 50ms (default: Linux's, 200ms)")
-    r.add_argument("--timeout", type=positive_float, default=120.0, help="seconds for the whole run")
+    r.add_argument("--timeout", type=positive_s, default=120.0, help="seconds for the whole run")
     r.add_argument("--logs", type=Path, help="keep the process logs here")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--out", type=Path, help="also write the summary JSON here")

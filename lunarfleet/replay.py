@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from mcap.records import Message
 
-from radio.cli_types import non_negative_float
+from radio.cli_types import non_negative_float, non_negative_s
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
 from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
@@ -293,7 +293,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                                                         "(docs/live.md), from the first client's subscription")
     p.add_argument("--speed", type=non_negative_float, default=1.0,
                    help="pace factor for --publish and --live (0: as fast as possible)")
-    p.add_argument("--wait-s", type=non_negative_float, default=1.0, help="wait for subscribers before --publish or --live starts")
+    p.add_argument("--wait-s", type=non_negative_s, default=1.0, help="wait for subscribers before --publish or --live starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
                    help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from collections.abc import Callable
 from typing import NoReturn
@@ -62,3 +63,31 @@ port = _number(int, 1, 65535, False, "a port number")
 positive_float = _number(float, 0, None, True, "a number")
 non_negative_float = _number(float, 0, None, False, "a number")
 probability = _number(float, 0, 1, False, "a probability")
+
+
+# durations: the syntax of the impairment flags (20ms, 1.5s, 300us) on every flag that takes a time;
+# a bare number is in the flag's own unit, the one its name ends with (--rto-ms 200 = --rto-ms 0.2s)
+_MICROSECONDS = {"us": 1, "ms": 1_000, "s": 1_000_000, "min": 60_000_000}
+_DURATION = re.compile(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|nan|inf)\s*(us|ms|s|min)?\s*", re.IGNORECASE)
+
+
+def in_unit(text: str, unit: str, bare: str | None = None) -> float:
+    """A duration ('20ms', '1.5s', '300us', '1min'; a bare number is in `bare`, default `unit`) in
+    `unit`; ValueError if it is none. The one duration syntax of every flag and impairment spec."""
+    m = _DURATION.fullmatch(text)
+    if m is None:
+        raise ValueError(f"{text!r} is not a duration: use e.g. 20ms, 1.5s or 300us")
+    return float(m[1]) * (_MICROSECONDS[(m[2] or bare or unit).lower()] / _MICROSECONDS[unit])
+
+
+def _in_unit(unit: str) -> Callable[[str], float]:
+    return lambda text: in_unit(text, unit)
+
+
+def _duration(unit: str, lo_open: bool) -> Callable[[str], float]:
+    return _number(_in_unit(unit), 0, None, lo_open, f"a duration (e.g. 20ms, 1.5s; a bare number is in {unit})")
+
+
+positive_s, non_negative_s = _duration("s", True), _duration("s", False)
+positive_ms, non_negative_ms = _duration("ms", True), _duration("ms", False)
+non_negative_us = _duration("us", False)

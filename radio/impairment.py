@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import heapq
 import json
+import math
 import random
 import re
 import threading
@@ -30,11 +31,12 @@ from typing import Any, Callable
 
 import json5
 
+from .cli_types import in_unit
+
 LINKS = ("world->rover", "rover->coordinator", "coordinator->rover", "rover->world")
 JITTER_DISTS = ("uniform", "normal")
 _LINK_RE = re.compile(r"^(world->rover|rover->coordinator|coordinator->rover|rover->world)$|"
                       r"^(world->rover/\d+|rover/\d+->coordinator|coordinator->rover/\d+|rover/\d+->world)$")
-_DURATION_RE = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:e-?\d+)?)\s*(us|ms|s)?\s*$")
 
 
 class ImpairmentError(ValueError):
@@ -42,17 +44,17 @@ class ImpairmentError(ValueError):
 
 
 def parse_duration(text: str | float | int, what: str = "duration") -> float:
-    """Seconds from '20ms', '1.5s', '300us' or a bare number of milliseconds."""
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        value, unit = float(text), "ms"
-    else:
-        m = _DURATION_RE.match(str(text))
-        if not m:
-            raise ImpairmentError(f"{what} {text!r} is not a duration: use e.g. 20ms, 1.5s or 300us")
-        value, unit = float(m.group(1)), m.group(2) or "ms"
+    """Seconds from '20ms', '1.5s', '300us' or a bare number of milliseconds (`cli_types.in_unit`)."""
+    try:
+        value = float(text) * 1e-3 if isinstance(text, (int, float)) and not isinstance(text, bool) \
+            else in_unit(str(text), "s", bare="ms")
+    except ValueError:
+        raise ImpairmentError(f"{what} {text!r} is not a duration: use e.g. 20ms, 1.5s or 300us") from None
+    if not math.isfinite(value):
+        raise ImpairmentError(f"{what} {text!r} is not finite")
     if value < 0:
-        raise ImpairmentError(f"{what} {text!r} is negative")
-    return value * {"us": 1e-6, "ms": 1e-3, "s": 1.0}[unit]
+        raise ImpairmentError(f"{what} {text!r} is not a duration: it is negative")
+    return value
 
 
 @dataclass(frozen=True)

@@ -57,7 +57,7 @@ from mcap.writer import CompressionType, Writer
 from . import wire
 from .foxglove_channels import TOPICS, FoxgloveView
 from .lifecycle import Shutdown, add_subcommand, main_of, run_process
-from .cli_types import non_negative_float, non_negative_int, positive_float, positive_int
+from .cli_types import non_negative_int, non_negative_ms, positive_int, positive_ms
 from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "recorder"
@@ -465,8 +465,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="a crashed predecessor's file (repeatable): what it holds is not recorded again, the world "
                         "re-sends the rest")
     p.add_argument("--chunk-kib", type=positive_int, default=16, help="chunk size before compression (KiB)")
-    p.add_argument("--flush-ms", type=positive_float, default=200.0, help="close the open chunk at least this often")
-    p.add_argument("--drain-ms", type=non_negative_float, default=500.0,
+    p.add_argument("--flush-ms", type=positive_ms, default=200.0, help="close the open chunk at least this often")
+    p.add_argument("--drain-ms", type=non_negative_ms, default=500.0,
                    help="keep recording this long after the run's exit")
     p.add_argument("--nice", type=non_negative_int, default=5,
                    help="lower the recorder's CPU priority by this much: it is off the decision path and its "

@@ -20,7 +20,7 @@ from pathlib import Path
 import json5
 import zenoh
 
-from .cli_types import non_negative_float, positive_int
+from .cli_types import non_negative_us, positive_int
 from .impairment import NO_IMPAIRMENT, DelayLine, ImpairedPublisher, ImpairmentConfig, ImpairmentError, LinkChannel
 from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 
@@ -60,7 +60,7 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="send every decision-loop message N times (redundancy against loss; receivers deduplicate "
                         "by decision id)")
-    g.add_argument("--spin-us", type=non_negative_float, default=0.0, metavar="US",
+    g.add_argument("--spin-us", type=non_negative_us, default=0.0, metavar="US",
                    help="poll the decision loop's messages for up to US microseconds before sleeping: lower response "
                         "time for CPU (a fleet on a 2-core VM: -25%% at 1000; default 0: sleep at once)")
     g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")

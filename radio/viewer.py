@@ -26,6 +26,7 @@ import zenoh
 from foxglove.websocket import ChannelView, Client
 
 from . import wire
+from .cli_types import non_negative_s
 from .foxglove_channels import TOPICS, FoxgloveView
 from .lifecycle import add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
@@ -133,7 +134,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backlog", type=int, default=256, help="frames queued per client before its oldest are dropped")
     p.add_argument("--scene-hz", type=float, default=SCENE_HZ,
                    help="most scenes per second (0: one per decision; the other channels carry every decision)")
-    p.add_argument("--linger-s", type=float, default=1.0, help="keep serving this long after the run's exit")
+    p.add_argument("--linger-s", type=non_negative_s, default=1.0, help="keep serving this long after the run's exit")
     p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")
     add_zenoh_args(p)
     p.set_defaults(func=run)

@@ -34,7 +34,7 @@ from contextlib import ExitStack
 import zenoh
 
 from radio import wire
-from radio.cli_types import non_negative_int, positive_float
+from radio.cli_types import non_negative_int, positive_s
 from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.session import Node, add_zenoh_args, receive
@@ -212,7 +212,7 @@ class RoverAgent:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rover", type=non_negative_int, required=True, help="this rover's id (0-based)")
     add_run_args(p)
-    p.add_argument("--hold-s", type=positive_float, default=0.5,
+    p.add_argument("--hold-s", type=positive_s, default=0.5,
                    help="safe stop (hold position, say so, re-send the report) after this long without the command "
                         "of this rover's turn")
     add_zenoh_args(p)

@@ -8,6 +8,7 @@ import sys
 import uuid
 from pathlib import Path
 
+import pytest
 
 from lunarfleet.cli import build_parser
 from lunarfleet.experiment import text_table
@@ -82,6 +83,29 @@ def test_netns_takes_durations_as_launch_does():
     assert netns._parse_link("r0:delay=30ms,loss=0.2") == ("r0", {"delay_ms": 30.0, "loss": 0.2})
     r = run_cli("netns", "run", "--delay-ms", "20")
     assert r.returncode == 2 and "unrecognized arguments: --delay-ms" in r.stderr
+
+
+def test_every_time_flag_takes_the_duration_syntax():
+    """--rto-ms 0.2s, --grace-s 500ms, --timeout 2min: every flag that takes a time reads 20ms / 1.5s /
+    300us as the impairment flags do, and a bare number in the unit its name ends with."""
+    scale = {"us": 1e-6, "ms": 1e-3, "s": 1.0}
+    checked = set()
+    for name, _, action in all_options():
+        flag = next((o for o in action.option_strings if o.startswith("--")), "")
+        m = re.fullmatch(r"--(?:.+-)?(us|ms|s)|--(?:.+-)?timeout", flag)
+        if m is None or action.type is None or flag.endswith("-steps"):
+            continue
+        unit = m[1] or "s"
+        assert action.type("2") == 2.0, (name, flag)
+        assert action.type("1.5s") == pytest.approx(1.5 / scale[unit]), (name, flag)
+        assert action.type("300us") == pytest.approx(300e-6 / scale[unit]), (name, flag)
+        with pytest.raises(argparse.ArgumentTypeError, match="not a duration"):
+            action.type("20parsecs")
+        checked.add(flag)
+    assert {"--rto-ms", "--rto-min-ms", "--grace-s", "--hold-s", "--timeout", "--start-timeout", "--flush-ms",
+            "--linger-s", "--wait-s", "--spin-us", "--rejoin-timeout", "--drain-ms"} <= checked, checked
+    r = run_cli("launch", "--rto-ms", "1 fortnight")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--rto-ms" in r.stderr and "20ms" in r.stderr, r.stderr
 
 
 def test_replay_publish_needs_no_router(tmp_path):

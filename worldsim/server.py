@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from radio import wire
-from radio.cli_types import positive_float, positive_int
+from radio.cli_types import positive_int, positive_ms, positive_s
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
@@ -417,14 +417,14 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
     p.add_argument("--expect-recorder", action="store_true", help="wait for the recorder before sending anything")
-    p.add_argument("--start-timeout", type=positive_float, default=30.0, help="seconds to wait for the other processes")
+    p.add_argument("--start-timeout", type=positive_s, default=30.0, help="seconds to wait for the other processes")
 
 
 def add_rto_args(p: argparse.ArgumentParser, what: str) -> None:
     """The retransmission timeout's bounds (RFC 6298 estimate in between)."""
-    p.add_argument("--rto-ms", type=positive_float, default=200.0, help=f"first timeout before re-sending {what}")
-    p.add_argument("--rto-min-ms", type=positive_float, default=50.0, help="the adaptive timeout never goes below this")
-    p.add_argument("--rto-max-ms", type=positive_float, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
+    p.add_argument("--rto-ms", type=positive_ms, default=200.0, help=f"first timeout before re-sending {what}")
+    p.add_argument("--rto-min-ms", type=positive_ms, default=50.0, help="the adaptive timeout never goes below this")
+    p.add_argument("--rto-max-ms", type=positive_ms, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
 
 
 def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:

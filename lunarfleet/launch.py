@@ -278,7 +278,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rto-ms", type=positive_ms, help="first retransmission timeout of the world and the coordinator "
                                               "(default 200; then adaptive, RFC 6298)")
     g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
-                             "--link narrows it; durations take us/ms/s (bare numbers are ms)")
+                             "--link narrows it; durations take us/ms/s/min (bare numbers are ms)")
     g.add_argument("--delay", help="fixed one-way delay per message, e.g. 20ms")
     g.add_argument("--jitter", help="jitter around the delay, e.g. 5ms")
     g.add_argument("--jitter-dist", choices=JITTER_DISTS,

@@ -7,7 +7,7 @@ by `run`), so the fleet's transport reacts as it would on a real lossy, slow rad
 
     lunarfleet netns probe                       # what this machine permits
     lunarfleet netns run --delay 10ms --json    # one bfs episode over 10 ms links
-    lunarfleet netns run --loss 0.05 --retransmit-ms 200
+    lunarfleet netns run --loss 0.05 --retransmit 200ms
     lunarfleet netns run --partition r1@1.0+2.0  # cut rover 1 off for 2 s after 1 s
     lunarfleet netns run --two-hosts --episodes 2  # world + router | rovers + coordinator (docs/cluster.md)
     lunarfleet netns cleanup                     # remove namespaces left by a killed run
@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from radio.cli_types import non_negative_int, non_negative_ms, positive_int, positive_s, probability
+from radio.cli_types import non_negative_int, non_negative_ms, non_negative_s, positive_int, positive_ms, positive_s, probability
 from radio.lifecycle import add_subcommand, main_of
 from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
@@ -222,7 +222,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     world_net = ["-c", "client"] if opt.two_hosts else ["-l", world_ep]  # a client of the router beside it
     world_argv = py + ["worldsim.server"] + common + world_net + net_cfg + opt.extra_world
     if opt.retransmit_ms is not None:
-        world_argv += ["--rto-ms", f"{opt.retransmit_ms:g}", "--rto-min-ms", f"{min(50.0, opt.retransmit_ms):g}"]
+        world_argv += ["--rto-ms", str(opt.retransmit_ms), "--rto-min-ms", str(min(50.0, opt.retransmit_ms))]
     procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
     if opt.two_hosts:  # as on two machines: the shipped configs unchanged, every process a client of the router
         procs.insert(0, Proc("router", world.ns, py + ["radio.router", "-c", "router", "--prefix", prefix],
@@ -371,10 +371,13 @@ def _parse_link(spec: str) -> tuple[str, dict[str, float]]:
 
 
 def _parse_partition(spec: str) -> tuple[str, float, float]:
-    m = re.fullmatch(r"([\w/]+)@([\d.]+)\+([\d.]+)", spec)
-    if not m:
-        raise argparse.ArgumentTypeError(f"--partition {spec!r}: expected NAME@START+DURATION, e.g. r1@1.0+2.0")
-    return m.group(1), float(m.group(2)), float(m.group(3))
+    """NAME@START+DURATION (times as every flag reads them; bare: seconds) -> (NAME, start s, duration s)."""
+    m = re.fullmatch(r"([\w/]+)@([^+]+)\+(.+)", spec)
+    try:
+        return m.group(1), non_negative_s(m.group(2)), positive_s(m.group(3))
+    except (AttributeError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(f"--partition {spec!r}: expected NAME@START+DURATION, e.g. r1@1.0+2.0 "
+                                         "or r1@500ms+2s") from None
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -400,7 +403,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="how to delay: netem where the kernel has it (auto), else the NFQUEUE daemon")
     r.add_argument("--filter", choices=("auto", "iptables", "nft"), default="auto",
                    help="the packet filter for loss and partitions (auto: whichever the kernel has)")
-    r.add_argument("--retransmit", type=non_negative_ms, metavar="DURATION", help="the world's first re-send timeout, "
+    r.add_argument("--retransmit", type=positive_ms, metavar="DURATION", help="the world's first re-send timeout, "
                    "e.g. 100ms (its --rto-ms; default: the world's)")
     r.add_argument("--rto-min", type=non_negative_ms, metavar="DURATION",
                    help="TCP rto_min on the namespace routes, e.g. 50ms (default: Linux's, 200ms)")

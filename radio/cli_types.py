@@ -68,7 +68,8 @@ probability = _number(float, 0, 1, False, "a probability")
 # durations: the syntax of the impairment flags (20ms, 1.5s, 300us) on every flag that takes a time;
 # a bare number is in the flag's own unit, the one its name ends with (--rto-ms 200 = --rto-ms 0.2s)
 _MICROSECONDS = {"us": 1, "ms": 1_000, "s": 1_000_000, "min": 60_000_000}
-_DURATION = re.compile(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|nan|inf)\s*(us|ms|s|min)?\s*", re.IGNORECASE)
+_DURATION = re.compile(r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(us|ms|s|min)?\s*",
+                       re.IGNORECASE | re.ASCII)
 
 
 def in_unit(text: str, unit: str, bare: str | None = None) -> float:

@@ -48,7 +48,7 @@ def parse_duration(text: str | float | int, what: str = "duration") -> float:
     try:
         value = float(text) * 1e-3 if isinstance(text, (int, float)) and not isinstance(text, bool) \
             else in_unit(str(text), "s", bare="ms")
-    except ValueError:
+    except (ValueError, OverflowError):
         raise ImpairmentError(f"{what} {text!r} is not a duration: use e.g. 20ms, 1.5s or 300us") from None
     if not math.isfinite(value):
         raise ImpairmentError(f"{what} {text!r} is not finite")

@@ -22,23 +22,35 @@ class Shutdown(Exception):
     """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit')."""
 
 
-def install_shutdown_handlers() -> None:
-    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too — once.
+class _Signals:
+    """Whether this process has begun to shut down (a Shutdown raised, or its cleanup begun)."""
 
-    A second signal must not interrupt the cleanup the first one started: a launcher killed
-    with SIGKILL sends PR_SET_PDEATHSIG once per exiting thread (the kernel re-parents a child
-    to the next live thread and signals it again), so a child can get a burst of SIGTERMs."""
-    fired: list[int] = []
+    down = False
+
+
+def install_shutdown_handlers() -> None:
+    """SIGINT and SIGTERM raise Shutdown, which interrupts a blocking recv() too — once, and never
+    once the cleanup has begun (`begin_cleanup`).
+
+    A later signal must not interrupt the cleanup: a launcher killed with SIGKILL sends
+    PR_SET_PDEATHSIG once per exiting thread (the kernel re-parents a child to the next live
+    thread and signals it again), so a child can get a burst of SIGTERMs. (Nothing is logged
+    from the handler: it may run while the main thread is inside the logging module.)"""
+    _Signals.down = False
 
     def handler(signum, _frame):
-        if fired:
-            log.info("%s ignored: already shutting down", signal.Signals(signum).name)
+        if _Signals.down:
             return
-        fired.append(signum)
+        _Signals.down = True
         raise Shutdown(signal.Signals(signum).name)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def begin_cleanup() -> None:
+    """From here on a signal raises nothing: what is being closed is closed whole."""
+    _Signals.down = True
 
 
 def request_shutdown() -> None:
@@ -88,3 +100,5 @@ def run_process(role: str, verbose: int, work: Callable[[ExitStack], int | None]
                 return on_shutdown(s)
             log.info("%s shutting down on %s", role, s)
             return 0
+        finally:
+            begin_cleanup()  # the ExitStack closes next, and no signal may cut it

@@ -5,7 +5,7 @@ One channel per key expression (topic = the key), message encoding `msgpack`, th
 wire bytes untouched (bad input too: it is evidence), log time = receive time and
 publish time = the sender's timestamp, a JSON Schema per message kind, and run
 metadata; beside them the same run in Foxglove's schemas (`radio.foxglove_channels`:
-/map, /scene, /decision, /response, /events), so the file opens in the Foxglove app as it
+/map, /scene, /decision, /values, /response, /events), so the file opens in the Foxglove app as it
 is (`replay --verify` reads only the wire channels). Chunks are small (16 KiB) and zstd-compressed, and the open chunk is
 flushed every --flush-ms, so a SIGKILL loses at most that much; SIGINT / SIGTERM
 (or the coordinator's `exit`) finalise the file with its summary and index.
@@ -242,6 +242,8 @@ class Recorder:
         deadline = None
         while not stop[0] and (deadline is None or time.monotonic() < deadline):
             waiting[0] = True
+            if stop[0]:  # a signal between the loop's check and here: it raised nothing
+                break
             try:
                 sample = self.sub.recv() if deadline is None else self.sub.try_recv()
             finally:

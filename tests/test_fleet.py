@@ -103,8 +103,11 @@ def test_stopping_the_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, how)
         while children and time.monotonic() < deadline:
             for pid in list(children):
                 try:
+                    with open(f"/proc/{pid}/cmdline", "rb") as f:
+                        if f"lunar/{run}".encode() not in f.read():
+                            raise ProcessLookupError  # gone, its pid taken by another process
                     os.kill(pid, signal.SIGTERM)
-                except ProcessLookupError:
+                except (ProcessLookupError, FileNotFoundError):
                     children.remove(pid)
             time.sleep(0.002)
     out, _ = proc.communicate(timeout=30)
@@ -231,7 +234,8 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     (("launch", "--timeout", "-1"), "argument --timeout: -1 is invalid"),
     (("launch", "--seed", "-5"), "argument --seed: -5 is invalid"),
     (("launch", "--loss", "2"), "argument --loss: 2 is invalid: must be <= 1"),
-    (("launch", "--hold-s", "nan"), "argument --hold-s: 'nan' is not finite"),
+    (("launch", "--hold-s", "nan"), "argument --hold-s: 'nan' is not a duration"),
+    (("launch", "--loss", "nan"), "argument --loss: 'nan' is not finite"),
     (("launch", "--secure", "/nonexistent-certs"), "--secure /nonexistent-certs: no ca.pem"),
     (("launch", "--preset", "large16", "--policy", "rainbow"),
      "trained for height=20 but the world has height=64; use --policy pibt for this world"),

@@ -109,9 +109,9 @@ def test_nfnetlink_messages_round_trip():
 
 
 def test_cli_specs_parse_and_reject():
-    assert netns_cmd._parse_partition("r1@1.5+2") == ("r1", 1.5, 2.0)
+    assert netns_cmd._parse_partition("r1@1.5+2") == netns_cmd._parse_partition("r1@1500ms+2s") == ("r1", 1.5, 2.0)
     assert netns_cmd._parse_link("world:delay=20ms,loss=0.1") == ("world", {"delay_ms": 20.0, "loss": 0.1})
-    for bad in ("r1", "r1@x+1"):
+    for bad in ("r1", "r1@x+1", "r1@1+0", "r1@-1+1"):
         with pytest.raises(argparse.ArgumentTypeError):
             netns_cmd._parse_partition(bad)
     with pytest.raises(argparse.ArgumentTypeError):

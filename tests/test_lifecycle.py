@@ -70,3 +70,22 @@ def test_a_second_signal_does_not_cut_the_cleanup_the_first_started() -> None:
 
     assert run_process("recorder", 0, work) == 0
     assert closed == ["sink", "node"]
+
+
+def test_no_signal_cuts_the_cleanup_of_a_process_that_ended_by_itself() -> None:
+    """A run that ended normally is closing when SIGTERM comes (the launcher stops its fleet): the
+    signal must not raise Shutdown out of the cleanup (a traceback, exit 1, a half-closed file)."""
+    import os
+
+    closed: list[str] = []
+
+    def work(closing: ExitStack) -> int:
+        def close_sink() -> None:
+            os.kill(os.getpid(), signal.SIGTERM)
+            closed.append("sink")
+        closing.callback(closed.append, "node")
+        closing.callback(close_sink)
+        return 0
+
+    assert run_process("world", 0, work) == 0
+    assert closed == ["sink", "node"]

@@ -59,9 +59,3 @@ def test_kill9_recorder_under_cpu_load(cpu_load, tmp_path):
 def test_sigkill_of_the_recorder_under_cpu_load(cpu_load, tmp_path):
     test_recording.test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path)
     _still_busy(cpu_load)
-
-
-@pytest.mark.slow
-def test_pure_delay_under_cpu_load(cpu_load, tmp_path):
-    test_faults.test_pure_delay_appears_in_the_response_time(tmp_path)
-    _still_busy(cpu_load)

@@ -222,15 +222,9 @@ class Coordinator:
         while True:
             sample = sub.recv()
             key = str(sample.key_expr)
-            try:
-                msg = wire.decode(sample.payload.to_bytes(), kind, limits)
-            except WireError as e:
-                self.counters.drop(key, e)
+            msg = wire.receive_from(key, sample.payload.to_bytes(), kind, "world", self.counters, limits)
+            if isinstance(msg, str):
                 continue
-            if msg.sender != "world":
-                self.counters.drop(key, "not_the_world", f"{kind} from {msg.sender!r:.30}")
-                continue
-            self.counters.recv[kind] += 1
             if episode is None or msg.body["episode"] == episode:
                 return msg
             self.counters.drop(key, "wrong_episode", f"{kind} of episode {msg.body['episode']}, running {episode}")
@@ -374,8 +368,8 @@ class Coordinator:
         st.did, st.need, st.got = st.did + 1, set(), set()
 
     def _send_values(self, st: "DecisionState", turn: int, action: int) -> None:
-        """The policy's value per action behind this decision, after its command (off the decision
-        path, never re-sent: it is for the live view and the recording, not for the fleet)."""
+        """The policy's value per action behind this decision, put after its command (so the command
+        does not wait for it) and never re-sent: it is for the live view and the recording, not the fleet."""
         found = action_values(self.policy)
         if found is None or len(found[1]) != wire.N_ACTIONS or not np.isfinite(found[1]).all():
             return
@@ -398,7 +392,7 @@ class Coordinator:
             while set(roles) - set(stats) and time.monotonic() < deadline:
                 if time.monotonic() - asked > 1.0:
                     nonce, asked = secrets.randbits(62), time.monotonic()
-                    self._control("finish", seed=nonce)
+                    self._control("finish", seed=nonce)  # a control's `seed` carries finish's nonce
                 sample = sub.try_recv()
                 if sample is None:
                     time.sleep(0.002)
@@ -409,18 +403,18 @@ class Coordinator:
         missing = sorted(set(roles) - set(stats))
         if missing:
             log.warning("no counters from %s within %.0f s", ", ".join(missing), timeout)
-        out = {role: c for role, (c, _) in stats.items()}
+        out = dict(stats)
         out[ROLE] = self.counters.snapshot()
         return out
 
     def on_stats(self, key: str, data: bytes, nonce: int, stats: dict[str, Any]) -> str:
-        """One answer to `finish` (see `finish`); stats maps role -> (counters, wire bytes)."""
+        """One answer to `finish` (see `finish`); stats maps role -> the counters taken."""
         try:
             msg = wire.decode(data, "stats")
         except WireError as e:
             self.counters.drop(key, e)
             return e.reason
-        role = wire.role_of_stats(self.keys, key)
+        role = self.keys.role_of_stats(key)
         if msg.body["role"] != role or msg.sender != role or role not in self.expect:
             self.counters.drop(key, "forged_stats", f"stats of {msg.body['role']!r:.30} from {msg.sender!r:.30}")
             return "forged_stats"
@@ -431,12 +425,12 @@ class Coordinator:
             self.counters.drop(key, "forged_stats", f"stats of {role}, which is not alive")
             return "forged_stats"
         if role in stats:
-            if stats[role][0] != msg.body["counters"]:
+            if stats[role] != msg.body["counters"]:
                 self.counters.drop(key, "forged_stats", f"two different answers for {role}")
                 return "forged_stats"
             self.counters.duplicates["stats"] += 1
             return "duplicate"
-        stats[role] = (msg.body["counters"], data)
+        stats[role] = msg.body["counters"]
         return "taken"
 
 

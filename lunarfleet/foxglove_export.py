@@ -12,21 +12,18 @@ from pathlib import Path
 import foxglove
 
 from radio.foxglove_channels import TOPICS, FoxgloveView
-from radio.recorder import RUN_METADATA, Recording
-from radio.wire import MESSAGE_ENCODING, Keys
+from radio.recorder import Recording
 
 
 def export(rec: Recording, out: Path) -> int:
     """Write the Foxglove view of rec's wire messages to out; returns the number of messages written."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    view = FoxgloveView(Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")))
+    view = FoxgloveView(rec.keys("lunar/replay"))
     n = 0
     with foxglove.open_mcap(str(out), allow_overwrite=True, context=(ctx := foxglove.Context())):
         channels = {t.name: foxglove.Channel(t.name, schema=t.schema, message_encoding=t.message_encoding, context=ctx)
                     for t in TOPICS.values()}
-        for m in sorted(rec.messages, key=lambda m: m.log_time):
-            if rec.channels[m.channel_id].message_encoding != MESSAGE_ENCODING:
-                continue
+        for m in sorted(rec.wire_messages(), key=lambda m: m.log_time):
             for topic, payload in view.feed(rec.topic(m), m.data, m.log_time):
                 channels[topic].log(payload, log_time=m.log_time)
                 n += 1

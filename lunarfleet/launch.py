@@ -43,11 +43,11 @@ from tqdm import tqdm
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
-from radio.cli_types import non_negative_int, non_negative_s, non_negative_us, port, positive_int, positive_ms, positive_s, probability
+from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
+                              positive_ms, positive_s, probability)
 from radio.lifecycle import add_subcommand
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
-from radio.viewer import parse_address
 from worldsim.config import PRESETS
 from worldsim.server import run_config
 
@@ -171,7 +171,6 @@ def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, 
     keys (events, starts, maps, results) are checked then. The last file must be finalised,
     every file's CRCs must hold."""
     from radio.recorder import read_recording
-    from radio.wire import Keys
 
     recs, keys = [read_recording(p) for p in paths], Keys(prefix)
     seen: dict[tuple[str, int], int] = {}
@@ -490,7 +489,7 @@ def run(args: argparse.Namespace) -> int:
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
         while True:
-            if progress.exists():
+            if not bar.disable and progress.exists():
                 bar.update(int(progress.read_text() or 0) - bar.n)
             # the run is over once the coordinator has written the summary (it says `exit` only then):
             # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed

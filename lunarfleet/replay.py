@@ -29,7 +29,7 @@ from radio.cli_types import non_negative_float, non_negative_s
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
 from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
 from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
-from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Keys
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
 from worldsim.engine import World
 from worldsim.server import summarize_us
@@ -245,7 +245,7 @@ def serve_live(rec: Recording, args: argparse.Namespace) -> int:
 
     install_shutdown_handlers()
     # every decision's scene: no fleet shares the CPU here
-    server = serve(args.live, Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/replay")), scene_hz=None)
+    server = serve(args.live, rec.keys("lunar/replay"), scene_hz=None)
     n = 0
     try:
         print(f"live view on {server.url}: waiting for a Foxglove client to subscribe", flush=True)
@@ -296,7 +296,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-s", type=non_negative_s, default=1.0, help="wait for subscribers before --publish or --live starts")
     p.add_argument("--png", type=Path, help="draw each recorded episode's paths (episode 0 here)")
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
-                   help="export for the Foxglove app (Grid, SceneUpdate, Log; needs foxglove-sdk)")
+                   help="export for the Foxglove app (Grid, SceneUpdate, Log)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_zenoh_args(p)
     p.set_defaults(func=run)
@@ -346,11 +346,7 @@ def run(args: argparse.Namespace) -> int:
         print("drew " + ", ".join(draw(rec, args.png)))
     if args.foxglove:
         from lunarfleet.foxglove_export import export
-        try:
-            print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
-        except ImportError:
-            print("error: --foxglove needs the foxglove-sdk package (pip install foxglove-sdk)", file=sys.stderr)
-            return 2
+        print(f"wrote {export(rec, args.foxglove)} Foxglove messages to {args.foxglove}")
     if args.live:
         try:
             rc = serve_live(rec, args) or rc

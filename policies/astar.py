@@ -177,13 +177,14 @@ class MultiAgentAStar:
         plans = {}
         for i in order:
             start, mine = tuple(int(x) for x in self.map.starts[i]), tuple(int(x) for x in self.map.mines[i])
-            leg1 = space_time_astar(nbrs, width, start, 0, {mine}, h_mine[i], res, False, self.max_states)
+            leg1 = space_time_astar(nbrs, width, start, 0, {mine}, h_mine[i], res, park=False, max_states=self.max_states)
             if leg1 is None:
                 return None
             t_collect = len(leg1)  # one round standing on the mine to collect
             if not res.free(mine, t_collect):
                 return None
-            leg2 = space_time_astar(nbrs, width, mine, t_collect, zone, h_zone, res, True, self.max_states)
+            leg2 = space_time_astar(nbrs, width, mine, t_collect, zone, h_zone, res, park=True,
+                                    max_states=self.max_states)
             if leg2 is None:
                 return None
             cells = leg1 + leg2  # leg2 starts on the mine: that round is the collect

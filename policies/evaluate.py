@@ -122,7 +122,7 @@ def play_block(policy_name: str, preset_name: str, seeds: list[int]) -> dict:
 def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: int,
                 progress: bool) -> tuple[list[dict], dict]:
     """The maps in blocks of `block`, one Ray task (1 CPU) each; the rows in seed order, and where they ran."""
-    from .cluster import ClusterError, Shard, connect, fit_cpus, run_shards
+    from .cluster import Shard, connect, fit_cpus, run_shards
 
     t0 = time.perf_counter()
     ray = connect(address)
@@ -157,9 +157,8 @@ def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, a
     summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
     if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
         summary["round_ms_p50"] = float(np.median([r["round_ms_p50"] for r in rows]))
+        summary["round_ms_p99"] = float(np.median([r["round_ms_p99"] for r in rows]))
         summary["round_ms_max"] = float(max(r["round_ms_max"] for r in rows))
-        if "round_ms_p99" in rows[0]:
-            summary["round_ms_p99"] = float(np.median([r["round_ms_p99"] for r in rows]))
     summary["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # the whole eval process
     out = {"policy": policy_name, "policy_name": policy.name, "preset": preset_name,
            "seeds": [int(seeds[0]), int(seeds[-1])], "summary": summary, "episodes": rows,

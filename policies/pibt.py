@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from worldsim.config import WorldConfig
-from worldsim.engine import Action
+from worldsim.engine import Action, step_action
 from worldsim.maps import FREE, Map
 from worldsim.observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout
 
@@ -239,14 +239,20 @@ class PibtPolicy:
             raise PlannerBudgetError(f"{self.name} would hold {need / 2**20:.0f} MiB for {cfg.n_rovers} rovers on "
                                      f"{cfg.height}x{cfg.width}, over its budget of {self.memory_budget / 2**20:.0f} MiB")
 
-    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
-        if world_map is None:
-            raise ValueError(f"{self.name} needs the full map")
+    def _setup(self, cfg: WorldConfig) -> dict[str, slice]:
+        """What both resets need of the world: it fits, its width, where the observation holds
+        the positions, carrying flags and turn; the observation's layout, returned."""
         self.check_world(cfg)
         self.cfg, self.w = cfg, cfg.width
         lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
         self._slots = (lay["rover_pos"], lay["carrying"], lay["turn"])
         self._scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)])
+        return lay
+
+    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+        if world_map is None:
+            raise ValueError(f"{self.name} needs the full map")
+        self._setup(cfg)
         self.mines = [int(r) * cfg.width + int(c) for r, c in world_map.mines]
         self.planner = Pibt(step_costs(world_map.grid), world_map.zone_mask(), world_map.mines)
         self._start_episode(seed)
@@ -302,7 +308,7 @@ class PibtPolicy:
         nxt = self._plan[i]
         if nxt == cur[i] or nxt in cur:
             return int(Action.WAIT)
-        return int(self._move(cur[i], nxt))
+        return int(step_action(cur[i], nxt, self.w))
 
     def _see(self, obs: np.ndarray, cur: list[int]) -> None:
         """The full-map planner knows the map already."""
@@ -340,14 +346,6 @@ class PibtPolicy:
         self._used = [False] * n
         self.rounds += 1
 
-    def _move(self, here: int, there: int) -> Action:
-        d = there - here
-        if d == -self.w:
-            return Action.UP
-        if d == self.w:
-            return Action.DOWN
-        return Action.LEFT if d == -1 else Action.RIGHT
-
 
 class BeliefPibtPolicy(PibtPolicy):
     """The same planner on what the fleet has seen: no full map (Eq. 12's information).
@@ -361,11 +359,7 @@ class BeliefPibtPolicy(PibtPolicy):
     needs_full_map = False
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
-        self.check_world(cfg)
-        self.cfg, self.w = cfg, cfg.width
-        lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
-        self._slots = (lay["rover_pos"], lay["carrying"], lay["turn"])
-        self._scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)])
+        lay = self._setup(cfg)
         self._mine_sl, self._blender_sl = lay["mine_pos"], lay["blender_pos"]
         self._r = cfg.vision_radius
         self._s = 2 * self._r + 1

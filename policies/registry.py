@@ -90,10 +90,8 @@ def defaults_text() -> str:
 def default_policy(preset_name: str, cfg) -> str:
     """The preset's best shipped policy if it fits `cfg` (a preset with overrides may not), else the planner."""
     name = PRESET_DEFAULTS.get(preset_name, PLANNER)
-    policy = load_policy(name)
     try:
-        if hasattr(policy, "check_world"):
-            policy.check_world(cfg)
+        check_fits(load_policy(name), name, cfg)
     except ValueError:
         return PLANNER
     return name

@@ -118,7 +118,6 @@ def path_comparison(evals: list[dict], out: Path) -> str | None:
     """Fig. 17: the shipped RL's paths (solid) and A*'s (dashed) on one validation map, replayed."""
     from worldsim import render
     from worldsim.config import preset
-    from worldsim.engine import World
     from worldsim.maps import generate
 
     by = {e["policy"]: e for e in evals}
@@ -126,13 +125,8 @@ def path_comparison(evals: list[dict], out: Path) -> str | None:
         return None
     seed = by["rainbow"]["episodes"][0]["seed"]
     cfg = preset(by["rainbow"].get("preset", "paper"))
-    trajs = []
-    for name in ("rainbow", "astar"):
-        row = next(r for r in by[name]["episodes"] if r["seed"] == seed)
-        w = World(cfg, generate(cfg, seed))
-        for a in row["actions"]:
-            w.step(a)
-        trajs.append(w.trajectory)
+    trajs = [_replay(cfg, seed, next(r for r in by[name]["episodes"] if r["seed"] == seed)["actions"]).trajectory
+             for name in ("rainbow", "astar")]
     path = out / "paths_rl_vs_astar.png"
     render.save_png(generate(cfg, seed), trajs[0], path, title=f"validation map {seed}: RL (solid) vs MA-A* (dashed)",
                     compare=trajs[1], label="RL", compare_label="MA-A*")
@@ -485,10 +479,11 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
     if pic:
         lines += [f"![paths of the 64 rovers on a large64 map](results/{pic})", ""]
     if fleet.exists():
-        runs = json.loads(fleet.read_text())["runs"]
+        bench = json.loads(fleet.read_text())
+        runs = bench["runs"]
         lines += ["### The real fleet: one process per rover", "",
-                  f"`python {Path('benchmarks/bench_large_fleet.py')} --out {fleet}` (the default policy over Zenoh, "
-                  f"on this {json.loads(fleet.read_text())['cpus']}-core machine):", "",
+                  f"`python benchmarks/bench_large_fleet.py --out {fleet}` (the default policy over Zenoh, "
+                  f"on this {bench['cpus']}-core machine):", "",
                   "| preset | rovers | processes | episodes | success | wall s / episode | decisions/s | response p50 / p99 µs "
                   "| RSS MiB: world / coordinator / rover mean / max |", "|" + " --- |" * 9]
         for r in runs:
@@ -507,19 +502,24 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
     return lines
 
 
+def _replay(cfg, seed: int, actions: list[int]):
+    """The world of map `seed` after the recorded actions (its trajectory and metrics): no policy needed."""
+    from worldsim.engine import World
+    from worldsim.maps import generate
+    world = World(cfg, generate(cfg, seed))
+    for a in actions:
+        world.step(a)
+    return world
+
+
 def _large_paths(d: Path, evals: list[dict]) -> str | None:
     """One large64 episode's paths, replayed from its recorded actions (no policy needed)."""
     if not evals:
         return None
     from worldsim.config import preset
-    from worldsim.engine import World
-    from worldsim.maps import generate
     from worldsim.render import save_png
     row = evals[0]["episodes"][0]
-    cfg = preset("large64")
-    world = World(cfg, generate(cfg, row["seed"]))
-    for a in row["actions"]:
-        world.step(a)
+    world = _replay(preset("large64"), row["seed"], row["actions"])
     name = "large64_paths.png"
     save_png(world.map, world.trajectory, d / name,
              title=f"large64 seed {row['seed']}: pibt, {'success' if world.metrics.success else 'failure'} in "

@@ -92,3 +92,11 @@ def _duration(unit: str, lo_open: bool) -> Callable[[str], float]:
 positive_s, non_negative_s = _duration("s", True), _duration("s", False)
 positive_ms, non_negative_ms = _duration("ms", True), _duration("ms", False)
 non_negative_us = _duration("us", False)
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """[HOST:]PORT (HOST default 127.0.0.1; PORT 0 picks a free one); ValueError says what is wrong."""
+    host, _, number = text.rpartition(":")
+    if not number.isdigit() or not 0 <= int(number) <= 65535 or host.startswith("[") != host.endswith("]"):
+        raise ValueError(f"{text!r} is not an address to serve on: use [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765")
+    return host.strip("[]") or "127.0.0.1", int(number)

@@ -33,8 +33,7 @@ TRAIL = 400  # positions kept per rover trail (a long episode would otherwise gr
 COLORS = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74), (1.0, 0.5, 0.05),
           (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
 HOPS = ("vision", "obs", "cmd", "act")  # one decision's messages for one rover, in the order they travel
-HOP_LINKS = {"vision": "world->rover/{k}", "obs": "rover/{k}->coordinator", "cmd": "coordinator->rover/{k}",
-             "act": "rover/{k}->world"}
+SHOWN = frozenset(HOPS) | {"map", "event", "start", "result", "stats", "liveliness", "values"}  # the kinds drawn
 
 
 def _json_schema(title: str, props: dict[str, str]) -> foxglove.Schema:
@@ -66,7 +65,7 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
 )}
 
 
-def action_values(b: dict[str, Any], did: int) -> dict[str, Any]:
+def values_row(b: dict[str, Any], did: int) -> dict[str, Any]:
     """A `values` message as the view shows it: per action by name, the policy's favourite and its
     lead over the runner-up (a small margin: a near tie), and the action commanded (the blender
     guard or a stall breaker may have overruled the favourite)."""
@@ -128,8 +127,8 @@ class FoxgloveView:
     def feed(self, key: str, data: bytes, log_time: int) -> list[tuple[str, bytes]]:
         """(topic, encoded message) for each Foxglove message this wire message makes."""
         kind = self.keys.kind_of(key)
-        if kind is None:
-            return []
+        if kind not in SHOWN:
+            return []  # not drawn (control, sync, acks, backfills, unknown keys): not even decoded
         try:
             msg = wire.decode(data, kind)
         except wire.WireError:
@@ -151,7 +150,7 @@ class FoxgloveView:
         if kind == "stats":
             return self._on_stats(b, log_time)
         if kind == "values":
-            return [("/values", json.dumps(action_values(b, did)).encode())]
+            return [("/values", json.dumps(values_row(b, did)).encode())]
         if kind == "liveliness" and not b["alive"]:
             role = self.keys.role_of_alive(b["key"]) or b["key"]
             return [self._log(log_time, "link", f"{role} is gone (liveliness lost)", fm.LogLevel.Warning)]
@@ -201,7 +200,7 @@ class FoxgloveView:
         if after_ms < ECHO_GAP_S * 1e3 or b.get("turn", k) != k:
             return []  # a copy (--copies, a duplicating link), or the same re-send to a rover not on turn
         missing = next((h for h in HOPS if h not in hops), None)
-        lost = f"; not seen yet: {missing} on {HOP_LINKS[missing].format(k=k)}" if missing else ""
+        lost = f"; not seen yet: {missing} on {wire.link_name(missing, k)}" if missing else ""
         return [self._log(log_time, "link", f"decision {did}: {kind} of rover {k} again after {after_ms:.0f} ms "
                                             f"(re-sent){lost}", fm.LogLevel.Warning)]
 

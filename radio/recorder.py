@@ -319,9 +319,13 @@ class Recording:
                 f"{self.chunks} chunks ({self.bad_chunks} bad), {self.bytes_recovered}/{self.bytes_total} bytes "
                 f"({pct:.1f}%) readable{crc}")
 
+    def keys(self, default: str = "lunar/default") -> wire.Keys:
+        """The key expressions of the recorded run (its prefix is in the run metadata)."""
+        return wire.Keys(self.metadata.get(RUN_METADATA, {}).get("prefix", default))
+
     def world_seqs(self) -> list[tuple[str, int]]:
         """(topic, world sequence number) of every numbered world message."""
-        keys = wire.Keys(self.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/default"))
+        keys = self.keys()
         return [(t, m.sequence) for m in self.messages
                 if m.sequence > 0 and is_world_key(keys, t := self.topic(m))]
 
@@ -336,7 +340,7 @@ def merge_recordings(recs: list[Recording]) -> Recording:
     for rec in recs:
         for name, md in rec.metadata.items():
             out.metadata.setdefault(name, md)
-        keys = wire.Keys(rec.metadata.get(RUN_METADATA, {}).get("prefix", "lunar/default"))
+        keys = rec.keys()
         for m in rec.messages:
             ch = rec.channels[m.channel_id]
             if m.sequence > 0 and is_world_key(keys, ch.topic):

@@ -26,21 +26,13 @@ import zenoh
 from foxglove.websocket import ChannelView, Client
 
 from . import wire
-from .cli_types import non_negative_s
+from .cli_types import non_negative_float, non_negative_s, parse_address, positive_int
 from .foxglove_channels import TOPICS, FoxgloveView
 from .lifecycle import add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
 
 ROLE = "viewer"
 SCENE_HZ = 30.0  # scenes per second served: a screen's pace (the fleet makes ~500 decisions/s)
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """[HOST:]PORT (HOST default 127.0.0.1; PORT 0 picks a free one); ValueError says what is wrong."""
-    host, _, port = text.rpartition(":")
-    if not port.isdigit() or not 0 <= int(port) <= 65535 or host.startswith("[") != host.endswith("]"):
-        raise ValueError(f"{text!r} is not an address to serve on: use [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765")
-    return host.strip("[]") or "127.0.0.1", int(port)
 
 
 class LiveServer:
@@ -131,8 +123,8 @@ class Viewer:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("address", metavar="[HOST:]PORT", help="where to serve Foxglove's WebSocket protocol "
                                                           "(HOST default 127.0.0.1; the app's default port is 8765)")
-    p.add_argument("--backlog", type=int, default=256, help="frames queued per client before its oldest are dropped")
-    p.add_argument("--scene-hz", type=float, default=SCENE_HZ,
+    p.add_argument("--backlog", type=positive_int, default=256, help="frames queued per client before its oldest are dropped")
+    p.add_argument("--scene-hz", type=non_negative_float, default=SCENE_HZ,
                    help="most scenes per second (0: one per decision; the other channels carry every decision)")
     p.add_argument("--linger-s", type=non_negative_s, default=1.0, help="keep serving this long after the run's exit")
     p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")

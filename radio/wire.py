@@ -182,6 +182,11 @@ class Keys:
         head = f"{self.prefix}/alive/"
         return key[len(head):] if key.startswith(head) else None
 
+    def role_of_stats(self, key: str) -> str | None:
+        """The role whose key P/stats/<role> is (None elsewhere)."""
+        head = f"{self.prefix}/stats/"
+        return key[len(head):] if key.startswith(head) else None
+
     def rover_of(self, key: str) -> int | None:
         """The rover id in P/rover/<i>/..., or None if the key has no (decimal) rover id."""
         head = f"{self.prefix}/rover/"
@@ -194,10 +199,7 @@ class Keys:
         """The directed link a key travels ('world->rover/1', 'rover/1->world', ...), None for
         the control plane; the names `radio.impairment` uses."""
         i, kind = self.rover_of(key), self.kind_of(key)
-        if i is None:
-            return None
-        return {"vision": f"world->rover/{i}", "obs": f"rover/{i}->coordinator",
-                "cmd": f"coordinator->rover/{i}", "act": f"rover/{i}->world"}.get(kind or "")
+        return None if i is None else link_name(kind, i)
 
     def kind_of(self, key: str) -> str | None:
         """The message kind a key carries (None for keys outside the schema)."""
@@ -221,14 +223,14 @@ class Keys:
         return None
 
 
+def link_name(kind: str | None, i: int) -> str | None:
+    """The directed link rover i's message of `kind` travels (None for a kind that is no hop)."""
+    return {"vision": f"world->rover/{i}", "obs": f"rover/{i}->coordinator",
+            "cmd": f"coordinator->rover/{i}", "act": f"rover/{i}->world"}.get(kind or "")
+
+
 def rover_role(i: int) -> str:
     return f"rover/{i}"
-
-
-def role_of_stats(keys: Keys, key: str) -> str | None:
-    """The role whose key P/stats/<role> is (None elsewhere)."""
-    head = f"{keys.prefix}/stats/"
-    return key[len(head):] if key.startswith(head) else None
 
 
 # ---- the world's sequence numbers (the recorder's proof that nothing of the world is lost) ----
@@ -476,6 +478,24 @@ def decode(data: bytes, expect: str, limits: Limits = Limits()) -> Msg:
         raise WireError("wrong_kind", f"got kind {kind!r:.30} where {expect!r} belongs")
     validate(kind, body, limits)
     return Msg(kind, did, ts, sender, body)
+
+
+def receive_from(key: str, data: bytes, kind: str, sender: str, counters: "Counters",
+                 limits: Limits = Limits()) -> Msg | str:
+    """A message of `kind` that only the role `sender` may send (the world's announcements, the
+    coordinator's control, the recorder's acks): decoded, its sender checked (`not_the_<sender>`,
+    a lie), counted as received; else the reason it was dropped, counted and logged."""
+    try:
+        msg = decode(data, kind, limits)
+    except WireError as e:
+        counters.drop(key, e)
+        return e.reason
+    if msg.sender != sender:
+        reason = f"not_the_{sender}"
+        counters.drop(key, reason, f"{kind} from {msg.sender!r:.30}")
+        return reason
+    counters.recv[kind] += 1
+    return msg
 
 
 def receive_from_rover(key: str, data: bytes, kind: str, keys: Keys, limits: Limits, counters: "Counters") -> Msg | str:

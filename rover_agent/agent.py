@@ -71,15 +71,9 @@ class RoverAgent:
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = wire.decode(sample.payload.to_bytes(), "control")
-        except WireError as e:
-            self.counters.drop(str(sample.key_expr), e)
+        msg = wire.receive_from(str(sample.key_expr), sample.payload.to_bytes(), "control", COORDINATOR, self.counters)
+        if isinstance(msg, str):
             return
-        if msg.sender != COORDINATOR:
-            self.counters.drop(str(sample.key_expr), "not_the_coordinator", f"control from {msg.sender!r:.30}")
-            return
-        self.counters.recv["control"] += 1
         if msg.body["op"] == "finish":
             self.stats_pub.put(wire.encode("stats", wire.NO_DECISION,
                                            {"role": self.node.role, "counters": self.counters.snapshot(),

@@ -57,7 +57,7 @@ class WorldConfig:
         need(isinstance(self.max_decisions, int) and self.max_decisions >= 1, "max_decisions", "an integer >= 1")
         need(isinstance(self.zone_radius, int) and 0 <= self.zone_radius <= 16, "zone_radius", "an integer in [0, 16]")
         zone_cells = (2 * self.zone_radius + 1) ** 2
-        need(self.task == "reach" or self.n_rovers <= zone_cells, "n_rovers",
+        need(self.n_rovers <= zone_cells, "n_rovers",
              f"<= {zone_cells}, the cells of a mixing zone of zone_radius={self.zone_radius} (all rovers must fit in "
              f"it at once): raise zone_radius")
         need(isinstance(self.zone_capacity, int) and 1 <= self.zone_capacity <= zone_cells, "zone_capacity",

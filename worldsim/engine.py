@@ -39,6 +39,16 @@ _ROW_COL = np.arange(2)  # picks (row, col) scales in scaled_coordinates lookups
 MOVE_DELTAS = np.array([(-1, 0), (1, 0), (0, -1), (0, 1), (0, 0), (0, 0), (0, 0)], dtype=np.int64)
 
 
+def step_action(here: int, there: int, width: int) -> Action:
+    """The move from flat cell `here` to `there` (row * width + col; one step or none: WAIT)."""
+    for action, (dr, dc) in MOVES.items():
+        if there - here == dr * width + dc:
+            return action
+    if there == here:
+        return Action.WAIT
+    raise ValueError(f"cells {here} -> {there} are not one step apart on a grid of width {width}")
+
+
 class Phase(IntEnum):
     """A rover's task state."""
 

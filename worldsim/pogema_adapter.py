@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .config import WorldConfig
-from .engine import Action
+from .engine import Action, step_action
 from .maps import FREE, LARGE, SMALL, Map, MapError, from_arrays
 
 POGEMA_MOVES = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # GridConfig.MOVES of pogema 1.4 (tests check it)
@@ -122,19 +122,4 @@ def grid_config(inst: PogemaInstance, **options: Any) -> Any:
 
 def pogema_actions(cur: list[int], nxt: list[int], width: int) -> list[int]:
     """POGEMA's action for each agent going from flat cell cur[i] to nxt[i] (r*width + c, one step or none)."""
-    out = []
-    for a, b in zip(cur, nxt):
-        d = b - a
-        if d == 0:
-            out.append(POGEMA_ACTION[Action.WAIT])
-        elif d == -width:
-            out.append(POGEMA_ACTION[Action.UP])
-        elif d == width:
-            out.append(POGEMA_ACTION[Action.DOWN])
-        elif d == -1:
-            out.append(POGEMA_ACTION[Action.LEFT])
-        elif d == 1:
-            out.append(POGEMA_ACTION[Action.RIGHT])
-        else:
-            raise ValueError(f"cells {a} -> {b} are not one step apart on a grid of width {width}")
-    return out
+    return [POGEMA_ACTION[step_action(a, b, width)] for a, b in zip(cur, nxt)]

@@ -37,7 +37,7 @@ from radio.cli_types import positive_int, positive_ms, positive_s
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
-from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, WireError, rover_role
+from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, rover_role
 
 from .config import PRESETS, WorldConfig, preset
 from .engine import World
@@ -139,28 +139,13 @@ class WorldServer:
         self._emit(self.pubs[name], key, data)
         return data
 
-    def _from(self, key: str, data: bytes, kind: str, sender: str) -> wire.Msg | str:
-        """A message of `kind` that only `sender` may send, decoded and counted; else the reason it
-        was dropped (counted and logged)."""
-        try:
-            msg = wire.decode(data, kind)
-        except WireError as e:
-            self.counters.drop(key, e)
-            return e.reason
-        if msg.sender != sender:
-            reason = f"not_the_{sender}"
-            self.counters.drop(key, reason, f"{kind} from {msg.sender!r:.30}")
-            return reason
-        self.counters.recv[kind] += 1
-        return msg
-
     def _on_ack(self, sample: Any) -> None:
         self.on_ack(str(sample.key_expr), sample.payload.to_bytes())
 
     def on_ack(self, key: str, data: bytes) -> str:
         """The recorder has these world messages on disk: forget them. A (re)started recorder
         asks for everything not acknowledged (`resend`): re-sent to it alone, as backfill."""
-        msg = self._from(key, data, "ack", "recorder")
+        msg = wire.receive_from(key, data, "ack", "recorder", self.counters)
         if isinstance(msg, str):
             return msg
         with self._seq_lock:
@@ -217,7 +202,7 @@ class WorldServer:
     def on_control(self, key: str, data: bytes) -> str:
         """A control message: `sync` answered at once (from Zenoh's thread), the rest queued
         for the main loop."""
-        msg = self._from(key, data, "control", "coordinator")
+        msg = wire.receive_from(key, data, "control", "coordinator", self.counters)
         if isinstance(msg, str):
             return msg
         if msg.body["op"] == "sync":

@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from coordinator.coordinator import run_in_process  # noqa: E402
-from policies.bfs import GreedyBFSPolicy  # noqa: E402
+from policies.planners.bfs import GreedyBFSPolicy  # noqa: E402
 from worldsim.config import WorldConfig  # noqa: E402
 
 

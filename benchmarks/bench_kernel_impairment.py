@@ -117,7 +117,7 @@ def main() -> int:
     import zenoh  # noqa: E402  (only for its version)
     out = {"bench": "kernel_impairment", "policy": "bfs", "preset": "paper", "episodes": episodes, "seed": 1000,
            "hops_per_decision": netns_cmd.HOPS_PER_DECISION,
-           "how": {"delay": "egress NFQUEUE + radio.netns delay daemon" if not info["netem"] else "netem",
+           "how": {"delay": "egress NFQUEUE + radio.kernel_links delay daemon" if not info["netem"] else "netem",
                    "loss": "iptables statistic random DROP at the receiver's ingress, per sender link",
                    "filter": info["filter"]},
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "loadavg_before": load0,

@@ -6,7 +6,7 @@ collision_system="soft": simultaneous moves; max_episode_steps=128; obs_radius 5
 
   pogema-astar   POGEMA's BatchAStarAgent (partial observation: its own obs_radius window), stepping the env
   pibt           our PibtPolicy's joint rounds for simultaneous moves (full map), stepping the same env
-  lacam          policies.lacam (full map): one search, its plan replayed step by step in the same env
+  lacam          policies.planners.lacam (full map): one search, its plan replayed step by step in the same env
   cycling-pibt   our cycling World (one rover per decision) on the adapted instance, PibtPolicy, for reference
 
 Success (CSR), ISR, sum of costs and makespan are POGEMA's metric wrappers' for the three env runs, and
@@ -29,8 +29,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from policies.lacam import Lacam, LacamBudgetError, LacamParams  # noqa: E402
-from policies.pibt import PibtPolicy  # noqa: E402
+from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams  # noqa: E402
+from policies.planners.pibt import PibtPolicy  # noqa: E402
 from worldsim.engine import World  # noqa: E402
 from worldsim.pogema_adapter import from_env, from_map, pogema_actions, to_map, world_config  # noqa: E402
 

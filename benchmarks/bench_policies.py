@@ -52,7 +52,7 @@ def decision_latency(name: str, seeds, repeats: int) -> dict:
 
 _RSS = """
 import sys
-from policies.evaluate import run_episode
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from worldsim.config import preset
 run_episode(load_policy(sys.argv[1]), preset("paper"), 1000)

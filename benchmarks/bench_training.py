@@ -1,6 +1,6 @@
 """Training throughput (SPEC §7: >= 5,000 decisions/s at >= 4 replayed samples per decision on 2 cores).
 
-Each configuration is a real `policies.train.train` run on `paper` maps: acting on the batch engine
+Each configuration is a real `policies.learned.train.train` run on `paper` maps: acting on the batch engine
 (or the scalar one, for reference), n-step transitions into prioritized replay, Rainbow updates.
 Figures are measured while learning (after `learning_starts`, evaluations excluded) and come from
 the run's own summary: env decisions/s, updates/s, replayed samples per decision, wall time per 1e6
@@ -22,7 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from policies.rainbow import PAPER_EXPERIMENT, RainbowConfig
+from policies.learned.rainbow import PAPER_EXPERIMENT, RainbowConfig
 
 CONFIGS: dict[str, dict] = {
     # the shipped paper-experiment settings (batch 512, bf16, one torch thread), alone on the machine
@@ -42,8 +42,8 @@ def start(name: str, decisions: int, seed: int) -> subprocess.Popen:
                "eval_every": 10 ** 9, "eval_maps": 2}
     cfg = RainbowConfig(**{**PAPER_EXPERIMENT.to_dict(), "hidden": PAPER_EXPERIMENT.hidden, **changes})
     with tempfile.TemporaryDirectory() as tmp:
-        code = ("import json, sys; from pathlib import Path; from policies.rainbow import RainbowConfig; "
-                "from policies.train import train; c = json.loads(sys.argv[1]); c['hidden'] = tuple(c['hidden']); "
+        code = ("import json, sys; from pathlib import Path; from policies.learned.rainbow import RainbowConfig; "
+                "from policies.learned.train import train; c = json.loads(sys.argv[1]); c['hidden'] = tuple(c['hidden']); "
                 "print(json.dumps(train(RainbowConfig(**c), Path(sys.argv[2]), progress=False)))")
         env = {**os.environ, "OMP_NUM_THREADS": str(cfg.torch_threads)}
         return subprocess.Popen([sys.executable, "-c", code, json.dumps(cfg.to_dict()), tmp], env=env,

@@ -1,4 +1,4 @@
-"""Sweep the belief planner's step costs (policies/belief.py) with the belief-greedy reference on
+"""Sweep the belief planner's step costs (policies/features/belief.py) with the belief-greedy reference on
 the selection suite (seeds 2000-2199; never the validation suite), JSON out. Chose
 STEP_COST_SMALL = 1.5, STEP_COST_NEAR_LARGE = 0.5.
 
@@ -12,8 +12,8 @@ import json
 import numba
 import numpy as np
 
-import policies.belief as belief
-from policies.belief_greedy import greedy_actions, slot_starts
+import policies.features.belief as belief
+from policies.planners.belief_greedy import greedy_actions, slot_starts
 from worldsim.config import SELECTION_SEEDS, preset
 from worldsim.engine import World
 

@@ -24,11 +24,11 @@ SUBCOMMAND_MODULES = [
     "radio.router",
     "lunarfleet.netns",
     "lunarfleet.demo",
-    "policies.train",
-    "policies.evaluate",
-    "policies.mappo",
-    "policies.report",
-    "lunarfleet.dem",
+    "policies.learned.train",
+    "experiments.evaluate",
+    "policies.learned.mappo",
+    "experiments.report",
+    "lunarfleet.dem_import",
     "lunarfleet.certs",
 ]
 
@@ -49,7 +49,7 @@ FAST_SUBCOMMANDS = {
 
 
 # modules that need torch (the `train` extra), and the subcommands they register
-TRAINING_MODULES = {"policies.train": ("train", "export-policy"), "policies.mappo": ("train-mappo",)}
+TRAINING_MODULES = {"policies.learned.train": ("train", "export-policy"), "policies.learned.mappo": ("train-mappo",)}
 
 
 def _needs_torch(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> None:

@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from policies.bfs import GreedyBFSPolicy
+    from policies.planners.bfs import GreedyBFSPolicy
     from worldsim import render  # here, not at the top: every lunarfleet command imports this module
 
     cfg = preset(args.preset)

@@ -111,7 +111,7 @@ def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, 
 def run_shard_on_node(args: argparse.Namespace, point: Point, seed: int, episodes: int) -> dict[str, Any]:
     """One Ray task: the fleet on the node it landed on, its summary back; the fleet dies with the
     task's worker (a node that dies leaves no fleet behind to compete with the retry)."""
-    from .launch import _die_with_parent
+    from lunarfleet.launch import _die_with_parent
 
     with tempfile.TemporaryDirectory(prefix="lunarfleet-shard-") as tmp:
         return run_shard(args, point, seed, episodes, Path(tmp) / "summary.json", preexec_fn=_die_with_parent)
@@ -120,7 +120,7 @@ def run_shard_on_node(args: argparse.Namespace, point: Point, seed: int, episode
 def fleet_processes(args: argparse.Namespace) -> int:
     """The processes one fleet runs (world, coordinator, rovers, recorder and router where asked):
     the CPUs it keeps busy, so a Ray node never gets more fleets than it has cores."""
-    from .launch import configure_parser as launch_parser
+    from lunarfleet.launch import configure_parser as launch_parser
 
     p = argparse.ArgumentParser(add_help=False)
     launch_parser(p)
@@ -132,7 +132,7 @@ def fleet_processes(args: argparse.Namespace) -> int:
 def run_on_ray(args: argparse.Namespace, points: list[Point],
                plan: list[tuple[int, int]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every (point, shard) as one Ray task, all submitted at once; the rows as a local run makes them."""
-    from policies.cluster import Outcome, Shard, connect, fit_cpus, run_shards
+    from experiments.cluster import Outcome, Shard, connect, fit_cpus, run_shards
 
     t0 = time.perf_counter()
     ray = connect(args.ray)
@@ -380,7 +380,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     cluster = None
     if args.ray is not None:
-        from policies.cluster import ClusterError
+        from experiments.cluster import ClusterError
         try:
             rows, cluster = run_on_ray(args, points, plan)
         except ClusterError as e:

@@ -1,5 +1,5 @@
 """`lunarfleet netns`: the whole fleet in network namespaces, over links the kernel impairs
-(`radio/netns.py` builds the namespaces, filters and the delay daemon; docs/kernel_impairment.md).
+(`radio/kernel_links.py` builds the namespaces, filters and the delay daemon; docs/kernel_impairment.md).
 
 One process per namespace, each behind its own veth link; loss and partitions are the kernel's
 packet filter's, delay is netem's or the NFQUEUE daemon's (`lunarfleet netns nfqueue`, started
@@ -34,7 +34,7 @@ from typing import Any
 
 from radio.cli_types import non_negative_int, non_negative_ms, non_negative_s, positive_int, positive_ms, positive_s, probability
 from radio.lifecycle import add_subcommand, main_of
-from radio.netns import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
+from radio.kernel_links import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
                          in_ns, probe, run_delay_daemon, sh)
 
 WORLD_PORT = 7447

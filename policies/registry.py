@@ -5,49 +5,49 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from .base import Policy
+from policies.base import Policy
 
 SHIPPED_DIR = Path(__file__).parent / "shipped"
 
 
 def _bfs() -> Policy:
-    from .bfs import GreedyBFSPolicy
+    from policies.planners.bfs import GreedyBFSPolicy
     return GreedyBFSPolicy()
 
 
 def _belief_greedy() -> Policy:
-    from .belief_greedy import BeliefGreedyPolicy
+    from policies.planners.belief_greedy import BeliefGreedyPolicy
     return BeliefGreedyPolicy()
 
 
 def _astar() -> Policy:
-    from .astar import MultiAgentAStar
+    from policies.planners.astar import MultiAgentAStar
     return MultiAgentAStar()
 
 
 def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     def make() -> Policy:
-        from .rainbow_policy import STALL_LIMIT, RainbowPolicy
+        from policies.learned.rainbow_policy import STALL_LIMIT, RainbowPolicy
         return RainbowPolicy(SHIPPED_DIR / f"{name}.npz", stall_limit=None if pure else STALL_LIMIT)
     return make
 
 
 def _pibt(belief: bool) -> Callable[[], Policy]:
     def make() -> Policy:
-        from .pibt import BeliefPibtPolicy, PibtPolicy
+        from policies.planners.pibt import BeliefPibtPolicy, PibtPolicy
         return BeliefPibtPolicy() if belief else PibtPolicy()
     return make
 
 
 def _memoryless(name: str) -> Callable[[], Policy]:
     def make() -> Policy:
-        from .memoryless import ApfDescentPolicy, WindowPlannerPolicy
+        from policies.planners.memoryless import ApfDescentPolicy, WindowPlannerPolicy
         return {"apf-descent": ApfDescentPolicy, "window-planner": WindowPlannerPolicy}[name]()
     return make
 
 
 def _mappo() -> Policy:
-    from .mappo_policy import MappoPolicy
+    from policies.learned.mappo_policy import MappoPolicy
     return MappoPolicy(SHIPPED_DIR / "mappo_paper.npz")
 
 
@@ -119,12 +119,12 @@ def load_policy(name_or_path: str) -> Policy:
         return BUILTIN[name_or_path]()
     p = Path(name_or_path)
     if p.suffix in (".pt", ".pth", ".npz") or p.exists():
-        from . import checkpoint
+        from policies import checkpoint
         ck = checkpoint.load(p)
         if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
-            from .mappo_policy import MappoPolicy
+            from policies.learned.mappo_policy import MappoPolicy
             return MappoPolicy(p)
-        from .rainbow_policy import RainbowPolicy
+        from policies.learned.rainbow_policy import RainbowPolicy
         return RainbowPolicy(p)
     raise ValueError(f"unknown policy {name_or_path!r}: known policies are {known_policies()}, "
                      "or give a checkpoint path (*.npz, or a training *.pt)")

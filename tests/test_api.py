@@ -9,7 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pettingzoo.test import api_test, seed_test
 
-from policies.bfs import GreedyBFSPolicy
+from policies.planners.bfs import GreedyBFSPolicy
 from worldsim import SELECTION_SEEDS, VALIDATION_SEEDS, World, preset, pz_env
 from worldsim.gym_env import ENV_ID, MapSeeds
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from policies.astar import MultiAgentAStar, step_costs
+from policies.planners.astar import MultiAgentAStar, step_costs
 from worldsim.config import WorldConfig, preset
 from worldsim.engine import World
 from worldsim.maps import LARGE, SMALL, from_arrays, generate

@@ -1,8 +1,8 @@
 """The belief observation: what the rovers saw, planned through; unknown cells count as free."""
 import numpy as np
 
-from policies.belief import BeliefTracker, cost_to_go, feature_layout
-from policies.belief_greedy import slot_starts
+from policies.features.belief import BeliefTracker, cost_to_go, feature_layout
+from policies.planners.belief_greedy import slot_starts
 from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import LARGE, from_arrays

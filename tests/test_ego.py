@@ -1,10 +1,10 @@
-"""The end-to-end policy's observation (policies.ego): the coordinator's one-row path equals the
+"""The end-to-end policy's observation (policies.features.ego): the coordinator's one-row path equals the
 trainer's vectorised path, and the crop shows what the rovers have seen of the real map."""
 import numpy as np
 import pytest
 
-from policies.ego import EGO_CHANNELS, EGO_RADIUS, EGO_SCALARS, EgoTracker, ego_size
-from policies.vec import BatchVecWorlds
+from policies.features.ego import EGO_CHANNELS, EGO_RADIUS, EGO_SCALARS, EgoTracker, ego_size
+from policies.learned.vec import BatchVecWorlds
 from worldsim.config import preset
 from worldsim.engine import World
 from worldsim.maps import generate

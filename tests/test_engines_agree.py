@@ -2,7 +2,7 @@
 the scalar one reads like the rules; training is only worth anything if both are the same world).
 
 Every env of a BatchWorld is shadowed by an engine.World on the same map and driven with the same
-actions — a full-map controller (greedy descent of BFS distances, like policies/bfs.py but cheap
+actions — a full-map controller (greedy descent of BFS distances, like policies/planners/bfs.py but cheap
 enough to call thousands of times) mixed with random actions and a rover that chases the others,
 so that collect, zone entry, mix, crashes, blocked moves, waits, invalid actions and truncation all
 happen — and after every decision states, rewards (==), done flags, observations, visions and

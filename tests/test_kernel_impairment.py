@@ -1,4 +1,4 @@
-"""Kernel-level impairment (radio.netns; lunarfleet.netns runs the fleet): the fleet in network namespaces, each process behind
+"""Kernel-level impairment (radio.kernel_links; lunarfleet.netns runs the fleet): the fleet in network namespaces, each process behind
 its own veth link, with the kernel dropping and delaying its packets. The delay must show up in
 the response time the world measures (four impaired hops per decision) and loss in the counters
 (the kernel's drops, TCP's retransmissions, the fleet's re-sends and duplicates) while the

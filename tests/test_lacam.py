@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policies.lacam import Lacam, LacamBudgetError, LacamParams, uniform_costs
-from policies.pibt import Pibt
+from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams, uniform_costs
+from policies.planners.pibt import Pibt
 from worldsim.config import WorldConfig
 from worldsim.maps import LARGE, generate
 

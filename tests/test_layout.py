@@ -10,16 +10,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("worldsim", "radio", "policies", "coordinator", "rover_agent", "lunarfleet")
+PACKAGES = ("worldsim", "radio", "policies", "coordinator", "rover_agent", "experiments", "lunarfleet")
 
-# package (or module) -> the top-level names it must not import; the most specific entry applies
+# package (or module) -> the packages and modules it must not import; the most specific entry applies.
+# Policies are sorted by kind: features (belief, ego crop) under planners, planners under the learned
+# policies (a planner may be a teacher, never the other way), the registry above them all.
+UPPER = {"coordinator", "rover_agent", "experiments", "lunarfleet"}
+KINDS = {"policies.features", "policies.planners", "policies.learned", "policies.registry"}
 FORBIDDEN: dict[str, set[str]] = {
-    "radio": {"worldsim", "policies", "coordinator", "rover_agent", "lunarfleet"},
-    "worldsim": {"radio", "zenoh", "policies", "coordinator", "rover_agent", "lunarfleet"},
-    "worldsim.server": {"policies", "coordinator", "rover_agent", "lunarfleet"},
-    "policies": {"radio", "zenoh", "coordinator", "rover_agent", "lunarfleet"},
-    "coordinator": {"rover_agent", "lunarfleet"},
-    "rover_agent": {"policies", "coordinator", "lunarfleet"},
+    "radio": {"worldsim", "policies"} | UPPER,
+    "worldsim": {"radio", "zenoh", "policies"} | UPPER,
+    "worldsim.server": {"policies"} | UPPER,
+    "policies": {"radio", "zenoh"} | UPPER,
+    "policies.base": {"radio", "zenoh"} | UPPER | KINDS,
+    "policies.checkpoint": {"radio", "zenoh"} | UPPER | KINDS,
+    "policies.features": {"radio", "zenoh"} | UPPER | KINDS - {"policies.features"},
+    "policies.planners": {"radio", "zenoh", "policies.learned", "policies.registry"} | UPPER,
+    "policies.learned": {"radio", "zenoh", "policies.registry"} | UPPER,
+    "coordinator": {"rover_agent", "experiments", "lunarfleet"},
+    "rover_agent": {"policies", "coordinator", "experiments", "lunarfleet"},
+    "experiments": {"radio", "zenoh", "coordinator", "rover_agent", "lunarfleet"},
     "lunarfleet": set(),
 }
 
@@ -58,7 +68,7 @@ def rule_for(module: str) -> set[str]:
 def violations(source: str, module: str, is_package: bool = False) -> list[str]:
     bad = rule_for(module)
     return sorted(f"{module} imports {name}" for name in imported(source, module, is_package)
-                  if name.split(".")[0] in bad)
+                  if any(name == b or name.startswith(b + ".") for b in bad))
 
 
 def modules() -> list[tuple[str, Path]]:
@@ -74,14 +84,24 @@ def test_imports_point_one_way(module: str, path: Path) -> None:
 
 @pytest.mark.parametrize("module,source,culprit", [
     ("radio.wire", "from worldsim.config import PRESETS", "worldsim.config"),
-    ("radio.netns", "def f():\n    from worldsim import config\n", "worldsim"),  # a lazy import counts too
+    ("radio.kernel_links", "def f():\n    from worldsim import config\n", "worldsim"),  # a lazy import counts too
     ("worldsim.engine", "from radio import wire", "radio"),
     ("worldsim.render", "import zenoh", "zenoh"),
     ("worldsim.apf", "from policies.base import Policy", "policies.base"),
     ("worldsim.server", "from lunarfleet import launch", "lunarfleet"),
-    ("policies.bfs", "from ..radio import wire", "radio"),
+    ("policies.planners.bfs", "from ...radio import wire", "radio"),
     ("coordinator.coordinator", "from lunarfleet.cli import main", "lunarfleet.cli"),
     ("rover_agent.agent", "import coordinator.coordinator", "coordinator.coordinator"),
+    ("policies.features.belief", "from policies.planners.pibt import Pibt", "policies.planners.pibt"),
+    ("policies.features.ego", "from ..learned import rainbow", "policies.learned"),
+    ("policies.planners.pibt", "from policies.learned.rainbow import Agent", "policies.learned.rainbow"),
+    ("policies.planners.astar", "from policies.registry import load_policy", "policies.registry"),
+    ("policies.learned.train", "def f():\n    from policies.registry import load_policy\n", "policies.registry"),
+    ("policies.base", "from policies.planners import bfs", "policies.planners"),
+    ("policies.registry", "from experiments.evaluate import evaluate", "experiments.evaluate"),
+    ("experiments.report", "from lunarfleet.launch import run", "lunarfleet.launch"),
+    ("experiments.cluster", "import zenoh", "zenoh"),
+    ("experiments.evaluate", "from coordinator.coordinator import summarize", "coordinator.coordinator"),
 ])
 def test_the_check_catches_a_violation(module: str, source: str, culprit: str) -> None:
     assert f"{module} imports {culprit}" in violations(source, module)
@@ -90,7 +110,7 @@ def test_the_check_catches_a_violation(module: str, source: str, culprit: str) -
 def test_relative_imports_resolve() -> None:
     assert "radio.session" in imported("from .session import Node", "radio.router")
     assert "worldsim.config" in imported("from .config import preset", "worldsim", is_package=True)
-    assert "radio" in imported("from .. import radio", "policies.bfs")
+    assert "radio" in imported("from ... import radio", "policies.planners.bfs")
 
 
 def test_old_module_paths_are_gone() -> None:
@@ -98,5 +118,9 @@ def test_old_module_paths_are_gone() -> None:
     for old in ("worldsim/wire.py", "worldsim/zenoh_session.py", "worldsim/reliability.py", "worldsim/impairment.py",
                 "worldsim/netns.py", "worldsim/recorder.py", "worldsim/zenoh_configs", "coordinator/cli.py",
                 "coordinator/launch.py", "coordinator/experiment.py", "coordinator/replay.py", "coordinator/demo.py",
-                "coordinator/dem_cli.py", "coordinator/foxglove_export.py"):
+                "coordinator/dem_cli.py", "coordinator/foxglove_export.py", "policies/evaluate.py", "policies/report.py",
+                "policies/cluster.py", "policies/belief.py", "policies/ego.py", "policies/rainbow.py", "policies/train.py",
+                "policies/rainbow_policy.py", "policies/mappo.py", "policies/mappo_policy.py", "policies/vec.py",
+                "policies/astar.py", "policies/pibt.py", "policies/lacam.py", "policies/bfs.py", "policies/belief_greedy.py",
+                "policies/memoryless.py", "radio/netns.py", "lunarfleet/dem.py"):
         assert not (ROOT / old).exists(), old

@@ -1,7 +1,7 @@
 """The memoryless Eq. 12 baselines: real episodes on selection maps, seeded, and the Eq. 12 decoder."""
 import numpy as np
 
-from policies.evaluate import run_episode
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from worldsim.config import preset
 from worldsim.engine import World

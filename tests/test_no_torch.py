@@ -16,7 +16,7 @@ SKIP = shutil.ignore_patterns(".git", ".venv", "runs", "out", "build", "*.egg-in
 
 IN_PROCESS = """
 import json, sys
-from policies.evaluate import run_episode
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from worldsim.config import preset
 m = run_episode(load_policy("rainbow"), preset("paper"), 1000)

@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policies.astar import MultiAgentAStar, step_costs
+from policies.planners.astar import MultiAgentAStar, step_costs
 from policies.base import PlannerBudgetError
-from policies.pibt import BeliefPibtPolicy, Pibt, PibtPolicy
+from policies.planners.pibt import BeliefPibtPolicy, Pibt, PibtPolicy
 from policies.registry import default_policy, load_policy
 from worldsim.config import ConfigError, WorldConfig, preset
 from worldsim.engine import World

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from policies import checkpoint
-from policies.rainbow import (Agent, NoisyLinear, NStepAccumulator, PrioritizedReplay, RainbowConfig, RainbowNet,
+from policies.learned.rainbow import (Agent, NoisyLinear, NStepAccumulator, PrioritizedReplay, RainbowConfig, RainbowNet,
                               SumTree, expected_q, project_distribution)
 
 

@@ -9,7 +9,7 @@ from matplotlib.image import imread
 
 from worldsim import World, preset, render
 from worldsim.maps import from_arrays
-from policies.bfs import GreedyBFSPolicy
+from policies.planners.bfs import GreedyBFSPolicy
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from policies.evaluate import run_episode
+from experiments.evaluate import run_episode
 from policies.registry import SHIPPED_DIR, load_policy
 from worldsim.config import preset
 

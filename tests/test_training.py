@@ -5,9 +5,9 @@ import json
 import pytest
 
 from policies import checkpoint
-from policies.rainbow import RainbowConfig
-from policies.rainbow_policy import RainbowPolicy
-from policies.train import train
+from policies.learned.rainbow import RainbowConfig
+from policies.learned.rainbow_policy import RainbowPolicy
+from policies.learned.train import train
 from worldsim.config import WorldConfig, preset
 
 
@@ -60,7 +60,7 @@ def test_policy_refuses_another_world(tmp_path):
 
 def fast_tiny(**kw) -> RainbowConfig:
     """The paper-experiment settings (batch engine, bf16 learner, epsilon-greedy, Eq. 12, paper shaping), tiny."""
-    from policies.rainbow import PAPER_EXPERIMENT
+    from policies.learned.rainbow import PAPER_EXPERIMENT
     base = {**PAPER_EXPERIMENT.to_dict(), "hidden": (64, 32), "n_envs": 16, "batch_size": 32, "total_decisions": 3000,
             "learning_starts": 500, "buffer_size": 4000, "eval_every": 3000, "eval_maps": 4, "n_train_maps": 20,
             "eps_decay": 2000}

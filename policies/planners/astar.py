@@ -26,8 +26,8 @@ from worldsim.engine import Action
 from worldsim.maps import LARGE, SMALL, Map
 from worldsim.observation import centralized_layout
 
-from .base import MEMORY_BUDGET, PlannerBudgetError
-from .belief import cost_to_go
+from policies.base import MEMORY_BUDGET, PlannerBudgetError
+from policies.features.belief import cost_to_go
 
 SMALL_COST = 3.0
 NEAR_LARGE_COST = 1.0

@@ -34,9 +34,9 @@ from worldsim.engine import Action, step_action
 from worldsim.maps import FREE, Map
 from worldsim.observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout
 
-from .astar import step_costs
-from .base import MEMORY_BUDGET, PlannerBudgetError
-from .belief import UNKNOWN, cost_to_go
+from policies.planners.astar import step_costs
+from policies.base import MEMORY_BUDGET, PlannerBudgetError
+from policies.features.belief import UNKNOWN, cost_to_go
 
 STALL_ROUNDS = 4  # rounds a rover may get no closer to its goal before it yields its priority
 STAY_PENALTY = 1.5  # staying costs more than a step along an equally short route, less than a step back

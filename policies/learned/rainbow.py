@@ -35,7 +35,7 @@ class RainbowConfig:
     """gamma of the potential shaping; below 1 a negative Phi pays (1-gamma)|Phi| per step for standing still
     or oscillating (measured: greedy rovers oscillated), 1.0 adds no such bonus"""
     observation: str = "belief"
-    """the policy's input: "paper": Eq. 12 only; "belief": Eq. 12 + policies.belief route hints; "ego": policies.ego's egocentric
+    """the policy's input: "paper": Eq. 12 only; "belief": Eq. 12 + policies.features.belief route hints; "ego": policies.features.ego's egocentric
     belief crop (memory, no planning: the end-to-end policy)"""
     engine: str = "scalar"
     """the worlds trained in: "batch": worldsim.batch.BatchWorld (fast, NumPy); "scalar": one engine.World per env"""

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import format_table
+from experiments.evaluate import format_table
 
 RESULTS = Path("docs/results")
 PAPER_EXP = "paper_experiment"
@@ -167,7 +167,7 @@ def failure_anatomy(e: dict) -> dict[str, float]:
         return {}
     net = None
     if str(e.get("policy_arg", e["policy"])).endswith(".pt"):
-        from .rainbow_policy import RainbowPolicy
+        from policies.learned.rainbow_policy import RainbowPolicy
         net = RainbowPolicy(e.get("policy_arg", e["policy"]))
         scale = net.meta["rainbow_config"]["reward_scale"]
     gaps, values = [], []
@@ -335,7 +335,7 @@ def end_to_end(d: Path) -> list[str]:
     lines = ["## Learned end to end: `rainbow-e2e`", "",
              "What decides is the network's greedy action alone: its input is the egocentric crop of the belief "
              "map the fleet has seen (terrain, unknown, off-map, this rover's visit counts, the other rovers, its "
-             "target; `policies/ego.py`) plus the target offset, flags and the last action — memory, no planner "
+             "target; `policies/features/ego.py`) plus the target offset, flags and the last action — memory, no planner "
              "output: no route hints, no distances on the belief, no stall breaker, no fallback. Training "
              "(`RainbowConfig` `END_TO_END`) used the `potential` shaping (geodesic distances: privileged, in the "
              "reward only), epsilon-greedy exploration, no guide and no demonstration loss. Its observation does "

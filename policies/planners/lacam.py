@@ -1,6 +1,6 @@
 """LaCAM: complete multi-agent path finding for simultaneous moves, with PIBT as its successor generator.
 
-PIBT alone (policies.pibt) is incomplete on MAPF with fixed goals: in a dead end a higher-priority
+PIBT alone (policies.planners.pibt) is incomplete on MAPF with fixed goals: in a dead end a higher-priority
 rover and a lower one that must pass each other livelock, and on POGEMA's random 20x20 maps its
 success falls from 1.0 at 8 agents to 0 at 64 (docs/pogema.md). LaCAM (Okumura, AAAI 2023) makes
 it complete by searching over *configurations* (every agent's cell at once):
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pibt import Pibt
+from policies.planners.pibt import Pibt
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ exact; a shard that fails its own way (an exception in `fn`) is not retried and 
 end of its traceback. The driver resubmits rather than setting Ray's `max_retries` (which follows
 the same rule) because Ray does not say how often it retried, and the summary must.
 
-This module lives in `policies/`, not `lunarfleet/`, because `eval` (policies.evaluate) needs it and
+This module lives in `policies/`, not `lunarfleet/`, because `eval` (experiments.evaluate) needs it and
 policies may not import lunarfleet (tests/test_layout.py); it imports nothing of the project.
 """
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """A trained MAPPO actor behind the Policy interface (greedy), with a NumPy forward pass:
-the fleet and evaluation run it without torch (policies/mappo.py trains it)."""
+the fleet and evaluation run it without torch (policies/learned/mappo.py trains it)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,8 +10,8 @@ from worldsim.config import WorldConfig
 from worldsim.maps import Map
 from worldsim.observation import centralized_layout
 
-from . import checkpoint
-from .belief import BeliefTracker, feature_layout
+from policies import checkpoint
+from policies.features.belief import BeliefTracker, feature_layout
 
 
 def actor_slices(cfg: WorldConfig) -> np.ndarray:

@@ -5,7 +5,7 @@ is worth something only where it beats them (SPEC §4: Eq. 12 is enough informat
 * `apf-descent`: steepest descent on the APF potential (Eqs. 14, 16, 18, 20 with the `paper`
   shaping's constants, apf.APF_PAPER) over the obstacles the windows show; each move goes to
   the lowest-potential open neighbour, ties broken by a seeded RNG. What the shaping alone gives.
-* `window-planner`: the cheapest route (policies.belief's step costs) over the current windows,
+* `window-planner`: the cheapest route (policies.features.belief's step costs) over the current windows,
   unseen cells counted free, other rovers blocking; ties among cheapest first moves seeded-random.
 
 Both mix when every material is in the zone, collect on the own mine, and wait in the zone.
@@ -20,8 +20,8 @@ from worldsim.engine import Action
 from worldsim.maps import LARGE, SMALL, Map
 from worldsim.observation import CH_OFF_MAP, CH_TERRAIN, decode
 
-from .belief import BeliefTracker
-from .belief_greedy import greedy_actions, slot_starts
+from policies.features.belief import BeliefTracker
+from policies.planners.belief_greedy import greedy_actions, slot_starts
 
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])  # up, down, left, right (Action order)
 

@@ -24,7 +24,7 @@ import numpy as np
 from worldsim.config import WorldConfig
 from worldsim.observation import VISION_CHANNELS, centralized_layout, vision_side
 
-from .ego import VISIT_SCALE, LastActions  # visit count k enters as min(k * VISIT_SCALE, 2), in both observations
+from policies.features.ego import VISIT_SCALE, LastActions  # visit count k enters as min(k * VISIT_SCALE, 2), in both observations
 
 UNKNOWN = -1  # belief of a cell no rover has seen; planned through as free
 STEP_COST_FREE = 1.0

@@ -27,12 +27,12 @@ from tqdm import tqdm
 
 from worldsim.config import SELECTION_SEEDS, preset
 
-from . import checkpoint
-from .belief import BeliefTracker
-from .belief_greedy import greedy_actions, slot_starts
-from .ego import EgoTracker
-from .rainbow import END_TO_END, PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
-from .vec import BatchVecWorlds, ScalarVecWorlds, check_pool
+from policies import checkpoint
+from policies.features.belief import BeliefTracker
+from policies.planners.belief_greedy import greedy_actions, slot_starts
+from policies.features.ego import EgoTracker
+from policies.learned.rainbow import END_TO_END, PAPER, PAPER_EXPERIMENT, Agent, NStepAccumulator, PrioritizedReplay, RainbowConfig
+from policies.learned.vec import BatchVecWorlds, ScalarVecWorlds, check_pool
 
 BASES = {"tuned": RainbowConfig(), "paper": PAPER, "paper-experiment": PAPER_EXPERIMENT, "end-to-end": END_TO_END}
 
@@ -69,7 +69,7 @@ def make_vec(cfg: RainbowConfig, wcfg, seeds, n_envs: int, rng: np.random.Genera
 
 def source_commit() -> dict:
     """The commit the code runs at and whether the tree had changes: recorded in every checkpoint."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,

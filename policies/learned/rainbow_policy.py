@@ -19,9 +19,9 @@ import numpy as np
 from worldsim.config import WorldConfig
 from worldsim.maps import Map
 
-from . import checkpoint
-from .checkpoint import CheckpointError
-from .ego import VISIT_SCALE, EgoTracker, ego_size
+from policies import checkpoint
+from policies.checkpoint import CheckpointError
+from policies.features.ego import VISIT_SCALE, EgoTracker, ego_size
 
 STALL_LIMIT = 4
 
@@ -88,7 +88,7 @@ class RainbowPolicy:
                 raise CheckpointError(f"{self.path}: trained for {key}={self.world[key]} but the world has "
                                       f"{key}={getattr(cfg, key)}")
         if self.observation == "belief":
-            from .belief import belief_size  # numba-compiled route hints: imported only for this observation
+            from policies.features.belief import belief_size  # numba-compiled route hints: imported only for this observation
             want = belief_size(cfg)
         else:
             want = ego_size() if self.observation == "ego" else None
@@ -100,8 +100,8 @@ class RainbowPolicy:
         if self.observation in ("belief", "ego"):
             if self.tracker is None or self.tracker.cfg != cfg:
                 if self.observation == "belief":
-                    from .belief import BeliefTracker
-                    from .belief_greedy import slot_starts
+                    from policies.features.belief import BeliefTracker
+                    from policies.planners.belief_greedy import slot_starts
                     self.tracker, self.slots = BeliefTracker(cfg, 1), slot_starts(cfg)
                 else:
                     self.tracker = EgoTracker(cfg, 1)
@@ -133,7 +133,7 @@ class RainbowPolicy:
         self.last_values = self.q_values(feats)[0]
         a = int(np.argmax(self.last_values))
         if self.slots and self.stall_limit and feats[0, self.slots["visits_here"]] >= self.stall_limit * VISIT_SCALE:
-            from .belief_greedy import greedy_actions
+            from policies.planners.belief_greedy import greedy_actions
             hint = int(greedy_actions(feats, self.slots)[0])
             self.stall_fires += 1
             self.stall_overrides += hint != a

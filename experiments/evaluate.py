@@ -23,9 +23,9 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World
 from worldsim.maps import generate
 
-from .base import Policy
-from .cluster import ClusterError
-from .registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
+from policies.base import Policy
+from experiments.cluster import ClusterError
+from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
@@ -122,7 +122,7 @@ def play_block(policy_name: str, preset_name: str, seeds: list[int]) -> dict:
 def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: int,
                 progress: bool) -> tuple[list[dict], dict]:
     """The maps in blocks of `block`, one Ray task (1 CPU) each; the rows in seed order, and where they ran."""
-    from .cluster import Shard, connect, fit_cpus, run_shards
+    from experiments.cluster import Shard, connect, fit_cpus, run_shards
 
     t0 = time.perf_counter()
     ray = connect(address)

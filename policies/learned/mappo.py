@@ -23,10 +23,10 @@ from tqdm import tqdm
 
 from worldsim.config import SELECTION_SEEDS, WorldConfig, preset
 
-from . import checkpoint
-from .belief import BeliefTracker
-from .mappo_policy import actor_input, actor_slices
-from .vec import ScalarVecWorlds
+from policies import checkpoint
+from policies.features.belief import BeliefTracker
+from policies.learned.mappo_policy import actor_input, actor_slices
+from policies.learned.vec import ScalarVecWorlds
 
 
 @dataclass

@@ -9,7 +9,7 @@ from worldsim.config import WorldConfig
 from worldsim.engine import Action
 from worldsim.maps import Map
 
-from .belief import BeliefTracker, feature_layout
+from policies.features.belief import BeliefTracker, feature_layout
 
 
 def slot_starts(cfg: WorldConfig) -> dict[str, int]:

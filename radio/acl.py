@@ -7,33 +7,56 @@ put only what a rover sends, on its own keys (`…/rover/i/obs|act`, `…/alive/
 command, the control plane, the world's announcements, liveliness). Everything else falls to
 `default_permission: deny`: there is no blanket allow for a deny to override, so adding a
 role or a key means adding an allow here. The coordinator, the world and the recorder are
-bound to their own keys alike (`ROLE_PUTS`); the live viewer may only listen.
+bound to their own keys alike; the live viewer may only listen. Who may put what, and who is sent
+what, is read from the wire's one route table (`radio.wire.ROUTES`): a new key is one line there.
 
 The shipped `acl_peer.json5` / `acl_router.json5` carry the transport (mutual TLS) and the
-ACL for the roles without rovers; `with_fleet_acl` fills in the ACL for N rovers, which is
+ACL for the roles without rovers (`python -m radio.acl` rewrites that block from `fleet_acl(0)`); `with_fleet_acl` fills in the ACL for N rovers, which is
 what `lunarfleet certs DIR --rovers N` writes next to the certificates and what
 `lunarfleet launch --secure` generates for its run.
 """
 from __future__ import annotations
 
 import json
+import re
+import sys
 from pathlib import Path
 from typing import Any
 
 import json5
 
-# the key expressions each fixed role may put on (ingress), for any run name; "{i}" is a rover id
-ROLE_PUTS: dict[str, tuple[str, ...]] = {
-    "coordinator": ("lunar/**/rover/*/cmd", "lunar/**/coord/control", "lunar/**/coord/values", "lunar/**/alive/coordinator",
-                    "lunar/**/stats/coordinator"),
-    "world": ("lunar/**/rover/*/vision", "lunar/**/world/*", "lunar/**/alive/world", "lunar/**/stats/world"),
-    "recorder": ("lunar/**/recorder/*", "lunar/**/alive/recorder", "lunar/**/stats/recorder"),
-    "viewer": (),  # the live view (radio.viewer) only listens: it declares subscribers and puts nothing
-}
-ROVER_PUTS = ("lunar/**/rover/{i}/obs", "lunar/**/rover/{i}/act", "lunar/**/alive/rover/{i}", "lunar/**/stats/rover/{i}")
-# what a rover's session is sent (egress, checked against the receiver's subject): nothing of another rover
-ROVER_GETS = ("lunar/**/rover/{i}/vision", "lunar/**/rover/{i}/cmd", "lunar/**/coord/control", "lunar/**/world/*",
-              "lunar/**/alive/**")
+from radio.wire import ROUTES, Route
+
+FIXED_ROLES = ("coordinator", "world", "recorder", "viewer")
+LISTENERS = ("viewer",)  # the live view (radio.viewer) only listens: it declares subscribers and puts nothing
+SHIPPED = Path(__file__).parent / "zenoh_configs"
+
+
+def _expr(route: Route, i: str = "*", role: str = "**") -> str:
+    return "lunar/**/" + route.path.format(i=i, role=role)  # any run under the default prefix root
+
+
+def role_puts(role: str) -> tuple[str, ...]:
+    """The key expressions a fixed role may put on (ingress), from the wire's route table."""
+    if role in LISTENERS:
+        return ()
+    return tuple(_expr(r) for r in ROUTES.values() if r.sender == role) + tuple(
+        _expr(r, role=role) for r in ROUTES.values() if r.sender == "any")
+
+
+def rover_puts(i: int) -> tuple[str, ...]:
+    """What rover i may put: the rovers' routes on its own id, its own liveliness and stats."""
+    return tuple(_expr(r, i=str(i)) for r in ROUTES.values() if r.sender == "rover") + tuple(
+        _expr(r, role=f"rover/{i}") for r in ROUTES.values() if r.sender == "any")
+
+
+def rover_gets(i: int) -> tuple[str, ...]:
+    """What rover i's session is sent (egress): what is addressed to it and what goes to all; nothing
+    of another rover."""
+    return tuple(_expr(r, i=str(i)) for r in ROUTES.values() if r.to == "rover") + tuple(
+        _expr(r) for r in ROUTES.values() if r.to == "all")
+
+
 PUT_MESSAGES = ["put", "delete", "liveliness_token"]
 DECLARE_MESSAGES = ["declare_subscriber", "declare_queryable", "query", "reply", "declare_liveliness_subscriber",
                     "liveliness_query"]
@@ -51,20 +74,21 @@ def fleet_acl(n_rovers: int) -> dict[str, Any]:
     """The `access_control` block for a fleet of n_rovers (rover-0 … rover-<n-1>)."""
     if n_rovers < 0:
         raise ValueError(f"n_rovers={n_rovers} is invalid: must be >= 0")
-    roles = list(ROLE_PUTS)
+    roles = list(FIXED_ROLES)
     rovers = [rover_cn(i) for i in range(n_rovers)]
     rules = [_rule("declare", DECLARE_MESSAGES, ["ingress", "egress"], ["lunar/**"]),
              _rule("deliver", PUT_MESSAGES, ["egress"], ["lunar/**"])]
     policies = [{"id": "members", "rules": ["declare"], "subjects": roles + rovers},
                 {"id": "deliver-to-roles", "rules": ["deliver"], "subjects": roles}]
-    for role, keys in ROLE_PUTS.items():
+    for role in FIXED_ROLES:
+        keys = role_puts(role)
         if not keys:
             continue
         rules.append(_rule(f"put-{role}", PUT_MESSAGES, ["ingress"], keys))
         policies.append({"id": f"{role}-puts", "rules": [f"put-{role}"], "subjects": [role]})
     for i, cn in enumerate(rovers):
-        rules.append(_rule(f"put-{cn}", PUT_MESSAGES, ["ingress"], [k.format(i=i) for k in ROVER_PUTS]))
-        rules.append(_rule(f"get-{cn}", PUT_MESSAGES, ["egress"], [k.format(i=i) for k in ROVER_GETS]))
+        rules.append(_rule(f"put-{cn}", PUT_MESSAGES, ["ingress"], rover_puts(i)))
+        rules.append(_rule(f"get-{cn}", PUT_MESSAGES, ["egress"], rover_gets(i)))
         policies.append({"id": cn, "rules": [f"put-{cn}", f"get-{cn}"], "subjects": [cn]})
     subjects = [{"id": name, "cert_common_names": [name]} for name in roles + rovers]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
@@ -86,3 +110,24 @@ def write_fleet_configs(shipped_dir: Path, out_dir: Path, n_rovers: int) -> list
         path.write_text(with_fleet_acl((shipped_dir / name).read_text(), n_rovers))
         written.append(path)
     return written
+
+
+_BLOCK = re.compile(r"^  access_control: \{.*?^  \},\n", re.S | re.M)
+
+
+def rewrite_shipped() -> list[Path]:
+    """Put `fleet_acl(0)` into the shipped configs' access_control block (their comments kept)."""
+    block = json.dumps(fleet_acl(0), indent=2).replace("\n", "\n  ")
+    written = []
+    for name in ("acl_peer.json5", "acl_router.json5"):
+        path = SHIPPED / name
+        text, n = _BLOCK.subn(lambda _: f"  access_control: {block},\n", path.read_text())
+        if n != 1:
+            raise ValueError(f"{path}: no single access_control block to rewrite")
+        path.write_text(text)
+        written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    sys.exit(print("\n".join(map(str, rewrite_shipped()))))

@@ -112,12 +112,13 @@ class Viewer:
                 continue
             key, data = str(sample.key_expr), sample.payload.to_bytes()
             self.server.feed(key, data)
-            if key == self.keys.control:
-                try:
-                    if wire.decode(data, "control").body["op"] == "exit":
-                        deadline = time.monotonic() + linger_s
-                except wire.WireError:
-                    pass
+            if key == self.keys.control and self._is_exit(key, data):
+                deadline = time.monotonic() + linger_s
+
+    def _is_exit(self, key: str, data: bytes) -> bool:
+        """The coordinator's `exit`, checked like every control message (a forged one is counted, not obeyed)."""
+        msg = wire.receive_from(key, data, "control", "coordinator", self.node.counters)
+        return not isinstance(msg, str) and msg.body["op"] == "exit"
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:

@@ -8,24 +8,8 @@ measures on its own clock), sender role, body. Receivers call `decode`, which
 raises `WireError` with a short reason code; `Counters` counts and rate-limits
 the log so that no input, however bad, stops a process.
 
-Key expressions, under one per-run prefix P (default ``lunar/<run>``)::
-
-    P/rover/<i>/vision   world -> rover i       its local vision and sensed state
-    P/rover/<i>/obs      rover i -> coordinator  what rover i reports
-    P/rover/<i>/cmd      coordinator -> rover i  the action for decision d
-    P/rover/<i>/act      rover i -> world        the action, forwarded
-    P/world/start        world: an episode begins (config, seed, first decision id)
-    P/world/map          world: the full map (read only for policies with needs_full_map)
-    P/world/event        world: one applied decision and the state after it
-    P/world/result       world: an episode's metrics, applied actions and response times
-    P/world/sync         world: where the run stands (answer to control `sync` from a (re)started coordinator)
-    P/world/backfill     world -> recorder: a message the recorder has not acknowledged, re-sent to a restarted one
-    P/recorder/ack       recorder -> world: the world messages it has written to disk (by sequence number)
-    P/coord/control      coordinator: sync / episode / ready (policy reset, go) / finish / exit
-    P/coord/values       coordinator: the policy's value per action behind decision d (policies that have them),
-                         sent after the command, off the decision path, for the live view and the recording
-    P/stats/<role>       every process: its counters, on finish
-    P/alive/<role>       liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
+Key expressions live under one per-run prefix P (default ``lunar/<run>``) and are declared
+once, in `ROUTES`: who sends each, who is sent it, the kind it carries.
 """
 from __future__ import annotations
 
@@ -82,13 +66,64 @@ class Msg(NamedTuple):
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 
 
+class Route(NamedTuple):
+    """One key expression of a run: its path under the prefix ("{i}" a rover id, "{role}" a role),
+    the message kind it carries, who may put on it ("rover": rover i on its own keys, "any": every
+    role on its own {role} key) and who is sent it ("rover": rover i alone, "all": every role,
+    else the one role named)."""
+
+    path: str
+    kind: str
+    sender: str
+    to: str
+
+
+# The one table of the run's key expressions: `Keys`, `kind_of`, `link_of` and the ACL
+# (radio.acl) are derived from it, so a new key is one line here.
+ROUTES: dict[str, Route] = {
+    "vision": Route("rover/{i}/vision", "vision", "world", "rover"),  # its local vision and sensed state
+    "obs": Route("rover/{i}/obs", "obs", "rover", "coordinator"),  # what rover i reports
+    "cmd": Route("rover/{i}/cmd", "cmd", "coordinator", "rover"),  # the action for decision d
+    "act": Route("rover/{i}/act", "act", "rover", "world"),  # the action, forwarded
+    "start": Route("world/start", "start", "world", "all"),  # an episode begins (config, seed, first decision id)
+    "map": Route("world/map", "map", "world", "all"),  # the full map (read only by policies with needs_full_map)
+    "event": Route("world/event", "event", "world", "all"),  # one applied decision and the state after it
+    "result": Route("world/result", "result", "world", "all"),  # an episode's metrics, applied actions and response times
+    "sync": Route("world/sync", "sync", "world", "coordinator"),  # where the run stands (answer to a (re)started coordinator's `sync`)
+    "backfill": Route("world/backfill", "backfill", "world", "recorder"),  # a message the recorder has not acknowledged, re-sent to a restarted one
+    "recorder_ack": Route("recorder/ack", "ack", "recorder", "world"),  # the world messages written to disk (by sequence number)
+    "control": Route("coord/control", "control", "coordinator", "all"),  # sync / episode / ready (policy reset, go) / finish / exit
+    "values": Route("coord/values", "values", "coordinator", "viewer"),  # the policy's value per action behind decision d, off the decision path
+    "stats": Route("stats/{role}", "stats", "any", "coordinator"),  # every process: its counters, on finish
+    "alive": Route("alive/{role}", "liveliness", "any", "all"),  # liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
+}
+_HOPS = {"vision": "world->rover/{i}", "obs": "rover/{i}->coordinator", "cmd": "coordinator->rover/{i}",
+         "act": "rover/{i}->world"}  # the directed links a rover's messages travel (radio.impairment's names)
+
+
 def default_prefix(run: str) -> str:
     return f"lunar/{run}"
 
 
+def _path_matches(pattern: list[str], parts: list[str]) -> dict[str, str] | None:
+    """The placeholders of a route's path that `parts` fills ({i}: one part, {role}: the rest of
+    the key, one part or more), or None where it does not fit."""
+    found: dict[str, str] = {}
+    for n, p in enumerate(pattern):
+        if p == "{role}":
+            return {**found, "role": "/".join(parts[n:])} if len(parts) > n else None
+        if n >= len(parts):
+            return None
+        if p == "{i}":
+            found["i"] = parts[n]
+        elif p != parts[n]:
+            return None
+    return found if len(parts) == len(pattern) else None
+
+
 @dataclass(frozen=True)
 class Keys:
-    """Every key expression of one run, built from its prefix."""
+    """Every key expression of one run, built from its prefix and `ROUTES`."""
 
     prefix: str
 
@@ -97,102 +132,81 @@ class Keys:
             raise ValueError(f"key prefix {self.prefix!r} is invalid: use chunks of [A-Za-z0-9_.-] separated by '/' "
                              "(no wildcards, no leading or trailing '/')")
 
+    def key(self, name: str, i: int | str = "*", role: str = "**") -> str:
+        """Route `name`'s key for rover i / role (the defaults: a wildcard over all of them)."""
+        return f"{self.prefix}/" + ROUTES[name].path.format(i=i, role=role)
+
     def rover(self, i: int | str, leaf: str) -> str:
-        return f"{self.prefix}/rover/{i}/{leaf}"
+        return self.key(leaf, i=i)
 
     def vision(self, i: int) -> str:
-        return self.rover(i, "vision")
+        return self.key("vision", i=i)
 
     def obs(self, i: int) -> str:
-        return self.rover(i, "obs")
+        return self.key("obs", i=i)
 
     def cmd(self, i: int) -> str:
-        return self.rover(i, "cmd")
+        return self.key("cmd", i=i)
 
     def act(self, i: int) -> str:
-        return self.rover(i, "act")
+        return self.key("act", i=i)
 
     def rover_inbox(self, i: int) -> str:
-        """What rover i subscribes to (its vision and cmd; it declares with allowed_origin=REMOTE)."""
-        return self.rover(i, "*")
+        """What rover i subscribes to: its own keys (its vision and cmd; it declares with
+        allowed_origin=REMOTE, so its own obs and act never come back)."""
+        return self.key("vision", i=i).rsplit("/", 1)[0] + "/*"
 
-    @property
-    def all_obs(self) -> str:
-        return self.rover("*", "obs")
-
-    @property
-    def all_act(self) -> str:
-        return self.rover("*", "act")
-
-    @property
-    def start(self) -> str:
-        return f"{self.prefix}/world/start"
-
-    @property
-    def map(self) -> str:
-        return f"{self.prefix}/world/map"
-
-    @property
-    def event(self) -> str:
-        return f"{self.prefix}/world/event"
-
-    @property
-    def result(self) -> str:
-        return f"{self.prefix}/world/result"
-
-    @property
-    def sync(self) -> str:
-        return f"{self.prefix}/world/sync"
-
-    @property
-    def backfill(self) -> str:
-        return f"{self.prefix}/world/backfill"
-
-    @property
-    def recorder_ack(self) -> str:
-        return f"{self.prefix}/recorder/ack"
-
-    @property
-    def control(self) -> str:
-        return f"{self.prefix}/coord/control"
-
-    @property
-    def values(self) -> str:
-        return f"{self.prefix}/coord/values"
+    all_obs = property(lambda self: self.key("obs"))
+    all_act = property(lambda self: self.key("act"))
+    start = property(lambda self: self.key("start"))
+    map = property(lambda self: self.key("map"))
+    event = property(lambda self: self.key("event"))
+    result = property(lambda self: self.key("result"))
+    sync = property(lambda self: self.key("sync"))
+    backfill = property(lambda self: self.key("backfill"))
+    recorder_ack = property(lambda self: self.key("recorder_ack"))
+    control = property(lambda self: self.key("control"))
+    values = property(lambda self: self.key("values"))
+    all_stats = property(lambda self: self.key("stats"))
+    all_alive = property(lambda self: self.key("alive"))
+    everything = property(lambda self: f"{self.prefix}/**")
 
     def stats(self, role: str) -> str:
-        return f"{self.prefix}/stats/{role}"
-
-    @property
-    def all_stats(self) -> str:
-        return f"{self.prefix}/stats/**"
+        return self.key("stats", role=role)
 
     def alive(self, role: str) -> str:
-        return f"{self.prefix}/alive/{role}"
+        return self.key("alive", role=role)
 
-    @property
-    def all_alive(self) -> str:
-        return f"{self.prefix}/alive/**"
+    @functools.lru_cache(maxsize=4096)  # per message on the recorder's and the viewer's paths; a run has few keys
+    def route_of(self, key: str) -> tuple[str, dict[str, str]] | None:
+        """The route a key belongs to and its placeholders (None for keys outside the table)."""
+        if not key.startswith(self.prefix + "/"):
+            return None
+        parts = key[len(self.prefix) + 1:].split("/")
+        for name, route in ROUTES.items():
+            found = _path_matches(route.path.split("/"), parts)
+            if found is not None:
+                return name, found
+        return None
 
-    @property
-    def everything(self) -> str:
-        return f"{self.prefix}/**"
+    def kind_of(self, key: str) -> str | None:
+        """The message kind a key carries (None for keys outside the schema)."""
+        hit = self.route_of(key)
+        return None if hit is None else ROUTES[hit[0]].kind
 
     def role_of_alive(self, key: str) -> str | None:
-        head = f"{self.prefix}/alive/"
-        return key[len(head):] if key.startswith(head) else None
+        hit = self.route_of(key)
+        return hit[1]["role"] if hit and hit[0] == "alive" else None
 
     def role_of_stats(self, key: str) -> str | None:
         """The role whose key P/stats/<role> is (None elsewhere)."""
-        head = f"{self.prefix}/stats/"
-        return key[len(head):] if key.startswith(head) else None
+        hit = self.route_of(key)
+        return hit[1]["role"] if hit and hit[0] == "stats" else None
 
     def rover_of(self, key: str) -> int | None:
         """The rover id in P/rover/<i>/..., or None if the key has no (decimal) rover id."""
-        head = f"{self.prefix}/rover/"
-        if not key.startswith(head):
-            return None
-        part = key[len(head):].split("/", 1)[0]
+        hit = self.route_of(key)
+        part = hit[1].get("i", "") if hit else ""
         return int(part) if part.isdigit() and len(part) < 7 else None
 
     def link_of(self, key: str) -> str | None:
@@ -201,32 +215,11 @@ class Keys:
         i, kind = self.rover_of(key), self.kind_of(key)
         return None if i is None else link_name(kind, i)
 
-    def kind_of(self, key: str) -> str | None:
-        """The message kind a key carries (None for keys outside the schema)."""
-        if not key.startswith(self.prefix + "/"):
-            return None
-        rest = key[len(self.prefix) + 1:].split("/")
-        if len(rest) == 3 and rest[0] == "rover" and rest[2] in ("vision", "obs", "cmd", "act"):
-            return rest[2]
-        if len(rest) == 2 and rest[0] == "world" and rest[1] in ("start", "map", "event", "result", "sync", "backfill"):
-            return rest[1]
-        if rest == ["recorder", "ack"]:
-            return "ack"
-        if rest == ["coord", "control"]:
-            return "control"
-        if rest == ["coord", "values"]:
-            return "values"
-        if rest[0] == "stats" and len(rest) >= 2:
-            return "stats"
-        if rest[0] == "alive" and len(rest) >= 2:
-            return "liveliness"
-        return None
-
 
 def link_name(kind: str | None, i: int) -> str | None:
     """The directed link rover i's message of `kind` travels (None for a kind that is no hop)."""
-    return {"vision": f"world->rover/{i}", "obs": f"rover/{i}->coordinator",
-            "cmd": f"coordinator->rover/{i}", "act": f"rover/{i}->world"}.get(kind or "")
+    hop = _HOPS.get(kind or "")
+    return None if hop is None else hop.format(i=i)
 
 
 def rover_role(i: int) -> str:

@@ -149,3 +149,17 @@ def test_replay_live_serves_a_recording(tmp_path):
         assert [t for t, _ in seen] == list(range(len(truth)))
         assert all([rv[i] for i in range(len(rv))] == truth[t] for t, rv in seen)
     assert len(client.topic("/map")) >= len(summary["episodes"])
+
+
+def test_the_viewer_obeys_only_the_coordinators_exit():
+    """An `exit` from anyone but the coordinator is counted as forged and does not end the live view."""
+    from types import SimpleNamespace
+
+    from radio.viewer import Viewer
+
+    keys, counters = wire.Keys("lunar/t"), wire.Counters("viewer")
+    me = SimpleNamespace(node=SimpleNamespace(counters=counters))
+    body = {"op": "exit", "episode": 0, "seed": 0}
+    assert not Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "rover/1"))
+    assert counters.dropped["not_the_coordinator"] == 1
+    assert Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "coordinator"))

@@ -299,6 +299,7 @@ def test_generated_acl_binds_each_role_and_rover_to_its_own_keys(n_rovers):
             other = (i + 1) % n_rovers
             assert covered(gets(f"rover-{i}"), k.vision(i)) and covered(gets(f"rover-{i}"), k.cmd(i))
             assert not covered(gets(f"rover-{i}"), k.vision(other)) and not covered(gets(f"rover-{i}"), k.obs(other))
+            assert not covered(gets(f"rover-{i}"), k.stats(f"rover/{other}")) and not covered(gets(f"rover-{i}"), k.backfill)
             assert covered(gets("recorder"), k.vision(other)) and covered(gets("world"), k.act(i))
             assert covered(gets("viewer"), k.vision(other)) and covered(gets("viewer"), k.values)
 

@@ -134,3 +134,18 @@ def test_a_values_message_holds_one_finite_number_per_action(values, meaning, re
     with pytest.raises(WireError) as e:
         wire.decode(wire.encode("values", 4, good | {"values": values, "meaning": meaning}, "coordinator"), "values", LIMITS)
     assert e.value.reason == reason
+
+
+def test_every_key_is_read_from_the_one_route_table():
+    """Each route's key, for any rover and role, is recognised as its kind, its rover and its role;
+    keys outside the table are nobody's."""
+    k = wire.Keys("lunar/t9/deep")
+    for name, route in wire.ROUTES.items():
+        key = k.key(name, i=3, role="rover/3")
+        assert k.kind_of(key) == route.kind, name
+        assert k.route_of(key)[0] == name
+        assert k.rover_of(key) == (3 if "{i}" in route.path else None)
+    assert k.role_of_stats(k.stats("rover/12")) == "rover/12" and k.role_of_alive(k.alive("world")) == "world"
+    assert k.link_of(k.obs(4)) == "rover/4->coordinator" and k.link_of(k.control) is None
+    for stray in ("lunar/t9/deep/rover/1", "lunar/t9/deep/world/start/x", "lunar/t9/other/world/start", "lunar/t9/deep/stats"):
+        assert k.kind_of(stray) is None, stray

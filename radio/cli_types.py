@@ -11,8 +11,18 @@ from collections.abc import Callable
 from typing import NoReturn
 
 
+# what argparse must take as a value, not an option: a negative number, with a unit or not (`--delay -5ms`
+# then reaches the duration check and its real message, instead of "expected one argument")
+_NEGATIVE_VALUE = re.compile(r"^-(\d+\.?\d*|\.\d+)([a-zA-Z]+)?$")
+
+
 class OneLineParser(argparse.ArgumentParser):
-    """argparse, but an error is one line on stderr (usage is what --help is for)."""
+    """argparse, but an error is one line on stderr (usage is what --help is for), and a negative
+    value with a unit is a value."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = _NEGATIVE_VALUE
 
     def error(self, message: str) -> NoReturn:
         print(f"{self.prog}: error: {message}", file=sys.stderr)

@@ -5,6 +5,7 @@ violation fails here before it is a tangle."""
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -124,3 +125,31 @@ def test_old_module_paths_are_gone() -> None:
                 "policies/astar.py", "policies/pibt.py", "policies/lacam.py", "policies/bfs.py", "policies/belief_greedy.py",
                 "policies/memoryless.py", "radio/netns.py", "lunarfleet/dem.py"):
         assert not (ROOT / old).exists(), old
+
+
+def spelled_keys(source: str) -> list[str]:
+    """String literals in `source` (docstrings aside) that spell a route of the wire's key table
+    (a path such as 'world/start' or 'rover/<i>/cmd'): only radio/wire.py may."""
+    from radio.wire import ROUTES
+
+    paths = [r.path.replace("{i}", "*").replace("{role}", "*") for r in ROUTES.values()]
+    shapes = [re.compile(r"(^|/)" + re.escape(p).replace(r"\*", r"[^/]+") + r"($|/|\*)") for p in paths]
+    tree = ast.parse(source)
+    docs = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)}
+    texts = [node.value for node in ast.walk(tree)
+             if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs]
+    texts += ["".join(v.value if isinstance(v, ast.Constant) else "X" for v in node.values)  # f-strings
+              for node in ast.walk(tree) if isinstance(node, ast.JoinedStr)]
+    return sorted({t for t in texts if any(s.search(t) for s in shapes)})
+
+
+@pytest.mark.parametrize("module,path", [m for m in modules() if m[0] != "radio.wire"],
+                         ids=lambda v: v if isinstance(v, str) else "")
+def test_only_the_wire_spells_a_key_expression(module: str, path: Path) -> None:
+    assert spelled_keys(path.read_text()) == []
+
+
+@pytest.mark.parametrize("source", ['k = f"{prefix}/world/start"', 'sub = "lunar/**/rover/*/cmd"', 'x = "coord/control"',
+                                    'def f(i):\n    return f"lunar/x/rover/{i}/act"\n'])
+def test_the_key_check_catches_a_spelled_key(source: str) -> None:
+    assert spelled_keys(source)

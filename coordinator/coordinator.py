@@ -12,7 +12,6 @@ token before starting and stops the run, naming the process, if one disappears.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import logging
 import secrets
@@ -87,17 +86,6 @@ class ObsAssembler:
         self.obs[self.turn: self.turn + self.n] = 0.0
         self.obs[self.turn + turn] = 1.0
         return self.obs.copy()
-
-
-def resolve_policy(spec: str) -> Policy:
-    """A policy from the registry (name or checkpoint), or `package.module:Class` for your own."""
-    module, sep, attr = spec.partition(":")
-    if sep and module and attr and not Path(spec).exists():
-        try:
-            return getattr(importlib.import_module(module), attr)()
-        except (ImportError, AttributeError) as e:
-            raise ValueError(f"cannot load policy {spec!r}: {e}") from None
-    return load_policy(spec)
 
 
 def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_sync: bool = True) -> list[dict[str, Any]]:
@@ -491,8 +479,8 @@ def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="rainbow", help=f"policy name, checkpoint path or module:Class "
-                                                   f"(known: {', '.join(known_policies())})")
+    p.add_argument("--policy", default="rainbow", help=f"a policy name ({', '.join(known_policies())}), a checkpoint "
+                                                   "path, module:Class or file.py:Class (docs/policies.md)")
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
@@ -530,7 +518,7 @@ def run(args: argparse.Namespace) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
-        policy = resolve_policy(args.policy)
+        policy = load_policy(args.policy)
         warm_up(policy, cfg, args.seed)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))

@@ -40,7 +40,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies
+from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
@@ -405,8 +405,7 @@ def check_certs(certs: Path, n_rovers: int, topology: str, live: bool = False) -
 def check_policy_fits(spec: str, cfg) -> None:
     """Load the policy the coordinator will run and let it refuse this world (a checkpoint trained for
     another grid or rover count) here, in one line that names the fix, not after every process has started."""
-    from coordinator.coordinator import resolve_policy
-    check_fits(resolve_policy(spec), spec, cfg)
+    check_fits(load_policy(spec), spec, cfg)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,11 +1,24 @@
-"""Load any policy by name or checkpoint path — the only way the evaluator, the coordinator
-and the experiments get one."""
+"""Load any policy — the only way the evaluator, the coordinator and the experiments get one.
+
+A policy is named by one string, the same everywhere (`eval`, `launch`, `experiment`, `--ray`):
+a built-in name; a checkpoint path (*.npz, a training *.pt); `module:attr` or `file.py:attr`,
+imported from the current folder and the Python path, `attr` a class or a factory; a name an
+installed package adds through the entry-point group `lunarfleet.policies`; or `SCHEME:REST`
+for a scheme a process registers (`zenoh:KEY`: a policy served over Zenoh, registered by the
+processes that can talk). Whatever comes back is checked against `policies.base.Policy` first.
+"""
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import sys
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from policies.base import Policy
+
+ENTRY_POINT_GROUP = "lunarfleet.policies"
 
 SHIPPED_DIR = Path(__file__).parent / "shipped"
 
@@ -109,22 +122,96 @@ def check_fits(policy: Policy, spec: str, cfg) -> None:
         raise ValueError(f"{spec}: {e}; {fix}") from None
 
 
+SCHEMES: dict[str, Callable[[str], Policy]] = {}  # "zenoh" -> make(key): added by register_scheme
+
+
+def register_scheme(scheme: str, make: Callable[[str], Policy]) -> None:
+    """Let `SCHEME:REST` name a policy that `make(REST)` builds (for layers the policies may not import)."""
+    SCHEMES[scheme] = make
+
+
+def installed() -> dict[str, EntryPoint]:
+    """Policies that installed packages add by name (entry-point group `lunarfleet.policies`)."""
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name not in BUILTIN}
+
+
 def known_policies() -> list[str]:
-    return sorted(BUILTIN)
+    return sorted(BUILTIN) + sorted(installed())
 
 
-def load_policy(name_or_path: str) -> Policy:
-    """A built-in policy by name, or a Rainbow/MAPPO checkpoint by path."""
-    if name_or_path in BUILTIN:
-        return BUILTIN[name_or_path]()
-    p = Path(name_or_path)
-    if p.suffix in (".pt", ".pth", ".npz") or p.exists():
-        from policies import checkpoint
-        ck = checkpoint.load(p)
-        if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
-            from policies.learned.mappo_policy import MappoPolicy
-            return MappoPolicy(p)
-        from policies.learned.rainbow_policy import RainbowPolicy
-        return RainbowPolicy(p)
-    raise ValueError(f"unknown policy {name_or_path!r}: known policies are {known_policies()}, "
-                     "or give a checkpoint path (*.npz, or a training *.pt)")
+def load_policy(spec: str) -> Policy:
+    """The policy `spec` names (see the module's docstring); ValueError in one line otherwise."""
+    if spec in BUILTIN:
+        return BUILTIN[spec]()
+    plugins = installed()
+    if spec in plugins:
+        return conform(_instantiate(lambda: plugins[spec].load(), spec), spec)
+    head, sep, rest = spec.partition(":")
+    if sep and head in SCHEMES:
+        return conform(SCHEMES[head](rest), spec)
+    p = Path(spec)
+    if p.suffix in (".pt", ".pth", ".npz") or (p.exists() and not sep):
+        return _checkpoint(p)
+    if sep and head and rest:
+        return conform(_instantiate(lambda: _import_attr(head, rest), spec), spec)
+    raise ValueError(f"unknown policy {spec!r}: known policies are {known_policies()}, or give a checkpoint path "
+                     "(*.npz, or a training *.pt), module:Class or file.py:Class (docs/policies.md)")
+
+
+def _checkpoint(p: Path) -> Policy:
+    from policies import checkpoint
+    ck = checkpoint.load(p)
+    if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
+        from policies.learned.mappo_policy import MappoPolicy
+        return MappoPolicy(p)
+    from policies.learned.rainbow_policy import RainbowPolicy
+    return RainbowPolicy(p)
+
+
+def _import_attr(module: str, attr: str) -> Any:
+    """`attr` of a module (dotted name, from the current folder and sys.path) or of a .py file."""
+    if module.endswith(".py"):
+        path = Path(module)
+        if not path.is_file():
+            raise ValueError(f"no file {module}")
+        spec = importlib.util.spec_from_file_location(f"lunarfleet_user_{path.stem}", path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = mod
+        spec.loader.exec_module(mod)
+    else:
+        if "" not in sys.path and str(Path.cwd()) not in sys.path:
+            sys.path.insert(0, str(Path.cwd()))  # the user's own folder, as `python -m` would
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            raise ValueError(f"cannot import module {e.name!r} (looked in {Path.cwd()} and the Python path)") from None
+    try:
+        return getattr(mod, attr)
+    except AttributeError:
+        raise ValueError(f"module {module!r} has no {attr!r}") from None
+
+
+def _instantiate(get: Callable[[], Any], spec: str) -> Any:
+    """The object a class or factory gives, with any error it raises as one line."""
+    try:
+        made = get()
+        if isinstance(made, type) or (callable(made) and not hasattr(made, "act")):
+            made = made()  # a class or a factory
+        return made
+    except ValueError as e:
+        raise ValueError(f"policy {spec!r}: {e}") from None
+    except Exception as e:  # the user's code: whatever it raises is one line, not a traceback
+        raise ValueError(f"policy {spec!r}: {type(e).__name__}: {e}") from None
+
+
+def conform(policy: Any, spec: str) -> Policy:
+    """`policy` if it has the `policies.base.Policy` interface (act and reset callable; `name` and
+    `needs_full_map` default to the spec and False); else ValueError naming what is missing."""
+    missing = [m for m in ("act", "reset") if not callable(getattr(policy, m, None))]
+    if missing:
+        raise ValueError(f"policy {spec!r}: a {type(policy).__name__} has no {' and no '.join(missing)} method: a policy "
+                         "needs reset(cfg, world_map, seed) and act(obs) -> action 0..6 (docs/policies.md)")
+    for attr, default in (("name", spec), ("needs_full_map", False)):
+        if not hasattr(policy, attr):
+            setattr(policy, attr, default)
+    return policy

@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from policies.base import Policy, action_values
+from coordinator import served_policy
+from policies.base import Policy, PolicyError, action_values, checked_act, checked_reset
 from policies.registry import known_policies, load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
@@ -96,7 +97,7 @@ def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_s
         policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
         actions = []
         while not world.done:
-            a = int(policy.act(world.observe()))
+            a = checked_act(policy, world.observe())
             if blender_sync:
                 a, _ = blender_guard(a, world.turn, world.positions, world.carrying, world.map.blender, cfg.zone_radius)
             world.step(a)
@@ -134,8 +135,10 @@ class DecisionState:
 
 class Coordinator:
     def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool,
-                 rto_s: tuple[float, float, float] = (0.2, 0.05, 2.0), rejoin_timeout: float = 60.0):
+                 rto_s: tuple[float, float, float] = (0.2, 0.05, 2.0), rejoin_timeout: float = 60.0,
+                 policy_timeout_s: float | None = None):
         self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
+        self.policy_timeout_s = policy_timeout_s
         self.keys, self.counters = node.keys, node.counters
         k = self.keys
         self.obs_sub = node.subscriber(k.all_obs)
@@ -247,7 +250,7 @@ class Coordinator:
         if cfg.n_rovers != self.n:
             raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
         world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
-        self.policy.reset(cfg, world_map, start.body["seed"])
+        checked_reset(self.policy, cfg, world_map, start.body["seed"])
         if resume is None:
             self._control("ready", episode, seed, resend=True)  # answered by the first report of the episode
             self._decide_all(cfg, episode, start.body["did0"], start.body["did0"])
@@ -336,7 +339,7 @@ class Coordinator:
         t_all = time.perf_counter_ns()
         obs = st.obs.build(turn)
         t0 = time.perf_counter_ns()
-        action = int(self.policy.act(obs))
+        action = checked_act(self.policy, obs, self.policy_timeout_s)
         policy_us = (time.perf_counter_ns() - t0) // 1000
         guarded = False
         if self.blender_sync:
@@ -485,6 +488,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
+    p.add_argument("--policy-timeout", type=positive_s, help="a decision that takes the policy longer than this "
+                   "stops the run safely, with one line (default: none)")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
     add_rto_args(p, "a command")
@@ -510,6 +515,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_subcommand(sub, "coordinator", "run the coordinator process", __doc__, configure_parser)
 
 
+POLICY_FAILED = 4  # the coordinator's exit code when the policy failed at a decision (the run stopped safely)
+
+
+def play_episodes(coord: "Coordinator", args: argparse.Namespace, sync: dict[str, Any], done: dict[int, Any]) -> str:
+    """Run the episodes still to play into `done`; a policy that fails stops them: its one-line
+    reason (the policy, the decision, the error) is returned, '' when every episode ran."""
+    for k in range(sync["episode"], args.episodes):
+        resume = sync if sync["running"] and k == sync["episode"] else None
+        try:
+            done[k] = coord.run_episode(k, args.seed + k, resume)
+        except PolicyError as e:
+            at = coord.decision.did - coord.decision.did0 if coord.decision is not None else 0
+            return f"policy {args.policy} failed at episode {k}, decision {at}: {e}"
+        if args.summary:  # episodes done so far, for the launcher's progress bar
+            write_whole(progress_path(args.summary), str(len(done)))
+    return ""
+
+
 def run(args: argparse.Namespace) -> int:
     coord: Coordinator | None = None  # set once the node is up; its presence callback and Shutdown read it
 
@@ -518,13 +541,14 @@ def run(args: argparse.Namespace) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
+        served_policy.register()
         policy = load_policy(args.policy)
         warm_up(policy, cfg, args.seed)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
         closing.callback(node.close)
         coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync, rto_of(args),
-                            args.rejoin_timeout)
+                            args.rejoin_timeout, args.policy_timeout)
         closing.callback(setattr, coord, "finishing", True)  # its presence callback must not stop a run that ended
         node.announce()
         node.presence.wait_for(expect, args.start_timeout, ROLE)
@@ -533,18 +557,15 @@ def run(args: argparse.Namespace) -> int:
         if sync["completed"] or sync["running"]:
             log.warning("taking over a run in progress: %d episodes done, %s", len(sync["completed"]),
                         f"episode {sync['episode']} at decision {sync['pending']}" if sync["running"] else "none running")
-        for k in range(sync["episode"], args.episodes):
-            resume = sync if sync["running"] and k == sync["episode"] else None
-            done[k] = coord.run_episode(k, args.seed + k, resume)
-            if args.summary:  # episodes done so far, for the launcher's progress bar
-                write_whole(progress_path(args.summary), str(len(done)))
+        failure = play_episodes(coord, args, sync, done)
         episodes = [done[k] for k in sorted(done)]
-        stats = coord.finish([r for r in expect], timeout=15.0)  # it waits only as long as the answers take
+        # it waits only as long as the answers take; after a failed policy the world is mid-episode and answers none
+        stats = {} if failure else coord.finish([r for r in expect], timeout=15.0)
         coord.finishing = True
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
-        summary = summarize(episodes, stats, meta)
+        summary = summarize(episodes, stats, meta) | {"failure": failure}
         if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end
             write_whole(args.summary, json.dumps(summary, indent=1))
         r = summary["response_us"]
@@ -554,6 +575,9 @@ def run(args: argparse.Namespace) -> int:
         for _ in range(3):  # re-sent: nothing answers an exit
             coord._control("exit")
             time.sleep(0.05)
+        if failure:
+            print(f"error: {failure}", file=sys.stderr, flush=True)
+            return POLICY_FAILED
 
     def on_shutdown(s: Shutdown) -> int:
         if coord is not None and coord.lost:

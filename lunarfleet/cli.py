@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from coordinator import served_policy
 from policies.checkpoint import TRAIN_EXTRA
 from radio.cli_types import OneLineParser, SubcommandParser
 from worldsim.config import ConfigError
@@ -30,6 +31,8 @@ SUBCOMMAND_MODULES = [
     "experiments.report",
     "lunarfleet.dem_import",
     "lunarfleet.certs",
+    "lunarfleet.serve_policy",
+    "lunarfleet.schemas",
 ]
 
 # subcommand -> its module, for the commands that must start fast (the fleet's processes, which
@@ -45,6 +48,7 @@ FAST_SUBCOMMANDS = {
     "view": "radio.viewer",
     "router": "radio.router",
     "netns": "lunarfleet.netns",
+    "serve-policy": "lunarfleet.serve_policy",
 }
 
 
@@ -106,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(the fleet, eval and the demo run without it)", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)
+    served_policy.register()  # `zenoh:KEY` names a policy wherever one is named
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -7,15 +7,22 @@ in `reset`; learned policies get `None` and must not look at it.
 """
 from __future__ import annotations
 
+import time
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from worldsim.config import WorldConfig
+from worldsim.engine import N_ACTIONS
 from worldsim.maps import Map
 
 
 MEMORY_BUDGET = 1 << 30  # bytes a planner may hold; over it: PlannerBudgetError, never the machine's memory
+
+
+class PolicyError(RuntimeError):
+    """A policy failed at a decision: it raised, answered outside 0..6, was too slow, or its server
+    went away. The fleet stops safely and says so in one line."""
 
 
 class PlannerBudgetError(ValueError):
@@ -32,6 +39,34 @@ class Policy(Protocol):
 
     def act(self, obs: np.ndarray) -> int:
         """The action (0..6) of the rover whose turn it is in `obs`."""
+
+
+def checked_reset(policy: Policy, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+    """`policy.reset`, with whatever it raises as a PolicyError naming the policy."""
+    try:
+        policy.reset(cfg, world_map, seed)
+    except PolicyError:
+        raise
+    except Exception as e:  # a user's policy may raise anything
+        raise PolicyError(f"{policy.name} raised {type(e).__name__} in reset: {e}") from None
+
+
+def checked_act(policy: Policy, obs: np.ndarray, timeout_s: float | None = None) -> int:
+    """The policy's action, or PolicyError naming what went wrong: it raised, returned something
+    that is not an action 0..6, or answered later than `timeout_s` (checked when it returns)."""
+    t0 = time.perf_counter()
+    try:
+        action = policy.act(obs)
+    except PolicyError:
+        raise
+    except Exception as e:  # a user's policy may raise anything: the run stops on one line, not a traceback
+        raise PolicyError(f"{policy.name} raised {type(e).__name__}: {e}") from None
+    took = time.perf_counter() - t0
+    if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)) or not 0 <= action < N_ACTIONS:
+        raise PolicyError(f"{policy.name} returned {action!r:.40}, not an action 0..{N_ACTIONS - 1}")
+    if timeout_s is not None and took > timeout_s:
+        raise PolicyError(f"{policy.name} took {took * 1e3:.0f} ms, over the policy timeout of {timeout_s * 1e3:.0f} ms")
+    return int(action)
 
 
 # Optional, for policies that rank actions by numbers (the live view shows them, SPEC-free):

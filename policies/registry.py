@@ -148,7 +148,7 @@ def load_policy(spec: str) -> Policy:
         return conform(_instantiate(lambda: plugins[spec].load(), spec), spec)
     head, sep, rest = spec.partition(":")
     if sep and head in SCHEMES:
-        return conform(SCHEMES[head](rest), spec)
+        return conform(_instantiate(lambda: SCHEMES[head](rest), spec), spec)
     p = Path(spec)
     if p.suffix in (".pt", ".pth", ".npz") or (p.exists() and not sep):
         return _checkpoint(p)

@@ -30,6 +30,7 @@ SHIPPED = {"peer": "peer.json5", "client": "client.json5", "router": "router.jso
            "tls_router": "tls_router.json5", "tls_client": "tls_client.json5"}
 TLS_KEY = "transport/link/tls/"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the world server's (or router's) listen endpoint by default
+POLICY_ENDPOINT = "tcp/127.0.0.1:7460"  # where `lunarfleet serve-policy` listens, and `--policy zenoh:KEY` connects
 RING_CAPACITY = 8192  # samples a subscriber buffers before dropping the oldest
 
 log = logging.getLogger("lunarfleet.zenoh")

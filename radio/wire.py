@@ -316,7 +316,24 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "ack": {"seqs": F("ints", 1, None, doc="world sequence numbers written to disk since the last ack"),
             "resend": F("bool", doc="a (re)started recorder: re-send everything not acknowledged")},
     "liveliness": {"key": F("str"), "alive": F("bool")},
+    # a policy served over Zenoh (`lunarfleet serve-policy`, `--policy zenoh:KEY`): requests on the server's
+    # one key, each answered by a `policy_reply`; docs/policies.md and `lunarfleet schemas` give them whole
+    "policy_info": {},
+    "policy_reset": {"episode": _COUNT, "seed": _COUNT, "config": F("map", doc="the world's WorldConfig fields"),
+                     "map": F("map", doc="{} unless the policy needs the full map: then height, width, grid "
+                                         "(int8 H*W terrain, C order), starts, mines, blender, zone_radius")},
+    "policy_act": {"episode": _COUNT, "t": F("int", 0, None, doc="decision index in the episode"),
+                   "obs": F("bytes", doc="the Eq. 12 vector as float32 little-endian (its layout: docs/policies.md)"),
+                   "rover": F("int", 0, None, doc="the acting rover, whose action is asked"),
+                   "positions": F("cells", doc="every rover's (row, col)"), "carrying": F("bools"),
+                   "mines": F("cells", doc="rover i's own mine"), "blender": F("cell"), "zone_radius": _COUNT,
+                   "vision": F("bytes", doc="the acting rover's int8 (5, 2n+1, 2n+1) window, C order")},
+    "policy_reply": {"action": F("int", -1, N_ACTIONS, doc="the action (0..6) to a policy_act; -1 to the others"),
+                     "name": F("str", doc="the policy's name"), "needs_full_map": F("bool"),
+                     "values": F("floats", doc="one number per action, or empty"),
+                     "error": F("str", doc="empty, or why the policy could not answer")},
 }
+POLICY_REQUESTS = ("policy_info", "policy_reset", "policy_act")
 KINDS = tuple(SCHEMAS)
 
 
@@ -526,6 +543,8 @@ def json_schema(kind: str) -> dict[str, Any]:
         p = dict(json_types[f.type])
         if f.type == "int" and f.lo is not None:
             p["minimum"] = f.lo
+        if f.type == "int" and isinstance(f.hi, int):
+            p["exclusiveMaximum"] = f.hi
         if f.doc:
             p["description"] = f.doc
         props[name] = p

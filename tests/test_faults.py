@@ -8,7 +8,8 @@ import os
 import signal
 import uuid
 
-from coordinator.coordinator import resolve_policy, run_in_process
+from coordinator.coordinator import run_in_process
+from policies.registry import load_policy
 from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio.recorder import read_recording
@@ -20,7 +21,7 @@ def fresh_run() -> str:
 
 
 def bfs_actions(seeds: list[int]) -> list[list[int]]:
-    return [r["actions"] for r in run_in_process(resolve_policy("bfs"), run_config("paper"), seeds)]
+    return [r["actions"] for r in run_in_process(load_policy("bfs"), run_config("paper"), seeds)]
 
 
 def test_lossy_duplicating_reordering_links_change_nothing_but_time(tmp_path):

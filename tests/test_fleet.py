@@ -16,7 +16,8 @@ import zenoh
 
 import numpy as np
 
-from coordinator.coordinator import ObsAssembler, blender_guard, resolve_policy, run_in_process
+from coordinator.coordinator import ObsAssembler, blender_guard, run_in_process
+from policies.registry import load_policy
 from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire
 from worldsim.engine import World
@@ -60,7 +61,7 @@ POLICIES = {"bfs": ("bfs", None), "astar": ("astar", None), "obs-only": ("tests.
 def test_fleet_equals_in_process(tmp_path, kind):
     spec, cap = POLICIES[kind]
     try:
-        policy = resolve_policy(spec)
+        policy = load_policy(spec)
     except Exception as e:  # noqa: BLE001 - e.g. no shipped checkpoint yet
         pytest.skip(f"policy {spec} not loadable here: {e}")
     run, seed, episodes = fresh_run(), 1000, 2
@@ -186,7 +187,7 @@ def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
     assert proc.returncode == 1 and "error: forged messages were received and dropped" in out, out
     s = load_json(tmp_path / "s.json")
     assert s["success_rate"] == 1.0 and sent[0] > 100
-    ref = run_in_process(resolve_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
+    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
     assert s["protocol"]["double_applied"] == 0 and s["problems"] == [out.split("error: ", 1)[1].strip()]
     dropped = s["dropped"]
@@ -204,7 +205,7 @@ def test_router_topology_gives_the_same_answer(tmp_path):
     r = run_cli("launch", "--run", run, "--policy", "bfs", "--topology", "router", "--episodes", "1", "--json", str(tmp_path / "s.json"))
     assert r.returncode == 0, r.stdout + r.stderr
     s = load_json(tmp_path / "s.json")
-    assert s["episodes"][0]["actions"] == run_in_process(resolve_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
+    assert s["episodes"][0]["actions"] == run_in_process(load_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
     assert "router" in s["processes"]["rss_mib"]
     assert not processes_with(f"lunar/{run}")
 
@@ -263,7 +264,7 @@ def test_spinning_fleet_decides_the_same_and_times_every_hop(tmp_path):
                 "--spin-us", "500", "--json", str(out))
     assert r.returncode == 0, r.stdout + r.stderr
     s = load_json(out)
-    ref = run_in_process(resolve_policy("bfs"), run_config("paper", None), [1000])
+    ref = run_in_process(load_policy("bfs"), run_config("paper", None), [1000])
     assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["spin_us"] == 500
     parts = s["response_parts_us"]
     hops = [parts[f"hop_{h}"]["p50"] for h in ("vision", "report", "cmd", "act")]

@@ -16,7 +16,7 @@ import pytest
 import zenoh
 from mcap.writer import Writer
 
-from coordinator.coordinator import resolve_policy
+from policies.registry import load_policy
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
 from tests.foxglove_client import proto_class
 from radio import wire
@@ -200,7 +200,7 @@ def test_the_policys_values_are_recorded_and_are_the_networks(recording):
     rec = read_recording(path)
     values = {msg.did: msg.body for _, msg in rec.by_kind("values")}
     starts = {msg.body["episode"]: msg.body for _, msg in rec.by_kind("start")}
-    policy = resolve_policy(summary["policy"])
+    policy = load_policy(summary["policy"])
     cfg = run_config(summary["preset"])
     checked = 0
     for ep in summary["episodes"]:

@@ -24,7 +24,8 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.coordinator import resolve_policy, run_in_process
+from coordinator.coordinator import run_in_process
+from policies.registry import load_policy
 from radio import wire
 from radio.acl import write_fleet_configs
 from radio.session import CONFIG_DIR
@@ -97,7 +98,7 @@ def launch(run: str, port: int, *extra: str) -> subprocess.Popen:
 
 
 def bfs_actions(episodes: int) -> list[list[int]]:
-    return [r["actions"] for r in run_in_process(resolve_policy("bfs"), run_config("paper"),
+    return [r["actions"] for r in run_in_process(load_policy("bfs"), run_config("paper"),
                                                  [1000 + k for k in range(episodes)])]
 
 

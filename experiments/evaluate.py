@@ -20,22 +20,16 @@ import numpy as np
 from tqdm import tqdm
 
 from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
-from worldsim.engine import World
+from worldsim.engine import World, replay_steps
 from worldsim.maps import generate
 
 from policies.base import Policy
 from experiments.cluster import ClusterError
+from experiments.paper import TABLE6
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
-PAPER_TABLE6 = {  # paper Table 6, 200 validation maps, 2 rovers: mean (std); success 91.5% (RL)
-    "RL (paper)": {"success": 0.915, "path_length": (50.68, 15.46), "small_crossings": (4.96, 2.71),
-                   "near_large": (19.47, 10.54), "calculating_ms": (14.08, 4.36), "responding_ms": (0.25, 0.006)},
-    "MA-A* (paper)": {"success": None, "path_length": (55.26, 14.05), "small_crossings": (8.64, 3.59),
-                      "near_large": (24.44, 16.47), "calculating_ms": (6640.72, 812.75),
-                      "responding_ms": (3435.64, 657.75)},
-}
 
 
 def run_episode(policy: Policy, cfg, seed: int) -> dict:
@@ -77,12 +71,10 @@ def agreement(rows: list[dict], cfg, others: list[str]) -> dict[str, dict]:
         other = load_policy(name)
         same = total = episodes_identical = 0
         for r in rows:
-            world = World(cfg, generate(cfg, r["seed"]))
+            world = World.from_seed(cfg, r["seed"])
             other.reset(cfg, world.map if other.needs_full_map else None, r["seed"])
-            hits = 0
-            for a in r["actions"]:
-                hits += int(other.act(world.observe())) == a
-                world.step(a)
+            hits = sum(chosen == a for a, chosen, _ in
+                       replay_steps(world, r["actions"], lambda w: int(other.act(w.observe()))))
             same, total = same + hits, total + len(r["actions"])
             episodes_identical += hits == len(r["actions"])
         out[name] = {"decisions": total, "same_action": same, "rate": same / total if total else float("nan"),
@@ -171,7 +163,7 @@ def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, a
 
 
 def format_table(results: list[dict], with_paper: bool = True) -> str:
-    cols = [r["policy"] for r in results] + (list(PAPER_TABLE6) if with_paper else [])
+    cols = [r["policy"] for r in results] + (list(TABLE6) if with_paper else [])
     lines = ["| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
 
     def cell(v):
@@ -182,9 +174,9 @@ def format_table(results: list[dict], with_paper: bool = True) -> str:
         return f"{100 * v:.1f}%"
 
     for k in ("success",) + PATH_ROWS:
-        vals = [r["summary"][k] for r in results] + ([PAPER_TABLE6[p][k] for p in PAPER_TABLE6] if with_paper else [])
+        vals = [r["summary"][k] for r in results] + ([TABLE6[p][k] for p in TABLE6] if with_paper else [])
         lines.append(f"| {k} | " + " | ".join(cell(v) for v in vals) + " |")
-    returns = [r["summary"].get("mean_return") for r in results] + ([None] * len(PAPER_TABLE6) if with_paper else [])
+    returns = [r["summary"].get("mean_return") for r in results] + ([None] * len(TABLE6) if with_paper else [])
     if any(v is not None for v in returns):  # the reward of the evaluated world (its shaping included), all episodes
         lines.append("| mean_return | " + " | ".join("—" if v is None else f"{v:.1f}" for v in returns) + " |")
     return "\n".join(lines)

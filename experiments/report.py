@@ -24,7 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
+from worldsim.config import preset
+from worldsim.engine import World, replay, replay_steps
+from worldsim.maps import generate
+
 from experiments.evaluate import format_table
+from experiments.paper import PAPER_RL, TABLE6
 
 RESULTS = Path("docs/results")
 PAPER_EXP = "paper_experiment"
@@ -33,6 +38,13 @@ PAPER_EXP = "paper_experiment"
 SHAPINGS = {"paper": "--shaping paper", "none": "--shaping none", "potential": "--shaping potential",
             "paper-noisy": "--shaping paper --exploration noisy --noisy-sigma0 0.5"}
 HANDWRITTEN = ("apf-descent", "window-planner", "belief-greedy")
+PAPER_ROWS = ("path_length", "small_crossings", "near_large")  # the Table 6 path rows the report's tables show
+
+
+def _paper_rl_cells() -> str:
+    """The paper's RL in a report table's success and path columns."""
+    rl = TABLE6[PAPER_RL]
+    return f"{100 * rl['success']:.1f}% | " + " | ".join(f"{rl[k][0]:.2f}" for k in PAPER_ROWS)
 
 
 def _load_evals(d: Path) -> list[dict]:
@@ -117,15 +129,13 @@ def histograms(evals: list[dict], out: Path) -> str | None:
 def path_comparison(evals: list[dict], out: Path) -> str | None:
     """Fig. 17: the shipped RL's paths (solid) and A*'s (dashed) on one validation map, replayed."""
     from worldsim import render
-    from worldsim.config import preset
-    from worldsim.maps import generate
 
     by = {e["policy"]: e for e in evals}
     if "rainbow" not in by or "astar" not in by:
         return None
     seed = by["rainbow"]["episodes"][0]["seed"]
     cfg = preset(by["rainbow"].get("preset", "paper"))
-    trajs = [_replay(cfg, seed, next(r for r in by[name]["episodes"] if r["seed"] == seed)["actions"]).trajectory
+    trajs = [replay(cfg, seed, next(r for r in by[name]["episodes"] if r["seed"] == seed)["actions"]).trajectory
              for name in ("rainbow", "astar")]
     path = out / "paths_rl_vs_astar.png"
     render.save_png(generate(cfg, seed), trajs[0], path, title=f"validation map {seed}: RL (solid) vs MA-A* (dashed)",
@@ -157,29 +167,25 @@ def failure_anatomy(e: dict) -> dict[str, float]:
     episode's last 100 decisions (oscillating or standing). For a Rainbow checkpoint also, in reward
     units on every 10th decision: the median gap between its best and second-best move's expected Q,
     and the median |Q| of its best move — how small the preferences it learned are."""
-    from worldsim.config import preset
-    from worldsim.engine import World
-    from worldsim.maps import generate
-
     cfg = preset(e.get("preset", "paper"))
     failed = [r for r in e["episodes"] if not r["success"]]
     if not failed:
         return {}
-    net = None
+    moves_q = None  # a Rainbow checkpoint's moves' expected Q, best first, in reward units, every 10th decision
     if str(e.get("policy_arg", e["policy"])).endswith(".pt"):
         from policies.learned.rainbow_policy import RainbowPolicy
         net = RainbowPolicy(e.get("policy_arg", e["policy"]))
         scale = net.meta["rainbow_config"]["reward_scale"]
+        moves_q = lambda w: (None if w.t % 10 else
+                             np.sort(net.q_values(w.observe()[None].astype(np.float32))[0, :4])[::-1] / scale)
     gaps, values = [], []
     collected = arrived = looping = 0
     for r in failed:
-        w = World(cfg, generate(cfg, r["seed"]))
-        for k, a in enumerate(r["actions"]):
-            if net is not None and k % 10 == 0:
-                q = np.sort(net.q_values(w.observe()[None].astype(np.float32))[0, :4])[::-1] / scale
+        w = World.from_seed(cfg, r["seed"])
+        for _, q, _ in replay_steps(w, r["actions"], moves_q):
+            if q is not None:
                 gaps.append(q[0] - q[1])
                 values.append(abs(q[0]))
-            w.step(a)
         tail = np.array(w.trajectory[-100:])  # (T, N, 2)
         collected += int(w.carrying.sum())
         arrived += int(w.arrived.sum())
@@ -219,7 +225,8 @@ def paper_curves(runs: dict, out: Path, filename: str = "paper_experiment_curves
             ax.grid(alpha=0.3)
     axes.flat[0].set_yscale("symlog", linthresh=100)  # each shaping mode pays on its own scale
     axes.flat[0].set_title("training episode reward, own shaping, symlog (Fig. 4)")
-    axes.flat[3].axhline(0.915, color="k", ls="--", lw=1, label="paper's RL, 91.5%")
+    rl_success = TABLE6[PAPER_RL]["success"]
+    axes.flat[3].axhline(rl_success, color="k", ls="--", lw=1, label=f"paper's RL, {100 * rl_success:.1f}%")
     axes.flat[3].legend(fontsize=8)
     fig.tight_layout()
     path = out / filename
@@ -266,7 +273,7 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
                          f"({int(log['decisions'][b]):,}) | " + " | ".join(fmt(e)) + f" | {agree} |")
     for h in HANDWRITTEN:
         lines.append(f"| `{h}` | hand-written | — | " + " | ".join(fmt(by.get(h))) + " | — |")
-    lines += ["| paper's RL (Table 6) | — | — | 91.5% | 50.68 | 4.96 | 19.47 | — | — |", "",
+    lines += [f"| paper's RL (Table 6) | — | — | {_paper_rl_cells()} | — | — |", "",
               "Where the failed validation episodes stood (replayed; share of rovers): took its material / reached "
               "the zone with it / looped on at most 2 cells over the last 100 decisions; and, for the network, how much "
               "it prefers its chosen move (median gap to the next-best move) against the size of its values.", ""]
@@ -300,52 +307,67 @@ E2E_SUITES = {"validation": ("paper", "validation maps (seeds 1000–1199)"),
               "fresh": ("paper", "fresh maps (seeds 5000–5199, never used before)"),
               "paper3": ("paper3", "`paper3` validation maps (3 rovers)")}
 E2E_BASELINES = ("window-planner", "belief-greedy")
-E2E_PAPER = {"success": 0.915, "path_length": 50.68, "small_crossings": 4.96, "near_large": 19.47}
 
 
 def waiting_moves(e: dict) -> dict[str, float]:
     """How the successful episodes spent the decisions of rovers that had already arrived in the zone
     (replayed from the recorded actions): moves (they count in the path) and waits, per episode.
     Table 4 charges a wait 2 and a move 0.5, so a return-maximiser moves while it waits."""
-    from worldsim.config import preset
-    from worldsim.engine import World
-    from worldsim.maps import generate
-
     cfg = preset(e.get("preset", "paper"))
     ok = [r for r in e["episodes"] if r["success"]]
     moves = waits = 0
+    in_zone = lambda w: w.arrived[w.turn]  # the rover whose turn it is has already arrived
     for r in ok:
-        w = World(cfg, generate(cfg, r["seed"]))
-        for a in r["actions"]:
-            if w.arrived[w.turn]:
+        for a, arrived, _ in replay_steps(World.from_seed(cfg, r["seed"]), r["actions"], in_zone):
+            if arrived:
                 moves += a < 4
                 waits += a == 4
-            w.step(a)
     n = max(len(ok), 1)
     return {"moves": moves / n, "waits": waits / n, "path": float(np.mean([r["path_length"] for r in ok])) if ok else float("nan")}
 
 
 def end_to_end(d: Path) -> list[str]:
     """The end-to-end policy beside the hand-written policies that see the same information, per suite,
-    with its agreement rates and the issue's targets checked."""
+    with its agreement rates, its targets checked and its training runs."""
     e2e = d / E2E
     evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted(e2e.glob("eval_*.json"))}
     if not evals:
         return []
-    lines = ["## Learned end to end: `rainbow-e2e`", "",
-             "What decides is the network's greedy action alone: its input is the egocentric crop of the belief "
+    runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted(e2e.glob("train_s*.csv"))}
+    runs3 = {int(p.stem.removeprefix("train3_s")): _read_csv(p) for p in sorted(e2e.glob("train3_s*.csv"))}
+    lines = ["## Learned end to end: `rainbow-e2e`", "", E2E_ABOUT, "", E2E_TERMS, ""]
+    lines += _e2e_tables(evals) + _e2e_targets(evals) + _e2e_waiting(evals) + _e2e_training(e2e, runs, runs3)
+    lines += ["", "Commands: `scripts/end_to_end.sh` (training, export, every evaluation above).", ""]
+    notes = e2e / "notes.md"
+    if notes.exists():
+        lines += [notes.read_text(), ""]
+    kinds = {"end-to-end, paper": {seed: {"log": log} for seed, log in runs.items()}}
+    if runs3:
+        kinds["end-to-end, paper3"] = {seed: {"log": log} for seed, log in runs3.items()}
+    name = paper_curves(kinds, e2e, "end_to_end_curves.png") if runs else None
+    if name:
+        lines += [f"![End to end: training curves](results/{E2E}/{name})", ""]
+    return lines
+
+
+E2E_ABOUT = ("What decides is the network's greedy action alone: its input is the egocentric crop of the belief "
              "map the fleet has seen (terrain, unknown, off-map, this rover's visit counts, the other rovers, its "
              "target; `policies/features/ego.py`) plus the target offset, flags and the last action — memory, no planner "
              "output: no route hints, no distances on the belief, no stall breaker, no fallback. Training "
              "(`RainbowConfig` `END_TO_END`) used the `potential` shaping (geodesic distances: privileged, in the "
              "reward only), epsilon-greedy exploration, no guide and no demonstration loss. Its observation does "
              "not depend on the number of rovers, so the `paper` network also plays `paper3` zero-shot; "
-             "`rainbow3-e2e` is the same recipe trained on `paper3`.",
-             "", "Task return is Table 4 alone, over all episodes: the `potential` shaping telescopes to "
+             "`rainbow3-e2e` is the same recipe trained on `paper3`.")
+E2E_TERMS = ("Task return is Table 4 alone, over all episodes: the `potential` shaping telescopes to "
              "−Φ(start) on a success, the same for every policy on a map, so this is the return the learner is "
              "ranked by. Agreement: share of its decisions on which the hand-written policy picks the same action "
-             "in the same state (and episodes identical action for action).", ""]
+             "in the same state (and episodes identical action for action).")
+
+
+def _e2e_tables(evals: dict[str, dict]) -> list[str]:
+    """One table per suite: the learned policies, the hand-written baselines, the paper's RL on `paper`."""
     head = "| suite | policy | success | path | small | near-large | task return | agreement: " + " / ".join(E2E_BASELINES) + " |"
+    lines = []
     for suite, (preset_name, title) in E2E_SUITES.items():
         learned = ("rainbow3-e2e", "rainbow-e2e") if suite == "paper3" else ("rainbow-e2e",)
         rows = [(name, evals.get(f"{name}_{suite}")) for name in learned + E2E_BASELINES]
@@ -363,9 +385,17 @@ def end_to_end(d: Path) -> list[str]:
             lines.append(f"| {suite} | `{name}` | {100 * sm['success']:.1f}% | {cell('path_length')} | "
                          f"{cell('small_crossings')} | {cell('near_large')} | {sm['mean_task_return']:.1f} | {agree} |")
         if preset_name == "paper":
-            lines.append(f"| {suite} | paper's RL (Table 6, validation) | 91.5% | 50.68 | 4.96 | 19.47 | — | — |")
+            lines.append(f"| {suite} | paper's RL (Table 6, validation) | {_paper_rl_cells()} | — | — |")
         lines.append("")
-    lines += ["Targets (issue 11) on the validation maps, and on every suite for success and task return:", ""]
+    return lines
+
+
+def _e2e_targets(evals: dict[str, dict]) -> list[str]:
+    """The learned policy checked against the paper's RL and the hand-written policies that see what it sees:
+    its training is worth something only where it beats both."""
+    lines = ["Targets: on the validation maps, better than the paper's RL on every Table 6 path row; on every suite, "
+             "success >= 99% and a task return at least that of the hand-written policies that see the same "
+             "information:", ""]
     for suite in E2E_SUITES:
         e = evals.get(f"{'rainbow3-e2e' if suite == 'paper3' else 'rainbow-e2e'}_{suite}")
         if e is None:
@@ -373,25 +403,33 @@ def end_to_end(d: Path) -> list[str]:
         sm = e["summary"]
         checks = [("success >= 99%", sm["success"] >= 0.99)]
         if suite == "validation":
-            checks += [(f"{k} < {E2E_PAPER[k]}", sm[k][0] < E2E_PAPER[k]) for k in ("path_length", "small_crossings",
-                                                                                 "near_large")]
+            checks += [(f"{k} < {TABLE6[PAPER_RL][k][0]}", sm[k][0] < TABLE6[PAPER_RL][k][0]) for k in PAPER_ROWS]
         for b in E2E_BASELINES:
             be = evals.get(f"{b}_{suite}")
             if be is not None:
                 checks.append((f"task return >= {b}'s {be['summary']['mean_task_return']:.1f}",
                                sm["mean_task_return"] >= be["summary"]["mean_task_return"]))
         lines.append(f"- {suite} (`{e['policy']}`): " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
-    lines += ["", "Waiting in the zone (successful validation episodes, per episode): decisions of a rover that has "
-              "already arrived with its material, spent moving (counted in the path) or waiting:", ""]
+    return lines
+
+
+def _e2e_waiting(evals: dict[str, dict]) -> list[str]:
+    """How the learned policy and the baselines spend the decisions of rovers already in the zone."""
+    lines = ["", "Waiting in the zone (successful validation episodes, per episode): decisions of a rover that has "
+             "already arrived with its material, spent moving (counted in the path) or waiting:", ""]
     for name in ("rainbow-e2e",) + E2E_BASELINES:
         e = evals.get(f"{name}_validation")
         if e is not None:
             wm = waiting_moves(e)
             lines.append(f"- `{name}`: {wm['moves']:.1f} moves, {wm['waits']:.1f} waits; path {wm['path']:.2f}, "
                          f"{wm['path'] - wm['moves']:.2f} without the waiting moves")
-    runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted(e2e.glob("train_s*.csv"))}
-    runs3 = {int(p.stem.removeprefix("train3_s")): _read_csv(p) for p in sorted(e2e.glob("train3_s*.csv"))}
-    lines += ["", "Training runs (selection suite, seeds 2000–2199; the best selection checkpoint is the one evaluated):", ""]
+    return lines
+
+
+def _e2e_training(e2e: Path, runs: dict[int, dict], runs3: dict[int, dict]) -> list[str]:
+    """Each training run's best selection checkpoint and, where evaluated, that checkpoint on the validation maps."""
+    lines = ["", "Training runs (selection suite, seeds 2000–2199; the best selection checkpoint is the one evaluated):",
+             ""]
     for seed, log in [(s, l) for s, l in runs.items()] + [(f"{s} (paper3)", l) for s, l in runs3.items()]:
         b = _best_row(log)
         val = e2e / f"eval_seed{seed}.json"
@@ -401,16 +439,6 @@ def end_to_end(d: Path) -> list[str]:
                      f"{int(log['decisions'][-1]):,} decisions in {log['wall_s'][-1] / 60:.0f} min"
                      + (f"; that checkpoint on the validation maps: {100 * v['success']:.1f}%, path "
                         f"{v['path_length'][0]:.2f}, task return {v['mean_task_return']:.1f}" if v else ""))
-    lines += ["", "Commands: `scripts/end_to_end.sh` (training, export, every evaluation above).", ""]
-    notes = e2e / "notes.md"
-    if notes.exists():
-        lines += [notes.read_text(), ""]
-    kinds = {"end-to-end, paper": {seed: {"log": log} for seed, log in runs.items()}}
-    if runs3:
-        kinds["end-to-end, paper3"] = {seed: {"log": log} for seed, log in runs3.items()}
-    name = paper_curves(kinds, e2e, "end_to_end_curves.png") if runs else None
-    if name:
-        lines += [f"![End to end: training curves](results/{E2E}/{name})", ""]
     return lines
 
 
@@ -438,7 +466,8 @@ def agreement_table(evals: list[dict]) -> list[str]:
 
 
 LARGE = "large"
-LARGE_TARGETS = {"large16": 0.99, "large64": 0.95}  # issue 12: success of the planner on 100 / 50 validation maps
+# the planner's success to reach on 100 / 50 validation maps: a fleet of many rovers must still finish
+LARGE_TARGETS = {"large16": 0.99, "large64": 0.95}
 SEES = {"pibt": "full map", "astar": "full map", "belief-pibt": "what the fleet has seen (Eq. 12)"}
 
 
@@ -466,7 +495,8 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
                      f"({s['episodes']}) | {cell(s['decisions'])} | {cell(s['path_per_rover'])} "
                      f"| {cell(s['small_crossings'])} | {cell(s['near_large'])} | {cell(s['arrival_spread'])} "
                      f"| {cell(s['crashes'])} | {plan} | {s['peak_rss_mib']:.0f} |")
-    lines += ["", "Targets (issue 12, the default planner `pibt`):", ""]
+    lines += ["", "Targets (the default planner `pibt`: a fleet of 16 or 64 rovers must still finish nearly every "
+              "map):", ""]
     for preset_name, target in LARGE_TARGETS.items():
         got = [e for e in evals if e["preset"] == preset_name and e["policy"] == "pibt"]
         if got:
@@ -502,24 +532,13 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
     return lines
 
 
-def _replay(cfg, seed: int, actions: list[int]):
-    """The world of map `seed` after the recorded actions (its trajectory and metrics): no policy needed."""
-    from worldsim.engine import World
-    from worldsim.maps import generate
-    world = World(cfg, generate(cfg, seed))
-    for a in actions:
-        world.step(a)
-    return world
-
-
 def _large_paths(d: Path, evals: list[dict]) -> str | None:
     """One large64 episode's paths, replayed from its recorded actions (no policy needed)."""
     if not evals:
         return None
-    from worldsim.config import preset
     from worldsim.render import save_png
     row = evals[0]["episodes"][0]
-    world = _replay(preset("large64"), row["seed"], row["actions"])
+    world = replay(preset("large64"), row["seed"], row["actions"])
     name = "large64_paths.png"
     save_png(world.map, world.trajectory, d / name,
              title=f"large64 seed {row['seed']}: pibt, {'success' if world.metrics.success else 'failure'} in "

@@ -220,13 +220,11 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
         from worldsim import render
     except ImportError:
         return []
-    from worldsim.engine import World
+    from worldsim.engine import replay
 
     out = []
     for ep in summary["episodes"]:
-        world = World.from_seed(cfg, ep["seed"])
-        for a in ep["actions"]:
-            world.step(a)
+        world = replay(cfg, ep["seed"], ep["actions"])
         path = png if ep["episode"] == 0 else png.with_name(f"{png.stem}-ep{ep['episode']}{png.suffix}")
         path.parent.mkdir(parents=True, exist_ok=True)
         outcome = "success" if world.metrics.success else "failure"

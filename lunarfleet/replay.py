@@ -19,6 +19,7 @@ import sys
 import time
 from collections import Counter, defaultdict
 from collections.abc import Iterator
+from itertools import count, takewhile
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordin
 from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
-from worldsim.engine import World
+from worldsim.engine import World, replay_steps
 from worldsim.server import summarize_us
 
 
@@ -141,22 +142,12 @@ def verify(rec: Recording) -> tuple[bool, list[str]]:
             problems.append(f"map hash {world.map.hash()} != recorded {st['map_hash']}")
         if ep["applied_twice"]:
             problems.append(f"decisions {sorted(set(ep['applied_twice']))[:5]} applied more than once")
-        did, checked = did0, 0
-        while not problems:
-            for v in ep["visions"].get(did, []):
-                checked += 1
-                problems += _check_vision(world, v, did)
-            if world.done or did not in ep["events"]:
-                break
-            e = ep["events"][did]
-            res = world.step(e["action"])
-            checked += 1
-            problems += _check_event(world, res, e, did)
-            did += 1
-        done = world.done
+        checked = 0
+        if not problems:
+            problems, checked = _resimulate(world, ep, did0)
         if not problems and ep["result"] is not None:
-            if not done:
-                problems.append(f"decision {did} is missing from the recording")
+            if not world.done:
+                problems.append(f"decision {did0 + world.t} is missing from the recording")
             elif ep["result"]["metrics"] != world.metrics.to_dict():
                 problems.append(f"metrics differ: recorded {ep['result']['metrics']} vs {world.metrics.to_dict()}")
         if problems:
@@ -164,8 +155,29 @@ def verify(rec: Recording) -> tuple[bool, list[str]]:
             lines.append(f"FAIL {name}: " + "; ".join(problems[:3]))
         else:
             tail = "" if ep["result"] is not None else " (recording ends inside this episode)"
-            lines.append(f"ok   {name}: {did - did0} decisions, {checked} recorded states identical{tail}")
+            lines.append(f"ok   {name}: {world.t} decisions, {checked} recorded states identical{tail}")
     return ok, lines
+
+
+def _resimulate(world: World, ep: dict[str, Any], did0: int) -> tuple[list[str], int]:
+    """(problems, states checked): `world` stepped through the episode's recorded actions from decision
+    `did0`, each recorded vision and event compared as it comes; it stops after the first decision that
+    differs, since every later state would differ too."""
+    events, visions = ep["events"], ep["visions"]
+    recorded = (events[did]["action"] for did in takewhile(events.__contains__, count(did0)))
+
+    def visions_differ(w: World) -> list[str]:
+        did = did0 + w.t
+        return [p for v in visions.get(did, []) for p in _check_vision(w, v, did)]
+
+    checked = 0
+    for did, (_, problems, res) in zip(count(did0), replay_steps(world, recorded, visions_differ)):
+        checked += len(visions.get(did, [])) + 1
+        problems += _check_event(world, res, events[did], did)
+        if problems:
+            return problems, checked
+    checked += len(visions.get(did0 + world.t, []))
+    return visions_differ(world), checked
 
 
 def _check_vision(world: World, v: dict[str, Any], did: int) -> list[str]:

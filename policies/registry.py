@@ -54,7 +54,8 @@ def _mappo() -> Policy:
 BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
-    # many rovers (issue 12): PIBT rounds on the full map, and the same planner on what the fleet has seen
+    # many rovers, where A* runs out of memory: PIBT rounds on the full map, and the same planner on what the
+    # fleet has seen
     "pibt": _pibt(belief=False),
     "belief-pibt": _pibt(belief=True),
     "belief-greedy": _belief_greedy,
@@ -62,7 +63,8 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     # the guided policy: a network on belief-greedy's route hints, guided by it, with the stall breaker
     "rainbow-guided": _shipped("rainbow_paper"),
     "rainbow-pure": _shipped("rainbow_paper", pure=True),  # the same network alone
-    # learned end to end (issue 11): the egocentric belief crop, no planner features, no stall breaker;
+    # learned end to end, so that no hand-written policy decides for it: the egocentric belief crop, no planner
+    # features, no stall breaker;
     # its observation does not depend on N, so the same network plays paper3
     "rainbow-e2e": _shipped("rainbow_paper_e2e", pure=True),
     "rainbow3-e2e": _shipped("rainbow_paper3_e2e", pure=True),  # the same recipe trained on paper3

@@ -1,4 +1,4 @@
-"""The console feels finished (issue 14): --version, help that explains every option with its default,
+"""The console as a user first meets it: --version, help that explains every option with its default,
 summaries as aligned text, progress for many episodes, one duration syntax, replay --publish alone."""
 import argparse
 import json

@@ -1,4 +1,4 @@
-"""The live view (issue 14): a real fleet with `--live`, real WebSocket clients speaking Foxglove's
+"""The live view (`--live`, for the Foxglove app): a real fleet with `--live`, real WebSocket clients speaking Foxglove's
 protocol, the map and every rover position checked against the world re-simulated from the run's
 actions, a client that never reads beside them, and the same metrics as a run without a viewer;
 `replay --live`; bad addresses refused before anything starts."""
@@ -14,7 +14,7 @@ from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli
 from tests.foxglove_client import Client
 from radio import wire
 from radio.foxglove_channels import FoxgloveView
-from worldsim.engine import Action, Event, World
+from worldsim.engine import Action, Event, World, replay
 from worldsim.server import run_config
 
 EPISODES = 6
@@ -33,12 +33,7 @@ def positions_of(msg) -> tuple[int, int, dict[int, list[int]]]:
 
 def world_positions(seed: int, actions: list[int]) -> list[list[list[int]]]:
     """The rovers' positions in the world of seed after 0, 1, ... of actions."""
-    world = World.from_seed(run_config("paper"), seed)
-    out = [world.positions.tolist()]
-    for a in actions:
-        world.step(a)
-        out.append(world.positions.tolist())
-    return out
+    return [p.tolist() for p in replay(run_config("paper"), seed, actions).trajectory]
 
 
 def test_names_on_the_wire_are_the_engines():

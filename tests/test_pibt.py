@@ -1,4 +1,4 @@
-"""Many rovers (issue 12): solvable large worlds, PIBT rounds that the cycling world can execute,
+"""Many rovers (large16, large64): solvable large worlds, PIBT rounds that the cycling world can execute,
 corridors that deadlock a naive follower, memory budgets that refuse instead of exhausting the machine."""
 import numpy as np
 import pytest

@@ -21,7 +21,7 @@ from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, 
 from tests.foxglove_client import proto_class
 from radio import wire
 from radio.recorder import END_METADATA, RUN_METADATA, read_recording
-from worldsim.engine import World
+from worldsim.engine import World, replay_steps
 from worldsim.server import run_config
 
 
@@ -202,16 +202,20 @@ def test_the_policys_values_are_recorded_and_are_the_networks(recording):
     starts = {msg.body["episode"]: msg.body for _, msg in rec.by_kind("start")}
     policy = resolve_policy(summary["policy"])
     cfg = run_config(summary["preset"])
+
+    def decided(w: World) -> tuple[int, np.ndarray]:
+        """Whose turn it is and the values the policy computes for the state the fleet decided in."""
+        policy.act(w.observe())
+        return w.turn, policy.last_values
+
     checked = 0
     for ep in summary["episodes"]:
         world, did0 = World.from_seed(cfg, ep["seed"]), starts[ep["episode"]]["did0"]
         policy.reset(cfg, None, ep["seed"])
-        for k, applied in enumerate(ep["actions"]):
-            policy.act(world.observe())
+        for k, (applied, (turn, q), _) in enumerate(replay_steps(world, ep["actions"], decided)):
             v = values[did0 + k]
-            assert v["meaning"] == "q" and v["rover"] == world.turn and v["action"] == applied
-            assert np.allclose(v["values"], policy.last_values, rtol=1e-5, atol=1e-6), (did0 + k, v, policy.last_values)
-            world.step(applied)
+            assert v["meaning"] == "q" and v["rover"] == turn and v["action"] == applied
+            assert np.allclose(v["values"], q, rtol=1e-5, atol=1e-6), (did0 + k, v, q)
             checked += 1
     assert checked == len(values) == summary["decisions"]
     # ... and the Foxglove view names them by action, with the favourite and its lead

@@ -1,7 +1,8 @@
-"""Well-formed lies against a real fleet (issue 13): a session holding rover 1's certificate
-under the generated ACL cannot move rover 0, change a summary figure or stop a rover; without
-the ACL, far-future decision ids do not stall the run and a forged `exit` is a crash that
-`--restart-on-crash` repairs, and the run fails loudly for the forgeries it saw.
+"""Well-formed lies against a real fleet, as a compromised process would tell them: a session
+holding rover 1's certificate under the generated ACL cannot move rover 0, change a summary
+figure or stop a rover; without the ACL, far-future decision ids do not stall the run and a
+forged `exit` is a crash that `--restart-on-crash` repairs, and the run fails loudly for the
+forgeries it saw.
 
 The fleet is held at its start by a gate: every process runs with --expect-recorder and no
 recorder is started; the test's gate session declares the recorder's liveliness token only

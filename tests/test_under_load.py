@@ -1,4 +1,4 @@
-"""The fleet's load-sensitive tests again, with two busy processes beside them (issue 13, point 6):
+"""The fleet's load-sensitive tests again, with two busy processes beside them:
 on a 2-core machine the fleet then gets about half the CPU it is used to, as on a loaded CI
 runner. Each must still pass, because each waits for a condition, never for the clock.
 

@@ -6,7 +6,7 @@ import pytest
 
 from worldsim import apf
 from worldsim.config import VALIDATION_SEEDS, ConfigError, WorldConfig, preset
-from worldsim.engine import Action, Event, InvalidActionError, Phase, World
+from worldsim.engine import Action, Event, InvalidActionError, Phase, World, replay, replay_steps
 from worldsim.maps import LARGE, SMALL, MapError, from_arrays, generate
 
 PINNED_HASHES = {("paper", 0): "1f843a4e688468ec", ("paper", 1000): "32e48706fb676388",
@@ -216,3 +216,21 @@ def test_potential_target_is_geodesic():
     from worldsim.maps import bfs_distances
     assert bfs_distances(grid, [(3, 6)])[3, 0] == geo
     assert w.fields.target[0, 3, 0] == pytest.approx(-c.alpha_target * 0.5 * c.k_target * geo**2)
+
+
+def test_replay_is_the_episode_played():
+    """Evaluation, the report, launch and replay --verify re-simulate recorded actions instead of
+    keeping states: the replay must reproduce the episode exactly and show each state its action met."""
+    cfg, rng = preset("paper"), np.random.default_rng(3)
+    played = World.from_seed(cfg, 1000)
+    actions, turns = [], []
+    while not played.done:
+        turns.append(played.turn)
+        actions.append(int(rng.integers(7)))
+        played.step(actions[-1])
+    world = replay(cfg, 1000, actions)
+    assert world.metrics.key() == played.metrics.key() and world.done
+    assert np.array_equal(np.stack(world.trajectory), np.stack(played.trajectory))
+    fresh = World.from_seed(cfg, 1000)
+    seen = [(a, turn, res.rover) for a, turn, res in replay_steps(fresh, actions + [4, 4], lambda w: w.turn)]
+    assert seen == [(a, t, t) for a, t in zip(actions, turns)]  # and nothing after the episode's end

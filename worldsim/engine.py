@@ -10,8 +10,10 @@ decisions/s with an observation each).
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import TypeVar
 
 import numpy as np
 
@@ -356,3 +358,30 @@ class World:
             s = 2 * self.cfg.vision_radius + 1
             w = self._windows[(r, c)] = self._layers[:, r: r + s, c: c + s].ravel()
         return w
+
+
+# ---- replay ------------------------------------------------------------------------
+Seen = TypeVar("Seen")
+
+
+def replay_steps(world: World, actions: Iterable[int], before: Callable[[World], Seen] | None = None
+                 ) -> Iterator[tuple[int, Seen | None, StepResult]]:
+    """Apply recorded actions to `world` one by one, yielding (action, before(world), what the step did).
+
+    `before` reads the world in the state the action was chosen in (a policy's observation, whose
+    turn it was, the recorded state to compare), which the caller cannot see once the step is made.
+    Stops at the episode's end, as the world refuses any further step.
+    """
+    for a in actions:
+        if world.done:
+            return
+        seen = before(world) if before is not None else None
+        yield a, seen, world.step(a)
+
+
+def replay(cfg: WorldConfig, seed: int, actions: Iterable[int]) -> World:
+    """The world of map `seed` after the recorded `actions` (its trajectory, metrics, state): no policy needed."""
+    world = World.from_seed(cfg, seed)
+    for _ in replay_steps(world, actions):
+        pass
+    return world

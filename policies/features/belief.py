@@ -1,6 +1,6 @@
 """The belief observation: what the fleet has seen so far, turned into route hints.
 
-A step beyond the paper (issue 3, SPEC §4): the paper's Eq. 12 observation cannot tell a
+A step beyond the paper (SPEC §4): the paper's Eq. 12 observation cannot tell a
 rover that a wall of large obstacles five cells away blocks its way. The coordinator
 already receives every rover's vision, so it accumulates them into a belief map
 (unknown cells counted free) and, for the rover whose turn it is, plans a cheapest

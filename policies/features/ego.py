@@ -1,6 +1,6 @@
 """The egocentric belief observation: raw memory of what the fleet has seen, no planning.
 
-The end-to-end policy's input (issue 11). The coordinator receives every rover's vision,
+The end-to-end policy's input. The coordinator receives every rover's vision,
 so it can keep a belief map (terrain seen so far, unseen cells marked unknown) and per
 rover visit counts; this module turns them into a crop centred on the rover whose turn
 it is. Nothing here plans or measures routes: every value is a cell of a map the fleet

@@ -163,7 +163,7 @@ PAPER_EXPERIMENT = RainbowConfig(**{
     "eps_decay": 2_000_000})
 
 
-# The end-to-end policy (issue 11): the egocentric belief crop (memory, no planning), geodesic potential
+# The end-to-end policy: the egocentric belief crop (memory, no planning), geodesic potential
 # shaping (the privileged signal is in the reward only), no guide and no demonstration loss, so every
 # decision part is learned. n_step = 4 = two turns of each of the 2 rovers: the bootstrap state is the
 # acting rover's own next view, not the other rover's; epsilon-greedy (pilots with noisy nets at sigma 0.1,

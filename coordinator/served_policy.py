@@ -35,7 +35,11 @@ class ServedPolicy:
         self.key, self.endpoint, self.timeout_s = key, endpoint, timeout_s
         ns = argparse.Namespace(mode=None, config=None, listen=[], connect=[endpoint], no_multicast_scouting=True,
                                 cfg=[], tls_certs=None)
-        self.session = zenoh.open(build_config(ns))
+        try:
+            self.session = zenoh.open(build_config(ns))
+        except zenoh.ZError as e:
+            raise PolicyError(f"zenoh:{key}: cannot reach {endpoint} ({str(e).split(' at /')[0]}): is "
+                              f"`lunarfleet serve-policy SPEC --key {key} -l {endpoint}` running?") from None
         self.did, self.last_values = wire.NO_DECISION, None
         info = self._ask("policy_info", {})
         self.name, self.needs_full_map = f"zenoh:{key} ({info['name']})", info["needs_full_map"]

@@ -23,7 +23,7 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World, replay_steps
 from worldsim.maps import generate
 
-from policies.base import Policy
+from policies.base import Policy, PolicyError, checked_act, checked_reset
 from experiments.cluster import ClusterError
 from experiments.paper import TABLE6
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
@@ -35,7 +35,7 @@ PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "
 def run_episode(policy: Policy, cfg, seed: int) -> dict:
     world = World(cfg, generate(cfg, seed))
     t0 = time.perf_counter()
-    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
+    checked_reset(policy, cfg, world.map if policy.needs_full_map else None, seed)
     calc = time.perf_counter() - t0
     first_action_s = None
     act_times = []
@@ -43,7 +43,10 @@ def run_episode(policy: Policy, cfg, seed: int) -> dict:
     while not world.done:
         obs = world.observe()
         t = time.perf_counter()
-        a = policy.act(obs)
+        try:
+            a = checked_act(policy, obs)
+        except PolicyError as e:
+            raise PolicyError(f"map seed {seed}, decision {world.t}: {e}") from None
         dt = time.perf_counter() - t
         act_times.append(dt)
         calc += dt

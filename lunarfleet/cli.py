@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from coordinator import served_policy
+from policies.base import PolicyError
 from policies.checkpoint import TRAIN_EXTRA
 from radio.cli_types import OneLineParser, SubcommandParser
 from worldsim.config import ConfigError
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, MapError) as e:  # a world that cannot be: one line, not a traceback
+    except (ConfigError, MapError, PolicyError) as e:  # a world that cannot be, a policy that failed: one line
         print(f"lunarfleet {args.command}: {e}", file=sys.stderr)
         return 2
 

@@ -26,7 +26,7 @@ from worldsim.maps import generate
 from policies.base import Policy, PolicyError, checked_act, checked_reset
 from experiments.cluster import ClusterError
 from experiments.paper import TABLE6
-from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
+from policies.registry import PLANNER, check_fits, conform, default_policy, defaults_text, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
@@ -138,11 +138,18 @@ def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: 
     return [r for o in outcomes for r in o.value["rows"]], info
 
 
-def evaluate(policy_name: str, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = (),
+def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = (),
              ray: str | None = None, ray_block: int = 20) -> dict:
-    """The evaluation; with `ray` (an address, "" for Ray's default) the maps run as Ray tasks."""
+    """The evaluation of a policy (its name, or the object itself); with `ray` (an address, "" for
+    Ray's default) the maps run as Ray tasks, which load the policy by its name."""
     cfg = preset(preset_name)
-    policy = load_policy(policy_name)
+    if isinstance(policy_name, str):
+        policy = load_policy(policy_name)
+    else:
+        policy = conform(policy_name, type(policy_name).__name__)
+        policy_name = policy.name
+        if ray is not None:
+            raise ValueError("--ray plays a policy by its name: give a name, module:Class or file.py:Class")
     check_fits(policy, policy_name, cfg)
     if ray is None:
         rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}"), None

@@ -32,13 +32,14 @@ from radio import wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
 from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
+from radio.run_flags import add_run_args, rto_of
 from radio.session import Node, SessionError, add_zenoh_args, receive
 from radio.wire import Limits, Msg, WireError, rover_role
-from worldsim.config import WorldConfig
+from worldsim.config import PRESETS, WorldConfig
 from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
-from worldsim.server import RESPONSE_PARTS, add_rto_args, add_run_args, limits_of, rto_of, run_config, summarize_us
+from worldsim.server import RESPONSE_PARTS, limits_of, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
@@ -499,8 +500,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
-    add_rto_args(p, "a command")
-    add_run_args(p)
+    add_run_args(p, ROLE, PRESETS)
     add_zenoh_args(p)
     p.set_defaults(func=run)
 

@@ -23,18 +23,14 @@ recorder finalises its file; children also get SIGTERM if the launcher itself di
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import shlex
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,122 +42,15 @@ from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_ms, positive_s, probability)
 from radio.lifecycle import add_subcommand
+from radio.run_flags import run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
-from worldsim.config import PRESETS
+from worldsim.config import PRESETS, WorldConfig
 from worldsim.server import run_config
 
-PR_SET_PDEATHSIG = 1
-
+from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
-
-
-class LaunchError(RuntimeError):
-    pass
-
-
-class Interrupted(Exception):
-    pass
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass  # not Linux: the signal handlers still stop the children
-
-
-def rss_mib(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
-@dataclass
-class Child:
-    role: str
-    argv: list[str]
-    log: Path
-    proc: subprocess.Popen | None = None
-    rss_peak: float = 0.0
-    rc: int | None = None
-    restarts: int = 0
-
-    def start(self, env: dict[str, str]) -> None:
-        self.rc = None
-        with open(self.log, "ab") as out:
-            self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env=env, preexec_fn=_die_with_parent)
-
-    def poll(self) -> int | None:
-        if self.proc is not None and self.rc is None:
-            self.rss_peak = max(self.rss_peak, rss_mib(self.proc.pid))
-            self.rc = self.proc.poll()
-        return self.rc
-
-    def tail(self, n: int = 15) -> str:
-        try:
-            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
-        except OSError:
-            return ""
-
-
-@dataclass
-class Fleet:
-    """The children of one run and how to stop them."""
-
-    children: list[Child] = field(default_factory=list)
-
-    def alive(self) -> list[Child]:
-        return [c for c in self.children if c.poll() is None]
-
-    def wait(self, children: list[Child], timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while any(c.poll() is None for c in children):
-            if time.monotonic() > deadline:
-                return False
-            time.sleep(0.02)
-        return True
-
-    def stop(self, grace_s: float) -> None:
-        """SIGTERM the fleet (the recorder last, so it records the others' goodbyes), then SIGKILL."""
-        first = [c for c in self.children if c.role != "recorder" and c.proc is not None]
-        last = [c for c in self.children if c.role == "recorder" and c.proc is not None]
-        for group in (first, last):
-            for c in group:
-                if c.poll() is None:
-                    c.proc.send_signal(signal.SIGTERM)
-            if not self.wait(group, grace_s):
-                for c in group:
-                    if c.poll() is None:
-                        c.proc.kill()
-                self.wait(group, 2.0)
-        for c in self.children:
-            if c.proc is not None:
-                c.proc.wait()
-                c.rc = c.proc.returncode
-
-
-def wait_ready(child: Child, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if f"READY {child.role}" in child.log.read_text(errors="replace"):
-            return
-        if child.poll() is not None:
-            raise LaunchError(f"{child.role} exited with {child.rc} at start:\n{child.tail()}")
-        time.sleep(0.01)
-    raise LaunchError(f"{child.role} not ready after {timeout:.0f} s:\n{child.tail()}")
 
 
 def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, impaired: bool = False) -> dict[str, Any]:
@@ -322,21 +211,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int, logs: Path,
-                summary_path: Path, impairment: ImpairmentConfig) -> tuple[Fleet, Child | None]:
+                summary_path: Path, impairment: ImpairmentConfig) -> Fleet:
+    """The run's children, in start order: the router (if any) and the world first, the coordinator last.
+    Their run flags are spelled from radio.run_flags' one declaration."""
     py = [sys.executable, "-m"]
     endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
-    start_timeout = args.start_timeout or 30.0 + n_rovers / 2
-    common = ["--prefix", prefix, "--preset", args.preset, "--rovers", str(n_rovers),
-              "--start-timeout", str(start_timeout)] + args.child_arg
-    if impairment.active:
-        common += ["--impair", impairment.to_json()]
-    if args.copies > 1:
-        common += ["--copies", str(args.copies)]
-    if args.spin_us:
-        common += ["--spin-us", str(args.spin_us)]
-    rto = ["--rto-ms", str(args.rto_ms), "--rto-min-ms", str(min(50.0, args.rto_ms))] if args.rto_ms else []
-    if args.record:
-        common.append("--expect-recorder")
+    values = run_values(args, rovers=n_rovers, start_timeout=args.start_timeout or 30.0 + n_rovers / 2,
+                        expect_recorder=bool(args.record), rto_min_ms=min(50.0, args.rto_ms) if args.rto_ms else None)
+    session = ["--prefix", prefix] + args.child_arg
+    common = session + (["--impair", impairment.to_json()] if impairment.active else []) \
+        + (["--copies", str(args.copies)] if args.copies > 1 else []) \
+        + (["--spin-us", str(args.spin_us)] if args.spin_us else [])
     if args.secure:  # the ACL generated for this fleet's size: rover i's certificate speaks for rover i only
         acl_dir = logs / "acl"
         write_fleet_configs(CONFIG_DIR, acl_dir, n_rovers)
@@ -348,36 +233,34 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     else:
         world_net, net = secure("acl_peer.json5") + ["-l", endpoint], secure("acl_peer.json5") + ["-e", endpoint]
     fleet = Fleet()
-    router = None
     if args.topology == "router":
-        router = Child("router", py + ["radio.router"] + secure("acl_router.json5") +
-                       ["-l", endpoint, "--prefix", prefix], logs / "router.log")
-    world_argv = py + ["worldsim.server"] + common + rto + world_net
+        fleet.children.append(Child("router", py + ["radio.router"] + secure("acl_router.json5") +
+                                    ["-l", endpoint, "--prefix", prefix], logs / "router.log"))
+    world_argv = py + ["worldsim.server"] + run_argv("world", values) + common + world_net
     if args.max_decisions:
         world_argv += ["--max-decisions", str(args.max_decisions)]
     fleet.children.append(Child("world", world_argv, logs / "world.log"))
     if args.live:
-        fleet.children.append(Child("viewer", py + ["radio.viewer", args.live, "--prefix", prefix] + args.child_arg
-                                    + net, logs / "viewer.log"))
+        fleet.children.append(Child("viewer", py + ["radio.viewer", args.live] + session + net, logs / "viewer.log"))
     if args.record:
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
                 "impairment": impairment.describe(), "copies": args.copies, "spin_us": args.spin_us,
                 "config": run_config(args.preset, n_rovers, args.max_decisions).to_dict()}
-        fleet.children.append(Child("recorder", py + ["radio.recorder", str(args.record), "--meta", json.dumps(meta),
-                                                      "--prefix", prefix] + args.child_arg + net, logs / "recorder.log"))
+        fleet.children.append(Child("recorder", py + ["radio.recorder", str(args.record), "--meta", json.dumps(meta)]
+                                    + session + net, logs / "recorder.log"))
     for i in range(n_rovers):
         hold = ["--hold-s", str(args.hold_s)] if args.hold_s else []
-        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)] + common + hold + net,
-                                    logs / f"rover{i}.log"))
+        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)]
+                                    + run_argv("rover", values) + common + hold + net, logs / f"rover{i}.log"))
     coord = py + ["coordinator.coordinator", "--policy", args.policy, "--episodes", str(args.episodes),
                   "--seed", str(args.seed), "--summary", str(summary_path),
-                  "--rejoin-timeout", str(args.rejoin_timeout)] + common + rto + net
+                  "--rejoin-timeout", str(args.rejoin_timeout)] + run_argv("coordinator", values) + common + net
     if args.no_blender_sync:
         coord.append("--no-blender-sync")
     fleet.children.append(Child("coordinator", coord, logs / "coordinator.log"))
-    return fleet, router
+    return fleet
 
 
 def check_writable(flag: str, path: Path | None) -> None:
@@ -409,151 +292,197 @@ def check_policy_fits(spec: str, cfg) -> None:
     check_fits(resolve_policy(spec), spec, cfg)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:  # every bad input is refused here, before any process starts
-        cfg = run_config(args.preset, args.rovers, args.max_decisions)
-        impairment = impairment_from_args(args)
-        spin_seconds(args.spin_us)
+def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
+    """Every bad input refused before any process starts: ValueError in one line (ConfigError,
+    ImpairmentError and the checks here). Fills in the default policy."""
+    cfg = run_config(args.preset, args.rovers, args.max_decisions)
+    impairment = impairment_from_args(args)
+    spin_seconds(args.spin_us)
+    if args.live:
+        try:
+            parse_address(args.live)
+        except ValueError as e:
+            raise ValueError(f"--live {e}") from None
+    if args.policy is None:
+        args.policy = default_policy(args.preset, cfg)
+    if args.secure:
+        check_certs(args.secure, cfg.n_rovers, args.topology, bool(args.live))
+    if args.run is not None:
+        Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
+    for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):
+        check_writable(flag, path)
+    check_policy_fits(args.policy, cfg)
+    return cfg, impairment
+
+
+@dataclass
+class Launch:
+    """One run of the fleet: where it talks and writes, its children, the recorder's files so far."""
+
+    args: argparse.Namespace
+    cfg: WorldConfig
+    impairment: ImpairmentConfig
+    prefix: str
+    port: int
+    logs: Path
+    fleet: Fleet
+    recordings: list[Path]
+    env: dict[str, str]
+
+    @classmethod
+    def prepare(cls, args: argparse.Namespace, cfg: WorldConfig, impairment: ImpairmentConfig) -> Launch:
+        """Name the run, pick its port and log folder, and build its children (none started)."""
+        run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
+        prefix = f"lunar/{run_name}"
+        port = args.port or free_port()
+        logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
+        logs.mkdir(parents=True, exist_ok=True)
+        launch = cls(args, cfg, impairment, prefix, port, logs, Fleet(), [args.record] if args.record else [],
+                     dict(os.environ, PYTHONUNBUFFERED="1"))
+        launch.summary_path.unlink(missing_ok=True)  # its existence is the run's end
+        launch.progress.unlink(missing_ok=True)
+        launch.fleet = build_fleet(args, cfg.n_rovers, prefix, port, logs, launch.summary_path, impairment)
+        return launch
+
+    @property
+    def summary_path(self) -> Path:
+        return self.logs / "summary.json"
+
+    @property
+    def progress(self) -> Path:
+        from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
+        return progress_path(self.summary_path)
+
+    def start(self) -> None:
+        """The router, the world and the viewer first, each until READY (the others connect to them,
+        and the viewer sees the run from its start), then everyone else."""
+        args = self.args
+        scheme = "tls (ACL, certificates from " + str(args.secure) + ")" if args.secure else "tcp"
+        print(f"launching {self.cfg.n_rovers} rovers on {args.preset} ({args.topology}, {scheme}/127.0.0.1:{self.port}, "
+              f"prefix {self.prefix}); logs in {self.logs}"
+              + (f"; impairment {self.impairment.describe()['default']}" if self.impairment.active else ""), flush=True)
+        first = [c for c in self.fleet.children if c.role in ("router", "world", "viewer")]
+        for c in first:
+            c.start(self.env)
+            c.wait_ready()
         if args.live:
-            try:
-                parse_address(args.live)
-            except ValueError as e:
-                raise ValueError(f"--live {e}") from None
-        if args.policy is None:
-            args.policy = default_policy(args.preset, cfg)
-        if args.secure:
-            check_certs(args.secure, cfg.n_rovers, args.topology, bool(args.live))
-        if args.run is not None:
-            Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
-        for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):
-            check_writable(flag, path)
-        check_policy_fits(args.policy, cfg)
-    except ValueError as e:  # ConfigError, ImpairmentError and the checks above
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    n = cfg.n_rovers
-    run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
-    prefix = f"lunar/{run_name}"
-    port = args.port or free_port()
-    logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
-    logs.mkdir(parents=True, exist_ok=True)
-    summary_path = logs / "summary.json"
-    summary_path.unlink(missing_ok=True)  # its existence is the run's end
-    from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
-    progress = progress_path(summary_path)
-    progress.unlink(missing_ok=True)
-    bar = tqdm(total=args.episodes, unit="episode", desc="launch",
-               disable=args.no_progress or args.episodes < 2 or not sys.stderr.isatty())
-    fleet, router = build_fleet(args, n, prefix, port, logs, summary_path, impairment)
-    everyone = ([router] if router else []) + fleet.children
-    fleet.children = everyone
-    recordings = [args.record] if args.record else []
-
-    def interrupt(signum, _frame):
-        raise Interrupted(signal.Signals(signum).name)
-
-    def restart(c: Child) -> None:
-        """Start a dead child again (the world holds the state; the others resynchronise)."""
-        if c.role in ("world", "router") or c.restarts >= MAX_RESTARTS:
-            why = "the world holds the only true state" if c.role == "world" else f"restarted {c.restarts} times"
-            raise LaunchError(f"{c.role} exited with {c.rc} and is not restarted ({why}):\n{c.tail()}")
-        c.restarts += 1
-        if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
-            new = args.record.with_name(f"{args.record.stem}.restart{c.restarts}{args.record.suffix}")
-            c.argv[c.argv.index(str(recordings[-1]))] = str(new)
-            if recordings[-1].exists():  # what the files hold is not recorded again (it may have died before writing)
-                c.argv += ["--resume-from", str(recordings[-1])]
-            recordings.append(new)
-        print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts})", file=sys.stderr, flush=True)
-        c.start(env)
-
-    old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    t0 = time.perf_counter()
-    rc = 0
-    scheme = "tls (ACL, certificates from " + str(args.secure) + ")" if args.secure else "tcp"
-    print(f"launching {n} rovers on {args.preset} ({args.topology}, {scheme}/127.0.0.1:{port}, prefix {prefix}); "
-          f"logs in {logs}" + (f"; impairment {impairment.describe()['default']}" if impairment.active else ""),
-          flush=True)
-    try:
-        first = [c for c in everyone if c.role in ("router", "world", "viewer")]
-        for c in first:  # the others connect to it (and the viewer sees the run from its start)
-            c.start(env)
-            wait_ready(c, 30.0)
-        if args.live:
-            print(next(ln for ln in first[-1].log.read_text().splitlines() if ln.startswith("READY viewer"))
+            print(next(ln for ln in first[-1].text().splitlines() if ln.startswith("READY viewer"))
                   .replace("READY viewer", "live view on"), flush=True)
-        for c in everyone:
+        for c in self.fleet.children:
             if c.proc is None:
-                c.start(env)
+                c.start(self.env)
+
+    def watch(self, bar: tqdm) -> None:
+        """Until the coordinator has written the summary and exited; a child that dies before that
+        is restarted (--restart-on-crash) or ends the run (FleetError)."""
+        args, everyone = self.args, self.fleet.children
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
         while True:
-            if not bar.disable and progress.exists():
-                bar.update(int(progress.read_text() or 0) - bar.n)
+            if not bar.disable and self.progress.exists():
+                bar.update(int(self.progress.read_text() or 0) - bar.n)
             # the run is over once the coordinator has written the summary (it says `exit` only then):
             # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed
-            over = summary_path.exists()
+            over = self.summary_path.exists()
             if over and coordinator.poll() is not None:
                 if coordinator.rc != 0:
-                    raise LaunchError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
+                    raise FleetError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
                 break
             for c in [c for c in everyone if c.poll() is not None and not over]:
                 if not args.restart_on_crash:
-                    raise LaunchError(f"{c.role} exited with {c.rc} during the run:\n{c.tail()}")
-                restart(c)
+                    raise FleetError(f"{c.role} exited with {c.rc} during the run:\n{c.tail()}")
+                self.restart(c)
             if time.monotonic() > deadline:
-                raise LaunchError(f"run not done after --timeout {args.timeout:.0f} s")
+                raise FleetError(f"run not done after --timeout {args.timeout:.0f} s")
             time.sleep(0.05)
-        rest = [c for c in everyone if c.role != "router"]
-        if not fleet.wait(rest, args.grace_s + 2.0):
+        if not self.fleet.wait([c for c in everyone if c.role != "router"], args.grace_s + 2.0):
             print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
-    except Interrupted as s:
-        print(f"\n{s}: stopping the fleet", file=sys.stderr, flush=True)
-        rc = 130
-    except (LaunchError, OSError) as e:  # OSError: a child that cannot be started
-        print(f"error: {e}", file=sys.stderr, flush=True)
-        rc = 2
-    finally:
-        bar.close()
-        fleet.stop(args.grace_s)
-        for s, h in old.items():
-            signal.signal(s, h)
+
+    def restart(self, c: Child) -> None:
+        """Start a dead child again (the world holds the state; the others resynchronise)."""
+        if c.role in ("world", "router") or c.restarts >= MAX_RESTARTS:
+            why = "the world holds the only true state" if c.role == "world" else f"restarted {c.restarts} times"
+            raise FleetError(f"{c.role} exited with {c.rc} and is not restarted ({why}):\n{c.tail()}")
+        if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
+            record = self.args.record
+            new = record.with_name(f"{record.stem}.restart{c.restarts + 1}{record.suffix}")
+            c.argv[c.argv.index(str(self.recordings[-1]))] = str(new)
+            if self.recordings[-1].exists():  # what the files hold is not recorded again (it may have died before writing)
+                c.argv += ["--resume-from", str(self.recordings[-1])]
+            self.recordings.append(new)
+        print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts + 1})", file=sys.stderr, flush=True)
+        c.restart(self.env)
+
+    def execute(self) -> int:
+        """Start, watch, stop (always, SIGTERM then SIGKILL): 0, 130 on a signal, 2 on a failed run."""
+        args = self.args
+        bar = tqdm(total=args.episodes, unit="episode", desc="launch",
+                   disable=args.no_progress or args.episodes < 2 or not sys.stderr.isatty())
+        with interrupted_by_signals():
+            try:
+                self.start()
+                self.watch(bar)
+            except Interrupted as s:
+                print(f"\n{s}: stopping the fleet", file=sys.stderr, flush=True)
+                return 130
+            except (FleetError, OSError) as e:  # OSError: a child that cannot be started
+                print(f"error: {e}", file=sys.stderr, flush=True)
+                return 2
+            finally:
+                bar.close()
+                self.fleet.stop(args.grace_s)
+        return 0
+
+    def summarise(self, wall: float) -> int:
+        """The coordinator's summary with what launch saw (memory, exits, restarts, the recording's
+        check); printed, written with --json; 1 if the run cannot be trusted."""
+        args, everyone = self.args, self.fleet.children
+        summary = json.loads(self.summary_path.read_text())
+        summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
+            else shlex.join([Path(sys.executable).name] + sys.argv)
+        rovers = [c for c in everyone if c.role.startswith("rover/")]
+        summary["processes"] = {
+            "launch_wall_s": round(wall, 2),
+            "rss_mib": {c.role: round(c.rss_peak, 1) for c in everyone if not c.role.startswith("rover/")}
+            | {"rover_mean": round(sum(c.rss_peak for c in rovers) / len(rovers), 1),
+               "rover_max": round(max(c.rss_peak for c in rovers), 1)},
+            "exit_codes": {c.role: c.rc for c in everyone if c.rc},
+            "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
+        summary["impairment"] = self.impairment.describe() | {"copies": args.copies}
+        summary["spin_us"] = args.spin_us
+        if args.record:  # the files together (a restarted recorder's first)
+            summary["recording"] = check_recording(self.recordings, summary["stats"].get("world", {}).get("sent", {}),
+                                                   self.prefix, impaired=self.impairment.active)
+        summary["problems"] = run_problems(summary)
+        if args.png:
+            summary["png"] = draw_pngs(summary, self.cfg, args.png)
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(summary, indent=1))
+        print_summary(summary)
+        for line in summary["problems"]:
+            print(f"error: {line}", file=sys.stderr, flush=True)
+        return 1 if summary["problems"] else 0
+
+
+def run(args: argparse.Namespace) -> int:
+    try:  # every bad input is refused here, before any process starts
+        cfg, impairment = validate(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    launch = Launch.prepare(args, cfg, impairment)
+    t0 = time.perf_counter()
+    rc = launch.execute()
     wall = time.perf_counter() - t0
     if rc:
         if args.record and args.record.exists():
             from radio.recorder import read_recording
             print(read_recording(args.record).describe(), file=sys.stderr)
         return rc
-
-    summary = json.loads(summary_path.read_text())
-    summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
-        else shlex.join([Path(sys.executable).name] + sys.argv)
-    rovers = [c for c in everyone if c.role.startswith("rover/")]
-    summary["processes"] = {
-        "launch_wall_s": round(wall, 2),
-        "rss_mib": {c.role: round(c.rss_peak, 1) for c in everyone if not c.role.startswith("rover/")}
-        | {"rover_mean": round(sum(c.rss_peak for c in rovers) / len(rovers), 1),
-           "rover_max": round(max(c.rss_peak for c in rovers), 1)},
-        "exit_codes": {c.role: c.rc for c in everyone if c.rc},
-        "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
-    summary["impairment"] = impairment.describe() | {"copies": args.copies}
-    summary["spin_us"] = args.spin_us
-    if args.record:  # the files together (a restarted recorder's first)
-        summary["recording"] = check_recording(recordings, summary["stats"].get("world", {}).get("sent", {}),
-                                               prefix, impaired=impairment.active)
-    summary["problems"] = run_problems(summary)
-    if args.png:
-        summary["png"] = draw_pngs(summary, cfg, args.png)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(summary, indent=1))
-    print_summary(summary)
-    for line in summary["problems"]:
-        print(f"error: {line}", file=sys.stderr, flush=True)
-    rc = 1 if summary["problems"] else 0
+    rc = launch.summarise(wall)
     if args.logs is None and rc == 0:
-        shutil.rmtree(logs, ignore_errors=True)  # kept (and named) when something went wrong
+        shutil.rmtree(launch.logs, ignore_errors=True)  # kept (and named) when something went wrong
     return rc
 
 

@@ -32,10 +32,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, interrupted_by_signals
 from radio.cli_types import non_negative_int, non_negative_ms, non_negative_s, positive_int, positive_ms, positive_s, probability
-from radio.lifecycle import add_subcommand, main_of
-from radio.kernel_links import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, die_with_parent,
-                         in_ns, probe, run_delay_daemon, sh)
+from radio.kernel_links import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, in_ns, probe,
+                                run_delay_daemon, sh)
+from radio.lifecycle import add_subcommand, die_with_parent, main_of
+from radio.run_flags import run_argv, run_values
 
 WORLD_PORT = 7447
 EXIT_NOT_PERMITTED = 3
@@ -49,48 +51,8 @@ class RunFailed(RuntimeError):
     """The fleet did not finish inside the namespaces; the message names the process and its log tail."""
 
 
-class Interrupted(Exception):
-    """SIGINT / SIGTERM during a run: tear down, then leave with 130."""
-
-
 # --------------------------------------------------------------------------------------------
 # the fleet inside the namespaces
-
-@dataclass
-class Proc:
-    role: str
-    ns: str
-    argv: list[str]
-    log: Path
-    popen: subprocess.Popen | None = None
-
-    def start(self, env: dict[str, str]) -> None:
-        with open(self.log, "wb") as out:
-            self.popen = subprocess.Popen(in_ns(self.ns, *self.argv), stdout=out, stderr=subprocess.STDOUT,
-                                          stdin=subprocess.DEVNULL, env=env, cwd=ROOT, preexec_fn=die_with_parent)
-
-    def poll(self) -> int | None:
-        return None if self.popen is None else self.popen.poll()
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def tail(self, n: int = 15) -> str:
-        return "\n".join(self.text().splitlines()[-n:])
-
-    def stop(self, grace_s: float = 3.0) -> None:
-        if self.popen is None or self.popen.poll() is not None:
-            return
-        self.popen.send_signal(signal.SIGTERM)
-        try:
-            self.popen.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            self.popen.kill()
-            self.popen.wait(5)
-
 
 def make_certs(directory: Path, addrs: Sequence[str]) -> dict[str, str]:
     """A throwaway CA and one server certificate for every namespace address (QUIC needs TLS)."""
@@ -156,11 +118,9 @@ def _members_for(names: Iterable[str], topo: Topology) -> list[Member]:
     return out
 
 
-def run_fleet(opt: RunOptions) -> dict[str, Any]:
-    """Build the namespaces, impair the links, run the fleet inside, collect, tear down (always).
-
-    Returns the coordinator's summary with a `netns` section: the topology, the impairment as
-    applied, the filter's and the kernel's counters per namespace, the delay daemon's counts."""
+def check_permitted(opt: RunOptions) -> tuple[str, str, bool]:
+    """(how to delay, which packet filter, whether anything is delayed) as this machine permits
+    them for `opt`; NotPermitted names what is missing."""
     info = probe(check_netem=opt.delay_via != "nfqueue")
     need_delay = opt.delay_ms > 0 or opt.jitter_ms > 0 or any(
         o.get("delay_ms", 0) > 0 or o.get("jitter_ms", 0) > 0 for o in opt.link_overrides.values())
@@ -181,9 +141,11 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     if filt == "nft" and need_delay and delay_via == "nfqueue" and not info["nft_queue"]:
         raise NotPermitted("--filter nft cannot queue packets for the delay daemon on this kernel (no nft_queue; "
                            "iptables-nft's NFQUEUE target works): " + "; ".join(info["notes"]))
+    return delay_via, filt, need_delay
 
-    from worldsim.config import PRESETS  # here, not at the top: probe and the daemon stay stdlib-only
-    n = opt.rovers or PRESETS[opt.preset].n_rovers
+
+def build_topology(opt: RunOptions, n: int, filt: str) -> Topology:
+    """The namespaces (not yet made) with every link's impairment and partitions as `opt` asks."""
     if opt.two_hosts and opt.transport != "tcp":
         raise ValueError("--two-hosts joins the hosts with the shipped router and client configs, which are tcp")
     topo = Topology(0 if opt.two_hosts else n, filter_kind=filt)
@@ -195,140 +157,186 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
     for name, start, dur in opt.partitions:
         (m,) = _members_for([name], topo)
         m.impairment.partitions.append((start, dur))
+    return topo
 
-    logs = opt.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-netns-{topo.id}-"))
-    logs.mkdir(parents=True, exist_ok=True)
-    summary_path = logs / "summary.json"
-    prefix = f"lunar/netns{topo.id}"
-    proto = opt.transport
-    world = topo.members["world"]
-    world_ep = f"{proto}/{world.addr}:{WORLD_PORT}"
-    net_cfg: list[str] = []
-    if proto == "quic":
+
+def net_config(opt: RunOptions, topo: Topology, logs: Path) -> list[str]:
+    """The Zenoh config flags every process in the namespaces gets."""
+    out: list[str] = []
+    if opt.transport == "quic":
         certs = make_certs(logs, [m.addr for m in topo.members.values()])
         for k, v in certs.items():
-            net_cfg += ["--cfg", f"transport/link/tls/{k}:{json.dumps(v)}"]
+            out += ["--cfg", f"transport/link/tls/{k}:{json.dumps(v)}"]
     lossy = any(m.impairment.loss > 0 or m.impairment.partitions for m in topo.members.values())
-    if proto == "udp" or lossy:
+    if opt.transport == "udp" or lossy:
         # The shipped configs give up when the first connect fails within 5 s; a lost handshake
         # does that (Zenoh's UDP open is not retransmitted at all; QUIC's and TCP's back off past 5 s
         # at 10 % loss). Keep retrying instead: the processes wait for each other's liveliness.
-        net_cfg += ["--cfg", "connect/exit_on_failure:false"]
-    start_timeout = 30.0 + n / 2
-    common = ["--prefix", prefix, "--preset", opt.preset, "--start-timeout", str(start_timeout)]
-    if opt.rovers:
-        common += ["--rovers", str(n)]
+        out += ["--cfg", "connect/exit_on_failure:false"]
+    return out
+
+
+def build_fleet(opt: RunOptions, topo: Topology, n: int, world_ep: str, net_cfg: list[str],
+                summary_path: Path) -> Fleet:
+    """The children, each in its namespace, in start order (the router and the world first, the
+    coordinator last); their run flags spelled from radio.run_flags' one declaration."""
+    logs = summary_path.parent
+    values = run_values(opt, rovers=n if opt.rovers else None, start_timeout=30.0 + n / 2)
+    rto = {} if opt.retransmit_ms is None else {"rto_ms": opt.retransmit_ms,
+                                                 "rto_min_ms": min(50.0, opt.retransmit_ms)}  # the world's only
+    session = ["--prefix", f"lunar/netns{topo.id}"]
     py = [sys.executable, "-m"]
-    world_net = ["-c", "client"] if opt.two_hosts else ["-l", world_ep]  # a client of the router beside it
-    world_argv = py + ["worldsim.server"] + common + world_net + net_cfg + opt.extra_world
-    if opt.retransmit_ms is not None:
-        world_argv += ["--rto-ms", str(opt.retransmit_ms), "--rto-min-ms", str(min(50.0, opt.retransmit_ms))]
-    procs = [Proc("world", world.ns, world_argv, logs / "world.log")]
+
+    def child(role: str, ns: str, argv: list[str], log: str) -> Child:
+        return Child(role, in_ns(ns, *py, *argv), logs / log, cwd=ROOT)
+
+    world, cm = topo.members["world"], topo.members["coord"]
+    fleet = Fleet()
     if opt.two_hosts:  # as on two machines: the shipped configs unchanged, every process a client of the router
-        procs.insert(0, Proc("router", world.ns, py + ["radio.router", "-c", "router", "--prefix", prefix],
-                             logs / "router.log"))
-    cm = topo.members["coord"]
+        fleet.children.append(child("router", world.ns, ["radio.router", "-c", "router"] + session, "router.log"))
+    world_net = ["-c", "client"] if opt.two_hosts else ["-l", world_ep]  # a client of the router beside it
+    fleet.children.append(child("world", world.ns, ["worldsim.server"] + session + run_argv("world", values | rto)
+                                + world_net + net_cfg + opt.extra_world, "world.log"))
     for i in range(n):
         m = cm if opt.two_hosts else topo.members[f"r{i}"]
-        net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{proto}/{m.addr}:0"]
-        procs.append(Proc(f"rover/{i}", m.ns, py + ["rover_agent.agent", "--rover", str(i)] + common + net + net_cfg,
-                          logs / f"rover{i}.log"))
-    net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{proto}/{cm.addr}:0"]
-    coord = Proc("coordinator", cm.ns, py + ["coordinator.coordinator", "--policy", opt.policy, "--episodes",
-                                            str(opt.episodes), "--seed", str(opt.seed), "--summary",
-                                            str(summary_path)] + common + net + net_cfg, logs / "coordinator.log")
-    procs.append(coord)
-    first = procs[:-n - 1]  # the router (two hosts) and the world: the others connect to them
+        net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{opt.transport}/{m.addr}:0"]
+        fleet.children.append(child(f"rover/{i}", m.ns, ["rover_agent.agent", "--rover", str(i)] + session
+                                    + run_argv("rover", values) + net + net_cfg, f"rover{i}.log"))
+    net = ["-c", "client", "-e", world_ep] if opt.two_hosts else ["-e", world_ep, "-l", f"{opt.transport}/{cm.addr}:0"]
+    fleet.children.append(child("coordinator", cm.ns, ["coordinator.coordinator", "--policy", opt.policy, "--episodes",
+                                                       str(opt.episodes), "--seed", str(opt.seed), "--summary",
+                                                       str(summary_path)] + session + run_argv("coordinator", values)
+                                + net + net_cfg, "coordinator.log"))
+    return fleet
 
-    def interrupt(signum, _frame):
-        raise Interrupted(signal.Signals(signum).name)
 
-    old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
-               PYTHONPATH=os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if "PYTHONPATH" in os.environ
-                                                         else [])))
+def start_delay_daemon(specs: list[DelaySpec], seed: int, env: dict[str, str]) -> subprocess.Popen:
+    """The NFQUEUE daemon, once it says READY; NotPermitted with its own words if it cannot bind."""
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "lunarfleet.netns", "nfqueue", "--seed", str(seed)]
+        + [f"--queue={s.netns}={s.delay_ms}:{s.jitter_ms}" for s in specs],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env, preexec_fn=die_with_parent)
+    line = daemon.stdout.readline()
+    if not line.startswith("READY"):
+        err = daemon.stderr.read()
+        raise NotPermitted(f"the NFQUEUE delay daemon did not start: {line.strip()} {err.strip()}")
+    return daemon
+
+
+def stop_delay_daemon(daemon: subprocess.Popen) -> dict[str, Any]:
+    """SIGTERM, then its last STATS line (empty if it printed none or had to be killed)."""
+    if daemon.poll() is None:
+        daemon.send_signal(signal.SIGTERM)
+    try:
+        out, _ = daemon.communicate(timeout=5)
+    except subprocess.TimeoutExpired:
+        daemon.kill()
+        daemon.communicate()
+        return {}
+    stats = [ln for ln in out.splitlines() if ln.startswith("STATS ")]
+    return json.loads(stats[-1][6:]) if stats else {}
+
+
+def watch(fleet: Fleet, topo: Topology, opt: RunOptions, daemon: subprocess.Popen | None,
+          env: dict[str, str]) -> dict[str, str]:
+    """Start the children and see the run through: the partitions switched on time, any death a
+    RunFailed. Returns the fullest snapshot of the namespaces' sockets (who talks to whom)."""
+    coord = fleet.children[-1]
+    first = [c for c in fleet.children if c.role in ("router", "world")]  # the others connect to them
+    for c in first:
+        c.start(env)
+        c.wait_ready()
+    for c in fleet.children[len(first):]:
+        c.start(env)
+    t_start = time.monotonic()
+    events = sorted([(t_start + s, m, True) for m in topo.members.values() for s, _ in m.impairment.partitions]
+                    + [(t_start + s + d, m, False) for m in topo.members.values()
+                       for s, d in m.impairment.partitions], key=lambda e: e[0])
+    deadline, snapshot_at, sockets = t_start + opt.timeout_s, t_start + 0.3, {}
+    while coord.poll() is None:
+        dead = [c for c in fleet.children if c is not coord and c.poll() not in (None, 0)]
+        if dead:
+            raise RunFailed(f"{dead[0].role} exited with {dead[0].rc} during the run:\n{dead[0].tail()}")
+        if daemon is not None and daemon.poll() is not None:
+            raise RunFailed(f"the NFQUEUE daemon died: {daemon.stderr.read().strip()}")
+        now = time.monotonic()
+        while events and events[0][0] <= now:
+            _, m, on = events.pop(0)
+            topo.set_partition(m, on)
+        if now > snapshot_at:  # keep the fullest picture of who talks to whom (gossip links come late)
+            snap = {m.name: sh(in_ns(m.ns, "ss", "-tuanp"), check=False).stdout for m in topo.members.values()}
+            if sum(v.count("\n") for v in snap.values()) >= sum(v.count("\n") for v in sockets.values()):
+                sockets = snap
+            snapshot_at = now + 0.5
+        if now > deadline:
+            raise RunFailed(f"run not done after {opt.timeout_s:.0f} s:\n{coord.tail()}")
+        time.sleep(0.01)
+    if coord.rc != 0:
+        raise RunFailed(f"coordinator exited with {coord.rc}:\n{coord.tail()}")
+    fleet.wait([c for c in fleet.children if c.role != "router"], 5.0)
+    return sockets
+
+
+def fleet_env() -> dict[str, str]:
+    """The children's environment: unbuffered logs, one BLAS thread, this tree importable inside the namespaces."""
+    return dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"),
+                PYTHONPATH=os.pathsep.join([str(ROOT)] + ([os.environ["PYTHONPATH"]] if "PYTHONPATH" in os.environ
+                                                          else [])))
+
+
+def run_fleet(opt: RunOptions) -> dict[str, Any]:
+    """Build the namespaces, impair the links, run the fleet inside, collect, tear down (always).
+
+    Returns the coordinator's summary with a `netns` section: the topology, the impairment as
+    applied, the filter's and the kernel's counters per namespace, the delay daemon's counts."""
+    delay_via, filt, need_delay = check_permitted(opt)
+    from worldsim.config import PRESETS  # here, not at the top: probe and the daemon stay stdlib-only
+    n = opt.rovers or PRESETS[opt.preset].n_rovers
+    topo = build_topology(opt, n, filt)
+    logs = opt.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-netns-{topo.id}-"))
+    logs.mkdir(parents=True, exist_ok=True)
+    summary_path = logs / "summary.json"
+    world_ep = f"{opt.transport}/{topo.members['world'].addr}:{WORLD_PORT}"
+    fleet = build_fleet(opt, topo, n, world_ep, net_config(opt, topo, logs), summary_path)
     daemon: subprocess.Popen | None = None
     daemon_stats: dict[str, Any] = {}
-    counters: dict[str, Any] = {}
-    sockets: dict[str, str] = {}
+    env = fleet_env()
     t0 = time.perf_counter()
-    try:
-        topo.build()
-        topo.impair(delay_via if need_delay else "none", opt.rto_min_ms)
-        specs = topo.delay_specs()
-        if specs and delay_via == "nfqueue":
-            daemon = subprocess.Popen(
-                [sys.executable, "-m", "lunarfleet.netns", "nfqueue", "--seed", str(opt.jitter_seed)]
-                + [f"--queue={s.netns}={s.delay_ms}:{s.jitter_ms}" for s in specs],
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
-                preexec_fn=die_with_parent)
-            line = daemon.stdout.readline()
-            if not line.startswith("READY"):
-                err = daemon.stderr.read()
-                raise NotPermitted(f"the NFQUEUE delay daemon did not start: {line.strip()} {err.strip()}")
-        for p in first:
-            p.start(env)
-            deadline = time.monotonic() + 30.0
-            while f"READY {p.role}" not in p.text():
-                if p.poll() is not None:
-                    raise RunFailed(f"{p.role} exited with {p.poll()} at start:\n{p.tail()}")
-                if time.monotonic() > deadline:
-                    raise RunFailed(f"{p.role} not ready after 30 s:\n{p.tail()}")
-                time.sleep(0.02)
-        for p in procs[len(first):]:
-            p.start(env)
-        t_start = time.monotonic()
-        events = sorted([(t_start + s, m, True) for m in topo.members.values() for s, _ in m.impairment.partitions]
-                        + [(t_start + s + d, m, False) for m in topo.members.values()
-                           for s, d in m.impairment.partitions], key=lambda e: e[0])
-        deadline = t_start + opt.timeout_s
-        snapshot_at = t_start + 0.3
-        while coord.poll() is None:
-            dead = [p for p in procs if p is not coord and p.poll() not in (None, 0)]
-            if dead:
-                raise RunFailed(f"{dead[0].role} exited with {dead[0].poll()} during the run:\n{dead[0].tail()}")
-            if daemon is not None and daemon.poll() is not None:
-                raise RunFailed(f"the NFQUEUE daemon died: {daemon.stderr.read().strip()}")
-            now = time.monotonic()
-            while events and events[0][0] <= now:
-                _, m, on = events.pop(0)
-                topo.set_partition(m, on)
-            if now > snapshot_at:  # keep the fullest picture of who talks to whom (gossip links come late)
-                snap = {m.name: sh(in_ns(m.ns, "ss", "-tuanp"), check=False).stdout for m in topo.members.values()}
-                if sum(v.count("\n") for v in snap.values()) >= sum(v.count("\n") for v in sockets.values()):
-                    sockets = snap
-                snapshot_at = now + 0.5
-            if now > deadline:
-                raise RunFailed(f"run not done after {opt.timeout_s:.0f} s:\n{coord.tail()}")
-            time.sleep(0.01)
-        if coord.poll() != 0:
-            raise RunFailed(f"coordinator exited with {coord.poll()}:\n{coord.tail()}")
-        end = time.monotonic() + 5.0
-        while any(p.poll() is None for p in procs if p.role != "router") and time.monotonic() < end:
-            time.sleep(0.02)
-        counters = topo.counters()
-    except RunFailed as e:
-        raise RunFailed(f"{e}\n(logs kept in {logs})") from None
-    finally:
-        for p in procs:
-            p.stop()
-        if daemon is not None:
-            if daemon.poll() is None:
-                daemon.send_signal(signal.SIGTERM)
-            try:
-                out, _ = daemon.communicate(timeout=5)
-                stats = [ln for ln in out.splitlines() if ln.startswith("STATS ")]
-                daemon_stats = json.loads(stats[-1][6:]) if stats else {}
-            except subprocess.TimeoutExpired:
-                daemon.kill()
-                daemon.communicate()
-        topo.teardown()
-        for s, h in old.items():
-            signal.signal(s, h)
+    with interrupted_by_signals():
+        try:
+            topo.build()
+            topo.impair(delay_via if need_delay else "none", opt.rto_min_ms)
+            specs = topo.delay_specs()
+            if specs and delay_via == "nfqueue":
+                daemon = start_delay_daemon(specs, opt.jitter_seed, env)
+            sockets = watch(fleet, topo, opt, daemon, env)
+            counters = topo.counters()
+        except (RunFailed, FleetError) as e:
+            raise RunFailed(f"{e}\n(logs kept in {logs})") from None
+        finally:
+            fleet.stop(3.0)
+            if daemon is not None:
+                daemon_stats = stop_delay_daemon(daemon)
+            topo.teardown()
     wall = time.perf_counter() - t0
     summary = json.loads(summary_path.read_text())
     if opt.logs is None:
         shutil.rmtree(logs, ignore_errors=True)  # kept, and named, when the run failed
+    summary["netns"] = {
+        "transport": opt.transport, "world_endpoint": world_ep, "filter": filt, "two_hosts": opt.two_hosts,
+        "delay_via": delay_via if need_delay else None, "retransmit_ms": opt.retransmit_ms,
+        "rto_min_ms": opt.rto_min_ms, "hops_per_decision": HOPS_PER_DECISION, **link_counts(topo, counters, daemon_stats),
+        "world_retransmits": count_retransmits(summary).get("world", 0),
+        "retransmits": count_retransmits(summary),
+        "retransmits_total": sum(count_retransmits(summary).values()),
+        "duplicates_total": sum(sum(d.values()) for d in summary.get("duplicates", {}).values()),
+        "wall_s": round(wall, 2), "sockets": sockets}
+    return summary
+
+
+def link_counts(topo: Topology, counters: dict[str, Any], daemon_stats: dict[str, Any]) -> dict[str, Any]:
+    """`links`: each member's namespace, address, impairment and counters (the daemon's delayed
+    packets among them); `totals`: the counters summed over the members."""
     delayed = daemon_stats.get("delayed_packets", {})
     members = {}
     for m in topo.members.values():
@@ -338,16 +346,7 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             members[m.name]["counters"]["delayed_packets"] = delayed[m.ns]
     total = {k: sum(c["counters"].get(k, 0) for c in members.values())
              for k in ("loss_dropped", "partition_dropped", "tcp_retrans_segs", "tcp_timeouts", "tcp_loss_probes")}
-    summary["netns"] = {
-        "transport": proto, "world_endpoint": world_ep, "filter": filt, "two_hosts": opt.two_hosts,
-        "delay_via": delay_via if need_delay else None, "retransmit_ms": opt.retransmit_ms,
-        "rto_min_ms": opt.rto_min_ms, "hops_per_decision": HOPS_PER_DECISION, "links": members, "totals": total,
-        "world_retransmits": count_retransmits(summary).get("world", 0),
-        "retransmits": count_retransmits(summary),
-        "retransmits_total": sum(count_retransmits(summary).values()),
-        "duplicates_total": sum(sum(d.values()) for d in summary.get("duplicates", {}).values()),
-        "wall_s": round(wall, 2), "sockets": sockets}
-    return summary
+    return {"links": members, "totals": total}
 
 
 # --------------------------------------------------------------------------------------------

@@ -88,7 +88,6 @@ def in_ns(ns: str, *argv: str) -> list[str]:
 
 _libc = ctypes.CDLL(None, use_errno=True)
 CLONE_NEWNET = 0x40000000
-PR_SET_PDEATHSIG = 1
 
 
 def setns(fd: int) -> None:
@@ -96,11 +95,6 @@ def setns(fd: int) -> None:
     if _libc.setns(fd, CLONE_NEWNET) != 0:
         e = ctypes.get_errno()
         raise OSError(e, f"setns: {os.strerror(e)}")
-
-
-def die_with_parent() -> None:
-    """preexec_fn: the child gets SIGTERM if this process dies, so no fleet outlives a crash."""
-    _libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,10 +1,12 @@
 """The one lifecycle of every fleet process (world, rover, coordinator, recorder, router):
 its command line (`lunarfleet NAME` or `python -m MODULE`, the same flags), logging,
 SIGINT/SIGTERM as `Shutdown`, the process's own work, one clear error line and exit 2 on bad
-input or an unreachable session, and whatever it opened closed on every way out."""
+input or an unreachable session, whatever it opened closed on every way out, and its end
+when the launcher that started it dies (`die_with_parent`)."""
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import os
 import signal
@@ -16,6 +18,8 @@ from .cli_types import HelpFormatter, OneLineParser
 from .session import SessionError
 
 log = logging.getLogger("lunarfleet.lifecycle")
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class Shutdown(Exception):
@@ -51,6 +55,16 @@ def install_shutdown_handlers() -> None:
 def begin_cleanup() -> None:
     """From here on a signal raises nothing: what is being closed is closed whole."""
     _Signals.down = True
+
+
+def die_with_parent() -> None:
+    """preexec_fn of every process a launcher starts: SIGTERM to it when the launcher dies, however
+    (SIGKILL included), so no fleet process outlives its run. Without prctl (not Linux) the
+    launchers' own signal handlers are what stops their children."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
 
 
 def request_shutdown() -> None:

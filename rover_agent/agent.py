@@ -37,9 +37,11 @@ from radio import wire
 from radio.cli_types import non_negative_int, positive_s
 from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
+from radio.run_flags import ROVER, add_run_args
 from radio.session import Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
-from worldsim.server import add_run_args, limits_of, run_config
+from worldsim.config import PRESETS
+from worldsim.server import limits_of, run_config
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
@@ -205,7 +207,7 @@ class RoverAgent:
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rover", type=non_negative_int, required=True, help="this rover's id (0-based)")
-    add_run_args(p)
+    add_run_args(p, ROVER, PRESETS)
     p.add_argument("--hold-s", type=positive_s, default=0.5,
                    help="safe stop (hold position, say so, re-send the report) after this long without the command "
                         "of this rover's turn")

@@ -33,9 +33,10 @@ from typing import Any
 import numpy as np
 
 from radio import wire
-from radio.cli_types import positive_int, positive_ms, positive_s
+from radio.cli_types import positive_int
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
+from radio.run_flags import add_run_args, rto_of
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, rover_role
 
@@ -397,38 +398,13 @@ class WorldServer:
                 self.counters.drop(self.keys.control, "unexpected", f"control {op} between episodes")
 
 
-def add_run_args(p: argparse.ArgumentParser) -> None:
-    """What every fleet process must agree on."""
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
-    p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
-    p.add_argument("--expect-recorder", action="store_true", help="wait for the recorder before sending anything")
-    p.add_argument("--start-timeout", type=positive_s, default=30.0, help="seconds to wait for the other processes")
-
-
-def add_rto_args(p: argparse.ArgumentParser, what: str) -> None:
-    """The retransmission timeout's bounds (RFC 6298 estimate in between)."""
-    p.add_argument("--rto-ms", type=positive_ms, default=200.0, help=f"first timeout before re-sending {what}")
-    p.add_argument("--rto-min-ms", type=positive_ms, default=50.0, help="the adaptive timeout never goes below this")
-    p.add_argument("--rto-max-ms", type=positive_ms, default=1000.0, help="nor above this (each timeout backs off 1.5x up to it)")
-
-
-def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
-    """(initial, min, max) in s; ValueError naming the flags if they do not fit."""
-    init, lo, hi = args.rto_ms / 1e3, args.rto_min_ms / 1e3, args.rto_max_ms / 1e3
-    if not 0 < lo <= init <= hi:
-        raise ValueError(f"--rto-min-ms {args.rto_min_ms} <= --rto-ms {args.rto_ms} <= --rto-max-ms {args.rto_max_ms} "
-                         "must hold, all > 0")
-    return init, lo, hi
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     add_subcommand(sub, "world", "run the world server process", __doc__, configure_parser)
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    add_run_args(p)
+    add_run_args(p, ROLE, PRESETS)
     p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
-    add_rto_args(p, "visions")
     add_zenoh_args(p)
     p.set_defaults(func=run)
 

@@ -1,0 +1,86 @@
+"""The run flags every fleet process must agree on, declared once.
+
+Each process's parser takes them from here, as zenoh-python's examples take their session flags
+from `examples/common/common.py`, and the launchers (`lunarfleet launch`, `lunarfleet netns`)
+spell a child's command line from the same table (`run_argv`): a new fleet-wide flag is one
+entry in `RUN_FLAGS`, not an edit in every process and every launcher.
+"""
+from __future__ import annotations
+
+import argparse
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from .cli_types import positive_int, positive_ms, positive_s
+
+WORLD, ROVER, COORDINATOR = "world", "rover", "coordinator"
+FLEET = frozenset({WORLD, ROVER, COORDINATOR})
+RESENDERS = frozenset({WORLD, COORDINATOR})
+RESENT = {WORLD: "visions", COORDINATOR: "a command"}  # what each re-sender re-sends, for its help
+
+
+@dataclass(frozen=True)
+class RunFlag:
+    """One flag of the run: the processes that take it and argparse's keywords for it (a `{resent}`
+    in the help names what the process re-sends)."""
+
+    flag: str
+    roles: frozenset[str]
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def dest(self) -> str:
+        return self.flag.removeprefix("--").replace("-", "_")
+
+
+RUN_FLAGS: tuple[RunFlag, ...] = (
+    RunFlag("--preset", FLEET, {"default": "paper", "help": "the world (worldsim/config.py)"}),
+    RunFlag("--rovers", FLEET, {"type": positive_int, "help": "number of rovers (default: the preset's)"}),
+    RunFlag("--expect-recorder", FLEET, {"action": "store_true",
+                                         "help": "wait for the recorder before sending anything"}),
+    RunFlag("--start-timeout", FLEET, {"type": positive_s, "default": 30.0,
+                                       "help": "seconds to wait for the other processes"}),
+    RunFlag("--rto-ms", RESENDERS, {"type": positive_ms, "default": 200.0,
+                                    "help": "first timeout before re-sending {resent}"}),
+    RunFlag("--rto-min-ms", RESENDERS, {"type": positive_ms, "default": 50.0,
+                                        "help": "the adaptive timeout never goes below this"}),
+    RunFlag("--rto-max-ms", RESENDERS, {"type": positive_ms, "default": 1000.0,
+                                        "help": "nor above this (each timeout backs off 1.5x up to it)"}),
+)
+
+
+def add_run_args(p: argparse.ArgumentParser, role: str, presets: Collection[str]) -> None:
+    """The run flags `role` takes; `presets` are the world's names (the radio knows no world)."""
+    for f in RUN_FLAGS:
+        if role in f.roles:
+            options = dict(f.options, help=f.options["help"].format(resent=RESENT.get(role, "")))
+            if f.flag == "--preset":
+                options["choices"] = sorted(presets)
+            p.add_argument(f.flag, **options)
+
+
+def run_values(source: object, **decided: Any) -> dict[str, Any]:
+    """Every run flag's value by its dest: `source`'s attribute of that name (a launcher's
+    options), overridden by what the launcher decided itself."""
+    return {f.dest: getattr(source, f.dest, None) for f in RUN_FLAGS} | decided
+
+
+def run_argv(role: str, values: Mapping[str, Any]) -> list[str]:
+    """The run flags of `role`'s command line, in declaration order; a value None or False is left
+    out (the process's own default), True is the bare flag."""
+    out: list[str] = []
+    for f in RUN_FLAGS:
+        value = values.get(f.dest)
+        if role in f.roles and value is not None and value is not False:
+            out += [f.flag] if value is True else [f.flag, str(value)]
+    return out
+
+
+def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
+    """(initial, min, max) in s; ValueError naming the flags if they do not fit."""
+    init, lo, hi = args.rto_ms / 1e3, args.rto_min_ms / 1e3, args.rto_max_ms / 1e3
+    if not 0 < lo <= init <= hi:
+        raise ValueError(f"--rto-min-ms {args.rto_min_ms} <= --rto-ms {args.rto_ms} <= --rto-max-ms {args.rto_max_ms} "
+                         "must hold, all > 0")
+    return init, lo, hi

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lunarfleet import netns as netns_cmd  # noqa: E402
-from radio import netns  # noqa: E402
+from radio import kernel_links as netns  # noqa: E402
 
 # (name, transport, delay_ms, loss, rto_min_ms, repeats): loss cases thrice, their p99 is a few samples
 CASES: list[tuple[str, str, float, float, float | None, int]] = [

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from lunarfleet.cli import build_parser
-from lunarfleet.experiment import text_table
+from experiments.sweep import text_table
 from tests.fleet_helpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]

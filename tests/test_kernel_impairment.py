@@ -13,7 +13,7 @@ import subprocess
 import pytest
 
 from lunarfleet import netns as netns_cmd
-from radio import netns
+from radio import kernel_links as netns
 from tests.fleet_helpers import load_json, run_cli
 
 DELAY_MS = 10.0

@@ -1,0 +1,303 @@
+"""The sweep behind `lunarfleet experiment`: what communication does to the fleet, point by point.
+
+A grid of link impairments (delay x jitter x loss x burst x copies); every point runs the same
+maps, split into shards (first seed, episodes), each one fleet run; a point's row pools its
+shards' summaries (success, path, decisions/s, response percentiles against the physical floor
+of 4 one-way hops x delay, what the protocol did); the rows become points.csv, points.json,
+points.md and plots. Locally the shards run side by side; with Ray each is a task on a node.
+
+Starting a fleet is the console's (experiments/ may not import it): `lunarfleet experiment`
+hands the sweep its `Fleets`, how to run one shard here and on a node.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
+
+
+@dataclass(frozen=True)
+class Point:
+    delay: str
+    jitter: str
+    loss: float
+    burst: str  # "" or "p,r[,h]"
+    copies: int = 1
+    delay_s: float = 0.0  # the delay as the links read it
+
+    @property
+    def label(self) -> str:
+        b = f" burst {self.burst}" if self.burst else ""
+        c = f" x{self.copies}" if self.copies > 1 else ""
+        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}"
+
+    def floor_ms(self) -> float:
+        return HOPS * self.delay_s * 1e3
+
+    def flags(self) -> list[str]:
+        out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss), "--copies", str(self.copies)]
+        return out + (["--burst", self.burst] if self.burst else [])
+
+
+@dataclass(frozen=True)
+class Fleets:
+    """How the sweep runs its shards, handed in by the console, which starts fleets."""
+
+    run: Callable[[Point, int, int, Path], dict[str, Any]]  # (point, first seed, episodes, summary file) here
+    on_node: Callable[[Point, int, int], dict[str, Any]]  # the same as a Ray task: picklable, importable on nodes
+    summarize_us: Callable[[list[int]], dict[str, float]]  # the fleet's percentiles, so a row reads as a run does
+
+
+def grid(args: argparse.Namespace, link_delay_s: Callable[[Point], float]) -> list[Point]:
+    """The sweep's points; `link_delay_s` reads a point's settings as the launcher will (its
+    ValueError names a bad one) and gives its delay, so nothing runs before every point is good."""
+    split = lambda text: [t.strip() for t in text.split(";" if ";" in text else ",") if t.strip()]  # noqa: E731
+    delays, jitters = split(args.delay), split(args.jitter)
+    losses = [float(x) for x in split(args.loss)]
+    bursts = [b if b != "none" else "" for b in (args.burst.split(";") if args.burst else ["none"])]
+    copies = [int(c) for c in split(args.copies)]
+    if min(copies) < 1:
+        raise ValueError("--copies values must be >= 1")
+    points = [Point(d, j, l, b, c) for c, d, j, l, b in itertools.product(copies, delays, jitters, losses, bursts)]
+    for p in points:
+        if p.burst and len(p.burst.split(",")) not in (2, 3):
+            raise ValueError(f"--burst {p.burst!r}: expected 'p,r' or 'p,r,h' per point, ';' between points")
+    return [replace(p, delay_s=link_delay_s(p)) for p in points]
+
+
+def shards(k: int, parallel: int, seed: int, most: int) -> list[tuple[int, int]]:
+    """(first seed, episodes) per fleet run: enough runs to keep `parallel` fleets busy, none
+    longer than `most` episodes (so the progress bar moves; each run costs a fleet start)."""
+    n = max(min(parallel, k), -(-k // most))
+    sizes = [k // n + (1 if i < k % n else 0) for i in range(n)]
+    starts = np.cumsum([0] + sizes[:-1])
+    return [(seed + int(s), z) for s, z in zip(starts, sizes)]
+
+
+def run_local(points: list[Point], plan: list[tuple[int, int]], fleets: Fleets, parallel: int,
+              progress: bool) -> list[dict[str, Any]]:
+    """Point after point, each point's shards `parallel` fleets side by side on this machine."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="lunarfleet-experiment-") as tmp, \
+            tqdm(total=len(points) * sum(n for _, n in plan), unit="episode", disable=not progress) as bar:
+        for k, point in enumerate(points):
+            bar.set_description(point.label)
+            with ThreadPoolExecutor(parallel) as pool:
+                futs = {pool.submit(fleets.run, point, s, n, Path(tmp) / f"p{k}s{i}.json"): n
+                        for i, (s, n) in enumerate(plan)}
+                parts = []
+                for f in as_completed(futs):
+                    parts.append(f.result())
+                    bar.update(futs[f])
+            rows.append(combine(point, parts, fleets.summarize_us))
+            for err in rows[-1]["fleet_errors"]:
+                tqdm.write(f"{point.label}: {err[-600:]}")
+    return rows
+
+
+def run_on_ray(address: str, points: list[Point], plan: list[tuple[int, int]], fleets: Fleets, cpus_per_fleet: float,
+               retries: int, progress: bool) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every (point, shard) as one Ray task, all submitted at once; the rows as a local run makes them."""
+    from experiments.cluster import Outcome, Shard, connect, fit_cpus, run_shards
+
+    t0 = time.perf_counter()
+    ray = connect(address)
+    try:
+        connect_s = time.perf_counter() - t0
+        cpus, note = fit_cpus(ray, cpus_per_fleet)
+        if note:
+            print(note, file=sys.stderr)
+        jobs = [Shard((k, i), (point, s, n), n) for k, point in enumerate(points) for i, (s, n) in enumerate(plan)]
+
+        def report_error(o: Outcome) -> None:
+            err = o.error or (o.value or {}).get("error")
+            if err:
+                tqdm.write(f"{points[o.key[0]].label} shard {o.key[1]} on {o.node or '?'}: {err[-600:]}")
+
+        outcomes, report = run_shards(ray, fleets.on_node, jobs, cpus, retries=retries, progress=progress,
+                                      desc="experiment", unit="episode", on_done=report_error)
+        report.connect_s = connect_s
+        report.failed = sum(bool(o.error or "error" in o.value) for o in outcomes)  # fleets that failed count too
+    finally:
+        ray.shutdown()
+    rows = []
+    for k, point in enumerate(points):
+        parts = []
+        for o in outcomes[k * len(plan):(k + 1) * len(plan)]:
+            seed, n = plan[o.key[1]]
+            part = o.value if o.error is None else {"error": o.error, "seed": seed, "episodes": n}
+            if "error" in part:
+                part = {**part, "error": f"on {o.node or '?'}: {part['error']}"}
+            parts.append(part)
+        rows.append(combine(point, parts, fleets.summarize_us))
+    return rows, report.to_dict()
+
+
+def combine(point: Point, parts: list[dict[str, Any]],
+            summarize_us: Callable[[list[int]], dict[str, float]]) -> dict[str, Any]:
+    """One point's row from its fleets' summaries."""
+    ok = [p for p in parts if "error" not in p]
+    eps = [ep for p in ok for ep in p["episodes"]]
+    samples = [x for p in ok for x in p["response_samples_us"]]
+    decisions = sum(p["decisions"] for p in ok)
+    proto = [p["protocol"] for p in ok]
+    total = lambda name: sum(sum(pr[name].values()) if isinstance(pr[name], dict) else pr[name] for pr in proto)  # noqa: E731
+    r = summarize_us(samples)
+    floor = point.floor_ms()
+    planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
+    return {
+        "delay": point.delay, "jitter": point.jitter, "loss": point.loss, "burst": point.burst or None,
+        "copies": point.copies,
+        "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
+        "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
+        "path_mean": float(np.mean([ep["metrics"]["path_length"] for ep in eps])) if eps else None,
+        "decisions": decisions,
+        # fleets run side by side: each fleet's own rate, summed, is the point's throughput per fleet x fleets
+        "decisions_per_s_per_fleet": float(np.median([p["decisions_per_s"] for p in ok])) if ok else 0.0,
+        "response_ms": {k: (v / 1e3 if k != "n" else v) for k, v in r.items()},
+        "floor_ms": floor, "overhead_p50_ms": (r["p50"] / 1e3 - floor) if r.get("n") else None,
+        "retransmits": total("retransmits"), "duplicates": total("duplicates"), "stale_dropped": total("stale_dropped"),
+        "safe_stops": total("safe_stops"), "applied": total("applied"),
+        "double_applied": total("double_applied"), "impaired": _sum_dicts([pr["impaired"] for pr in proto]),
+        "response_samples_us": samples,
+    }
+
+
+def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in ds:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return dict(sorted(out.items()))
+
+
+CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "episodes", "episodes_planned", "success_rate", "path_mean",
+              "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
+              "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
+              "double_applied"]
+
+
+def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "points.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in CSV_FIELDS} | {f"{q}_ms": r["response_ms"].get(q) for q in
+                                                            ("p50", "p90", "p99", "max")})
+    # the samples too (--replot draws from this file alone), one line per point
+    text = json.dumps({**meta, "points": [{**r, "response_samples_us": None} for r in rows]}, indent=1)
+    for r in rows:
+        text = text.replace('"response_samples_us": null', '"response_samples_us": ' + json.dumps(r["response_samples_us"]), 1)
+    (out / "points.json").write_text(text)
+    return [out / "points.csv", out / "points.json", table(rows, out)] + plot(rows, out)
+
+
+def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    copies = sorted({r["copies"] for r in rows})
+    groups = [[r for r in rows if r["copies"] == c] for c in copies]
+    width = max(6.0, 0.6 * max(len(g) for g in groups) + 1.5)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(width, 3.6 * len(groups)), squeeze=False, sharey=True)
+    for ax, c, g in zip(axes[:, 0], copies, groups):
+        labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
+                  for r in g]
+        data = [np.asarray(r["response_samples_us"]) / 1e3 for r in g]
+        ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
+        ax.scatter(range(1, len(g) + 1), [r["floor_ms"] for r in g], marker="_", s=300, color="red",
+                   label=f"floor: {HOPS} hops x delay", zorder=3)
+        ax.set_yscale("symlog", linthresh=1)
+        ax.set_xticks(range(1, len(g) + 1), labels, fontsize=7)
+        ax.set_ylabel("response (ms)")
+        ax.set_title(f"{'1 copy' if c == 1 else f'{c} copies'} of each message: box quartiles, whiskers p1-p99",
+                     fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(loc="upper left", fontsize=8)
+    fig.suptitle("Response time per point (delay/jitter per hop, loss per message)")
+    fig.tight_layout()
+    paths.append(out / "response_per_point.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 5, figsize=(20, 3.8))
+    losses = sorted({r["loss"] for r in rows})
+    for loss, copies in itertools.product(losses, sorted({r["copies"] for r in rows})):
+        sel = sorted([r for r in rows if r["loss"] == loss and r["copies"] == copies and not r["burst"]],
+                     key=lambda r: r["floor_ms"])
+        if not sel:
+            continue
+        x = [r["floor_ms"] / HOPS for r in sel]  # the delay per hop, in ms
+        for ax, key, f in ((axes[0], "success_rate", lambda r: 100 * r["success_rate"]),
+                           (axes[1], "path", lambda r: r["path_mean"]),
+                           (axes[2], "dps", lambda r: r["decisions_per_s_per_fleet"]),
+                           (axes[3], "p99", lambda r: r["response_ms"].get("p99", np.nan)),
+                           (axes[4], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
+            ax.plot(x, [f(r) for r in sel], "o-" if copies == 1 else "s--",
+                    label=f"loss {loss:g}" + (f", {copies} copies" if copies > 1 else ""))
+    for ax, title in zip(axes, ("success (%)", "path length (mean)", "decisions/s (per fleet)",
+                                "response p99 (ms)", "safe stops per episode")):
+        ax.set_xlabel("one-way delay per hop (ms)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(0, 105)
+    axes[2].set_yscale("log")
+    axes[3].set_yscale("log")
+    axes[0].legend()
+    fig.tight_layout()
+    paths.append(out / "metrics_vs_delay.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def text_table(rows: list[dict[str, Any]]) -> str:
+    """The sweep for the terminal: one aligned row per point under a header row."""
+    head = ("delay", "jitter", "loss", "burst", "copies", "success", "episodes", "path", "dec/s", "p50 ms", "floor ms",
+            "p99 ms", "re-sent", "safe stops", "twice")
+    body = [(str(r["delay"]), str(r["jitter"]), f"{r['loss']:g}", str(r["burst"] or "-"), str(r["copies"]),
+             f"{100 * r['success_rate']:.1f}%", f"{r['episodes']}/{r['episodes_planned']}", f"{r['path_mean'] or 0:.2f}",
+             f"{r['decisions_per_s_per_fleet']:.1f}", f"{r['response_ms'].get('p50', 0):.1f}", f"{r['floor_ms']:.0f}",
+             f"{r['response_ms'].get('p99', 0):.1f}", str(r["retransmits"]), str(r["safe_stops"]),
+             str(r["double_applied"])) for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *body)]
+    return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in [head, *body])
+
+
+def table(rows: list[dict[str, Any]], out: Path) -> Path:
+    """points.md: the sweep as a Markdown table, for the docs."""
+    lines = ["| delay | jitter | loss | burst | copies | success | path | decisions/s per fleet | response p50 (ms) "
+             "| p99 | floor | p50 - floor | re-sent | safe stops | applied / decided |",
+             "|" + " --- |" * 15]
+    for r in rows:
+        rm = r["response_ms"]
+        lines.append(f"| {r['delay']} | {r['jitter']} | {r['loss']:g} | {r['burst'] or '-'} | {r['copies']} "
+                     f"| {100 * r['success_rate']:.1f}% ({r['episodes']}/{r['episodes_planned']}) "
+                     f"| {r['path_mean']:.2f} | {r['decisions_per_s_per_fleet']:.1f} | {rm.get('p50', 0):.1f} "
+                     f"| {rm.get('p99', 0):.1f} | {r['floor_ms']:.0f} | {r['overhead_p50_ms']:.1f} | {r['retransmits']} "
+                     f"| {r['safe_stops']} | {r['applied']} / {r['decisions']} |")
+    (out / "points.md").write_text("\n".join(lines) + "\n")
+    return out / "points.md"
+
+
+def replot(out: Path) -> list[Path]:
+    """Draw the plots and the table again from a sweep's points.json (e.g. after changing the plot code)."""
+    rows = json.loads((out / "points.json").read_text())["points"]
+    return [table(rows, out)] + plot(rows, out)

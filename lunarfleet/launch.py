@@ -36,6 +36,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
@@ -47,8 +48,6 @@ from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
 from worldsim.server import run_config
-
-from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 
@@ -325,6 +324,8 @@ class Launch:
     prefix: str
     port: int
     logs: Path
+    summary_path: Path  # the coordinator writes it at the run's end
+    progress: Path  # the episodes the coordinator has finished
     fleet: Fleet
     recordings: list[Path]
     env: dict[str, str]
@@ -332,26 +333,20 @@ class Launch:
     @classmethod
     def prepare(cls, args: argparse.Namespace, cfg: WorldConfig, impairment: ImpairmentConfig) -> Launch:
         """Name the run, pick its port and log folder, and build its children (none started)."""
+        from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
+
         run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
         prefix = f"lunar/{run_name}"
         port = args.port or free_port()
         logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
         logs.mkdir(parents=True, exist_ok=True)
-        launch = cls(args, cfg, impairment, prefix, port, logs, Fleet(), [args.record] if args.record else [],
-                     dict(os.environ, PYTHONUNBUFFERED="1"))
-        launch.summary_path.unlink(missing_ok=True)  # its existence is the run's end
-        launch.progress.unlink(missing_ok=True)
-        launch.fleet = build_fleet(args, cfg.n_rovers, prefix, port, logs, launch.summary_path, impairment)
-        return launch
-
-    @property
-    def summary_path(self) -> Path:
-        return self.logs / "summary.json"
-
-    @property
-    def progress(self) -> Path:
-        from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
-        return progress_path(self.summary_path)
+        summary_path = logs / "summary.json"
+        summary_path.unlink(missing_ok=True)  # its existence is the run's end
+        progress = progress_path(summary_path)
+        progress.unlink(missing_ok=True)
+        return cls(args, cfg, impairment, prefix, port, logs, summary_path, progress,
+                   build_fleet(args, cfg.n_rovers, prefix, port, logs, summary_path, impairment),
+                   [args.record] if args.record else [], dict(os.environ, PYTHONUNBUFFERED="1"))
 
     def start(self) -> None:
         """The router, the world and the viewer first, each until READY (the others connect to them,

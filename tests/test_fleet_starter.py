@@ -27,11 +27,10 @@ PROCESSES = {"world": server, "rover": agent, "coordinator": coordinator}
 
 
 @pytest.fixture
-def tick_flag(monkeypatch):
+def tick_flag(monkeypatch) -> None:
     """A new fleet-wide flag, declared the one way: an entry in RUN_FLAGS."""
     flag = RunFlag("--tick-ms", FLEET, {"type": float, "help": "a flag no process had"})
     monkeypatch.setattr(run_flags, "RUN_FLAGS", (*run_flags.RUN_FLAGS, flag))
-    return flag
 
 
 def _parse(role: str, argv: list[str]) -> argparse.Namespace:

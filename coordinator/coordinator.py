@@ -489,8 +489,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
     p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
-    p.add_argument("--policy-timeout", type=positive_s, help="a decision that takes the policy longer than this "
-                   "stops the run safely, with one line (default: none)")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
     add_run_args(p, ROLE, PRESETS)

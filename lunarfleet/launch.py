@@ -41,9 +41,9 @@ from policies.registry import PLANNER, check_fits, default_policy, defaults_text
 from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
-                              positive_ms, positive_s, probability)
+                              positive_s, probability)
 from radio.lifecycle import add_subcommand
-from radio.run_flags import run_argv, run_values
+from radio.run_flags import add_launcher_args, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
@@ -124,9 +124,9 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rovers", type=positive_int, help="number of rovers (default: the preset's)")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
-    p.add_argument("--policy", help="policy name or checkpoint path (default: the preset's best shipped policy, "
+    add_launcher_args(p, PRESETS)  # the fleet-wide flags (radio/run_flags.py), passed on to the children
+    p.add_argument("--policy", help="a policy name, checkpoint path, module:Class, file.py:Class or zenoh:KEY "
+                                    "(docs/policies.md; default: the preset's best shipped policy, "
                                     f"{defaults_text()}, or {PLANNER} where that does not fit the world; "
                                     f"known: {', '.join(known_policies())})")
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
@@ -151,7 +151,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
                                              "removed after a clean run)")
     p.add_argument("--timeout", type=positive_s, default=3600.0, help="abort the run after this many seconds")
-    p.add_argument("--start-timeout", type=positive_s, help="seconds the processes wait for each other (default 30 + N/2)")
     p.add_argument("--grace-s", type=non_negative_s, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
     p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
                    help="extra argument for every child (e.g. --child-arg=-v)")
@@ -160,8 +159,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds the coordinator waits for a vanished rover before stopping the run")
     p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
-    p.add_argument("--rto-ms", type=positive_ms, help="first retransmission timeout of the world and the coordinator "
-                                              "(default 200; then adaptive, RFC 6298)")
     g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
                              "--link narrows it; durations take us/ms/s/min (bare numbers are ms)")
     g.add_argument("--delay", help="fixed one-way delay per message, e.g. 20ms")
@@ -377,7 +374,7 @@ class Launch:
             # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed
             over = self.summary_path.exists()
             if over and coordinator.poll() is not None:
-                if coordinator.rc != 0:
+                if coordinator.rc != 0 and not self.policy_failed():
                     raise FleetError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
                 break
             for c in [c for c in everyone if c.poll() is not None and not over]:
@@ -387,8 +384,14 @@ class Launch:
             if time.monotonic() > deadline:
                 raise FleetError(f"run not done after --timeout {args.timeout:.0f} s")
             time.sleep(0.05)
+        if self.policy_failed():  # the world is mid-episode and waits for no exit: stop the fleet now
+            return
         if not self.fleet.wait([c for c in everyone if c.role != "router"], args.grace_s + 2.0):
             print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
+
+    def policy_failed(self) -> str:
+        """The coordinator's one line when the policy failed and it stopped the run ('' otherwise)."""
+        return json.loads(self.summary_path.read_text()).get("failure") or ""
 
     def restart(self, c: Child) -> None:
         """Start a dead child again (the world holds the state; the others resynchronise)."""
@@ -427,7 +430,7 @@ class Launch:
 
     def summarise(self, wall: float) -> int:
         """The coordinator's summary with what launch saw (memory, exits, restarts, the recording's
-        check); printed, written with --json; 1 if the run cannot be trusted."""
+        check); printed, written with --json; 1 if the run cannot be trusted, 3 if its policy failed."""
         args, everyone = self.args, self.fleet.children
         summary = json.loads(self.summary_path.read_text())
         summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
@@ -445,7 +448,8 @@ class Launch:
         if args.record:  # the files together (a restarted recorder's first)
             summary["recording"] = check_recording(self.recordings, summary["stats"].get("world", {}).get("sent", {}),
                                                    self.prefix, impaired=self.impairment.active)
-        summary["problems"] = run_problems(summary)
+        # a policy that failed stopped the run mid-episode: the world's counters were not taken
+        summary["problems"] = [summary["failure"]] if summary.get("failure") else run_problems(summary)
         if args.png:
             summary["png"] = draw_pngs(summary, self.cfg, args.png)
         if args.json:
@@ -454,7 +458,7 @@ class Launch:
         print_summary(summary)
         for line in summary["problems"]:
             print(f"error: {line}", file=sys.stderr, flush=True)
-        return 1 if summary["problems"] else 0
+        return (3 if summary.get("failure") else 1) if summary["problems"] else 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -525,8 +529,11 @@ def print_summary(s: dict[str, Any]) -> None:
     rows.append(("protocol", f"re-sent {counts(pr['retransmits']).replace('none', 'nothing')}; duplicates "
                              f"{counts(pr['duplicates'])}; stale dropped {pr['stale_dropped']}; safe stops "
                              f"{pr['safe_stops']}; forged {counts(pr.get('forged') or {})}"))
-    rows.append(("applied", f"{pr['applied']} actions for {s['decisions']} decisions "
-                            f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})"))
+    if pr["applied"] is None:
+        rows.append(("applied", "not counted: the world's counters never came"))
+    else:
+        rows.append(("applied", f"{pr['applied']} actions for {s['decisions']} decisions "
+                                f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})"))
     if s["impairment"]["default"]["delay_ms"] or pr["impaired"]:
         fates = {k: v for k, v in pr["impaired"].items() if not k.endswith(":ok")}
         rows.append(("impairment", f"{link_text(s['impairment']['default'])}: "

@@ -28,6 +28,9 @@ class RunFlag:
     flag: str
     roles: frozenset[str]
     options: Mapping[str, Any] = field(default_factory=dict)
+    # what `lunarfleet launch` offers in place of `options` (merged over them); None: launch decides
+    # the value itself and offers no flag
+    launcher: Mapping[str, Any] | None = field(default_factory=dict)
 
     @property
     def dest(self) -> str:
@@ -38,15 +41,21 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
     RunFlag("--preset", FLEET, {"default": "paper", "help": "the world (worldsim/config.py)"}),
     RunFlag("--rovers", FLEET, {"type": positive_int, "help": "number of rovers (default: the preset's)"}),
     RunFlag("--expect-recorder", FLEET, {"action": "store_true",
-                                         "help": "wait for the recorder before sending anything"}),
+                                         "help": "wait for the recorder before sending anything"}, launcher=None),
     RunFlag("--start-timeout", FLEET, {"type": positive_s, "default": 30.0,
-                                       "help": "seconds to wait for the other processes"}),
+                                       "help": "seconds to wait for the other processes"},
+            launcher={"default": None, "help": "seconds the processes wait for each other (default 30 + N/2)"}),
     RunFlag("--rto-ms", RESENDERS, {"type": positive_ms, "default": 200.0,
-                                    "help": "first timeout before re-sending {resent}"}),
+                                    "help": "first timeout before re-sending {resent}"},
+            launcher={"default": None, "help": "first retransmission timeout of the world and the coordinator "
+                                               "(default 200; then adaptive, RFC 6298)"}),
     RunFlag("--rto-min-ms", RESENDERS, {"type": positive_ms, "default": 50.0,
-                                        "help": "the adaptive timeout never goes below this"}),
+                                        "help": "the adaptive timeout never goes below this"}, launcher=None),
     RunFlag("--rto-max-ms", RESENDERS, {"type": positive_ms, "default": 1000.0,
-                                        "help": "nor above this (each timeout backs off 1.5x up to it)"}),
+                                        "help": "nor above this (each timeout backs off 1.5x up to it)"}, launcher=None),
+    RunFlag("--policy-timeout", frozenset({COORDINATOR}), {
+        "type": positive_s, "help": "a decision that takes the policy longer than this stops the run safely, with one "
+                                    "line naming the policy and the decision (default: none)"}),
 )
 
 
@@ -55,6 +64,17 @@ def add_run_args(p: argparse.ArgumentParser, role: str, presets: Collection[str]
     for f in RUN_FLAGS:
         if role in f.roles:
             options = dict(f.options, help=f.options["help"].format(resent=RESENT.get(role, "")))
+            if f.flag == "--preset":
+                options["choices"] = sorted(presets)
+            p.add_argument(f.flag, **options)
+
+
+def add_launcher_args(p: argparse.ArgumentParser, presets: Collection[str]) -> None:
+    """The run flags a launcher offers, to pass on to its children (`run_argv`)."""
+    for f in RUN_FLAGS:
+        if f.launcher is not None:
+            options = dict(f.options) | dict(f.launcher)
+            options["help"] = options["help"].format(resent="visions and commands")
             if f.flag == "--preset":
                 options["choices"] = sorted(presets)
             p.add_argument(f.flag, **options)

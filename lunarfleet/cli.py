@@ -53,18 +53,21 @@ FAST_SUBCOMMANDS = {
 }
 
 
-# modules that need torch (the `train` extra), and the subcommands they register
-TRAINING_MODULES = {"policies.learned.train": ("train", "export-policy"), "policies.learned.mappo": ("train-mappo",)}
+# The training commands need torch (the `train` extra), which takes seconds to import: the command list
+# (`lunarfleet --help`) shows them from this table, and a training module is imported only to run its command.
+TRAINING_COMMANDS = {  # subcommand -> (its module, its one-line help)
+    "train": ("policies.learned.train", "train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints"),
+    "export-policy": ("policies.learned.train", "slim a training checkpoint (weights + how it was trained) for shipping"),
+    "train-mappo": ("policies.learned.mappo", "train the MAPPO baseline (decentralized actors, centralized critic)"),
+}
+TRAINING_MODULES = {module for module, _ in TRAINING_COMMANDS.values()}
 
 
-def _needs_torch(sub: argparse._SubParsersAction, names: tuple[str, ...]) -> None:
-    """Without torch the training subcommands still exist, and say in one line what to install."""
-    for name in names:
-        sub.add_parser(name, help=f"(needs the train extra: {TRAIN_EXTRA})")
-        _WITHOUT_TORCH.add(name)
-
-
-_WITHOUT_TORCH: set[str] = set()  # training subcommands registered as placeholders (torch missing)
+def _listed_only(sub: argparse._SubParsersAction, module: str) -> None:
+    """The training commands of `module` in the command list, without importing it."""
+    for name, (mod, help_text) in TRAINING_COMMANDS.items():
+        if mod == module:
+            sub.add_parser(name, help=help_text)
 
 
 def version_text() -> str:
@@ -89,15 +92,21 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                         help="print the version (and Python's and Zenoh's) and exit")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND", parser_class=SubcommandParser)
     for mod in [only] if only else SUBCOMMAND_MODULES:
+        if mod in TRAINING_MODULES and only is None:
+            _listed_only(sub, mod)
+            continue
         try:
             module = importlib.import_module(mod)
         except ModuleNotFoundError as e:
             if mod in TRAINING_MODULES and e.name == "torch":
-                _needs_torch(sub, TRAINING_MODULES[mod])
-                continue
+                raise TorchMissing from None
             raise
         module.register(sub)
     return parser
+
+
+class TorchMissing(Exception):
+    """A training command was asked for and torch is not installed."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,9 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv == ["--version"]:  # without importing every subcommand
         print(version_text())
         return 0
-    parser = build_parser(FAST_SUBCOMMANDS.get(argv[0]) if argv else None)
-    if argv and argv[0] in _WITHOUT_TORCH:
-        print(f"lunarfleet {argv[0]}: training needs torch, which is not installed: {TRAIN_EXTRA} "
+    first = argv[0] if argv else None
+    only = FAST_SUBCOMMANDS.get(first) or (TRAINING_COMMANDS[first][0] if first in TRAINING_COMMANDS else None)
+    try:
+        parser = build_parser(only)
+    except TorchMissing:
+        print(f"lunarfleet {first}: training needs torch, which is not installed: {TRAIN_EXTRA} "
               f"(the fleet, eval and the demo run without it)", file=sys.stderr)
         return 2
     args = parser.parse_args(argv)

@@ -113,3 +113,19 @@ def test_replay_publish_needs_no_router(tmp_path):
     assert run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--record", str(rec)).returncode == 0
     r = run_cli("replay", str(rec), "--publish", "--speed", "0", "--wait-s", "0.2", timeout=120)
     assert r.returncode == 0 and "serving as the router" in r.stderr and "re-published" in r.stdout, r.stderr
+
+
+def test_the_command_list_imports_no_torch_and_training_commands_still_run():
+    """`lunarfleet --help` lists every command, the training ones too, without importing torch (seconds);
+    `lunarfleet train --help` then imports its module."""
+    probe = ("import sys; from lunarfleet.cli import build_parser; h = build_parser().format_help(); "
+             "print('torch' in sys.modules, 'train-mappo' in h and 'export-policy' in h)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert r.stdout.split() == ["False", "True"], r.stdout + r.stderr
+    r = run_cli("train", "--help")
+    assert r.returncode == 0 and "--total-decisions" in r.stdout, r.stderr
+
+
+def test_a_negative_duration_gets_its_flags_message_not_argparses():
+    r = run_cli("launch", "--delay", "-5ms")
+    assert r.returncode == 2 and "negative" in r.stderr and "expected one argument" not in r.stderr, r.stderr

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
-from radio.impairment import JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
+from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
@@ -191,7 +191,7 @@ def impairment_from_args(args: argparse.Namespace) -> ImpairmentConfig:
     cfg = ImpairmentConfig.load(args.impair) if args.impair else ImpairmentConfig()
     flags = {"delay": args.delay, "jitter": args.jitter, "dist": args.jitter_dist, "loss": args.loss,
              "burst": args.burst, "duplicate": args.duplicate, "reorder": args.reorder}
-    cfg = cfg.with_default({k: v for k, v in flags.items() if v is not None})
+    cfg = cfg.with_default({k: v for k, v in flags.items() if v is not None}, where=FLAGS)
     for text in args.link:
         cfg = cfg.with_link(*parse_link_override(text))
     if args.impair_seed is not None:

@@ -110,18 +110,26 @@ _DURATION_FIELDS = {"delay_s", "jitter_s", "reorder_s"}
 _SPEC_FIELDS = {f.name for f in fields(LinkSpec)}
 
 
+FLAGS = "flags"  # `where` for settings given as command-line flags: errors then name the flag (--delay ...)
+
+
+def _label(where: str, key: str) -> str:
+    return f"--{key}" if where == FLAGS else f"{where}: {key}"
+
+
 def _overrides(d: dict[str, Any], where: str) -> dict[str, Any]:
-    """LinkSpec field values from a user dict (aliases, durations, 'burst': 'p,r[,h]')."""
+    """LinkSpec field values from a user dict (aliases, durations, 'burst': 'p,r[,h]'); `where`
+    names the source in errors (a link, a file's `default`, or FLAGS)."""
     out: dict[str, Any] = {}
     for key, value in d.items():
         if key == "burst":
             parts = [p for p in str(value).split(",") if p.strip()] if not isinstance(value, (list, tuple)) else value
             if len(parts) not in (2, 3):
-                raise ImpairmentError(f"{where}: burst={value!r}: expected 'p,r' or 'p,r,h' (Gilbert–Elliott)")
+                raise ImpairmentError(f"{_label(where, 'burst')} {value!r}: expected 'p,r' or 'p,r,h' (Gilbert–Elliott)")
             try:
                 nums = [float(p) for p in parts]
             except ValueError:
-                raise ImpairmentError(f"{where}: burst={value!r}: not numbers") from None
+                raise ImpairmentError(f"{_label(where, 'burst')} {value!r}: not numbers") from None
             out.update(burst_p=nums[0], burst_r=nums[1], **({"burst_loss": nums[2]} if len(nums) == 3 else {}))
             continue
         name = _FIELD_ALIASES.get(key, key)
@@ -129,14 +137,14 @@ def _overrides(d: dict[str, Any], where: str) -> dict[str, Any]:
             raise ImpairmentError(f"{where}: unknown setting {key!r} (known: delay, jitter, dist, loss, burst, "
                                   "duplicate, reorder, reorder_delay)")
         if name in _DURATION_FIELDS:
-            out[name] = parse_duration(value, f"{where}: {key}")
+            out[name] = parse_duration(value, _label(where, key))
         elif name == "jitter_dist":
             out[name] = str(value)
         else:
             try:
                 out[name] = float(value)
             except (TypeError, ValueError):
-                raise ImpairmentError(f"{where}: {key}={value!r} is not a number") from None
+                raise ImpairmentError(f"{_label(where, key)} {value!r} is not a number") from None
     return out
 
 
@@ -204,9 +212,9 @@ class ImpairmentConfig:
             raise ImpairmentError(f"impairment file {path}: expected keys seed, default, links; got {sorted(d)}")
         return cls.parse(d.get("default"), d.get("links"), d.get("seed", 0))
 
-    def with_default(self, settings: dict[str, Any]) -> "ImpairmentConfig":
+    def with_default(self, settings: dict[str, Any], where: str = "default") -> "ImpairmentConfig":
         """This config with some default settings replaced (user names and units, as in a file)."""
-        return ImpairmentConfig(replace(self.default, **_overrides(settings, "default")), self.links, self.seed)
+        return ImpairmentConfig(replace(self.default, **_overrides(settings, where)), self.links, self.seed)
 
     def with_link(self, link: str, settings: dict[str, Any]) -> "ImpairmentConfig":
         """This config with a link's overrides extended (user names and units)."""

@@ -129,3 +129,10 @@ def test_the_command_list_imports_no_torch_and_training_commands_still_run():
 def test_a_negative_duration_gets_its_flags_message_not_argparses():
     r = run_cli("launch", "--delay", "-5ms")
     assert r.returncode == 2 and "negative" in r.stderr and "expected one argument" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("rovers,fix", [("20", "--preset large16 (up to 25) / large64 (up to 81)"), ("1000", "--rovers 9 or fewer")])
+def test_too_many_rovers_names_the_real_limit_and_a_fix(rovers, fix):
+    r = run_cli("launch", "--rovers", rovers, "--policy", "bfs")
+    assert r.returncode == 2 and "admits at most 9 rovers" in r.stderr and fix in r.stderr, r.stderr
+    assert "n_small" not in r.stderr and "zone_radius" not in r.stderr and r.stderr.count("\n") == 1

@@ -107,6 +107,27 @@ PRESETS: dict[str, WorldConfig] = {
 }
 
 
+def max_rovers(cfg: WorldConfig) -> int:
+    """The most rovers `cfg`'s world admits: all of them fit in the mixing zone at once, and each
+    has a start and a mine of its own among the cells the obstacles leave free."""
+    zone_cells = (2 * cfg.zone_radius + 1) ** 2
+    return max(0, min(zone_cells, (cfg.n_cells - cfg.n_small - cfg.n_large - 1) // 2, 1024))
+
+
+def fleet_size_error(preset_name: str, n_rovers: int) -> str | None:
+    """Why `--rovers n_rovers` does not fit the preset, naming the limit and a fix ('' if it fits)."""
+    base = PRESETS[preset_name]
+    limit = max_rovers(base)
+    if n_rovers <= limit:
+        return None
+    bigger = [f"{name} (up to {max_rovers(c)})" for name, c in PRESETS.items() if max_rovers(c) >= n_rovers]
+    zone_cells = (2 * base.zone_radius + 1) ** 2
+    why = (f"all of them must fit in its mixing zone of {zone_cells} cells at once" if limit == zone_cells
+           else "each needs a start and a mine of its own among the free cells")
+    return (f"--rovers {n_rovers} does not fit preset {preset_name}: its world admits at most {limit} rovers ({why}); "
+            f"use --rovers {limit} or fewer" + (f", or --preset {' / '.join(bigger)}" if bigger else ""))
+
+
 def preset(name: str, **overrides: Any) -> WorldConfig:
     """The named preset, with any fields overridden (validated again)."""
     if name not in PRESETS:

@@ -40,7 +40,7 @@ from radio.run_flags import add_run_args, rto_of
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, rover_role
 
-from .config import PRESETS, WorldConfig, preset
+from .config import PRESETS, ConfigError, WorldConfig, fleet_size_error, preset
 from .engine import World
 
 ROLE = "world"
@@ -56,6 +56,9 @@ def run_config(preset_name: str, n_rovers: int | None = None, max_decisions: int
     overrides: dict[str, Any] = {}
     base = preset(preset_name)
     if n_rovers is not None and n_rovers != base.n_rovers:
+        too_many = fleet_size_error(preset_name, n_rovers)
+        if too_many:
+            raise ConfigError(too_many)
         overrides.update(n_rovers=n_rovers, zone_capacity=max(base.zone_capacity, n_rovers))
     if max_decisions is not None:
         overrides["max_decisions"] = max_decisions

@@ -101,11 +101,12 @@ class Child:
     def tail(self, n: int = 15) -> str:
         return "\n".join(self.text().splitlines()[-n:])
 
-    def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> None:
-        """Until it prints `READY <role>`; FleetError if it exits or takes longer."""
+    def wait_ready(self, timeout: float = READY_TIMEOUT_S, marker: str = "READY") -> None:
+        """Until it prints `READY <role>` (or a line starting with `marker`); FleetError if it exits or takes longer."""
         deadline = time.monotonic() + timeout
+        expect = f"READY {self.role}" if marker == "READY" else marker
         while time.monotonic() < deadline:
-            if f"READY {self.role}" in self.text():
+            if expect in self.text():
                 return
             if self.poll() is not None:
                 raise FleetError(f"{self.role} exited with {self.rc} at start:\n{self.tail()}")

@@ -139,6 +139,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
     p.add_argument("--live", metavar="[HOST:]PORT", help="serve the run to the Foxglove app over WebSocket while it runs "
                                                         "(a viewer process of its own; docs/live.md)")
+    p.add_argument("--live-wait", action="store_true",
+                   help="with --live: start the run only once a Foxglove client has opened the live view")
     p.add_argument("--topology", choices=("peer", "router"), default="peer",
                    help="peer: direct peer links on loopback (default); router: every process a client of a router")
     p.add_argument("--secure", type=Path, metavar="CERTS_DIR",
@@ -235,7 +237,8 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         world_argv += ["--max-decisions", str(args.max_decisions)]
     fleet.children.append(Child("world", world_argv, logs / "world.log"))
     if args.live:
-        fleet.children.append(Child("viewer", py + ["radio.viewer", args.live] + session + net, logs / "viewer.log"))
+        fleet.children.append(Child("viewer", py + ["radio.viewer", args.live] + session + net
+                                    + (["--wait-for-client"] if args.live_wait else []), logs / "viewer.log"))
     if args.record:
         meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
@@ -296,6 +299,8 @@ def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
             parse_address(args.live)
         except ValueError as e:
             raise ValueError(f"--live {e}") from None
+    elif args.live_wait:
+        raise ValueError("--live-wait waits for a client of the live view: give --live [HOST:]PORT too")
     if args.policy is None:
         args.policy = default_policy(args.preset, cfg)
     if args.secure:
@@ -353,6 +358,8 @@ class Launch:
         first = [c for c in self.fleet.children if c.role in ("router", "world", "viewer")]
         for c in first:
             c.start(self.env)
+            if c.role == "viewer" and args.live_wait:
+                self.wait_for_a_client(c)
             c.wait_ready()
         if args.live:
             print(next(ln for ln in first[-1].text().splitlines() if ln.startswith("READY viewer"))
@@ -360,6 +367,13 @@ class Launch:
         for c in self.fleet.children:
             if c.proc is None:
                 c.start(self.env)
+
+    def wait_for_a_client(self, viewer: Child) -> None:
+        """--live-wait: the viewer's address, then nothing starts until a Foxglove client subscribes."""
+        viewer.wait_ready(marker="SERVING")
+        print(next(ln for ln in viewer.text().splitlines() if ln.startswith("SERVING")).replace("SERVING", "live view on")
+              + " (--live-wait; Ctrl-C to give up)", flush=True)
+        viewer.wait_ready(timeout=self.args.timeout)
 
     def watch(self, bar: tqdm) -> None:
         """Until the coordinator has written the summary and exited; a child that dies before that

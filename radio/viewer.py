@@ -128,6 +128,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene-hz", type=non_negative_float, default=SCENE_HZ,
                    help="most scenes per second (0: one per decision; the other channels carry every decision)")
     p.add_argument("--linger-s", type=non_negative_s, default=1.0, help="keep serving this long after the run's exit")
+    p.add_argument("--wait-for-client", action="store_true",
+                   help="say READY (and so let `launch --live-wait` start the run) only once a client has subscribed")
     p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")
     add_zenoh_args(p)
     p.set_defaults(func=run)
@@ -148,6 +150,9 @@ def run(args: argparse.Namespace) -> int:
         server = serve(args.address, node.keys, args.backlog, args.scene_hz or None)
         closing.callback(server.close)
         viewer = Viewer(node, server)
+        if args.wait_for_client:  # the run starts once someone watches (READY is what the launcher waits for)
+            print(f"SERVING {server.url}: waiting for a Foxglove client", flush=True)
+            server.subscribed.wait()
         print(f"READY {ROLE} {server.url}", flush=True)
         viewer.run(args.linger_s)
 

@@ -158,3 +158,29 @@ def test_the_viewer_obeys_only_the_coordinators_exit():
     assert not Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "rover/1"))
     assert counters.dropped["not_the_coordinator"] == 1
     assert Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "coordinator"))
+
+
+def test_live_wait_starts_the_run_only_once_a_client_watches(tmp_path):
+    """With --live-wait nothing runs until a Foxglove client subscribes; the client then sees the
+    first episode from its first decision."""
+    run, port = f"w{uuid.uuid4().hex[:10]}", free_port()
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "2", "--live", str(port), "--live-wait",
+                      "--json", str(tmp_path / "s.json"))
+    try:
+        proc.wait(timeout=4)
+    except Exception:  # noqa: BLE001 - still waiting, as it should
+        pass
+    assert proc.poll() is None and not (tmp_path / "s.json").exists()
+    client = Client(f"ws://127.0.0.1:{port}")
+    reader = client.read()
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, out
+    assert "--live-wait" in out and "live view on" in out
+    reader.join(timeout=30)
+    first = [t for ep, t, _ in (positions_of(m) for m in client.topic("/scene")) if ep == 0]
+    assert first and first[0] == 0, first[:5]
+
+
+def test_live_wait_needs_live():
+    r = run_cli("launch", "--live-wait", timeout=60)
+    assert r.returncode == 2 and "--live-wait" in r.stderr and r.stderr.count("\n") == 1, r.stderr

@@ -191,14 +191,19 @@ CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "episodes", "episode
               "double_applied"]
 
 
+def _rounded(v: Any) -> Any:
+    """A CSV cell: floats to 4 significant digits past the point (52.6667, not 52.666666666666664)."""
+    return round(v, 4) if isinstance(v, float) else v
+
+
 def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "points.csv", "w", newline="") as f:
         w = csv.DictWriter(f, CSV_FIELDS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: r.get(k) for k in CSV_FIELDS} | {f"{q}_ms": r["response_ms"].get(q) for q in
-                                                            ("p50", "p90", "p99", "max")})
+            w.writerow({k: _rounded(r.get(k)) for k in CSV_FIELDS} | {f"{q}_ms": _rounded(r["response_ms"].get(q))
+                                                                       for q in ("p50", "p90", "p99", "max")})
     # the samples too (--replot draws from this file alone), one line per point
     text = json.dumps({**meta, "points": [{**r, "response_samples_us": None} for r in rows]}, indent=1)
     for r in rows:

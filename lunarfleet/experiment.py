@@ -33,7 +33,7 @@ from policies.registry import default_policy, known_policies
 from radio.cli_types import non_negative_int, positive_float, positive_int, positive_s
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand, die_with_parent
-from worldsim.config import preset
+from worldsim.config import PRESETS, preset
 from worldsim.server import summarize_us
 
 
@@ -79,10 +79,15 @@ def fleet_processes(args: argparse.Namespace) -> int:
     return rovers + 2 + bool(la.record) + (la.topology == "router")
 
 
+def show_progress(args: argparse.Namespace) -> bool:
+    """A bar on a terminal only: piped output gets no carriage returns."""
+    return not args.no_progress and sys.stderr.isatty()
+
+
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", help="policy (default: the preset's best shipped policy, as launch chooses it; "
                                     f"known: {', '.join(known_policies())})")
-    p.add_argument("--preset", default="paper", help="the world (worldsim/config.py)")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--episodes", type=positive_int, default=10, help="K episodes per point (the same maps at every point)")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
     p.add_argument("--delay", default="0,10ms,20ms", help="comma-separated one-way delays per hop")
@@ -93,8 +98,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parallel", type=positive_int, default=4, help="fleets side by side per point")
     p.add_argument("--shard-episodes", type=positive_int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=non_negative_int, default=0, help="the links' seed (the same at every point)")
-    p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's)")
-    p.add_argument("--timeout", type=positive_s, default=3600.0, help="per fleet")
+    p.add_argument("--hold-s", type=positive_s, metavar="DURATION",
+                   help="rovers' safe-stop timeout, e.g. 500ms (a bare number is seconds; default: the rover's, 0.5 s)")
+    p.add_argument("--timeout", type=positive_s, default=3600.0, metavar="DURATION",
+                   help="each fleet's limit, e.g. 30min (a bare number is seconds)")
     p.add_argument("--launch-arg", action="append", default=[], metavar="ARG", help="extra argument for launch")
     p.add_argument("--out", type=Path, required=True, help="directory for points.csv, points.json and the plots")
     p.add_argument("--replot", action="store_true", help="only draw the plots again from OUT/points.json")
@@ -138,12 +145,12 @@ def run(args: argparse.Namespace) -> int:
         from experiments.cluster import ClusterError
         try:
             rows, cluster = run_on_ray(args.ray, points, plan, fleets, args.ray_cpus_per_fleet or fleet_processes(args),
-                                       args.ray_retries, not args.no_progress)
+                                       args.ray_retries, show_progress(args))
         except ClusterError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     else:
-        rows = run_local(points, plan, fleets, args.parallel, not args.no_progress)
+        rows = run_local(points, plan, fleets, args.parallel, show_progress(args))
     meta = {"command": shlex.join(["lunarfleet", *sys.argv[1:]]),  # also when run as python -m lunarfleet.cli
             "policy": args.policy, "preset": args.preset, "episodes_per_point": args.episodes, "seed": args.seed,
             "parallel": args.parallel, "impair_seed": args.impair_seed, "hops": HOPS,

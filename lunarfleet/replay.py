@@ -310,7 +310,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--foxglove", type=Path, metavar="OUT.mcap",
                    help="export for the Foxglove app (Grid, SceneUpdate, Log)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    add_zenoh_args(p)
+    add_zenoh_args(p, decision_loop=False)
     p.set_defaults(func=run)
 
 

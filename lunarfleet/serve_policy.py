@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("spec", metavar="SPEC", help="the policy to serve: a name, a checkpoint, module:Class or file.py:Class")
     p.add_argument("--key", required=True, help="the Zenoh key expression to serve on, e.g. planners/mine")
-    add_zenoh_args(p)
+    add_zenoh_args(p, decision_loop=False)
     p.set_defaults(func=run)
 
 

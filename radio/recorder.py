@@ -477,7 +477,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nice", type=non_negative_int, default=5,
                    help="lower the recorder's CPU priority by this much: it is off the decision path and its "
                         "ring buffer lets it catch up, so on a busy machine the fleet gets the CPU first")
-    add_zenoh_args(p)
+    add_zenoh_args(p, decision_loop=False)
     p.set_defaults(func=run)
 
 

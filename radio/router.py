@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    add_zenoh_args(p)
+    add_zenoh_args(p, decision_loop=False)
     p.set_defaults(func=run)
 
 

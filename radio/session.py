@@ -40,7 +40,9 @@ class SessionError(RuntimeError):
     """A Zenoh config or connection problem at start; the message says what to fix."""
 
 
-def add_zenoh_args(p: argparse.ArgumentParser) -> None:
+def add_zenoh_args(p: argparse.ArgumentParser, decision_loop: bool = True) -> None:
+    """Zenoh's own flags and the run's key prefix; `decision_loop` adds what only the processes of the
+    decision loop (world, rovers, coordinator) act on: link impairment, redundant copies, spinning."""
     g = p.add_argument_group("zenoh")
     g.add_argument("-m", "--mode", choices=("peer", "client", "router"), help="session mode (default: the config's; peer)")
     g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
@@ -56,6 +58,9 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting (off by default)")
     g.add_argument("--run", default="default", help="run name; keys live under lunar/<run>")
     g.add_argument("--prefix", help="key prefix (overrides --run), e.g. lunar/test42")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    if not decision_loop:
+        return
     g.add_argument("--impair", metavar="JSON|FILE", help="link impairment of what this process sends: a JSON5 "
                    "file or inline JSON (see radio/impairment.py; `lunarfleet launch --delay/--loss` builds it)")
     g.add_argument("--copies", type=positive_int, default=1, metavar="N",
@@ -64,7 +69,6 @@ def add_zenoh_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--spin-us", type=non_negative_us, default=0.0, metavar="US",
                    help="poll the decision loop's messages for up to US microseconds before sleeping: lower response "
                         "time for CPU (a fleet on a 2-core VM: -25%% at 1000; default 0: sleep at once)")
-    g.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
 
 
 def prefix_of(args: argparse.Namespace) -> str:
@@ -198,7 +202,7 @@ class RepeatingPublisher:
 
 def impairment_of(args: argparse.Namespace) -> ImpairmentConfig:
     """The --impair setting (inline JSON from the launcher, or a JSON5 file); SessionError if bad."""
-    text = args.impair
+    text = getattr(args, "impair", None)  # absent on the processes outside the decision loop
     if not text:
         return NO_IMPAIRMENT
     try:
@@ -239,10 +243,10 @@ class Node:
                  on_presence: Callable[[str, bool], None] | None = None):
         self.role = role
         self.keys = Keys(prefix_of(args))
-        self.copies = args.copies
+        self.copies = getattr(args, "copies", 1)  # the decision loop's flags (add_zenoh_args)
         if self.copies < 1:
             raise SessionError(f"--copies {self.copies} is invalid: must be >= 1")
-        self.spin_s = spin_seconds(args.spin_us)  # the flags are checked before the session opens
+        self.spin_s = spin_seconds(getattr(args, "spin_us", 0.0))  # the flags are checked before the session opens
         self.conf = build_config(args, listen_default, connect_default, role=role)
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)

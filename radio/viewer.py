@@ -131,7 +131,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-for-client", action="store_true",
                    help="say READY (and so let `launch --live-wait` start the run) only once a client has subscribed")
     p.add_argument("--nice", type=int, default=10, help="lower the viewer's CPU priority by this much: the fleet first")
-    add_zenoh_args(p)
+    add_zenoh_args(p, decision_loop=False)
     p.set_defaults(func=run)
 
 

@@ -1,9 +1,10 @@
 """Training Rainbow on the vectorised world: `lunarfleet train`.
 
-Reads top to bottom: build envs and agent, loop (act, step, store n-step transitions,
-learn), evaluate on the selection suite (seeds 2000-2199, never the validation suite),
-log CSV, checkpoint the best and the last. `--base paper-experiment` is the paper's own
-experiment (Eq. 12, paper shaping, epsilon-greedy, Table 3 as the start) on the batch engine.
+Reads top to bottom: `setup` builds envs and agent, then the loop's phases: `collect` (act,
+step, store n-step transitions), `learn`, `evaluate_and_checkpoint` (the selection suite, seeds
+2000-2199, never the validation suite; a CSV row; the best and the last checkpoint).
+`--base paper-experiment` is the paper's own experiment (Eq. 12, paper shaping, epsilon-greedy,
+Table 3 as the start) on the batch engine.
 """
 from __future__ import annotations
 
@@ -18,14 +19,16 @@ import subprocess
 import sys
 import time
 from collections import deque
-from dataclasses import fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from worldsim.config import SELECTION_SEEDS, preset
+from worldsim.config import SELECTION_SEEDS, WorldConfig, preset
+from worldsim.engine import N_ACTIONS
 
 from policies import checkpoint
 from policies.features.belief import BeliefTracker
@@ -110,8 +113,64 @@ def selection_key(ev: dict) -> tuple[float, float]:
     return ev["success"], (-ev["path_length"] if ev["success"] > 0 else ev["return"])
 
 
-def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
-          command: str = "") -> dict:
+@dataclass
+class Run:
+    """The parts of one training run that stay fixed while it loops, built by `setup`."""
+
+    cfg: RainbowConfig
+    out_dir: Path
+    command: str
+    rng: np.random.Generator
+    wcfg: WorldConfig
+    vec: BatchVecWorlds | ScalarVecWorlds
+    enc: Encoder
+    agent: Agent
+    buf: PrioritizedReplay
+    nstep: NStepAccumulator
+    slots: dict[str, int]  # where belief-greedy reads the belief observation, for the guided actions
+    log_file: TextIO
+    log: Any  # a csv writer
+    bar: tqdm
+    t0: float
+    source: dict
+
+
+@dataclass
+class LoopState:
+    """What the loop carries from one vector step to the next."""
+
+    obs: np.ndarray
+    feats: np.ndarray
+    decisions: int
+    next_eval: int
+    next_log: int
+    episodes: int = 0
+    recent: deque = field(default_factory=lambda: deque(maxlen=200))  # (return, success, length) of the last episodes
+    stats: dict = field(default_factory=lambda: {"loss": float("nan"), "q": float("nan")})
+    eps: float = 0.0  # logged; stays 0 with noisy exploration
+    update_credit: float = 0.0
+    best: tuple[float, float] = (-1.0, float("inf"))
+    best_key: tuple[float, float] | None = None
+    first_95: dict | None = None
+    eval_s: float = 0.0  # speed is measured while learning, evaluations excluded
+    learn_t0: float | None = None
+    learn_d0: int = 0
+    learn_u0: int = 0
+
+
+def open_log(out_dir: Path, resume: bool) -> tuple[TextIO, Any]:
+    """train_log.csv, appended to on a resume, else new with its header."""
+    log_file = open(out_dir / "train_log.csv", "a" if resume else "w", newline="")
+    log = csv.writer(log_file)
+    if not resume:
+        log.writerow(["decisions", "wall_s", "episodes", "mean_reward", "train_success", "mean_length", "loss", "q",
+                      "eval_success", "eval_path_length", "eval_small", "eval_near_large", "eval_return", "epsilon", "updates"])
+    return log_file, log
+
+
+def setup(cfg: RainbowConfig, out_dir: Path, resume: Path | None, progress: bool,
+          command: str) -> tuple[Run, LoopState]:
+    """Seed, build the worlds, the encoder, the agent (from `resume`'s weights if given) and the replay."""
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
@@ -123,7 +182,7 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
     enc = Encoder(wcfg, cfg.observation, cfg.n_envs)
     obs = vec.observe()
     feats = enc(obs)
-    agent = Agent(cfg, feats.shape[1])
+    agent = Agent(cfg, feats.shape[1], N_ACTIONS)
     decisions = 0
     if resume is not None:
         ck = checkpoint.load(resume)
@@ -134,110 +193,132 @@ def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progres
         agent.updates = int(ck["train"]["updates"])
     buf = PrioritizedReplay(cfg.buffer_size, feats.shape[1], cfg.per_alpha, cfg.per_eps, rng)
     nstep = NStepAccumulator(cfg.n_envs, cfg.n_step, cfg.gamma)
-
-    log_path = out_dir / "train_log.csv"
-    log_file = open(log_path, "a" if resume else "w", newline="")
-    log = csv.writer(log_file)
-    if not resume:
-        log.writerow(["decisions", "wall_s", "episodes", "mean_reward", "train_success", "mean_length", "loss", "q",
-                      "eval_success", "eval_path_length", "eval_small", "eval_near_large", "eval_return", "epsilon", "updates"])
-    recent = deque(maxlen=200)
-    episodes, stats = 0, {"loss": float("nan"), "q": float("nan")}
-    best, best_key = (-1.0, float("inf")), None
-    first_95 = None
+    log_file, log = open_log(out_dir, resume is not None)
     t0 = time.perf_counter()
-    eval_s, learn_t0, learn_d0, learn_u0 = 0.0, None, 0, 0  # speed is measured while learning, evaluations excluded
-    next_eval, next_log = decisions + cfg.eval_every, decisions + cfg.log_every
     bar = tqdm(total=cfg.total_decisions, initial=decisions, unit="dec", disable=not progress, smoothing=0.05,
                dynamic_ncols=True)
+    run = Run(cfg, out_dir, command, rng, wcfg, vec, enc, agent, buf, nstep, slot_starts(wcfg), log_file, log, bar,
+              t0, source_commit())
+    return run, LoopState(obs, feats, decisions, decisions + cfg.eval_every, decisions + cfg.log_every)
 
-    def save(name: str, extra: dict) -> None:
-        checkpoint.save(out_dir / name, {
-            "world_config": wcfg.to_dict(), "rainbow_config": cfg.to_dict(), "obs_size": int(feats.shape[1]),
-            "n_actions": 7, "state_dict": agent.online.state_dict(), "target_state_dict": agent.target.state_dict(),
-            "optimizer": agent.optim.state_dict(),
-            "train": {"decisions": decisions, "updates": agent.updates, "seed": cfg.seed, "command": command,
-                      "wall_s": time.perf_counter() - t0, **source, **extra}})
 
-    source = source_commit()
-    slots = slot_starts(wcfg)
-    update_credit = 0.0
-    eps = 0.0  # logged; stays 0 with noisy exploration
-    while decisions < cfg.total_decisions:
-        actions = agent.act(feats)
-        if cfg.exploration == "epsilon":
-            eps = cfg.epsilon(decisions)
-            rand = rng.random(cfg.n_envs) < eps
-            actions = np.where(rand, rng.integers(7, size=cfg.n_envs), actions)
-        p_guide = cfg.guide_prob * max(0.0, 1.0 - decisions / cfg.guide_decisions) if cfg.guide_decisions else 0.0
-        guided = np.zeros(cfg.n_envs, dtype=bool)
-        if p_guide > 0 and cfg.observation == "belief":
-            guided = rng.random(cfg.n_envs) < p_guide
-            actions = np.where(guided, greedy_actions(feats, slots), actions)
-        enc.record(obs, actions)
-        st = vec.step(actions)
-        done = st.terminated | st.truncated
-        next_feats = enc(st.final_obs)
-        out = nstep.push(feats, actions, st.rewards, next_feats, st.terminated, done, guided)
-        if out is not None:
-            buf.add(*out)
-        if done.any():
-            ids = np.flatnonzero(done)
-            enc.reset(ids)
-            next_feats[ids] = enc(st.obs[ids], ids)
-            for _, _, m in st.finished:
-                recent.append((m.total_reward, m.success, m.decisions))
-                episodes += 1
-        obs, feats = st.obs, next_feats
-        decisions += cfg.n_envs
-        bar.update(cfg.n_envs)
+def collect(run: Run, s: LoopState) -> None:
+    """One vector step: act (noisy nets or epsilon, some envs guided by belief-greedy early on), step
+    the worlds, store the n-step transitions, reset the encoder of finished episodes."""
+    cfg, rng, enc = run.cfg, run.rng, run.enc
+    actions = run.agent.act(s.feats)
+    if cfg.exploration == "epsilon":
+        s.eps = cfg.epsilon(s.decisions)
+        rand = rng.random(cfg.n_envs) < s.eps
+        actions = np.where(rand, rng.integers(N_ACTIONS, size=cfg.n_envs), actions)
+    p_guide = cfg.guide_prob * max(0.0, 1.0 - s.decisions / cfg.guide_decisions) if cfg.guide_decisions else 0.0
+    guided = np.zeros(cfg.n_envs, dtype=bool)
+    if p_guide > 0 and cfg.observation == "belief":
+        guided = rng.random(cfg.n_envs) < p_guide
+        actions = np.where(guided, greedy_actions(s.feats, run.slots), actions)
+    enc.record(s.obs, actions)
+    st = run.vec.step(actions)
+    done = st.terminated | st.truncated
+    next_feats = enc(st.final_obs)
+    out = run.nstep.push(s.feats, actions, st.rewards, next_feats, st.terminated, done, guided)
+    if out is not None:
+        run.buf.add(*out)
+    if done.any():
+        ids = np.flatnonzero(done)
+        enc.reset(ids)
+        next_feats[ids] = enc(st.obs[ids], ids)
+        for _, _, m in st.finished:
+            s.recent.append((m.total_reward, m.success, m.decisions))
+            s.episodes += 1
+    s.obs, s.feats = st.obs, next_feats
+    s.decisions += cfg.n_envs
+    run.bar.update(cfg.n_envs)
 
-        if buf.size >= cfg.learning_starts:  # also after a resume, whose replay starts empty
-            if learn_t0 is None:
-                learn_t0, learn_d0, learn_u0 = time.perf_counter(), decisions, agent.updates
-            beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, decisions / cfg.total_decisions)
-            update_credit += (cfg.replay_ratio * cfg.n_envs / cfg.batch_size) if cfg.replay_ratio else cfg.updates_per_step
-            while update_credit >= 1.0:
-                update_credit -= 1.0
-                stats = agent.learn(buf, beta)
 
-        if recent and decisions >= next_log:
-            next_log += cfg.log_every
-            r = np.array(recent)
-            bar.set_postfix(rew=f"{r[:, 0].mean():.0f}", succ=f"{r[:, 1].mean():.2f}", loss=f"{stats['loss']:.3f}",
+def learn(run: Run, s: LoopState) -> None:
+    """The updates this step's experience earns (replay ratio or updates per step), once the replay
+    holds `learning_starts` transitions (also after a resume, whose replay starts empty)."""
+    cfg = run.cfg
+    if run.buf.size < cfg.learning_starts:
+        return
+    if s.learn_t0 is None:
+        s.learn_t0, s.learn_d0, s.learn_u0 = time.perf_counter(), s.decisions, run.agent.updates
+    beta = cfg.per_beta0 + (1.0 - cfg.per_beta0) * min(1.0, s.decisions / cfg.total_decisions)
+    s.update_credit += (cfg.replay_ratio * cfg.n_envs / cfg.batch_size) if cfg.replay_ratio else cfg.updates_per_step
+    while s.update_credit >= 1.0:
+        s.update_credit -= 1.0
+        s.stats = run.agent.learn(run.buf, beta)
+
+
+def show_progress(run: Run, s: LoopState) -> None:
+    """The progress bar's running figures, every `log_every` decisions."""
+    if s.recent and s.decisions >= s.next_log:
+        s.next_log += run.cfg.log_every
+        r = np.array(s.recent)
+        run.bar.set_postfix(rew=f"{r[:, 0].mean():.0f}", succ=f"{r[:, 1].mean():.2f}", loss=f"{s.stats['loss']:.3f}",
                             len=f"{r[:, 2].mean():.0f}")
-        if decisions >= next_eval or decisions >= cfg.total_decisions:
-            next_eval += cfg.eval_every
-            t_eval = time.perf_counter()
-            ev = evaluate_agent(agent, cfg, list(SELECTION_SEEDS)[: cfg.eval_maps])
-            eval_s += time.perf_counter() - t_eval
-            r = np.array(recent) if recent else np.full((1, 3), np.nan)
-            log.writerow([decisions, round(time.perf_counter() - t0, 1), episodes, r[:, 0].mean(), r[:, 1].mean(),
-                          r[:, 2].mean(), stats["loss"], stats["q"], ev["success"], ev["path_length"],
-                          ev["small_crossings"], ev["near_large"], ev["return"], round(eps, 4),
-                          agent.updates])
-            log_file.flush()
-            if first_95 is None and ev["success"] >= 0.95:
-                first_95 = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1)}
-            key = selection_key(ev)
-            if best_key is None or key > best_key:
-                best, best_key = (ev["success"], ev["path_length"]), key
-                save("best.pt", {"selection": ev, "first_95": first_95})
-            save("last.pt", {"selection": ev, "first_95": first_95})
-            tqdm.write(f"[{decisions:>9,d}] selection success {ev['success']:.3f} path {ev['path_length']:.1f} "
-                       f"small {ev['small_crossings']:.2f} near-large {ev['near_large']:.1f}", file=sys.stderr)
-    bar.close()
-    log_file.close()
+
+
+def save_checkpoint(run: Run, s: LoopState, name: str, extra: dict) -> None:
+    checkpoint.save(run.out_dir / name, {
+        "world_config": run.wcfg.to_dict(), "rainbow_config": run.cfg.to_dict(), "obs_size": int(s.feats.shape[1]),
+        "n_actions": N_ACTIONS, "state_dict": run.agent.online.state_dict(),
+        "target_state_dict": run.agent.target.state_dict(), "optimizer": run.agent.optim.state_dict(),
+        "train": {"decisions": s.decisions, "updates": run.agent.updates, "seed": run.cfg.seed, "command": run.command,
+                  "wall_s": time.perf_counter() - run.t0, **run.source, **extra}})
+
+
+def evaluate_and_checkpoint(run: Run, s: LoopState) -> None:
+    """Greedy episodes on the selection suite, a CSV row, best.pt when the selection key improves, last.pt."""
+    cfg, agent = run.cfg, run.agent
+    s.next_eval += cfg.eval_every
+    t_eval = time.perf_counter()
+    ev = evaluate_agent(agent, cfg, list(SELECTION_SEEDS)[: cfg.eval_maps])
+    s.eval_s += time.perf_counter() - t_eval
+    r = np.array(s.recent) if s.recent else np.full((1, 3), np.nan)
+    run.log.writerow([s.decisions, round(time.perf_counter() - run.t0, 1), s.episodes, r[:, 0].mean(), r[:, 1].mean(),
+                      r[:, 2].mean(), s.stats["loss"], s.stats["q"], ev["success"], ev["path_length"],
+                      ev["small_crossings"], ev["near_large"], ev["return"], round(s.eps, 4), agent.updates])
+    run.log_file.flush()
+    if s.first_95 is None and ev["success"] >= 0.95:
+        s.first_95 = {"decisions": s.decisions, "wall_s": round(time.perf_counter() - run.t0, 1)}
+    key = selection_key(ev)
+    if s.best_key is None or key > s.best_key:
+        s.best, s.best_key = (ev["success"], ev["path_length"]), key
+        save_checkpoint(run, s, "best.pt", {"selection": ev, "first_95": s.first_95})
+    save_checkpoint(run, s, "last.pt", {"selection": ev, "first_95": s.first_95})
+    tqdm.write(f"[{s.decisions:>9,d}] selection success {ev['success']:.3f} path {ev['path_length']:.1f} "
+               f"small {ev['small_crossings']:.2f} near-large {ev['near_large']:.1f}", file=sys.stderr)
+
+
+def summarise(run: Run, s: LoopState) -> dict:
+    """Close the log, write summary.json: the budget spent, the learning speed, the best selection."""
+    run.bar.close()
+    run.log_file.close()
     speed = {}
-    if learn_t0 is not None:
-        learn_s = time.perf_counter() - learn_t0 - eval_s
-        d, u = decisions - learn_d0, agent.updates - learn_u0
+    if s.learn_t0 is not None:
+        learn_s = time.perf_counter() - s.learn_t0 - s.eval_s
+        d, u = s.decisions - s.learn_d0, run.agent.updates - s.learn_u0
         speed = {"decisions_per_s": round(d / learn_s, 1), "updates_per_s": round(u / learn_s, 2),
-                 "replayed_samples_per_decision": round(u * cfg.batch_size / d, 3)}
-    summary = {"decisions": decisions, "wall_s": round(time.perf_counter() - t0, 1), **speed, "best_selection": best,
-               "first_95_selection": first_95, "out_dir": str(out_dir)}
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+                 "replayed_samples_per_decision": round(u * run.cfg.batch_size / d, 3)}
+    summary = {"decisions": s.decisions, "wall_s": round(time.perf_counter() - run.t0, 1), **speed,
+               "best_selection": s.best, "first_95_selection": s.first_95, "out_dir": str(run.out_dir)}
+    (run.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def train(cfg: RainbowConfig, out_dir: Path, resume: Path | None = None, progress: bool = True,
+          command: str = "") -> dict:
+    """Train until `cfg.total_decisions`: collect, learn, and every `eval_every` decisions (and at the
+    end) evaluate on the selection suite and checkpoint."""
+    run, s = setup(cfg, out_dir, resume, progress, command)
+    while s.decisions < cfg.total_decisions:
+        collect(run, s)
+        learn(run, s)
+        show_progress(run, s)
+        if s.decisions >= s.next_eval or s.decisions >= cfg.total_decisions:
+            evaluate_and_checkpoint(run, s)
+    return summarise(run, s)
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -298,6 +298,31 @@ class BatchWorld:
         info holds "env_ids" of the finished envs, their "map_ids", "metrics" (EpisodeMetrics
         fields as arrays, see `episode_metrics`) and "final_obs" (their last observation).
         """
+        a = self._checked(actions)
+        n = self.cfg.n_rovers
+        i = self.turn.copy()
+        acting = self._ar_n + i  # flat (env, rover) index of the acting rover
+        cur = self._cells_flat[acting]
+        tgt = cur + self._delta_cell[a]
+        carrying = self._carrying_flat[acting]
+        moved, collect_ok, terminated, task = self._resolve(a, i, acting, cur, tgt, carrying)
+        new, zone_new, mv, mover, dr, dc = self._move(a, acting, cur, tgt, moved)
+        carry_after = carrying | collect_ok
+        self._carrying_flat[acting] = carry_after
+        self._n_carrying += collect_ok
+        task = self._arrive(acting, carry_after, zone_new, task)
+        self._near_large += self._near_flat[self._map_cell + new]
+        reward = self._shaped(task, terminated, i, new, carry_after, zone_new)
+        self.t += 1
+        self._task_reward += task
+        self._total_reward += reward
+        truncated = ~terminated & (self.t >= self.cfg.max_decisions)
+        np.copyto(self.turn, np.where(i == n - 1, 0, i + 1))
+        self._update_obs(mv, collect_ok, i, self._positions_flat[mover], self._positions_flat[mover + 1], dr, dc)
+        return reward, terminated, truncated, self._end_episodes(terminated, truncated)
+
+    def _checked(self, actions: np.ndarray) -> np.ndarray:
+        """`actions` as int64, or InvalidActionError naming the first bad ones."""
         a = np.asarray(actions)
         if a.shape != (self.n_envs,) or a.dtype.kind not in "iu":
             raise InvalidActionError(f"actions must be an integer array of shape ({self.n_envs},), "
@@ -307,27 +332,33 @@ class BatchWorld:
             raise InvalidActionError(f"actions {a[bad[:5]].tolist()} of envs {bad[:5].tolist()} are invalid: "
                                      f"must be integers in [0, {N_ACTIONS}) "
                                      f"({', '.join(x.name.lower() for x in Action)})")
-        a = a.astype(np.int64, copy=False)
-        cfg, n = self.cfg, self.cfg.n_rovers
-        ar, i, map_cell = self._ar, self.turn.copy(), self._map_cell
-        acting = self._ar_n + i  # flat (env, rover) index of the acting rover
-        cells = self._cells_flat
-        cur = cells[acting]
-        tgt = cur + self._delta_cell[a]
-        zone_cur = self._zone_flat[map_cell + cur]
+        return a.astype(np.int64, copy=False)
+
+    def _resolve(self, a: np.ndarray, i: np.ndarray, acting: np.ndarray, cur: np.ndarray, tgt: np.ndarray,
+                 carrying: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What each action does, before anything changes: (moved, collected, mixed, task reward);
+        the event is counted."""
+        n, map_cell = self.cfg.n_rovers, self._map_cell
         ok = self._passable_flat[map_cell + tgt]  # the zone is never full for an entering rover (N_rb >= N)
         occupied = self._occupied_flat[self._ar_p + tgt]
         small = self._small_flat[map_cell + tgt]
-        carry_before = self._carrying_flat[acting]
-        collect_ok = (a == _COLLECT) & ~carry_before & (cur == self._mine_cells_flat[self._map_rovers + i])
+        collect_ok = (a == _COLLECT) & ~carrying & (cur == self._mine_cells_flat[self._map_rovers + i])
         mix_ok = (a == _MIX) & (self._n_carrying == n) & (self._in_zone == n)
         event = EVENT_OF_KEY[a * 16 + ok * 8 + occupied * 4 + small * 2 + (collect_ok | mix_ok)]
         self._events_flat[self._ar_events + event] += 1
-        task = self._reward_of_event[event]
+        return (a < _WAIT) & ok & ~occupied, collect_ok, mix_ok, self._reward_of_event[event]
 
-        moved = (a < _WAIT) & ok & ~occupied
+    def _move(self, a: np.ndarray, acting: np.ndarray, cur: np.ndarray, tgt: np.ndarray,
+              moved: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Move the acting rovers that can: their cells, the occupancy, positions, zone counts.
+
+        Returns (new cell, in zone after) per env, and for the movers (the envs mv): their
+        flat row slots in `positions` and their step (dr, dc).
+        """
+        map_cell = self._map_cell
+        zone_cur = self._zone_flat[map_cell + cur]
         new = np.where(moved, tgt, cur)
-        cells[acting] = new
+        self._cells_flat[acting] = new
         self._occupied_flat[self._ar_p + cur] = False
         self._occupied_flat[self._ar_p + new] = True
         mv = np.flatnonzero(moved)
@@ -336,35 +367,35 @@ class BatchWorld:
         self._positions_flat[mover + 1] += dc
         zone_new = np.where(moved, self._zone_flat[map_cell + tgt], zone_cur)
         self._in_zone += zone_new.astype(np.int64) - zone_cur
-        carry_after = carry_before | collect_ok
-        self._carrying_flat[acting] = carry_after
-        self._n_carrying += collect_ok
+        return new, zone_new, mv, mover, dr, dc
 
-        entered = carry_after & ~self._arrived_flat[acting] & zone_new
-        if entered.any():
-            self._arrived_flat[acting] |= entered
-            self._n_arrived += entered
-            task = np.where(entered, task + cfg.rewards.enter_zone, task)
-            self._first_arrival = np.where(entered & (self._first_arrival < 0), self.t, self._first_arrival)
-            self._last_arrival = np.where(entered & (self._n_arrived == n), self.t, self._last_arrival)
-        self._near_large += self._near_flat[map_cell + new]
-        terminated = mix_ok
+    def _arrive(self, acting: np.ndarray, carrying: np.ndarray, in_zone: np.ndarray, task: np.ndarray) -> np.ndarray:
+        """Rovers entering the zone with their material for the first time: marked, timed, rewarded."""
+        entered = carrying & ~self._arrived_flat[acting] & in_zone
+        if not entered.any():
+            return task
+        n = self.cfg.n_rovers
+        self._arrived_flat[acting] |= entered
+        self._n_arrived += entered
+        self._first_arrival = np.where(entered & (self._first_arrival < 0), self.t, self._first_arrival)
+        self._last_arrival = np.where(entered & (self._n_arrived == n), self.t, self._last_arrival)
+        return np.where(entered, task + self.cfg.rewards.enter_zone, task)
 
+    def _shaped(self, task: np.ndarray, terminated: np.ndarray, i: np.ndarray, new: np.ndarray, carrying: np.ndarray,
+                in_zone: np.ndarray) -> np.ndarray:
+        """The task reward plus the shaping term of the configured mode."""
+        cfg = self.cfg
         if cfg.shaping == "paper":
-            reward = task + self._heuristic(i, new, carry_after, zone_new)
-        elif cfg.shaping == "potential":
-            phi = self._potential(ar)
+            return task + self._heuristic(i, new, carrying, in_zone)
+        if cfg.shaping == "potential":
+            phi = self._potential(self._ar)
             reward = task + (cfg.shaping_gamma * np.where(terminated, 0.0, phi) - self._phi)
             self._phi = phi
-        else:
-            reward = task + 0.0  # World adds its 0.0 shaping too
-        self.t += 1
-        self._task_reward += task
-        self._total_reward += reward
-        truncated = ~terminated & (self.t >= cfg.max_decisions)
-        np.copyto(self.turn, np.where(i == n - 1, 0, i + 1))
-        self._update_obs(mv, collect_ok, i, self._positions_flat[mover], self._positions_flat[mover + 1], dr, dc)
+            return reward
+        return task + 0.0  # World adds its 0.0 shaping too
 
+    def _end_episodes(self, terminated: np.ndarray, truncated: np.ndarray) -> dict:
+        """`step`'s info: the finished envs' metrics and last observations, taken before they reset."""
         info = self._empty_info
         done = terminated | truncated
         if done.any():
@@ -372,7 +403,7 @@ class BatchWorld:
             info = {"env_ids": envs, "map_ids": self.map_ids[envs], "metrics": self._metrics(envs, terminated),
                     "final_obs": self._obs[envs]}
             self._reset_envs(envs, self._draw_maps(len(envs)))
-        return reward, terminated, truncated, dict(info)
+        return dict(info)
 
     # ---- heuristic ---------------------------------------------------------------------
     def _rover_terms(self, envs: np.ndarray, me: np.ndarray, in_zone: np.ndarray) -> np.ndarray:

@@ -149,34 +149,83 @@ def fold_row(o: np.ndarray, b: int, belief: np.ndarray, visits: np.ndarray, phas
 
 
 @numba.njit(cache=True)
+def _copy_eq12(o: np.ndarray, i: int, n: int, vis_len: int, out_row: np.ndarray) -> int:
+    """Eq. 12's state slots, then the acting rover's vision (the other visions live in the belief);
+    returns where the hints start."""
+    base = n * vis_len
+    ns = o.shape[0] - base
+    for k in range(ns):
+        out_row[k] = o[base + k]
+    for k in range(vis_len):
+        out_row[ns + k] = o[i * vis_len + k]
+    return ns + vis_len
+
+
+@numba.njit(cache=True)
+def _goals(carrying: bool, br: int, bc: int, mine: np.ndarray, zone_radius: int, h: int, w: int,
+           goals: np.ndarray) -> int:
+    """The acting rover's target cells into `goals`: its mine, or the mixing zone once it carries;
+    returns how many."""
+    if not carrying:
+        goals[0, 0], goals[0, 1] = mine[0], mine[1]
+        return 1
+    ng = 0
+    for r in range(max(br - zone_radius, 0), min(br + zone_radius + 1, h)):
+        for c in range(max(bc - zone_radius, 0), min(bc + zone_radius + 1, w)):
+            goals[ng, 0], goals[ng, 1] = r, c
+            ng += 1
+    return ng
+
+
+@numba.njit(cache=True)
+def _move_hints(cost: np.ndarray, dist: np.ndarray, visits: np.ndarray, pr: int, pc: int, k0: int,
+                out_row: np.ndarray) -> None:
+    """Per move from (pr, pc), the slots move_passable, move_optimal, move_regret, move_visits;
+    `visits` is the acting rover's (H, W) counts."""
+    h, w = cost.shape
+    dr = (-1, 1, 0, 0)
+    dc = (0, 0, -1, 1)
+    best = np.inf
+    q = np.full(4, np.inf)
+    for m in range(4):
+        rr, cc = pr + dr[m], pc + dc[m]
+        if 0 <= rr < h and 0 <= cc < w and cost[rr, cc] < np.inf:
+            out_row[k0 + m] = 1.0
+            q[m] = cost[rr, cc] + dist[rr, cc]
+            best = min(best, q[m])
+            out_row[k0 + 12 + m] = min(visits[rr, cc] * VISIT_SCALE, 2.0)
+        else:
+            out_row[k0 + m] = 0.0
+            out_row[k0 + 12 + m] = 0.0
+    for m in range(4):
+        if q[m] < np.inf:
+            out_row[k0 + 4 + m] = 1.0 if q[m] == best else 0.0
+            out_row[k0 + 8 + m] = -min((q[m] - best) / 4.0, 1.0)
+        else:
+            out_row[k0 + 4 + m] = 0.0
+            out_row[k0 + 8 + m] = -1.0
+
+
+@numba.njit(cache=True)
 def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: np.ndarray, phase: np.ndarray, last_action: np.ndarray,
               n: int, s: int, zone_radius: int, out: np.ndarray) -> None:
     """Fold visions into the beliefs, update visits, and write the belief observation (one pass per env)."""
     _, h, w = belief.shape
-    d = obs.shape[1]
     vis_len = 5 * s * s
-    base = n * vis_len
     pos = np.empty((n, 2), dtype=np.int64)
     mines = np.empty((n, 2), dtype=np.int64)
     carrying = np.empty(n, dtype=np.bool_)
     in_zone = np.empty(n, dtype=np.bool_)
     goals = np.empty((h * w, 2), dtype=np.int64)
     cost = np.empty((h, w))
-    dr = (-1, 1, 0, 0)
-    dc = (0, 0, -1, 1)
     for row in range(obs.shape[0]):
         o = obs[row]
         b = env_ids[row]
         i, br, bc, all_in = fold_row(o, b, belief, visits, phase, n, s, zone_radius, pos, mines, carrying, in_zone)
         pr, pc = pos[i, 0], pos[i, 1]
-        # Eq. 12's state slots, then the acting rover's vision (the other visions live in the belief)
-        ns = d - base
-        for k in range(ns):
-            out[row, k] = o[base + k]
-        for k in range(vis_len):
-            out[row, ns + k] = o[i * vis_len + k]
-        k0 = ns + vis_len
-        # step costs on the belief map, other rovers blocking
+        k0 = _copy_eq12(o, i, n, vis_len, out[row])
+        # step costs on the belief map, other rovers blocking (here, not in a function of its own,
+        # which measured 1-2% slower per call)
         for r in range(h):
             for c in range(w):
                 v = belief[b, r, c]
@@ -191,37 +240,11 @@ def _features(obs: np.ndarray, env_ids: np.ndarray, belief: np.ndarray, visits: 
         for j in range(n):
             if j != i:
                 cost[pos[j, 0], pos[j, 1]] = np.inf
-        ng = 0
-        if carrying[i]:
-            for r in range(max(br - zone_radius, 0), min(br + zone_radius + 1, h)):
-                for c in range(max(bc - zone_radius, 0), min(bc + zone_radius + 1, w)):
-                    goals[ng, 0], goals[ng, 1] = r, c
-                    ng += 1
-        else:
-            goals[0, 0], goals[0, 1] = mines[i, 0], mines[i, 1]
-            ng = 1
+        ng = _goals(carrying[i], br, bc, mines[i], zone_radius, h, w, goals)
         if cost[pr, pc] == np.inf:
             cost[pr, pc] = STEP_COST_FREE
         dist = cost_to_go(cost, goals, ng)
-        best = np.inf
-        q = np.full(4, np.inf)
-        for m in range(4):
-            rr, cc = pr + dr[m], pc + dc[m]
-            if 0 <= rr < h and 0 <= cc < w and cost[rr, cc] < np.inf:
-                out[row, k0 + m] = 1.0
-                q[m] = cost[rr, cc] + dist[rr, cc]
-                best = min(best, q[m])
-                out[row, k0 + 12 + m] = min(visits[b, i, rr, cc] * VISIT_SCALE, 2.0)
-            else:
-                out[row, k0 + m] = 0.0
-                out[row, k0 + 12 + m] = 0.0
-        for m in range(4):
-            if q[m] < np.inf:
-                out[row, k0 + 4 + m] = 1.0 if q[m] == best else 0.0
-                out[row, k0 + 8 + m] = -min((q[m] - best) / 4.0, 1.0)
-            else:
-                out[row, k0 + 4 + m] = 0.0
-                out[row, k0 + 8 + m] = -1.0
+        _move_hints(cost, dist, visits[b, i], pr, pc, k0, out[row])
         here = dist[pr, pc]
         out[row, k0 + 16] = min(here / (h + w), 2.0) if here < np.inf else 2.0
         out[row, k0 + 17] = min(visits[b, i, pr, pc] * VISIT_SCALE, 2.0)

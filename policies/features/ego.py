@@ -24,6 +24,8 @@ the coordinator for one, and neither needs a compiler (the fleet's coordinator s
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from worldsim.config import WorldConfig
@@ -52,6 +54,19 @@ class LastActions:
         """Remember each env's action for its acting rover (call after choosing, before stepping)."""
         turns = np.argmax(obs[:, self._turn], axis=1)
         self.last_action[np.arange(len(actions)), turns] = actions
+
+
+class _Fleet(NamedTuple):
+    """The fleet's state in k Eq. 12 rows, decoded once for every part of the crop."""
+
+    pos: np.ndarray  # (k, N, 2) the rovers' cells
+    mines: np.ndarray  # (k, N, 2)
+    blender: np.ndarray  # (k, 2)
+    carrying: np.ndarray  # (k, N) bool
+    i: np.ndarray  # (k,) the acting rover
+    in_zone: np.ndarray  # (k, N) bool
+    arrived: np.ndarray  # (k, N) bool: carrying and in the zone
+    me: np.ndarray  # (k, 2) the acting rover's cell
 
 
 class EgoTracker(LastActions):
@@ -99,41 +114,53 @@ class EgoTracker(LastActions):
         b = np.arange(obs.shape[0]) if env_ids is None else np.asarray(env_ids, dtype=np.int64)
         if len(b) == 1:
             return self._features_one(obs[0], int(b[0]))[None]
-        n, h, w, p, R = self.n, self.h, self.w, self.pad, self.radius
-        k = len(b)
-        rows = np.arange(k)
-        scale = self._scale
+        f = self._decode(obs)
+        self._fold(obs, b, f)
+        k, side = len(b), 2 * self.radius + 1
+        area = side * side
+        out = np.zeros((k, ego_size(self.radius)), dtype=np.float32)
+        grid = out[:, :7 * area].reshape(k, 7, side, side)
+        self._draw_memory(b, f, grid)
+        d = self._draw_target(f, grid)
+        self._scalars(b, f, d, out[:, 7 * area:])
+        return out
+
+    def _decode(self, obs: np.ndarray) -> _Fleet:
+        """The fleet's state in each Eq. 12 row, as cells and flags."""
+        k, n, scale = obs.shape[0], self.n, self._scale
         pos = np.rint(obs[:, self._pos].reshape(k, n, 2) * scale).astype(np.int64)
         mines = np.rint(obs[:, self._mines].reshape(k, n, 2) * scale).astype(np.int64)
         blender = np.rint(obs[:, self._blender] * scale).astype(np.int64)
         carrying = obs[:, self._carrying] > 0.5
         i = np.argmax(obs[:, self._turn], axis=1)
         in_zone = (np.abs(pos - blender[:, None]) <= self.cfg.zone_radius).all(axis=2)
-        arrived = carrying & in_zone
+        return _Fleet(pos, mines, blender, carrying, i, in_zone, carrying & in_zone, pos[np.arange(k), i])
 
-        # fold every rover's window into the belief (on-map cells only)
-        for j in range(n):
+    def _fold(self, obs: np.ndarray, b: np.ndarray, f: _Fleet) -> None:
+        """Every rover's window into the belief (on-map cells only); visit counts restart for a rover
+        whose task phase changed; one visit of the acting rover."""
+        k, p = len(b), self.pad
+        for j in range(self.n):
             v = obs[:, self._vision[j]]
             terrain = v[:, self._ch_terrain * self._s2:(self._ch_terrain + 1) * self._s2].reshape(k, self.s, self.s)
             on = v[:, self._ch_off * self._s2:(self._ch_off + 1) * self._s2].reshape(k, self.s, self.s) < 0.5
-            rr = (pos[:, j, 0, None, None] + p) + self._win[None, :, None]
-            cc = (pos[:, j, 1, None, None] + p) + self._win[None, None, :]
+            rr = (f.pos[:, j, 0, None, None] + p) + self._win[None, :, None]
+            cc = (f.pos[:, j, 1, None, None] + p) + self._win[None, None, :]
             bb = np.broadcast_to(b[:, None, None], on.shape)
             self.belief[bb[on], np.broadcast_to(rr, on.shape)[on], np.broadcast_to(cc, on.shape)[on]] = \
                 np.rint(terrain[on] * 2.0).astype(np.int8)
-        phase = carrying.astype(np.int8) + arrived
+        phase = f.carrying.astype(np.int8) + f.arrived
         changed = phase != self.phase[b]
         if changed.any():
             eb, ej = np.nonzero(changed)
             self.visits[b[eb], ej] = 0
             self.phase[b] = phase
-        me = pos[rows, i]
-        self.visits[b, i, me[:, 0] + p, me[:, 1] + p] += 1
+        self.visits[b, f.i, f.me[:, 0] + p, f.me[:, 1] + p] += 1
 
+    def _draw_memory(self, b: np.ndarray, f: _Fleet, grid: np.ndarray) -> None:
+        """The crop's channels large, small, unknown, off_map, visits and rovers."""
+        p, R, i, me = self.pad, self.radius, f.i, f.me
         side = 2 * R + 1
-        area = side * side
-        out = np.zeros((k, ego_size(R)), dtype=np.float32)
-        grid = out[:, :7 * area].reshape(k, 7, side, side)
         cr = (me[:, 0] + p - R)[:, None, None] + self._grid[None, :, None]
         cc = (me[:, 1] + p - R)[:, None, None] + self._grid[None, None, :]
         crop = self.belief[b[:, None, None], cr, cc]
@@ -142,16 +169,23 @@ class EgoTracker(LastActions):
         grid[:, 2] = crop == UNKNOWN
         grid[:, 3] = crop == OFF_MAP
         grid[:, 4] = np.minimum(self.visits[b[:, None, None], i[:, None, None], cr, cc] * VISIT_SCALE, 2.0)
-        rel = pos - me[:, None] + R  # (k, n, 2)
-        shown = (rel >= 0).all(2) & (rel < side).all(2) & (np.arange(n)[None] != i[:, None])
+        rel = f.pos - me[:, None] + R  # (k, n, 2)
+        shown = (rel >= 0).all(2) & (rel < side).all(2) & (np.arange(self.n)[None] != i[:, None])
         er, ej = np.nonzero(shown)
         grid[er, 5, rel[er, ej, 0], rel[er, ej, 1]] = 1.0
-        own_mine = mines[rows, i]
-        target = np.where(carrying[rows, i][:, None], blender, own_mine)
-        offs = np.where(carrying[rows, i][:, None, None], self._zone_off[None], 0)  # (k, cells, 2); the mine: 0 offset
+
+    def _draw_target(self, f: _Fleet, grid: np.ndarray) -> np.ndarray:
+        """The target channel: the acting rover's mine, or the zone once it carries, or the edge
+        cell toward it when none of it is in the crop. Returns the offset to the target (k, 2)."""
+        R, me = self.radius, f.me
+        side, rows = 2 * R + 1, np.arange(len(me))
+        carrying = f.carrying[rows, f.i]
+        target = np.where(carrying[:, None], f.blender, f.mines[rows, f.i])
+        offs = np.where(carrying[:, None, None], self._zone_off[None], 0)  # (k, cells, 2); the mine: 0 offset
         cells = target[:, None] + offs
         rel = cells - me[:, None] + R
-        drawn = ((rel >= 0).all(2) & (rel < side).all(2) & (cells >= 0).all(2) & (cells[..., 0] < h) & (cells[..., 1] < w))
+        drawn = ((rel >= 0).all(2) & (rel < side).all(2) & (cells >= 0).all(2) & (cells[..., 0] < self.h)
+                 & (cells[..., 1] < self.w))
         er, ec = np.nonzero(drawn)
         grid[er, 6, rel[er, ec, 0], rel[er, ec, 1]] = 1.0
         d = target - me
@@ -160,20 +194,24 @@ class EgoTracker(LastActions):
             m = np.abs(d[far]).max(1, keepdims=True)
             edge = R + np.rint(d[far] * R / m).astype(np.int64)
             grid[far, 6, edge[:, 0], edge[:, 1]] = 0.5
-        sc = out[:, 7 * area:]
+        return d
+
+    def _scalars(self, b: np.ndarray, f: _Fleet, d: np.ndarray, sc: np.ndarray) -> None:
+        """The slots of EGO_SCALARS, `d` the offset to the target."""
+        h, w, p, i, me = self.h, self.w, self.pad, f.i, f.me
+        rows = np.arange(len(b))
         sc[:, 0] = d[:, 0] / h
         sc[:, 1] = d[:, 1] / w
         sc[:, 2] = np.abs(d).sum(1) / (h + w)
-        sc[:, 3] = carrying[rows, i]
-        sc[:, 4] = (me == own_mine).all(1)
-        sc[:, 5] = in_zone[rows, i]
-        sc[:, 6] = (carrying & in_zone).all(1)
-        sc[:, 7] = arrived.sum(1) / n
+        sc[:, 3] = f.carrying[rows, i]
+        sc[:, 4] = (me == f.mines[rows, i]).all(1)
+        sc[:, 5] = f.in_zone[rows, i]
+        sc[:, 6] = (f.carrying & f.in_zone).all(1)
+        sc[:, 7] = f.arrived.sum(1) / self.n
         sc[:, 8] = np.minimum(self.visits[b, i, me[:, 0] + p, me[:, 1] + p] * VISIT_SCALE, 2.0)
         la = self.last_action[b, i]
         acted = np.flatnonzero(la >= 0)
         sc[acted, 9 + la[acted]] = 1.0
-        return out
 
     def _features_one(self, o: np.ndarray, b: int) -> np.ndarray:
         """`features` for one row, with slices instead of fancy indexing: the coordinator's

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.colors import ListedColormap, to_hex, to_rgba
 from matplotlib.figure import Figure
@@ -78,14 +79,30 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
     """
     if arrow_every < 1:
         raise ValueError(f"arrow_every={arrow_every!r} is invalid: must be an integer >= 1")
-    h, w = world_map.shape
-    n = world_map.n_rovers
-    colours = rover_colours(n)
+    colours = rover_colours(world_map.n_rovers)
+    fig, ax, k = _canvas(world_map.shape, cell_inches, dpi)
+    _draw_terrain(ax, world_map)
+    _draw_sites(ax, world_map, colours, k)
+    drawn = _draw_trajectories(ax, world_map, trajectory, compare, colours, arrow_every, k)
+    fig.legend(handles=_legend(colours, drawn, compare is not None, label, compare_label), loc="outside right upper",
+               fontsize=8, frameon=False)
+    ax.set_title(title or world_map.name or (f"seed {world_map.seed}" if world_map.seed is not None else ""))
+    return fig
+
+
+def _canvas(shape: tuple[int, int], cell_inches: float, dpi: int) -> tuple[Figure, Axes, float]:
+    """A figure sized to the map (room on the right for the legend), its axes, and the marker scale."""
+    h, w = shape
     side = float(np.clip(cell_inches * max(h, w), 5.0, 12.0))
     fig = Figure(figsize=(side * w / max(h, w) + 2.1, side * h / max(h, w) + 0.5), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     k = min(1.0, side * 72 / max(h, w) / 23)  # marker scale: 1 at the paper's 20x20, smaller on finer grids
-    ax = fig.add_subplot()
+    return fig, fig.add_subplot(), k
+
+
+def _draw_terrain(ax: Axes, world_map: Map) -> None:
+    """The terrain classes, cell lines and (row, col) axes."""
+    h, w = world_map.shape
     ax.imshow(world_map.grid, cmap=ListedColormap(TERRAIN_COLOURS), vmin=0, vmax=2, interpolation="nearest",
               zorder=0)
     if max(h, w) <= 64:  # cell lines; on bigger grids they would hide the terrain
@@ -101,6 +118,10 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
     ax.set_xlabel("col")
     ax.set_ylabel("row")
 
+
+def _draw_sites(ax: Axes, world_map: Map, colours: list[str], k: float) -> None:
+    """The mixing zone, the blender and each rover's mine."""
+    h, w = world_map.shape
     zr = world_map.zone_radius
     br, bc = (int(x) for x in world_map.blender)
     tint = np.zeros((h, w, 4))
@@ -116,6 +137,11 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
                     fontsize=label_size, fontweight="bold", color=colours[i], zorder=8,
                     bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.8))
 
+
+def _draw_trajectories(ax: Axes, world_map: Map, trajectory: Trajectory | None, compare: Trajectory | None,
+                       colours: list[str], arrow_every: int, k: float) -> bool:
+    """`compare` dashed, then `trajectory` solid, or the starts alone; whether `trajectory` was drawn."""
+    n = world_map.n_rovers
     spread = min(0.3, 0.08 * n)
     offsets = np.zeros((n, 2)) if n == 1 else np.repeat(np.linspace(-spread / 2, spread / 2, n)[:, None], 2, axis=1)
     if compare is not None and len(compare):
@@ -126,31 +152,32 @@ def figure(world_map: Map, trajectory: Trajectory | None = None, title: str = ""
     else:  # the map alone (e.g. `lunarfleet dem --png`): still every rover's start, as the legend says
         for i, (sr, sc) in enumerate(world_map.starts):
             ax.plot(sc, sr, "o", ms=9 * k, color=colours[i], mec="black", mew=1.0, zorder=7)
+    return drawn
 
+
+def _legend(colours: list[str], drawn: bool, compared: bool, label: str, compare_label: str) -> list:
+    """The legend's entries: a line per rover (up to MAX_LEGEND_ROVERS), the two path sets, the markers drawn."""
     handles: list = []
-    if n <= MAX_LEGEND_ROVERS:
+    if len(colours) <= MAX_LEGEND_ROVERS:
         handles += [Line2D([], [], color=c, lw=2.5, label=f"rover {i}") for i, c in enumerate(colours)]
-    if compare is not None:
+    if compared:
         handles += [Line2D([], [], color="black", lw=2, ls="-", label=label or "trajectory"),
                     Line2D([], [], color="black", lw=2, ls="--", label=compare_label)]
     handles.append(Line2D([], [], ls="", marker="o", ms=9, color="#888888", mec="black", label="start"))
     if drawn:
         handles.append(Line2D([], [], ls="", marker="o", ms=9, mfc="none", mec="#444444", mew=2, label="final position"))
-    if compare is not None:
+    if compared:
         handles.append(Line2D([], [], ls="", marker="D", ms=8, mfc="none", mec="#444444", mew=2,
                               label=f"final ({compare_label})"))
     if drawn:
         handles.append(Line2D([], [], ls="", marker=">", ms=7, color="#888888", mec="black", mew=0.5, label="direction"))
-    handles += [
+    return handles + [
         Line2D([], [], ls="", marker="s", ms=9, color="#888888", mec="black", label="mine (of rover i)"),
         Line2D([], [], ls="", marker="*", ms=13, color="black", label="blender"),
         Patch(facecolor=ZONE_COLOUR, alpha=0.6, edgecolor="black", ls="--", label="mixing zone"),
         Patch(facecolor=TERRAIN_COLOURS[SMALL], edgecolor="#9a9a9a", label="small obstacle"),
         Patch(facecolor=TERRAIN_COLOURS[LARGE], edgecolor="#9a9a9a", label="large obstacle"),
     ]
-    fig.legend(handles=handles, loc="outside right upper", fontsize=8, frameon=False)
-    ax.set_title(title or world_map.name or (f"seed {world_map.seed}" if world_map.seed is not None else ""))
-    return fig
 
 
 def save_png(world_map: Map, trajectory: Trajectory | None, path: str | Path, title: str = "", **kwargs) -> Path:

@@ -132,7 +132,7 @@ class Run:
     log: Any  # a csv writer
     bar: tqdm
     t0: float
-    source: dict
+    source: dict  # the commit and whether the tree had changes (source_commit)
 
 
 @dataclass
@@ -145,7 +145,8 @@ class LoopState:
     next_eval: int
     next_log: int
     episodes: int = 0
-    recent: deque = field(default_factory=lambda: deque(maxlen=200))  # (return, success, length) of the last episodes
+    # the last 200 episodes' (return, success, length), for the progress bar and the log
+    recent: deque[tuple[float, bool, int]] = field(default_factory=lambda: deque(maxlen=200))
     stats: dict = field(default_factory=lambda: {"loss": float("nan"), "q": float("nan")})
     eps: float = 0.0  # logged; stays 0 with noisy exploration
     update_credit: float = 0.0
@@ -260,6 +261,7 @@ def show_progress(run: Run, s: LoopState) -> None:
 
 
 def save_checkpoint(run: Run, s: LoopState, name: str, extra: dict) -> None:
+    """What a resume needs (weights, target, optimizer, counts) and how the run got here."""
     checkpoint.save(run.out_dir / name, {
         "world_config": run.wcfg.to_dict(), "rainbow_config": run.cfg.to_dict(), "obs_size": int(s.feats.shape[1]),
         "n_actions": N_ACTIONS, "state_dict": run.agent.online.state_dict(),

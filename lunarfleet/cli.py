@@ -54,7 +54,8 @@ FAST_SUBCOMMANDS = {
 
 
 # The training commands need torch (the `train` extra), which takes seconds to import: the command list
-# (`lunarfleet --help`) shows them from this table, and a training module is imported only to run its command.
+# (`lunarfleet --help`) shows them, with their one-line helps, from this table alone, and a training
+# module is imported only to run its command.
 TRAINING_COMMANDS = {  # subcommand -> (its module, its one-line help)
     "train": ("policies.learned.train", "train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints"),
     "export-policy": ("policies.learned.train", "slim a training checkpoint (weights + how it was trained) for shipping"),

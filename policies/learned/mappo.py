@@ -292,8 +292,7 @@ def evaluate_net(net: ActorCritic, wcfg: WorldConfig, keep: np.ndarray, seeds: l
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-mappo", help="train the MAPPO baseline (decentralized actors, centralized critic)",
-                       description=__doc__)
+    p = sub.add_parser("train-mappo", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("runs/mappo"),
                    help="directory for best.pt, last.pt and train_log.csv")
     p.add_argument("--total-decisions", type=int, default=MappoConfig.total_decisions,

@@ -333,8 +333,7 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints",
-                       description=__doc__)
+    p = sub.add_parser("train", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("runs/rainbow"),
                    help="directory for best.pt, last.pt, train_log.csv (default: runs/rainbow)")
     p.add_argument("--base", choices=sorted(BASES), default="tuned",
@@ -359,8 +358,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def register_export(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export-policy", help="slim a training checkpoint (weights + how it was trained) for shipping",
-                       description="Drops the optimizer state and the target net. OUT ending in .npz is the shipped "
+    p = sub.add_parser("export-policy", description="Drops the optimizer state and the target net. OUT ending in .npz is the shipped "
                                    "format: NumPy arrays and JSON metadata, read with allow_pickle=False and run "
                                    "without torch; .pt keeps a torch checkpoint (torch.load(weights_only=True)).")
     p.add_argument("checkpoint", type=Path, help="a training checkpoint, e.g. runs/rainbow/best.pt")

@@ -107,7 +107,7 @@ def _flags(flags: dict[str, Any]) -> list[str]:
         flag = "--" + name.replace("_", "-")
         if value is True:
             argv.append(flag)
-        elif value not in (None, False):
+        elif value is not None and value is not False:  # 0 is a value (`rovers=0` must be refused, not dropped)
             argv += [flag, str(value)]
     return argv
 

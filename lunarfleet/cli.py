@@ -15,7 +15,7 @@ from worldsim.maps import MapError
 
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
-    "lunarfleet.launch",
+    "lunarfleet.launcher",
     "lunarfleet.experiment",
     "lunarfleet.replay",
     "worldsim.server",
@@ -39,7 +39,7 @@ SUBCOMMAND_MODULES = [
 # subcommand -> its module, for the commands that must start fast (the fleet's processes, which
 # `launch` spawns by the dozen): only that module is imported, not torch behind `train` & co.
 FAST_SUBCOMMANDS = {
-    "launch": "lunarfleet.launch",
+    "launch": "lunarfleet.launcher",
     "experiment": "lunarfleet.experiment",
     "replay": "lunarfleet.replay",
     "world": "worldsim.server",

@@ -70,7 +70,7 @@ def run_shard_on_node(args: argparse.Namespace, point: Point, seed: int, episode
 def fleet_processes(args: argparse.Namespace) -> int:
     """The processes one fleet runs (world, coordinator, rovers, recorder and router where asked):
     the CPUs it keeps busy, so a Ray node never gets more fleets than it has cores."""
-    from lunarfleet.launch import configure_parser as launch_parser
+    from lunarfleet.launcher import configure_parser as launch_parser
 
     p = argparse.ArgumentParser(add_help=False)
     launch_parser(p)

@@ -151,7 +151,7 @@ def _without_timings(res: dict) -> dict:
 
 def test_nothing_imports_ray_without_the_flag():
     code = ("import sys; from lunarfleet.cli import build_parser; build_parser(); "
-            "import lunarfleet.experiment, lunarfleet.launch, experiments.evaluate as e; "
+            "import lunarfleet.experiment, lunarfleet.launcher, experiments.evaluate as e; "
             "from worldsim.config import preset; e.evaluate('bfs', 'paper', range(1000, 1001), progress=False); "
             "print('ray' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)

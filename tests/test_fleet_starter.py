@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from coordinator import coordinator
-from lunarfleet import launch, netns
+from lunarfleet import launcher as launch, netns
 from lunarfleet.cli import build_parser
 from lunarfleet.fleet import Child, Fleet, FleetError
 from radio import run_flags
@@ -46,7 +46,7 @@ def _after(argv: list[str], flag: str) -> str | None:
 def test_a_declared_flag_reaches_every_process_and_both_launchers(tick_flag, tmp_path):
     for role in PROCESSES:
         assert _parse(role, ["--rover", "0", "--tick-ms", "7"] if role == "rover" else ["--tick-ms", "7"]).tick_ms == 7.0
-    args = build_parser("lunarfleet.launch").parse_args(["launch", "--policy", "bfs", "--record", str(tmp_path / "r.mcap")])
+    args = build_parser("lunarfleet.launcher").parse_args(["launch", "--policy", "bfs", "--record", str(tmp_path / "r.mcap")])
     args.tick_ms = 7  # as launch's own option of that name would set it
     fleet = launch.build_fleet(args, 2, "lunar/x", 7000, tmp_path, tmp_path / "summary.json", ImpairmentConfig())
     opt = netns.RunOptions(two_hosts=True)
@@ -59,7 +59,7 @@ def test_a_declared_flag_reaches_every_process_and_both_launchers(tick_flag, tmp
 
 def test_children_parse_what_the_launchers_decided(tmp_path):
     """The declared flags round-trip: what launch and netns spell, each process reads back."""
-    args = build_parser("lunarfleet.launch").parse_args(["launch", "--policy", "bfs", "--rovers", "3", "--rto-ms", "80",
+    args = build_parser("lunarfleet.launcher").parse_args(["launch", "--policy", "bfs", "--rovers", "3", "--rto-ms", "80",
                                                           "--record", str(tmp_path / "r.mcap")])
     fleet = launch.build_fleet(args, 3, "lunar/x", 7000, tmp_path, tmp_path / "summary.json", ImpairmentConfig())
     for c in fleet.children:

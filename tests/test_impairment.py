@@ -6,7 +6,7 @@ import statistics
 
 import pytest
 
-from lunarfleet.launch import configure_parser, impairment_from_args
+from lunarfleet.launcher import configure_parser, impairment_from_args
 from radio import wire
 from radio.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
                                  parse_link_override)

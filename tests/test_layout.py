@@ -89,7 +89,7 @@ def test_imports_point_one_way(module: str, path: Path) -> None:
     ("worldsim.engine", "from radio import wire", "radio"),
     ("worldsim.render", "import zenoh", "zenoh"),
     ("worldsim.apf", "from policies.base import Policy", "policies.base"),
-    ("worldsim.server", "from lunarfleet import launch", "lunarfleet"),
+    ("worldsim.server", "from lunarfleet import launcher", "lunarfleet"),
     ("policies.planners.bfs", "from ...radio import wire", "radio"),
     ("coordinator.coordinator", "from lunarfleet.cli import main", "lunarfleet.cli"),
     ("rover_agent.agent", "import coordinator.coordinator", "coordinator.coordinator"),
@@ -100,7 +100,7 @@ def test_imports_point_one_way(module: str, path: Path) -> None:
     ("policies.learned.train", "def f():\n    from policies.registry import load_policy\n", "policies.registry"),
     ("policies.base", "from policies.planners import bfs", "policies.planners"),
     ("policies.registry", "from experiments.evaluate import evaluate", "experiments.evaluate"),
-    ("experiments.report", "from lunarfleet.launch import run", "lunarfleet.launch"),
+    ("experiments.report", "from lunarfleet.launcher import run", "lunarfleet.launcher"),
     ("experiments.cluster", "import zenoh", "zenoh"),
     ("experiments.evaluate", "from coordinator.coordinator import summarize", "coordinator.coordinator"),
 ])

@@ -105,7 +105,7 @@ def test_a_shard_that_fails_its_own_way_is_reported_not_retried(tmp_path, cluste
     assert "note: 101 CPUs per shard wanted, the largest node has 4" in r.stderr
     (p,) = _points(tmp_path / "ray")
     (err,) = p["fleet_errors"]
-    assert err.startswith("on ") and "launch exited 2" in err and "n_rovers=99 is invalid" in err, err
+    assert err.startswith("on ") and "launch exited 2" in err and "--rovers 99 does not fit preset paper" in err, err
     meta = load_json(tmp_path / "ray" / "points.json")["ray"]
     assert meta["retried"] == 0 and meta["shards"] == 1 and meta["failed"] == 1
 

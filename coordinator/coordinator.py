@@ -206,9 +206,10 @@ class Coordinator:
                 request_shutdown()
                 return
 
-    def _control(self, op: str, episode: int = 0, seed: int = 0, resend: bool = False) -> None:
+    def _control(self, op: str, episode: int = 0, seed: int = 0, nonce: int = 0, resend: bool = False) -> None:
         """Put a control message; with `resend`, re-send it until `control_resender.answered((op, episode))`."""
-        data = wire.encode("control", wire.NO_DECISION, {"op": op, "episode": episode, "seed": seed}, ROLE)
+        body = {"op": op, "episode": episode, "seed": seed, "nonce": nonce}
+        data = wire.encode("control", wire.NO_DECISION, body, ROLE)
 
         def send() -> None:
             self.control_pub.put(data)
@@ -392,7 +393,7 @@ class Coordinator:
             while set(roles) - set(stats) and time.monotonic() < deadline:
                 if time.monotonic() - asked > 1.0:
                     nonce, asked = secrets.randbits(62), time.monotonic()
-                    self._control("finish", seed=nonce)  # a control's `seed` carries finish's nonce
+                    self._control("finish", nonce=nonce)
                 sample = sub.try_recv()
                 if sample is None:
                     time.sleep(0.002)

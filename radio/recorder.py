@@ -204,17 +204,26 @@ class Recorder:
     def on_sample(self, key: str, data: bytes, attachment) -> None:
         """One sample: recorded under its key (a valid backfill under the key it carries)."""
         if key == self.keys.backfill:
-            try:
-                msg = wire.decode(data, "backfill")
-            except wire.WireError as e:
-                self.counters.drop(key, e)
-            else:
-                if msg.sender == "world" and is_world_key(self.keys, msg.body["key"]):
-                    self.counters.recv["backfill"] += 1
+            msg = wire.receive_from(key, data, "backfill", "world", self.counters)
+            if isinstance(msg, wire.Msg):
+                if is_world_key(self.keys, msg.body["key"]):
                     self.sink.write(msg.body["key"], msg.body["data"], time.time_ns(), msg.body["seq"])
                     return
-                self.counters.drop(key, "not_the_world", f"backfill from {msg.sender!r:.30}")
+                self.counters.drop(key, "not_the_world", f"backfill of a key not the world's: {msg.body['key']!r:.40}")
         self.sink.write(key, data, time.time_ns(), wire.seq_of_attachment(attachment))
+
+    def on_control(self, key: str, data: bytes) -> bool:
+        """The coordinator's control, checked as every receiver checks it: `finish` answered with
+        the recorder's counters and what it wrote; True on `exit`, after which the recorder drains."""
+        msg = wire.receive_from(key, data, "control", "coordinator", self.counters)
+        if isinstance(msg, str):
+            return False
+        if msg.body["op"] == "finish":
+            snap = self.counters.snapshot()
+            counters = snap | {"recv": snap["recv"] | dict(self.sink.counts),
+                               "duplicates": {"world": self.sink.duplicates} if self.sink.duplicates else {}}
+            self.stats_pub.put(wire.finish_answer(msg, ROLE, counters))
+        return msg.body["op"] == "exit"
 
     def _liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -253,23 +262,8 @@ class Recorder:
                 continue
             key, data = str(sample.key_expr), sample.payload.to_bytes()
             self.on_sample(key, data, sample.attachment)
-            if key == self.keys.control:
-                try:
-                    msg = wire.decode(data, "control")
-                except wire.WireError:
-                    continue
-                if msg.sender != "coordinator":
-                    self.counters.drop(key, "not_the_coordinator", f"control from {msg.sender!r:.30}")
-                    continue
-                if msg.body["op"] == "finish":
-                    snap = self.counters.snapshot()
-                    counters = snap | {"recv": snap["recv"] | dict(self.sink.counts),
-                                       "duplicates": {"world": self.sink.duplicates} if self.sink.duplicates else {}}
-                    self.stats_pub.put(wire.encode("stats", wire.NO_DECISION,
-                                                   {"role": ROLE, "counters": counters, "nonce": msg.body["seed"]},
-                                                   ROLE))
-                elif msg.body["op"] == "exit":
-                    deadline = time.monotonic() + drain_s
+            if key == self.keys.control and self.on_control(key, data):
+                deadline = time.monotonic() + drain_s
 
 
 # ---- reading, with recovery ----------------------------------------------------------------

@@ -113,11 +113,9 @@ class Viewer:
             key, data = str(sample.key_expr), sample.payload.to_bytes()
             self.server.feed(key, data)
             if key == self.keys.control:
-                try:
-                    if wire.decode(data, "control").body["op"] == "exit":
-                        deadline = time.monotonic() + linger_s
-                except wire.WireError:
-                    pass
+                msg = wire.receive_from(key, data, "control", "coordinator", self.node.counters)
+                if isinstance(msg, wire.Msg) and msg.body["op"] == "exit":
+                    deadline = time.monotonic() + linger_s
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:

@@ -312,12 +312,13 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "sync": {"episode": F("int", 0, None, doc="the episode running, or the next one"), "seed": _COUNT,
              "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
              "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
-    "control": {"op": F("str"), "episode": _COUNT, "seed": _COUNT},
+    "control": {"op": F("str"), "episode": _COUNT, "seed": F("int", 0, None, doc="`episode`: the episode's seed"),
+                "nonce": F("int", 0, None, doc="`finish`: the request's nonce, echoed by every answer")},
     "values": {"episode": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS, doc="the action commanded"),
                "meaning": F("str", doc="what the values are: 'q' (expected return) or 'logit'"),
                "values": F("floats", size=N_ACTIONS, doc="finite, per action in ACTION_NAMES order")},
     "stats": {"role": F("str"), "counters": F("map"),
-              "nonce": F("int", 0, None, doc="the `finish` request's nonce (its seed field), echoed")},
+              "nonce": F("int", 0, None, doc="the `finish` request's nonce, echoed")},
     "backfill": {"key": F("str"), "seq": F("int", 1, None, doc="the world's sequence number of the message"),
                  "data": F("bytes", doc="the message's wire bytes, as first sent")},
     "ack": {"seqs": F("ints", 1, None, doc="world sequence numbers written to disk since the last ack"),
@@ -496,6 +497,13 @@ def receive_from(key: str, data: bytes, kind: str, sender: str, counters: "Count
         return reason
     counters.recv[kind] += 1
     return msg
+
+
+def finish_answer(request: Msg, role: str, counters: dict[str, Any]) -> bytes:
+    """The wire bytes of `role`'s answer to the coordinator's `finish` request: its counters, naming
+    itself and echoing the request's nonce, which is all the coordinator takes (`Coordinator.on_stats`).
+    Every process answers through this, so the answers cannot drift apart."""
+    return encode("stats", NO_DECISION, {"role": role, "counters": counters, "nonce": request.body["nonce"]}, role)
 
 
 def receive_from_rover(key: str, data: bytes, kind: str, keys: Keys, limits: Limits, counters: "Counters") -> Msg | str:

@@ -75,9 +75,7 @@ class RoverAgent:
         if isinstance(msg, str):
             return
         if msg.body["op"] == "finish":
-            self.stats_pub.put(wire.encode("stats", wire.NO_DECISION,
-                                           {"role": self.node.role, "counters": self.counters.snapshot(),
-                                            "nonce": msg.body["seed"]}, self.node.role))
+            self.stats_pub.put(wire.finish_answer(msg, self.node.role, self.counters.snapshot()))
         elif msg.body["op"] == "exit":
             request_shutdown()
 

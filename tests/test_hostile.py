@@ -50,7 +50,7 @@ def valid_body(kind: str, rover: int = 0) -> dict:
                     "report_us": 5},
             "act": {"rover": rover, "action": 1, "policy_us": 5, "coord_us": 5, "rover_us": 5, "guard": False,
                     "report_ns": 5, "report_us": 5, "cmd_us": 5},
-            "control": {"op": "finish", "episode": 0, "seed": 0}}[kind]
+            "control": {"op": "finish", "episode": 0, "seed": 0, "nonce": 0}}[kind]
 
 
 @st.composite
@@ -284,7 +284,7 @@ def test_forged_control_and_stats_are_refused_and_counted(world, coordinator, da
     op = data.draw(st.sampled_from(wire.CONTROL_OPS))
     before = world.counters.snapshot()
     outcome = world.on_control(KEYS.control, wire.encode("control", wire.NO_DECISION,
-                                                         {"op": op, "episode": 0, "seed": 0}, sender))
+                                                         {"op": op, "episode": 0, "seed": 0, "nonce": 0}, sender))
     check_counted(world.counters, before, outcome)
     assert (outcome in ("queued", "sync")) == (sender == "coordinator")
     while not world._controls.empty():

@@ -62,9 +62,7 @@ class Gate:
             return
         if msg.body["op"] == "finish" and msg.sender == "coordinator":
             counters = {"recv": {}, "sent": {}, "dropped": {}, "duplicates": {}, "impaired": {}}
-            self.session.put(self.keys.stats("recorder"), wire.encode(
-                "stats", wire.NO_DECISION, {"role": "recorder", "counters": counters, "nonce": msg.body["seed"]},
-                "recorder"))
+            self.session.put(self.keys.stats("recorder"), wire.finish_answer(msg, "recorder", counters))
 
     def open(self) -> None:
         self._token = self.session.liveliness().declare_token(self.keys.alive("recorder"))
@@ -154,8 +152,8 @@ def test_a_rover_certificate_cannot_move_another_rover_change_the_summary_or_sto
                 (keys.stats("coordinator"), wire.encode("stats", wire.NO_DECISION,
                                                         {"role": "coordinator", "counters": stats, "nonce": 0},
                                                         "coordinator")),
-                (keys.control, wire.encode("control", wire.NO_DECISION, {"op": "exit", "episode": 0, "seed": 0},
-                                           "coordinator"))]
+                (keys.control, wire.encode("control", wire.NO_DECISION,
+                                           {"op": "exit", "episode": 0, "seed": 0, "nonce": 0}, "coordinator"))]
 
     rc, out, err, s, rogue = run_with_rogue(tmp_path, open_session, lies, 3, "--secure", str(fleet_certs))
     assert rc == 0, out + err
@@ -189,8 +187,8 @@ def test_far_future_ids_do_not_stall_and_a_forged_exit_is_a_crash_restarted(tmp_
             out += [(keys.vision(i), wire.encode("vision", FAR, vision | {"rover": i}, "world")) for i in (0, 1)]
         if did >= 20 and not exited.is_set():
             exited.set()
-            out.append((keys.control, wire.encode("control", wire.NO_DECISION, {"op": "exit", "episode": 0, "seed": 0},
-                                                  "coordinator")))
+            out.append((keys.control, wire.encode("control", wire.NO_DECISION,
+                                                  {"op": "exit", "episode": 0, "seed": 0, "nonce": 0}, "coordinator")))
         return out
 
     rc, out, err, s, rogue = run_with_rogue(tmp_path, lambda role, port: zenoh.open(plain_config(port)), lies, 3,
@@ -243,7 +241,7 @@ def test_generated_lies_from_a_rover_certificate_never_reach_the_world(secure_wo
         st.tuples(st.just(keys.control), senders, st.just(-1), st.just("control")),
         st.tuples(st.just(keys.stats("world")), senders, st.just(-1), st.just("stats")),
         st.tuples(st.just(keys.recorder_ack), senders, st.just(-1), st.just("ack")))
-    bodies = {"act": ACT, "control": {"op": "exit", "episode": 0, "seed": 0},
+    bodies = {"act": ACT, "control": {"op": "exit", "episode": 0, "seed": 0, "nonce": 0},
               "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
               "ack": {"seqs": [1, 2, 3], "resend": True}}
     sentinel = [0]
@@ -286,7 +284,7 @@ def test_generated_lies_from_a_rover_certificate_never_reach_the_world(secure_wo
 VISION = {"rover": 0, "episode": 0, "t": 0, "turn": 0, "pos": [0, 0], "carrying": False, "mine": [0, 0],
           "blender": [0, 0], "vision": bytes(5 * 9 * 9), "updated": [0], "done": 0}
 LIE_BODIES = {"cmd": CMD, "act": ACT, "vision": VISION, "obs": VISION,
-              "control": {"op": "exit", "episode": 0, "seed": 0},
+              "control": {"op": "exit", "episode": 0, "seed": 0, "nonce": 0},
               "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
               "ack": {"seqs": [1, 2, 3], "resend": True},
               "values": {"episode": 0, "rover": 0, "action": 1, "meaning": "q", "values": [0.0] * 7}}

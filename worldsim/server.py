@@ -386,8 +386,7 @@ class WorldServer:
                 snap = self.counters.snapshot()
                 snap["recv"]["applied"] = self.applied
                 snap["sent"]["seq"] = self.seq
-                self._put("stats", self.keys.stats(ROLE), "stats", wire.NO_DECISION,
-                          {"role": ROLE, "counters": snap, "nonce": msg.body["seed"]})
+                self._emit(self.pubs["stats"], self.keys.stats(ROLE), wire.finish_answer(msg, ROLE, snap))
                 self.finished = True
             elif op == "exit" and self.finished:
                 return

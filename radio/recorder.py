@@ -18,10 +18,10 @@ its predecessors) acknowledges what those files hold and asks for the rest, whic
 re-sends as `world/backfill`; it records each under its own key, once (duplicates by
 sequence number are dropped), so the files together hold every world message once.
 
-The mcap library cannot read a file without its footer, so `read_recording` scans
-records linearly and keeps every complete one (chunks whose CRC checks), and says
-how much of the file that covers; it checks the data section's and the summary's CRCs
-of a finalised file too.
+`read_recording` reads a file front to back with the mcap library's stream reader, which
+needs no footer, so a killed recorder's file reads up to its last complete record: every
+chunk whose CRC holds, the damaged ones counted and skipped, and how much of the file that
+covers; of a finalised file it checks the data section's and the summary's CRCs too.
 
     python -m radio.recorder out/run.mcap -e tcp/127.0.0.1:7447
 """
@@ -34,7 +34,6 @@ import logging
 import os
 import platform
 import signal
-import struct
 import sys
 import threading
 import time
@@ -46,12 +45,11 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Callable
 
-import lz4.frame
 import zenoh
-import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.reader import FOOTER_SIZE
+from mcap.records import Channel, Chunk, DataEnd, Footer, McapRecord, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from . import wire
@@ -281,7 +279,9 @@ class Recording:
     bytes_recovered: int = 0  # up to the end of the last complete record
     chunks: int = 0
     bad_chunks: int = 0
-    crc_errors: list[str] = field(default_factory=list)  # data section / summary CRC mismatches (finalised files)
+    # data section / summary CRC mismatches (finalised files), or a record of the data section that
+    # does not parse (its bytes are damaged, so the data section's CRC cannot hold)
+    crc_errors: list[str] = field(default_factory=list)
     orphans: int = 0  # messages whose channel record was lost (in a bad chunk): dropped
     note: str = ""
 
@@ -356,104 +356,136 @@ def merge_recordings(recs: list[Recording]) -> Recording:
     return out
 
 
-def _records(buf: bytes, start: int) -> tuple[list[tuple[int, bytes]], int, str]:
-    """(opcode, body) of each complete record from start; the end offset; why the scan stopped."""
-    out, off, n = [], start, len(buf)
-    while off < n:
-        if n - off < 9:
-            return out, off, f"{n - off} stray bytes at offset {off}"
-        op, length = struct.unpack_from("<BQ", buf, off)
-        if off + 9 + length > n:
-            return out, off, f"record (opcode 0x{op:02x}) at offset {off} cut short"
-        out.append((op, buf[off + 9: off + 9 + length]))
-        off += 9 + length
-        if op == Opcode.DATA_END:
-            break
-    return out, off, ""
+class _WholeReads(io.BytesIO):
+    """A file in memory whose reads are whole or empty. The mcap library's stream hands a short
+    read back as it is (a record cut by a killed writer would come back truncated, as if whole)
+    and raises `EndOfFile` only on an empty one: so a short read is made an empty one."""
+
+    def __init__(self, data: bytes) -> None:
+        super().__init__(data)
+        self._size = len(data)
+
+    def read(self, size: int | None = -1) -> bytes:
+        if size is None or not 0 <= size <= self._size - self.tell():
+            return b""
+        return super().read(size)
 
 
-def _decompress(chunk: Chunk) -> bytes:
-    if chunk.compression == "zstd":
-        return zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    if chunk.compression == "lz4":
-        return lz4.frame.decompress(chunk.data)
-    if chunk.compression == "":
-        return chunk.data
-    raise ValueError(f"unknown chunk compression {chunk.compression!r}")
+def _keep(rec: Recording, record: McapRecord) -> None:
+    """One schema, channel, message or metadata record into the recording (the rest is index)."""
+    if isinstance(record, Schema):
+        rec.schemas[record.id] = record
+    elif isinstance(record, Channel):
+        rec.channels[record.id] = record
+    elif isinstance(record, Message):
+        rec.messages.append(record)
+    elif isinstance(record, Metadata):
+        rec.metadata[record.name] = record.metadata
 
 
-FOOTER_LEN = 1 + 8 + 8 + 8 + 4  # opcode, length, summary start, summary offset start, summary CRC
+def _keep_chunk(rec: Recording, chunk: Chunk) -> None:
+    """A chunk's records, if it decompresses, its CRC holds and its records parse; else it is
+    counted bad and skipped whole, and the reading goes on with the next record."""
+    rec.chunks += 1
+    try:
+        records = breakup_chunk(chunk, validate_crc=True)
+    except Exception as e:  # noqa: BLE001 - decompression, CRC and record errors alike mean a damaged chunk
+        rec.bad_chunks += 1
+        log.warning("chunk %d unreadable: %s", rec.chunks, e)
+        return
+    for record in records:
+        _keep(rec, record)
 
 
-def _check_crcs(buf: bytes, data_end: int, data_end_body: bytes) -> list[str]:
-    """What fails of a finalised file's two whole-file CRCs: the data section's (magic to the
-    data end record: every record, metadata included) and the summary's (to the footer's CRC)."""
-    errors = []
-    (want,) = struct.unpack_from("<I", data_end_body, 0)
-    if want and zlib.crc32(buf[:data_end]) != want:
-        errors.append("data section")
-    footer = len(buf) - len(MAGIC) - FOOTER_LEN
-    if footer < data_end or buf[footer] != Opcode.FOOTER:
-        return errors + ["footer"]
-    summary_start, _, want = struct.unpack_from("<QQI", buf, footer + 9)
-    if summary_start and not data_end <= summary_start <= footer:
-        return errors + ["footer"]
-    if want and zlib.crc32(buf[summary_start or footer: footer + FOOTER_LEN - 4]) != want:
-        errors.append("summary")
-    return errors
+def _declared_end(buf: bytes, at: int) -> int:
+    """Where the record at `at` ends by its own length field (opcode, then a u64 length): past
+    the end of the file if the file is cut inside it."""
+    if at + 9 > len(buf):
+        return len(buf) + 1
+    return at + 9 + int.from_bytes(buf[at + 1:at + 9], "little")
+
+
+def _damaged(rec: Recording, why: str) -> bool:
+    """The record at `bytes_recovered` is damaged, not cut: the reading ends there, and the data
+    section counts as failed (its CRC, which the library checks only at its end, cannot hold),
+    so that no reading of a damaged file passes for a merely cut one."""
+    rec.note = f"record at offset {rec.bytes_recovered} unreadable: {why}"
+    rec.crc_errors.append("data section")
+    return False
+
+
+def _read_data_section(rec: Recording, buf: bytes, stream: _WholeReads) -> bool:
+    """Every record from the magic to the data end, front to back, as the mcap library's stream
+    reader gives them (it needs no footer: what a killed recorder left reads the same way);
+    `bytes_recovered` follows the end of the last complete record. True if the data end record
+    was reached; else `note` says where the reading stopped.
+
+    The library trusts the fields inside a record over the record's own length (a damaged
+    inner length reads on into the next records), so each record must end where its length
+    says; and a record that lies whole in the file but cannot be read is damage, not a cut."""
+    reader = StreamReader(stream, emit_chunks=True, validate_crcs=True)  # the data section's CRC, at its end
+    try:
+        for record in reader.records:
+            if stream.tell() != _declared_end(buf, rec.bytes_recovered):
+                return _damaged(rec, f"{type(record).__name__} does not end where its length says")
+            rec.bytes_recovered = stream.tell()
+            if isinstance(record, DataEnd):
+                return True
+            if isinstance(record, Chunk):
+                _keep_chunk(rec, record)
+            else:
+                _keep(rec, record)
+    except CRCValidationError:  # only the data end record raises it here: the chunks are checked apart
+        rec.bytes_recovered = stream.tell()
+        rec.crc_errors.append("data section")
+        return True
+    except InvalidMagic:
+        rec.note = "not an MCAP file (bad magic)"
+    except EndOfFile:  # a read past the end of the file: a cut, unless the record's own length fits
+        if _declared_end(buf, rec.bytes_recovered) <= len(buf):
+            return _damaged(rec, "it reads past its own length")
+        at_end = rec.bytes_recovered == len(buf)
+        rec.note = "no data end record" if at_end else f"record at offset {rec.bytes_recovered} cut short"
+    except (McapError, ValueError) as e:
+        return _damaged(rec, str(e))
+    else:
+        rec.note = "no data end record"
+    return False
+
+
+def _summary_errors(buf: bytes, stream: _WholeReads, data_end: int) -> list[str]:
+    """What fails of a finalised file's summary: its footer (read where the library's seeking
+    reader reads it, at the end, and pointing inside the file) and the summary CRC, which the
+    library never checks: it covers the summary section up to the footer's own CRC field."""
+    footer_at = len(buf) - len(MAGIC) - FOOTER_SIZE
+    if footer_at < data_end:
+        return ["footer"]
+    stream.seek(footer_at)
+    try:
+        footer = next(StreamReader(stream, skip_magic=True).records)
+    except (StopIteration, McapError, ValueError):
+        return ["footer"]
+    if not isinstance(footer, Footer) or not data_end <= (footer.summary_start or footer_at) <= footer_at:
+        return ["footer"]
+    summary = buf[footer.summary_start or footer_at:footer_at + FOOTER_SIZE - 4]
+    return ["summary"] if footer.summary_crc and zlib.crc32(summary) != footer.summary_crc else []
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Every complete record of an MCAP file, in file order, whether or not it was finalised."""
+    """Every complete record of an MCAP file, in file order, whether or not it was finalised; of a
+    finalised one its CRCs checked too (a chunk's, the data section's, the summary's)."""
     buf = Path(path).read_bytes()
-    rec = Recording(str(path), bytes_total=len(buf))
-    if buf[:8] != MAGIC:
-        rec.note = "not an MCAP file (bad magic)"
-        return rec
-
-    def take(op: int, body: bytes) -> None:
-        s = ReadDataStream(io.BytesIO(body))
-        if op == Opcode.SCHEMA:
-            sc = Schema.read(s)
-            rec.schemas[sc.id] = sc
-        elif op == Opcode.CHANNEL:
-            ch = Channel.read(s)
-            rec.channels[ch.id] = ch
-        elif op == Opcode.MESSAGE:
-            rec.messages.append(Message.read(s, len(body)))
-        elif op == Opcode.METADATA:
-            md = Metadata.read(s)
-            rec.metadata[md.name] = md.metadata
-
-    records, end, why = _records(buf, 8)
-    data_end = 8 + sum(9 + len(body) for _, body in records[:-1]) if records else 8
-    for op, body in records:
-        if op != Opcode.CHUNK:
-            take(op, body)
-            continue
-        rec.chunks += 1
-        try:
-            chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
-            data = _decompress(chunk)
-            if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-                raise ValueError("CRC mismatch")
-        except Exception as e:  # noqa: BLE001 - a damaged chunk is skipped, the scan goes on
-            rec.bad_chunks += 1
-            log.warning("chunk %d unreadable: %s", rec.chunks, e)
-            continue
-        inner, _, inner_why = _records(data, 0)
-        if inner_why:
-            rec.bad_chunks += 1
-        for iop, ibody in inner:
-            take(iop, ibody)
+    rec = Recording(str(path), bytes_total=len(buf), bytes_recovered=len(MAGIC) if buf.startswith(MAGIC) else 0)
+    stream = _WholeReads(buf)
+    if _read_data_section(rec, buf, stream):
+        rec.complete = buf.endswith(MAGIC)
+        if rec.complete:
+            rec.bytes_recovered = len(buf)
+            rec.crc_errors += _summary_errors(buf, stream, stream.tell())
+        else:
+            rec.note = "the summary after the data end is cut short"
     known = [m for m in rec.messages if m.channel_id in rec.channels]
     rec.orphans, rec.messages = len(rec.messages) - len(known), known
-    rec.bytes_recovered = end
-    rec.complete = bool(not why and records and records[-1][0] == Opcode.DATA_END and buf.endswith(MAGIC))
-    if rec.complete:
-        rec.bytes_recovered = len(buf)
-        rec.crc_errors = _check_crcs(buf, data_end, records[-1][1])
-    rec.note = why or ("" if rec.complete else "no data end record")
     return rec
 
 

@@ -154,7 +154,7 @@ def test_the_viewer_obeys_only_the_coordinators_exit():
 
     keys, counters = wire.Keys("lunar/t"), wire.Counters("viewer")
     me = SimpleNamespace(node=SimpleNamespace(counters=counters))
-    body = {"op": "exit", "episode": 0, "seed": 0}
+    body = {"op": "exit", "episode": 0, "seed": 0, "nonce": 0}
     assert not Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "rover/1"))
     assert counters.dropped["not_the_coordinator"] == 1
     assert Viewer._is_exit(me, keys.control, wire.encode("control", wire.NO_DECISION, body, "coordinator"))

@@ -1,0 +1,1 @@
+"""Evaluation and what is built on it: map suites, the report, sweeps of the fleet, Ray."""

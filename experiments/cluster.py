@@ -12,8 +12,8 @@ exact; a shard that fails its own way (an exception in `fn`) is not retried and 
 end of its traceback. The driver resubmits rather than setting Ray's `max_retries` (which follows
 the same rule) because Ray does not say how often it retried, and the summary must.
 
-This module lives in `policies/`, not `lunarfleet/`, because `eval` (experiments.evaluate) needs it and
-policies may not import lunarfleet (tests/test_layout.py); it imports nothing of the project.
+It imports nothing of the project: `eval` (experiments.evaluate) and the sweeps (experiments.sweep)
+hand it their work.
 """
 from __future__ import annotations
 

@@ -1,3 +1,4 @@
-"""Everything that turns an observation into an action, behind one interface (base.Policy):
-Rainbow DQN + APF (rainbow.py, train.py), multi-agent A* (astar.py), MAPPO (mappo.py), references
-(bfs.py, belief_greedy.py); load any of them with registry.load_policy."""
+"""Everything that turns an observation into an action, behind one interface (`base.Policy`),
+sorted by kind: `learned/` (Rainbow DQN + APF, MAPPO, their training and NumPy inference),
+`planners/` (multi-agent A*, PIBT, LaCAM, the hand-written baselines), `features/` (the belief
+map, the egocentric crop). Load any of them — or your own — with `registry.load_policy`."""

@@ -1,0 +1,1 @@
+"""Learned policies: Rainbow DQN with APF shaping and MAPPO, their training and their NumPy inference."""

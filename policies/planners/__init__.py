@@ -1,0 +1,1 @@
+"""Hand-written policies: multi-agent A*, PIBT, LaCAM, BFS, belief-greedy and the memoryless baselines."""

@@ -19,6 +19,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
     python benchmarks/bench_fleet.py --quick                               # smoke run
     python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --interleave --repeats 6 \
         --out benchmarks/results/fleet_live.json                           # a live viewer + client vs none
+    python benchmarks/bench_fleet.py --only paper-belief-greedy,paper-belief-greedy-served --interleave \
+        --repeats 4 --out benchmarks/results/fleet_served.json              # a served policy vs in process
 """
 from __future__ import annotations
 
@@ -71,6 +73,20 @@ class RandomWalkPolicy:
 POLICY = {"bfs": "bfs", "playback": "benchmarks.bench_fleet:PlaybackPolicy",
           "randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy", "rainbow": "rainbow", "rainbow-e2e": "rainbow-e2e",
           "belief-greedy": "belief-greedy"}
+SERVED = "-served"  # a policy name ending so: the same policy served by `lunarfleet serve-policy`, asked over Zenoh
+
+
+def serve(policy: str) -> tuple[subprocess.Popen, str]:
+    """`lunarfleet serve-policy` for `policy` on a free loopback port; the process and the --policy spec to ask it."""
+    from tests.fleet_helpers import free_port
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "lunarfleet.cli", "serve-policy", POLICY[policy], "--key",
+                             "bench/served", "-l", endpoint], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    while "READY" not in (line := proc.stdout.readline()):
+        if not line and proc.poll() is not None:
+            raise RuntimeError("serve-policy did not start")
+    return proc, f"zenoh:bench/served@{endpoint}"
 
 _PEER = '{mode: "peer", listen: {endpoints: [%s]}, connect: {endpoints: [%s]}, scouting: {multicast: {enabled: false}}}'
 _ECHO = """
@@ -140,9 +156,10 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
         from tests.foxglove_client import Client
         port = free_port()
         extra = [x for a in extra for x in (("--live", str(port)) if a == "--live" else (a,))]
+    server, spec = serve(policy.removesuffix(SERVED)) if policy.endswith(SERVED) else (None, POLICY[policy])
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "s.json"
-        cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--policy", POLICY[policy],
+        cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--policy", spec,
                "--episodes", str(episodes), "--json", str(out), "--timeout", str(timeout)] + extra
         if record:
             cmd += ["--record", str(Path(d) / "r.mcap")]
@@ -152,6 +169,8 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
         viewer = Client(f"ws://127.0.0.1:{port}", timeout=60) if live else None
         reader = viewer.read(decode=False) if viewer else None
         stdout, _ = proc.communicate(timeout=timeout + 120)
+        if server:
+            server.kill()
         if reader:
             reader.join(timeout=10)
         if proc.returncode != 0:
@@ -217,6 +236,8 @@ def main() -> None:
         ("paper-rainbow-e2e", "paper", "rainbow-e2e", eps, [], False, None),
         ("paper-rainbow-e2e-spin", "paper", "rainbow-e2e", eps, ["--spin-us", "1000"], False, None),
         ("paper-belief-greedy", "paper", "belief-greedy", eps, [], False, None),
+        # the same policy served by another process, asked over Zenoh each decision (docs/policies.md)
+        ("paper-belief-greedy-served", "paper", "belief-greedy-served", eps, [], False, None),
         ("paper-bfs", "paper", "bfs", eps, [], False, None),
         ("paper-playback", "paper", "playback", eps, [], False, None),
         ("paper-playback-recorded", "paper", "playback", eps, [], True, None),

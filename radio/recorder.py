@@ -284,6 +284,7 @@ class Recording:
     crc_errors: list[str] = field(default_factory=list)
     orphans: int = 0  # messages whose channel record was lost (in a bad chunk): dropped
     note: str = ""
+    mcap: bool = True  # False: the file does not begin with MCAP's magic (empty, or something else)
 
     def topic(self, m: Message) -> str:
         return self.channels[m.channel_id].topic
@@ -305,6 +306,10 @@ class Recording:
         return out
 
     def describe(self) -> str:
+        if self.bytes_total == 0:
+            return f"{self.path}: empty (0 bytes): no MCAP data"
+        if not self.mcap:
+            return f"{self.path}: not an MCAP file ({self.bytes_total} bytes, no MCAP magic at its start)"
         pct = 100.0 * self.bytes_recovered / self.bytes_total if self.bytes_total else 0.0
         state = "complete" if self.complete else f"INCOMPLETE (recovered by linear scan: {self.note})"
         crc = f"; CRC FAILED: {', '.join(self.crc_errors)}" if self.crc_errors else ""
@@ -440,7 +445,7 @@ def _read_data_section(rec: Recording, buf: bytes, stream: _WholeReads) -> bool:
         rec.crc_errors.append("data section")
         return True
     except InvalidMagic:
-        rec.note = "not an MCAP file (bad magic)"
+        rec.note, rec.mcap = "not an MCAP file (bad magic)", False
     except EndOfFile:  # a read past the end of the file: a cut, unless the record's own length fits
         if _declared_end(buf, rec.bytes_recovered) <= len(buf):
             return _damaged(rec, "it reads past its own length")

@@ -312,3 +312,11 @@ def test_verify_fails_on_altered_metadata(recording, tmp_path):
         w.finish()
     r = _verify(tmp_path / "altered.mcap")
     assert r.returncode == 1 and "counts in its metadata do not match" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("content,says", [(b"hello, not a recording\n", "not an MCAP file"), (b"", "empty (0 bytes)")])
+def test_a_file_that_is_no_recording_is_named_so(tmp_path, content, says):
+    path = tmp_path / "x.mcap"
+    path.write_bytes(content)
+    r = run_cli("replay", str(path))
+    assert r.returncode == 2 and says in r.stderr and "INCOMPLETE" not in r.stderr and r.stderr.count("\n") == 1, r.stderr

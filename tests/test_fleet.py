@@ -224,7 +224,7 @@ def test_a_rover_that_dies_stops_the_run_by_name():
 
 @pytest.mark.parametrize("argv, says", [
     (("launch", "--rovers", "0"), "argument --rovers: 0 is invalid: must be >= 1"),
-    (("launch", "--rovers", "2000"), "n_rovers=2000 is invalid"),
+    (("launch", "--rovers", "2000"), "--rovers 2000 does not fit preset paper"),
     (("launch", "--max-decisions", "0"), "argument --max-decisions: 0 is invalid"),
     (("launch", "--episodes", "-1"), "argument --episodes: -1 is invalid"),
     (("launch", "--copies", "0"), "argument --copies: 0 is invalid"),

@@ -145,7 +145,7 @@ def run_cycling(env: Any, seed: int) -> dict:
             "ms_per_step": 1e3 * spent / max(rounds, 1)}
 
 
-def summarize(rows: list[dict]) -> dict:
+def pogema_summary(rows: list[dict]) -> dict:
     keys = ("success", "isr", "soc", "makespan", "ms_per_step")
     out: dict[str, Any] = {"instances": len(rows)}
     out.update({k: float(np.mean([r[k] for r in rows])) for k in keys})
@@ -196,7 +196,7 @@ def main() -> None:
                       "on_target": "nothing", "collision_system": "soft", "obs_radius": 5,
                       "max_episode_steps": args.steps, "seeds": list(range(args.seeds)), "agents": agents},
         "lacam_time_limit_s": args.lacam_time,
-        "summary": {r: {str(n): summarize(rows[r][n]) for n in agents} for r in runners},
+        "summary": {r: {str(n): pogema_summary(rows[r][n]) for n in agents} for r in runners},
         "rows": {r: {str(n): rows[r][n] for n in agents} for r in runners},
         "machine": {"python": platform.python_version(), "pogema": pogema.__version__, "cpus": os.cpu_count(),
                     "loadavg_1m": os.getloadavg()[0]},

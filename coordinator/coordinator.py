@@ -450,7 +450,7 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
             "applied": applied, "double_applied": None if applied is None else applied - decisions}
 
 
-def summarize(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
+def run_summary(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
     """The run's summary: per-episode metrics, response-time percentiles and parts, throughput, drops."""
     parts: dict[str, list[int]] = {name: [] for name in RESPONSE_PARTS}
     for ep in episodes:
@@ -564,7 +564,7 @@ def run(args: argparse.Namespace) -> int:
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
-        summary = summarize(episodes, stats, meta) | {"failure": failure}
+        summary = run_summary(episodes, stats, meta) | {"failure": failure}
         if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end
             write_whole(args.summary, json.dumps(summary, indent=1))
         r = summary["response_us"]

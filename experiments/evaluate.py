@@ -85,7 +85,8 @@ def agreement(rows: list[dict], cfg, others: list[str]) -> dict[str, dict]:
     return out
 
 
-def summarize(rows: list[dict]) -> dict:
+def table6_summary(rows: list[dict]) -> dict:
+    """Success over every episode; Table 6's path rows, mean (std), over the successful ones."""
     ok = [r for r in rows if r["success"]]
     out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0,
            "mean_return": float(np.mean([r["total_reward"] for r in rows])) if rows else float("nan"),
@@ -155,7 +156,7 @@ def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool 
         rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}"), None
     else:
         rows, cluster = play_on_ray(policy_name, preset_name, seeds, ray, ray_block, progress)
-    summary = summarize(rows)
+    summary = table6_summary(rows)
     summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
     if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
         summary["round_ms_p50"] = float(np.median([r["round_ms_p50"] for r in rows]))

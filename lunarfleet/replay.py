@@ -65,7 +65,7 @@ def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:
     return eps
 
 
-def summarize(rec: Recording) -> dict[str, Any]:
+def recording_summary(rec: Recording) -> dict[str, Any]:
     per_topic = Counter(rec.topic(m) for m in rec.messages)
     eps = episodes_of(rec)
     response = [e["response_us"] for ep in eps.values() for e in ep["events"].values()]
@@ -329,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: {r.describe()}", file=sys.stderr)
             return 2
     rec = recs[0] if len(recs) == 1 else merge_recordings(recs)
-    s = summarize(rec)
+    s = recording_summary(rec)
     if args.json:
         print(json.dumps(s, indent=1))
     else:

@@ -102,7 +102,7 @@ def test_imports_point_one_way(module: str, path: Path) -> None:
     ("policies.registry", "from experiments.evaluate import evaluate", "experiments.evaluate"),
     ("experiments.report", "from lunarfleet.launcher import run", "lunarfleet.launcher"),
     ("experiments.cluster", "import zenoh", "zenoh"),
-    ("experiments.evaluate", "from coordinator.coordinator import summarize", "coordinator.coordinator"),
+    ("experiments.evaluate", "from coordinator.coordinator import run_summary", "coordinator.coordinator"),
 ])
 def test_the_check_catches_a_violation(module: str, source: str, culprit: str) -> None:
     assert f"{module} imports {culprit}" in violations(source, module)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -39,6 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.machine import machine  # noqa: E402
 from coordinator.coordinator import run_in_process  # noqa: E402
 from policies.planners.bfs import GreedyBFSPolicy  # noqa: E402
 from worldsim.config import WorldConfig  # noqa: E402
@@ -271,8 +271,7 @@ def main() -> None:
             r["response_p99_round_trips"] = round(med.get("response_p99_us", r["response_us"]["p99"]) / rtt_p50, 2)
     load = os.getloadavg()
     out = {"benchmark": "fleet over Zenoh on loopback (SPEC §7)", "command": " ".join(["python"] + sys.argv),
-           "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                       "loadavg_1_5_15_before": [round(x, 2) for x in load_before],
+           "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in load_before],
                        "loadavg_1_5_15_after": [round(x, 2) for x in load],
                        "note": "shared 2-core VM: loadavg_1_5_15_before tells whether other jobs ran; the 64-rover case loads the machine by itself"},
            "targets": {"response_p50_round_trips": 3, "response_p99_round_trips": 8, "decisions_per_s_2_rovers": 1000,

@@ -18,7 +18,6 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUME
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -26,6 +25,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from benchmarks.machine import machine as host  # noqa: E402
 from worldsim.batch import BatchWorld, MapPool  # noqa: E402
 from worldsim.config import preset  # noqa: E402
 from worldsim.engine import World  # noqa: E402
@@ -83,13 +83,7 @@ def bench_scalar(decisions: int, repeats: int) -> dict:
 
 
 def machine() -> dict:
-    model = platform.processor()
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": model, "cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-            "numpy": np.__version__, "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
+    return {**host(), "numpy": np.__version__, "load_average_at_start": [round(x, 2) for x in os.getloadavg()],
             "threads": 1, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
 
 

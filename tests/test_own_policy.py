@@ -268,3 +268,13 @@ def test_the_examples_play_a_real_fleet_under_delay_and_loss(tmp_path: Path, exa
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["decisions"] > 0 and s["protocol"]["applied"] == s["decisions"] and s["protocol"]["double_applied"] == 0
+
+
+def test_eval_on_ray_plays_a_users_module(user_dir: Path) -> None:
+    pytest.importorskip("ray")
+    r = cli("eval", "--policy", "my_policy:Wrapped", "--seeds", "1000:1004", "--ray", "--ray-block", "2", "--no-progress",
+            "--json", str(user_dir / "e.json"), cwd=user_dir, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((user_dir / "e.json").read_text())["episodes"]
+    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002, 1003], blender_sync=False)
+    assert [row["actions"] for row in rows] == [e["actions"] for e in ref]

@@ -30,7 +30,7 @@ from policies.base import Policy, PolicyError, action_values, checked_act, check
 from policies.registry import known_policies, load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
-from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
+from radio.lifecycle import POLICY_FAILED, Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.run_flags import add_run_args, rto_of
 from radio.session import Node, SessionError, add_zenoh_args, receive
@@ -498,8 +498,26 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def progress_path(summary: Path) -> Path:
-    """Where the coordinator counts the episodes it has finished (beside the run's summary)."""
+    """Where the coordinator says how far the run is (beside the run's summary): the launcher's
+    progress bar, and the decision a crash is reported at."""
     return summary.with_name(summary.name + ".progress")
+
+
+PROGRESS_EVERY_S = 0.1  # off the decision path: a crash is named at most this stale a decision
+
+
+def write_progress(coord: "Coordinator", path: Path, done: dict[int, Any]) -> None:
+    """{episodes_done, episode, decision} into `path`."""
+    st = coord.decision
+    write_whole(path, json.dumps({"episodes_done": len(done), "episode": st.episode if st else None,
+                                  "decision": st.did - st.did0 if st else None}))
+
+
+def report_progress(coord: "Coordinator", path: Path, done: dict[int, Any]) -> None:
+    """`write_progress` every PROGRESS_EVERY_S, forever (a daemon thread)."""
+    while True:
+        write_progress(coord, path, done)
+        time.sleep(PROGRESS_EVERY_S)
 
 
 def write_whole(path: Path, text: str) -> None:
@@ -514,9 +532,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_subcommand(sub, "coordinator", "run the coordinator process", __doc__, configure_parser)
 
 
-POLICY_FAILED = 4  # the coordinator's exit code when the policy failed at a decision (the run stopped safely)
-
-
 def play_episodes(coord: "Coordinator", args: argparse.Namespace, sync: dict[str, Any], done: dict[int, Any]) -> str:
     """Run the episodes still to play into `done`; a policy that fails stops them: its one-line
     reason (the policy, the decision, the error) is returned, '' when every episode ran."""
@@ -527,8 +542,6 @@ def play_episodes(coord: "Coordinator", args: argparse.Namespace, sync: dict[str
         except PolicyError as e:
             at = coord.decision.did - coord.decision.did0 if coord.decision is not None else 0
             return f"policy {args.policy} failed at episode {k}, decision {at}: {e}"
-        if args.summary:  # episodes done so far, for the launcher's progress bar
-            write_whole(progress_path(args.summary), str(len(done)))
     return ""
 
 
@@ -556,7 +569,12 @@ def run(args: argparse.Namespace) -> int:
         if sync["completed"] or sync["running"]:
             log.warning("taking over a run in progress: %d episodes done, %s", len(sync["completed"]),
                         f"episode {sync['episode']} at decision {sync['pending']}" if sync["running"] else "none running")
+        if args.summary:
+            threading.Thread(target=report_progress, args=(coord, progress_path(args.summary), done), daemon=True,
+                             name="progress").start()
         failure = play_episodes(coord, args, sync, done)
+        if args.summary:
+            write_progress(coord, progress_path(args.summary), done)  # the last word, whatever the thread's timing
         episodes = [done[k] for k in sorted(done)]
         # it waits only as long as the answers take; after a failed policy the world is mid-episode and answers none
         stats = {} if failure else coord.finish([r for r in expect], timeout=15.0)

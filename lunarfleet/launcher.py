@@ -27,6 +27,7 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -42,7 +43,7 @@ from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
-from radio.lifecycle import add_subcommand
+from radio.lifecycle import RECORDING_FAILED, add_subcommand
 from radio.run_flags import add_launcher_args, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
@@ -269,8 +270,17 @@ def check_writable(flag: str, path: Path | None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ValueError(f"{flag} {path}: cannot make its folder: {e.strerror}") from None
-    if path.is_dir() or not os.access(path.parent, os.W_OK):
-        raise ValueError(f"{flag} {path}: {'is a folder' if path.is_dir() else 'its folder is not writable'}")
+    if path.is_dir():
+        raise ValueError(f"{flag} {path}: is a folder")
+    existed = path.exists()
+    try:  # the one true test (root passes os.access; a read-only or special file system does not take files)
+        with open(path, "ab"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot be written: {e.strerror}") from None
+    finally:
+        if not existed:
+            path.unlink(missing_ok=True)
 
 
 def check_certs(certs: Path, n_rovers: int, topology: str, live: bool = False) -> None:
@@ -382,8 +392,8 @@ class Launch:
         coordinator = everyone[-1]
         deadline = time.monotonic() + args.timeout
         while True:
-            if not bar.disable and self.progress.exists():
-                bar.update(int(self.progress.read_text() or 0) - bar.n)
+            if not bar.disable:
+                bar.update(self.where().get("episodes_done", 0) - bar.n)
             # the run is over once the coordinator has written the summary (it says `exit` only then):
             # before that, a child that exits, with any code (a forged `exit` makes 0), has crashed
             over = self.summary_path.exists()
@@ -392,8 +402,11 @@ class Launch:
                     raise FleetError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
                 break
             for c in [c for c in everyone if c.poll() is not None and not over]:
+                if c.role == "recorder" and c.rc == RECORDING_FAILED:
+                    raise FleetError(self.recording_stopped(c))
                 if not args.restart_on_crash:
-                    raise FleetError(f"{c.role} exited with {c.rc} during the run:\n{c.tail()}")
+                    raise FleetError(f"{c.role} {exit_text(c.rc)} {self.at()}; the run stops (no --restart-on-crash; "
+                                     f"its log: {c.log})")
                 self.restart(c)
             if time.monotonic() > deadline:
                 raise FleetError(f"run not done after --timeout {args.timeout:.0f} s")
@@ -403,6 +416,28 @@ class Launch:
         if not self.fleet.wait([c for c in everyone if c.role != "router"], args.grace_s + 2.0):
             print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
 
+    def where(self) -> dict[str, Any]:
+        """How far the run is, as the coordinator last wrote it ({} before it has)."""
+        try:
+            return json.loads(self.progress.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def at(self) -> str:
+        w = self.where()
+        return (f"at decision {w['decision']} of episode {w['episode']}" if w.get("decision") is not None
+                else "before the first decision")
+
+    def recording_stopped(self, recorder: Child) -> str:
+        """The recorder could not write (a full disk): what it said, and what the file holds."""
+        from radio.recorder import read_recording
+        said = next((ln for ln in reversed(recorder.text().splitlines()) if ln.startswith("error:")), "error: ?")
+        events = read_recording(self.recordings[-1]).by_kind("event")
+        kept = (f"it holds up to decision {events[-1][1].body['t']} of episode {events[-1][1].body['episode']}"
+                if events else "it holds no decision")
+        return (f"the recording stopped ({said.removeprefix('error: ')}) while the fleet was {self.at()}: {kept}, "
+                "nothing after it was recorded; the fleet was stopped")
+
     def policy_failed(self) -> str:
         """The coordinator's one line when the policy failed and it stopped the run ('' otherwise)."""
         return json.loads(self.summary_path.read_text()).get("failure") or ""
@@ -411,7 +446,7 @@ class Launch:
         """Start a dead child again (the world holds the state; the others resynchronise)."""
         if c.role in ("world", "router") or c.restarts >= MAX_RESTARTS:
             why = "the world holds the only true state" if c.role == "world" else f"restarted {c.restarts} times"
-            raise FleetError(f"{c.role} exited with {c.rc} and is not restarted ({why}):\n{c.tail()}")
+            raise FleetError(f"{c.role} {exit_text(c.rc)} {self.at()} and is not restarted ({why}; its log: {c.log})")
         if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
             record = self.args.record
             new = record.with_name(f"{record.stem}.restart{c.restarts + 1}{record.suffix}")
@@ -486,14 +521,24 @@ def run(args: argparse.Namespace) -> int:
     rc = launch.execute()
     wall = time.perf_counter() - t0
     if rc:
-        if args.record and args.record.exists():
+        if args.record and args.record.exists():  # the one error line is on stderr; what the file holds beside it
             from radio.recorder import read_recording
-            print(read_recording(args.record).describe(), file=sys.stderr)
+            print(read_recording(args.record).describe(), flush=True)
         return rc
     rc = launch.summarise(wall)
     if args.logs is None and rc == 0:
         shutil.rmtree(launch.logs, ignore_errors=True)  # kept (and named) when something went wrong
     return rc
+
+
+def exit_text(rc: int | None) -> str:
+    """'was killed (SIGKILL)' or 'exited with 3'."""
+    if rc is not None and rc < 0:
+        try:
+            return f"was killed ({signal.Signals(-rc).name})"
+        except ValueError:
+            return f"was killed (signal {-rc})"
+    return f"exited with {rc}"
 
 
 def plural(n: int, word: str) -> str:

@@ -20,6 +20,9 @@ from .session import SessionError
 log = logging.getLogger("lunarfleet.lifecycle")
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# exit codes that tell the launcher why a process stopped (2 is bad input or an unusable session)
+POLICY_FAILED = 4  # the coordinator: the policy failed at a decision; the run was stopped safely
+RECORDING_FAILED = 5  # the recorder: it could not write (a full disk); a restart would fail the same way
 
 
 class Shutdown(Exception):

@@ -54,7 +54,7 @@ from mcap.writer import CompressionType, Writer
 
 from . import wire
 from .foxglove_channels import TOPICS, FoxgloveView
-from .lifecycle import Shutdown, add_subcommand, main_of, run_process
+from .lifecycle import RECORDING_FAILED, Shutdown, add_subcommand, main_of, run_process
 from .cli_types import non_negative_int, non_negative_ms, positive_int, positive_ms
 from .session import Node, SessionError, add_zenoh_args
 
@@ -109,6 +109,7 @@ class McapSink:
         self._lock = threading.Lock()
         self._dirty = False
         self._closed = False
+        self.failed: OSError | None = None  # the write that failed (a full disk): nothing is written after it
         threading.Thread(target=self._flusher, name="flush", daemon=True).start()
 
     def _channel(self, key: str) -> int:
@@ -142,14 +143,29 @@ class McapSink:
                     return
                 self.seen.add(world_seq)
                 self._written.append(world_seq)
-            cid = self._channel(key)
-            self._seq[cid] += 1
-            self._writer.add_message(cid, log_time, data, publish_time, world_seq if world else self._seq[cid])
+            try:
+                self._add(key, data, log_time, publish_time, world_seq if world else None)
+            except OSError as e:
+                self._fail(e)
+                return
             self.counts[key] += 1
-            for topic, payload in self._view.feed(key, data, log_time):
-                self._seq[self._fox[topic]] += 1
-                self._writer.add_message(self._fox[topic], log_time, payload, log_time, self._seq[self._fox[topic]])
             self._dirty = True
+
+    def _add(self, key: str, data: bytes, log_time: int, publish_time: int, world_seq: int | None) -> None:
+        """The message on its channel (its sequence: the world's number on a world key, else the
+        channel's count), and its Foxglove view beside it."""
+        cid = self._channel(key)
+        self._seq[cid] += 1
+        self._writer.add_message(cid, log_time, data, publish_time, self._seq[cid] if world_seq is None else world_seq)
+        for topic, payload in self._view.feed(key, data, log_time):
+            self._seq[self._fox[topic]] += 1
+            self._writer.add_message(self._fox[topic], log_time, payload, log_time, self._seq[self._fox[topic]])
+
+    def _fail(self, e: OSError) -> None:
+        """A write failed (the disk is full, or the file may grow no more): stop writing. What reached
+        the disk stays readable up to its last whole chunk; the recorder stops the fleet's recording."""
+        self.failed, self._closed = e, True
+        log.error("cannot write %s: %s", self._file.name, e.strerror or e)
 
     def _flusher(self) -> None:
         while True:
@@ -158,7 +174,11 @@ class McapSink:
                 if self._closed:
                     return
                 if self._dirty:
-                    self._writer.flush()
+                    try:
+                        self._writer.flush()
+                    except OSError as e:
+                        self._fail(e)
+                        return
                     self._dirty = False
                 flushed, self._written = self._written, []
             if flushed:
@@ -166,13 +186,18 @@ class McapSink:
 
     def close(self) -> None:
         with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            self._writer.add_metadata(END_METADATA, {"counts": json.dumps(dict(self.counts)),
-                                                     "finished_ns": str(time.time_ns())})
-            self._writer.finish()
-            self._file.close()
+            if not self._closed:
+                self._closed = True
+                try:
+                    self._writer.add_metadata(END_METADATA, {"counts": json.dumps(dict(self.counts)),
+                                                             "finished_ns": str(time.time_ns())})
+                    self._writer.finish()
+                except OSError as e:
+                    self._fail(e)
+            try:
+                self._file.close()
+            except OSError:  # after a failed write: what is still buffered cannot reach the disk either
+                pass
 
 
 class Recorder:
@@ -260,6 +285,8 @@ class Recorder:
                 continue
             key, data = str(sample.key_expr), sample.payload.to_bytes()
             self.on_sample(key, data, sample.attachment)
+            if self.sink.failed is not None:
+                return
             if key == self.keys.control and self.on_control(key, data):
                 deadline = time.monotonic() + drain_s
 
@@ -543,6 +570,9 @@ def run(args: argparse.Namespace) -> int:
         node.announce()
         print(f"READY {ROLE}", flush=True)
         recorder.run(args.drain_ms / 1e3)
+        if sink.failed is not None:
+            print(f"error: cannot write {args.output}: {sink.failed.strerror or sink.failed}", file=sys.stderr, flush=True)
+            return RECORDING_FAILED
 
     return run_process(ROLE, args.verbose, work, errors=(SessionError, ValueError, OSError))
 

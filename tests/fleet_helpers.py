@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,11 @@ class ObsOnlyPolicy:
         if abs(d[0]) >= abs(d[1]):
             return 1 if d[0] > 0 else 0
         return 3 if d[1] > 0 else 2
+
+
+def fresh_run() -> str:
+    """A run name no other test uses: its processes are found by it (`processes_with`)."""
+    return f"t{uuid.uuid4().hex[:10]}"
 
 
 def free_port() -> int:

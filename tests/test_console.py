@@ -5,20 +5,16 @@ import json
 import re
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
 
 from lunarfleet.cli import build_parser
 from experiments.sweep import text_table
-from tests.fleet_helpers import run_cli
+from tests.fleet_helpers import fresh_run, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
-
-def fresh_run() -> str:
-    return f"t{uuid.uuid4().hex[:10]}"
 
 
 def all_options():
@@ -63,7 +59,7 @@ def test_summary_is_aligned_text_and_many_episodes_report_progress(tmp_path):
         assert bad not in summary, summary
     rows = [re.match(r"^  (\S.*?)\s{2,}(\S.*)$", line) for line in summary.splitlines()[1:] if line.strip()]
     assert len(rows) >= 8 and all(rows) and len({m.start(2) for m in rows}) == 1  # label, then values in one column
-    assert (logs / "summary.json.progress").read_text() == "2"  # what the launcher's bar follows
+    assert json.loads((logs / "summary.json.progress").read_text())["episodes_done"] == 2  # what the launcher's bar follows
     one = run_cli("launch", "--run", fresh_run(), "--policy", "bfs", "--episodes", "1", "--seed", "1000")
     assert one.returncode == 0 and "1 episode, success" in one.stdout
 

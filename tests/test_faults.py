@@ -6,18 +6,14 @@ from __future__ import annotations
 
 import os
 import signal
-import uuid
 
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from lunarfleet.replay import episodes_of, verify
-from tests.fleet_helpers import load_json, lunarfleet, processes_with, run_cli, wait_for
+from tests.fleet_helpers import fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio.recorder import read_recording
 from worldsim.server import run_config
 
-
-def fresh_run() -> str:
-    return "f" + uuid.uuid4().hex[:10]
 
 
 def bfs_actions(seeds: list[int]) -> list[list[int]]:
@@ -169,7 +165,7 @@ def test_kill9_world_ends_the_run_with_exit_2(tmp_path):
     (pid,) = [pid for pid, cmd in processes_with(f"lunar/{run}") if "worldsim.server" in cmd]
     os.kill(pid, signal.SIGKILL)
     out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 2 and "world exited with -9 and is not restarted" in out, out
+    assert proc.returncode == 2 and "world was killed (SIGKILL) at decision" in out and "is not restarted" in out, out
     assert not processes_with(f"lunar/{run}")
 
 

@@ -8,7 +8,6 @@ import os
 import signal
 import threading
 import time
-import uuid
 
 import msgpack
 import pytest
@@ -18,7 +17,7 @@ import numpy as np
 
 from coordinator.coordinator import ObsAssembler, blender_guard, run_in_process
 from policies.registry import load_policy
-from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
+from tests.fleet_helpers import free_port, fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire
 from worldsim.engine import World
 from radio.recorder import read_recording
@@ -46,9 +45,6 @@ def test_assembled_observation_is_the_worlds_bit_for_bit(preset_name):
     assert blender_guard(6, 0, positions, [True, False], [10, 10], 1) == (4, True)
     assert blender_guard(0, 0, positions, [True, False], [10, 10], 1) == (0, False)
 
-
-def fresh_run() -> str:
-    return f"t{uuid.uuid4().hex[:10]}"
 
 
 # a replanning full-map controller, a planner with a plan as state, map-blind policies (the
@@ -218,7 +214,7 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     (pid, _), = [p for p in processes_with(f"lunar/{run}") if "--rover 1" in p[1]]
     os.kill(pid, signal.SIGKILL)
     out, _ = proc.communicate(timeout=30)
-    assert proc.returncode == 2 and ("rover/1 disappeared" in out or "rover/1 exited with -9" in out), out
+    assert proc.returncode == 2 and ("rover/1 disappeared" in out or "rover/1 was killed (SIGKILL)" in out), out
     assert not processes_with(f"lunar/{run}")
 
 

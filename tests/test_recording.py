@@ -121,7 +121,7 @@ def test_sigkill_of_the_recorder_leaves_a_readable_prefix(tmp_path):
     os.kill(pid, signal.SIGKILL)
     out, _ = proc.communicate(timeout=30)
     # the launcher sees the exit, or the coordinator sees the liveliness token go: either stops the run
-    assert proc.returncode == 2 and ("recorder exited with -9" in out or "recorder disappeared" in out), out
+    assert proc.returncode == 2 and ("recorder was killed (SIGKILL)" in out or "recorder disappeared" in out), out
     assert not processes_with(f"lunar/{run}")
     rec = read_recording(path)
     assert not rec.complete and len(wire_messages(rec)) > 300 and rec.chunks > 1 and rec.bad_chunks == 0

@@ -140,6 +140,7 @@ class Coordinator:
                  policy_timeout_s: float | None = None):
         self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
         self.policy_timeout_s = policy_timeout_s
+        self._answered: dict[str, int] = {}  # `finish`: role -> the nonce its taken answer echoed
         self.keys, self.counters = node.keys, node.counters
         k = self.keys
         self.obs_sub = node.subscriber(k.all_obs)
@@ -380,6 +381,7 @@ class Coordinator:
         role has answered or `timeout` passes; the roles that never answered are listed."""
         sub = self.node.subscriber(self.keys.all_stats)  # declared before asking: nothing older is read
         stats: dict[str, Any] = {}
+        self._answered = {}
         deadline, nonce, asked = time.monotonic() + timeout, 0, 0.0
         try:
             while set(roles) - set(stats) and time.monotonic() < deadline:
@@ -417,13 +419,15 @@ class Coordinator:
         if role not in self.node.presence.alive:
             self.counters.drop(key, "forged_stats", f"stats of {role}, which is not alive")
             return "forged_stats"
-        if role in stats:
+        if role in stats and self._answered.get(role) == nonce:
             if stats[role] != msg.body["counters"]:
                 self.counters.drop(key, "forged_stats", f"two different answers for {role}")
                 return "forged_stats"
             self.counters.duplicates["stats"] += 1
             return "duplicate"
-        stats[role] = msg.body["counters"]
+        # first answer to this request; a role that answered an earlier one was asked again (another
+        # role had not answered yet) and counts the re-ask itself: its newer counters replace the older
+        stats[role], self._answered[role] = msg.body["counters"], nonce
         return "taken"
 
 

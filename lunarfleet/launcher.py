@@ -31,12 +31,14 @@ import signal
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
+from lunarfleet.chaos import KINDS as CHAOS_KINDS, Chaos, parse_kinds
 from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
@@ -159,6 +161,13 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="extra argument for every child (e.g. --child-arg=-v)")
     p.add_argument("--restart-on-crash", action="store_true",
                    help="start a child that dies (any signal or error) again; it resynchronises from the world")
+    p.add_argument("--kill-every", type=positive_s, metavar="DURATION",
+                   help="chaos: SIGKILL one random fleet process of --kill-roles about this often (uniformly 0.5x to "
+                        "1.5x apart, seeded by --seed); with --restart-on-crash each comes back, and the summary counts "
+                        "kills and restarts per role")
+    p.add_argument("--kill-roles", default=",".join(CHAOS_KINDS), metavar="ROLES",
+                   help=f"the roles --kill-every may kill, comma-separated, of {', '.join(CHAOS_KINDS)} (rover: any "
+                        "rover; the world holds the only true state and is not restartable yet)")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds the coordinator waits for a vanished rover before stopping the run")
     p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
@@ -304,6 +313,7 @@ def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
     cfg = run_config(args.preset, args.rovers, args.max_decisions)
     impairment = impairment_from_args(args)
     spin_seconds(args.spin_us)
+    parse_kinds(args.kill_roles)
     if args.live:
         try:
             parse_address(args.live)
@@ -338,6 +348,8 @@ class Launch:
     fleet: Fleet
     recordings: list[Path]
     env: dict[str, str]
+    chaos: Chaos | None = None  # --kill-every
+    crashes: Counter[str] = field(default_factory=Counter)  # deaths per role that chaos did not cause
 
     @classmethod
     def prepare(cls, args: argparse.Namespace, cfg: WorldConfig, impairment: ImpairmentConfig) -> Launch:
@@ -355,7 +367,8 @@ class Launch:
         progress.unlink(missing_ok=True)
         return cls(args, cfg, impairment, prefix, port, logs, summary_path, progress,
                    build_fleet(args, cfg.n_rovers, prefix, port, logs, summary_path, impairment),
-                   [args.record] if args.record else [], dict(os.environ, PYTHONUNBUFFERED="1"))
+                   [args.record] if args.record else [], dict(os.environ, PYTHONUNBUFFERED="1"),
+                   Chaos.of(args.kill_every, parse_kinds(args.kill_roles), args.seed) if args.kill_every else None)
 
     def start(self) -> None:
         """The router, the world and the viewer first, each until READY (the others connect to them,
@@ -401,6 +414,8 @@ class Launch:
                 if coordinator.rc != 0 and not self.policy_failed():
                     raise FleetError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
                 break
+            if self.chaos and self.chaos_may_strike():
+                self.chaos.tick(everyone, time.monotonic())
             for c in [c for c in everyone if c.poll() is not None and not over]:
                 if c.role == "recorder" and c.rc == RECORDING_FAILED:
                     raise FleetError(self.recording_stopped(c))
@@ -415,6 +430,11 @@ class Launch:
             return
         if not self.fleet.wait([c for c in everyone if c.role != "router"], args.grace_s + 2.0):
             print("warning: some processes did not exit after the run; stopping them", file=sys.stderr)
+
+    def chaos_may_strike(self) -> bool:
+        """While episodes are played: the counters' handshake and the recorder's last file after the last
+        episode are not part of the experiment (a process killed after the summary could not come back)."""
+        return self.where().get("episodes_done", 0) < self.args.episodes and not self.summary_path.exists()
 
     def where(self) -> dict[str, Any]:
         """How far the run is, as the coordinator last wrote it ({} before it has)."""
@@ -443,9 +463,12 @@ class Launch:
         return json.loads(self.summary_path.read_text()).get("failure") or ""
 
     def restart(self, c: Child) -> None:
-        """Start a dead child again (the world holds the state; the others resynchronise)."""
-        if c.role in ("world", "router") or c.restarts >= MAX_RESTARTS:
-            why = "the world holds the only true state" if c.role == "world" else f"restarted {c.restarts} times"
+        """Start a dead child again (the world holds the state; the others resynchronise). A child
+        that keeps dying on its own is a bug: MAX_RESTARTS of those, not counting chaos's kills."""
+        planned = self.chaos is not None and self.chaos.planned(c)
+        self.crashes[c.role] += not planned
+        if c.role in ("world", "router") or self.crashes[c.role] > MAX_RESTARTS:
+            why = "the world holds the only true state" if c.role == "world" else f"it crashed {MAX_RESTARTS} times"
             raise FleetError(f"{c.role} {exit_text(c.rc)} {self.at()} and is not restarted ({why}; its log: {c.log})")
         if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
             record = self.args.record
@@ -454,7 +477,8 @@ class Launch:
             if self.recordings[-1].exists():  # what the files hold is not recorded again (it may have died before writing)
                 c.argv += ["--resume-from", str(self.recordings[-1])]
             self.recordings.append(new)
-        print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts + 1})", file=sys.stderr, flush=True)
+        if not planned:  # chaos's own kills are counted in the summary, not told one by one
+            print(f"{c.role} exited with {c.rc}: restarting it (restart {c.restarts + 1})", file=sys.stderr, flush=True)
         c.restart(self.env)
 
     def execute(self) -> int:
@@ -492,10 +516,14 @@ class Launch:
                "rover_max": round(max(c.rss_peak for c in rovers), 1)},
             "exit_codes": {c.role: c.rc for c in everyone if c.rc},
             "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
+        if self.chaos:
+            summary["chaos"] = self.chaos.summary()
         summary["impairment"] = self.impairment.describe() | {"copies": args.copies}
         summary["spin_us"] = args.spin_us
         if args.record:  # the files together (a restarted recorder's first)
-            summary["recording"] = check_recording(self.recordings, summary["stats"].get("world", {}).get("sent", {}),
+            # a recorder killed before it opened its file left none: what it would have held is in its successor's
+            written = [path for path in self.recordings if path.exists()]
+            summary["recording"] = check_recording(written, summary["stats"].get("world", {}).get("sent", {}),
                                                    self.prefix, impaired=self.impairment.active)
         # a policy that failed stopped the run mid-episode: the world's counters were not taken
         summary["problems"] = [summary["failure"]] if summary.get("failure") else run_problems(summary)
@@ -600,6 +628,10 @@ def print_summary(s: dict[str, Any]) -> None:
     if pr["lost"] or s["processes"]["restarts"]:
         rows.append(("processes", f"lost {counts(pr['lost'])}, rejoined {counts(pr['rejoined'])}, "
                                   f"restarted {counts(s['processes']['restarts'])}"))
+    if "chaos" in s:
+        ch = s["chaos"]
+        rows.append(("chaos", f"{plural(ch['kills_total'], 'kill')} (about one every {ch['kill_every_s']:g} s): "
+                              f"{counts(ch['kills_by_kind']) if ch['kills'] else 'none'}"))
     rss = s["processes"]["rss_mib"]
     rows.append(("memory", "peak RSS " + ", ".join(f"{k.replace('_', ' ')} {v} MiB" for k, v in rss.items())))
     if "recording" in s:

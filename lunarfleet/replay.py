@@ -324,10 +324,13 @@ def run(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"error: cannot read {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
-    for r in recs:
-        if not r.messages and not r.channels:
-            print(f"error: {r.describe()}", file=sys.stderr)
-            return 2
+    empty = [r for r in recs if not r.messages and not r.channels]
+    if len(empty) == len(recs) or any(not r.mcap for r in empty):
+        print(f"error: {next(r for r in empty if not r.mcap or len(empty) == len(recs)).describe()}", file=sys.stderr)
+        return 2
+    for r in empty:  # a recorder killed before its first chunk: its successor was sent what it missed
+        print(f"{r.path}: holds no message (its recorder was killed before writing one); read on in the others")
+    recs = [r for r in recs if r.messages or r.channels]
     rec = recs[0] if len(recs) == 1 else merge_recordings(recs)
     s = recording_summary(rec)
     if args.json:

@@ -1,0 +1,76 @@
+"""Crashes as an experiment, committed: 50 episodes with a process SIGKILLed about every 2 s
+(every restartable role), once on clean links and once under 20 ms delay, 5 ms jitter and 10% loss;
+each checked against the undisturbed run (the same policy in process, on the same seeds), for
+actions applied twice, and by `replay --verify` over the recorder's files together.
+
+    python scripts/chaos.py --out docs/results/chaos.json      # ~10 min on 2 cores
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.machine import machine  # noqa: E402
+from coordinator.coordinator import run_in_process  # noqa: E402
+from policies.registry import load_policy  # noqa: E402
+from worldsim.server import run_config  # noqa: E402
+
+CASES = {"clean": [], "delay-20ms-jitter-5ms-loss-10pct": ["--delay", "20ms", "--jitter", "5ms", "--loss", "0.1"]}
+
+
+def one(name: str, links: list[str], episodes: int, kill_every: str, policy: str, tmp: Path) -> dict:
+    """One chaos run, and what checks it."""
+    record, summary = tmp / name / "r.mcap", tmp / name / "s.json"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", policy, "--episodes", str(episodes),
+                        "--kill-every", kill_every, "--restart-on-crash", "--record", str(record), "--json", str(summary),
+                        *links], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        return {"case": name, "launch_exit": r.returncode, "error": r.stderr[-2000:]}
+    s = json.loads(summary.read_text())
+    ref = run_in_process(load_policy(policy), run_config("paper"), [1000 + k for k in range(episodes)])
+    files = [p["path"] for p in s["recording"]["parts"]]
+    v = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "replay", *files, "--verify"], cwd=ROOT,
+                       capture_output=True, text=True)
+    return {"case": name, "links": links, "launch_exit": 0, "wall_s": round(time.monotonic() - t0, 1),
+            "episodes": len(s["episodes"]), "success_rate": s["success_rate"],
+            "episodes_identical_to_undisturbed": sum(a["actions"] == b["actions"] for a, b in zip(s["episodes"], ref)),
+            "decisions": s["decisions"], "applied": s["protocol"]["applied"],
+            "applied_twice": s["protocol"]["double_applied"], "chaos": s["chaos"],
+            "restarts": s["processes"]["restarts"], "recording_files": len(files),
+            "recording_every_world_message_once": s["recording"]["ok"],
+            "replay_verify": {"exit": v.returncode, "last_line": v.stdout.strip().splitlines()[-1] if v.stdout else ""}}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--kill-every", default="2s")
+    p.add_argument("--policy", default="bfs")
+    p.add_argument("--out", type=Path)
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = [one(name, links, args.episodes, args.kill_every, args.policy, Path(tmp)) for name, links in CASES.items()]
+    kills: dict[str, int] = {}
+    for run in runs:
+        for kind, n in run.get("chaos", {}).get("kills_by_kind", {}).items():
+            kills[kind] = kills.get(kind, 0) + n
+    out = {"experiment": "launch --kill-every (docs/faults.md)", "command": " ".join(["python"] + sys.argv),
+           "machine": machine(), "runs": runs, "kills_by_kind_total": kills, "kills_total": sum(kills.values()),
+           "not_killed": "world: it holds the only true state and cannot be restarted yet"}
+    text = json.dumps(out, indent=1)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

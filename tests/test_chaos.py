@@ -1,0 +1,48 @@
+"""Crashes as an experiment: `launch --kill-every` SIGKILLs random fleet processes while the run
+goes on; with --restart-on-crash every episode is the undisturbed run's, nothing is applied twice
+and the recorder's files verify together; without it, the first kill ends the run in one line."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from coordinator.coordinator import run_in_process
+from policies.registry import load_policy
+from tests.fleet_helpers import fresh_run, processes_with, run_cli
+from worldsim.server import run_config
+
+
+def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: Path) -> None:
+    run, record, episodes = fresh_run(), tmp_path / "r.mcap", 30
+    r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", str(episodes), "--kill-every", "400ms",
+                "--restart-on-crash", "--record", str(record), "--json", str(tmp_path / "s.json"), timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000 + k for k in range(episodes)])
+    assert [e["actions"] for e in s["episodes"]] == [e["actions"] for e in ref]
+    assert s["protocol"]["double_applied"] == 0 and s["protocol"]["applied"] == s["decisions"]
+    chaos = s["chaos"]
+    assert chaos["kills_total"] >= 5 and len(chaos["kills_by_kind"]) >= 2, chaos
+    assert sum(s["processes"]["restarts"].values()) >= chaos["kills_total"]  # every kill came back
+    assert s["recording"]["ok"], s["recording"]
+    files = [p["path"] for p in s["recording"]["parts"]]
+    v = run_cli("replay", *files, "--verify", timeout=300)
+    assert v.returncode == 0 and "nothing is missing" in v.stdout, v.stdout + v.stderr
+    assert not processes_with(f"lunar/{run}")
+
+
+def test_kill_every_without_restart_ends_the_run_in_one_line(tmp_path: Path) -> None:
+    run = fresh_run()
+    r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--kill-every", "1s",
+                "--kill-roles", "rover", "--record", str(tmp_path / "r.mcap"), timeout=300)
+    assert r.returncode == 2
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("error: rover/") and "was killed (SIGKILL)" in line and "no --restart-on-crash" in line, line
+    assert not processes_with(f"lunar/{run}")
+
+
+def test_kill_roles_are_checked_before_any_process_starts() -> None:
+    for roles, says in (("world", "cannot be restarted yet"), ("rover,moon", "choose among")):
+        r = run_cli("launch", "--kill-every", "1s", "--kill-roles", roles, timeout=60)
+        assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, r.stderr
+        assert "launching" not in r.stdout

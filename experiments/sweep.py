@@ -1,6 +1,7 @@
 """The sweep behind `lunarfleet experiment`: what communication does to the fleet, point by point.
 
-A grid of link impairments (delay x jitter x loss x burst x copies); every point runs the same
+A grid of link impairments (delay x jitter x loss x burst x copies), and chaos (kill-every: a process
+SIGKILLed about that often, restarted); every point runs the same
 maps, split into shards (first seed, episodes), each one fleet run; a point's row pools its
 shards' summaries (success, path, decisions/s, response percentiles against the physical floor
 of 4 one-way hops x delay, what the protocol did); the rows become points.csv, points.json,
@@ -37,19 +38,22 @@ class Point:
     loss: float
     burst: str  # "" or "p,r[,h]"
     copies: int = 1
+    kill_every: str = ""  # "" or a duration: chaos, a process SIGKILLed about that often (and restarted)
     delay_s: float = 0.0  # the delay as the links read it
 
     @property
     def label(self) -> str:
         b = f" burst {self.burst}" if self.burst else ""
         c = f" x{self.copies}" if self.copies > 1 else ""
-        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}"
+        k = f" kill={self.kill_every}" if self.kill_every else ""
+        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}{k}"
 
     def floor_ms(self) -> float:
         return HOPS * self.delay_s * 1e3
 
     def flags(self) -> list[str]:
         out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss), "--copies", str(self.copies)]
+        out += ["--kill-every", self.kill_every, "--restart-on-crash"] if self.kill_every else []
         return out + (["--burst", self.burst] if self.burst else [])
 
 
@@ -72,7 +76,9 @@ def grid(args: argparse.Namespace, link_delay_s: Callable[[Point], float]) -> li
     copies = [int(c) for c in split(args.copies)]
     if min(copies) < 1:
         raise ValueError("--copies values must be >= 1")
-    points = [Point(d, j, l, b, c) for c, d, j, l, b in itertools.product(copies, delays, jitters, losses, bursts)]
+    kills = [k if k != "none" else "" for k in split(getattr(args, "kill_every", "none"))]
+    points = [Point(d, j, l, b, c, k) for k, c, d, j, l, b in
+              itertools.product(kills, copies, delays, jitters, losses, bursts)]
     for p in points:
         if p.burst and len(p.burst.split(",")) not in (2, 3):
             raise ValueError(f"--burst {p.burst!r}: expected 'p,r' or 'p,r,h' per point, ';' between points")
@@ -161,7 +167,8 @@ def combine(point: Point, parts: list[dict[str, Any]],
     planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
     return {
         "delay": point.delay, "jitter": point.jitter, "loss": point.loss, "burst": point.burst or None,
-        "copies": point.copies,
+        "copies": point.copies, "kill_every": point.kill_every or None,
+        "kills": sum(p.get("chaos", {}).get("kills_total", 0) for p in ok),
         "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
         "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
         "path_mean": float(np.mean([ep["metrics"]["path_length"] for ep in eps])) if eps else None,
@@ -185,7 +192,7 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "episodes", "episodes_planned", "success_rate", "path_mean",
+CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "kill_every", "kills", "episodes", "episodes_planned", "success_rate", "path_mean",
               "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
               "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
               "double_applied"]
@@ -275,9 +282,10 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
 def text_table(rows: list[dict[str, Any]]) -> str:
     """The sweep for the terminal: one aligned row per point under a header row."""
-    head = ("delay", "jitter", "loss", "burst", "copies", "success", "episodes", "path", "dec/s", "p50 ms", "floor ms",
-            "p99 ms", "re-sent", "safe stops", "twice")
+    head = ("delay", "jitter", "loss", "burst", "copies", "kill every", "kills", "success", "episodes", "path", "dec/s",
+            "p50 ms", "floor ms", "p99 ms", "re-sent", "safe stops", "twice")
     body = [(str(r["delay"]), str(r["jitter"]), f"{r['loss']:g}", str(r["burst"] or "-"), str(r["copies"]),
+             str(r.get("kill_every") or "-"), str(r.get("kills", 0)),
              f"{100 * r['success_rate']:.1f}%", f"{r['episodes']}/{r['episodes_planned']}", f"{r['path_mean'] or 0:.2f}",
              f"{r['decisions_per_s_per_fleet']:.1f}", f"{r['response_ms'].get('p50', 0):.1f}", f"{r['floor_ms']:.0f}",
              f"{r['response_ms'].get('p99', 0):.1f}", str(r["retransmits"]), str(r["safe_stops"]),

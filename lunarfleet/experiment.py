@@ -39,6 +39,8 @@ from worldsim.server import summarize_us
 
 def link_delay_s(point: Point) -> float:
     """The point's settings read as the launcher reads them (ImpairmentError names a bad one); its delay in s."""
+    if point.kill_every:
+        parse_duration(point.kill_every, "--kill-every")
     return LinkSpec(delay_s=parse_duration(point.delay, "--delay"), jitter_s=parse_duration(point.jitter, "--jitter"),
                     loss=point.loss).delay_s
 
@@ -95,6 +97,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
     p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
     p.add_argument("--copies", default="1", help="comma-separated protocol redundancy settings (launch --copies)")
+    p.add_argument("--kill-every", default="none", metavar="LIST",
+                   help="comma-separated chaos settings: 'none' or a duration, e.g. none,2s (launch --kill-every with "
+                        "--restart-on-crash: a random restartable process SIGKILLed about that often)")
     p.add_argument("--parallel", type=positive_int, default=4, help="fleets side by side per point")
     p.add_argument("--shard-episodes", type=positive_int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=non_negative_int, default=0, help="the links' seed (the same at every point)")

@@ -46,3 +46,15 @@ def test_kill_roles_are_checked_before_any_process_starts() -> None:
         r = run_cli("launch", "--kill-every", "1s", "--kill-roles", roles, timeout=60)
         assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, r.stderr
         assert "launching" not in r.stdout
+
+
+def test_experiment_sweeps_kill_every_like_a_link_fault(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    r = run_cli("experiment", "--policy", "bfs", "--episodes", "4", "--delay", "0", "--loss", "0", "--kill-every",
+                "none,300ms", "--parallel", "1", "--shard-episodes", "4", "--no-progress", "--out", str(out), timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import csv
+    rows = list(csv.DictReader((out / "points.csv").open()))
+    assert [row["kill_every"] for row in rows] == ["", "300ms"]
+    assert rows[0]["kills"] == "0" and int(rows[1]["kills"]) > 0
+    assert all(row["success_rate"] == "1.0" and row["double_applied"] == "0" for row in rows)

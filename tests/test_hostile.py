@@ -296,3 +296,24 @@ def test_forged_control_and_stats_are_refused_and_counted(world, coordinator, da
     outcome = coordinator.on_stats(KEYS.stats(key_role or "x"), stats, 7, taken)
     check_counted(coordinator.counters, before, outcome)
     assert outcome == "forged_stats" and not taken  # no role is expected in this run, none alive: all forged
+
+
+def test_a_reasked_finish_takes_the_newer_answer_but_two_answers_to_one_request_are_forged(coordinator):
+    """`finish` is re-asked (a new nonce) while some role has not answered: a role that answered
+    the earlier request answers again with counters that moved on (it received the re-ask), which
+    is no lie; two different answers to one request still are."""
+    coordinator.expect.append("rover/0")
+    coordinator.node.presence.alive.add("rover/0")
+    try:
+        coordinator._answered = {}
+        answer = lambda nonce, n: wire.encode("stats", wire.NO_DECISION, {  # noqa: E731
+            "role": "rover/0", "counters": {"recv": {"control": n}}, "nonce": nonce}, "rover/0")
+        taken: dict = {}
+        assert coordinator.on_stats(KEYS.stats("rover/0"), answer(1, 1), 1, taken) == "taken"
+        assert coordinator.on_stats(KEYS.stats("rover/0"), answer(2, 2), 2, taken) == "taken"
+        assert taken["rover/0"] == {"recv": {"control": 2}}
+        assert coordinator.on_stats(KEYS.stats("rover/0"), answer(2, 2), 2, taken) == "duplicate"
+        assert coordinator.on_stats(KEYS.stats("rover/0"), answer(2, 3), 2, taken) == "forged_stats"
+    finally:
+        coordinator.expect.remove("rover/0")
+        coordinator.node.presence.alive.discard("rover/0")

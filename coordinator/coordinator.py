@@ -1,5 +1,9 @@
 """The coordinator process: the paper's centralized cycling decision maker (SPEC §6).
 
+In decentralized mode (`--fleet-mode decentralized`) the rovers run the policy on board and the
+coordinator only drives the episodes (episode, ready, finish, exit) and watches liveliness; the
+blender is synchronised by each rover applying the same guard on the same information.
+
 It drives the episodes (control `episode` to the world), gathers what the rovers
 report for each decision, builds the centralized observation (Eq. 12 + turn) from
 those reports alone — the world's full map is read only to hand it to a policy with
@@ -26,68 +30,23 @@ import numpy as np
 import zenoh
 
 from coordinator import served_policy
-from policies.base import Policy, PolicyError, action_values, checked_act, checked_reset
+from policies.base import Policy, PolicyError, action_values, checked_act, checked_reset, warm_up
 from policies.registry import known_policies, load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
 from radio.lifecycle import Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
-from radio.run_flags import add_run_args, rto_of
+from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
 from radio.session import Node, SessionError, add_zenoh_args, receive
 from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.engine import Action, World
+from worldsim.engine import World
+from worldsim.knowledge import ObsAssembler, blender_guard
 from worldsim.maps import Map
-from worldsim.observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
 from worldsim.server import RESPONSE_PARTS, limits_of, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
-
-
-def blender_guard(action: int, rover: int, positions, carrying, blender, zone_radius: int) -> tuple[int, bool]:
-    """Blender synchronisation: mix as soon as every material is in the zone; an early rover
-    in the zone waits instead of mixing. Returns (action, whether it was changed)."""
-    br, bc = int(blender[0]), int(blender[1])
-    in_zone = [max(abs(int(r) - br), abs(int(c) - bc)) <= zone_radius for r, c in positions]
-    if all(carrying) and all(in_zone):
-        return int(Action.MIX), action != Action.MIX
-    if action == Action.MIX and in_zone[rover]:
-        return int(Action.WAIT), True
-    return action, False
-
-
-class ObsAssembler:
-    """The centralized observation, patched with each report: the vector `flatten` would build
-    from all the reports, at the cost of the reports that changed (tests hold it to `flatten`)."""
-
-    def __init__(self, cfg: WorldConfig):
-        lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
-        self.n = cfg.n_rovers
-        self.vision = [lay[f"vision[{i}]"] for i in range(self.n)]
-        self.pos, self.mines, self.blender = lay["rover_pos"].start, lay["mine_pos"].start, lay["blender_pos"]
-        self.carrying, self.turn = lay["carrying"].start, lay["turn"].start
-        side = 2 * cfg.vision_radius + 1
-        self.terrain = slice(CH_TERRAIN * side * side, (CH_TERRAIN + 1) * side * side)
-        self.scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)], dtype=np.float32)
-        self.obs = np.zeros(centralized_size(cfg), dtype=np.float32)
-
-    def _cell(self, at: int, cell) -> None:
-        self.obs[at: at + 2] = (np.asarray(cell, dtype=np.int64) / self.scale).astype(np.float32)
-
-    def report(self, i: int, vision: bytes, pos, mine, blender, carrying: bool) -> None:
-        v = np.frombuffer(vision, dtype=np.int8).astype(np.float32)
-        v[self.terrain] *= TERRAIN_SCALE
-        self.obs[self.vision[i]] = v
-        self._cell(self.pos + 2 * i, pos)
-        self._cell(self.mines + 2 * i, mine)
-        self.obs[self.blender] = (np.asarray(blender, dtype=np.int64) / self.scale).astype(np.float32)
-        self.obs[self.carrying + i] = 1.0 if carrying else 0.0
-
-    def build(self, turn: int) -> np.ndarray:
-        self.obs[self.turn: self.turn + self.n] = 0.0
-        self.obs[self.turn + turn] = 1.0
-        return self.obs.copy()
 
 
 def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_sync: bool = True) -> list[dict[str, Any]]:
@@ -108,15 +67,6 @@ def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_s
     return out
 
 
-def warm_up(policy: Policy, cfg: WorldConfig, seed: int) -> None:
-    """One throwaway decision before the run, so that JIT compilation and cache loading
-    (0.5 s for the shipped Rainbow's numba kernels) are not counted as response time; each
-    episode resets the policy anyway."""
-    world = World.from_seed(cfg, seed)
-    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
-    policy.act(world.observe())
-
-
 class DecisionState:
     """What the coordinator knows during an episode: the reports merged so far."""
 
@@ -135,7 +85,7 @@ class DecisionState:
 
 
 class Coordinator:
-    def __init__(self, node: Node, n_rovers: int, policy: Policy, expect: list[str], blender_sync: bool,
+    def __init__(self, node: Node, n_rovers: int, policy: Policy | None, expect: list[str], blender_sync: bool,
                  rto_s: tuple[float, float, float] = (0.2, 0.05, 2.0), rejoin_timeout: float = 60.0,
                  policy_timeout_s: float | None = None):
         self.node, self.n, self.policy, self.expect, self.blender_sync = node, n_rovers, policy, expect, blender_sync
@@ -146,7 +96,8 @@ class Coordinator:
         self.start_sub = node.subscriber(k.start)
         self.result_sub = node.subscriber(k.result)
         self.sync_sub = node.subscriber(k.sync)
-        self.map_sub = node.subscriber(k.map) if policy.needs_full_map else None
+        # None: decentralized mode, the policy is on board the rovers
+        self.map_sub = node.subscriber(k.map) if policy is not None and policy.needs_full_map else None
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
         self.values_pub = node.publisher(k.values)
@@ -252,14 +203,30 @@ class Coordinator:
         if cfg.n_rovers != self.n:
             raise SessionError(f"the world runs {cfg.n_rovers} rovers, the coordinator expects {self.n}")
         world_map = self._full_map(episode, start.body["map_hash"]) if self.map_sub is not None else None
-        checked_reset(self.policy, cfg, world_map, start.body["seed"])
-        if resume is None:
+        if self.policy is None:
+            self._drive_on_board(episode, seed, resume)
+        elif resume is None:
+            checked_reset(self.policy, cfg, world_map, start.body["seed"])
             self._control("ready", episode, seed, resend=True)  # answered by the first report of the episode
             self._decide_all(cfg, episode, start.body["did0"], start.body["did0"])
         else:
+            checked_reset(self.policy, cfg, world_map, start.body["seed"])
             log.warning("resuming episode %d at decision %d", episode, resume["pending"])
             self._decide_all(cfg, episode, start.body["did0"], resume["pending"])
         return self._episode_summary(self._recv(self.result_sub, "result", episode).body)
+
+    def _drive_on_board(self, episode: int, seed: int, resume: dict[str, Any] | None) -> None:
+        """Decentralized mode: say `ready` (the rovers reset their policies on the world's start)
+        until the world's first event of the episode shows it begun; the rovers decide from there."""
+        if resume is not None:
+            return
+        events = self.node.subscriber(self.keys.event)  # declared before asking: its answer cannot be missed
+        try:
+            self._control("ready", episode, seed, resend=True)
+            self._recv(events, "event", episode)
+            self.control_resender.answered(("ready", episode))
+        finally:
+            events.undeclare()
 
     def _full_map(self, episode: int, expect_hash: str) -> Map:
         b = self._recv(self.map_sub, "map", episode).body
@@ -447,7 +414,12 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
             "safe_stops": total("recv", "safe_stops").get("", 0),
             "lost": total("recv", "lost:"), "rejoined": total("recv", "rejoined:"),
             "resyncs": total("sent", "resync:"), "impaired": total("impaired"),
-            "applied": applied, "double_applied": None if applied is None else applied - decisions}
+            "applied": applied, "double_applied": None if applied is None else applied - decisions,
+            # decentralized mode: the rovers' decisions on board, those taken on what had come after
+            # --share-wait (by their age in decisions), and shares that came after their decision
+            "decided_on_board": total("recv", "decided").get("", 0),
+            "stale_decisions": total("recv", "stale_decisions").get("", 0), "stale_age": total("recv", "stale_age:"),
+            "late_shares": total("recv", "late_shares").get("", 0)}
 
 
 def run_summary(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
@@ -489,7 +461,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k uses map and policy seed SEED + k")
     p.add_argument("--summary", type=Path, help="write the run summary (JSON) here")
-    p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds to wait for a rover (or recorder) that disappeared before stopping the run")
     add_run_args(p, ROLE, PRESETS)
@@ -540,9 +511,11 @@ def run(args: argparse.Namespace) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} is invalid: must be >= 1")
         cfg = run_config(args.preset, args.rovers)
+        on_board = args.fleet_mode == DECENTRALIZED
         served_policy.register()
-        policy = load_policy(args.policy)
-        warm_up(policy, cfg, args.seed)
+        policy = None if on_board else load_policy(args.policy)
+        if policy is not None:
+            warm_up(policy, cfg, args.seed)
         expect = ["world"] + [rover_role(i) for i in range(cfg.n_rovers)] + (["recorder"] if args.expect_recorder else [])
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
         closing.callback(node.close)
@@ -561,8 +534,9 @@ def run(args: argparse.Namespace) -> int:
         # it waits only as long as the answers take; after a failed policy the world is mid-episode and answers none
         stats = {} if failure else coord.finish([r for r in expect], timeout=15.0)
         coord.finishing = True
+        overrides = coord.guard_overrides + sum(c.get("recv", {}).get("guard_overrides", 0) for c in stats.values())
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
-                "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": coord.guard_overrides,
+                "mode": args.fleet_mode, "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": overrides,
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
         summary = run_summary(episodes, stats, meta) | {"failure": failure}
         if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end

@@ -37,13 +37,14 @@ from typing import Any
 from tqdm import tqdm
 
 from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
+from policies.base import on_board_refusal
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
 from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
 from radio.lifecycle import add_subcommand
-from radio.run_flags import add_launcher_args, run_argv, run_values
+from radio.run_flags import DECENTRALIZED, add_launcher_args, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
@@ -149,7 +150,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "`lunarfleet certs CERTS_DIR --rovers N` (docs/security.md)")
     p.add_argument("--port", type=port, help="loopback port of the world server (or router); default: a free one")
     p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
-    p.add_argument("--no-blender-sync", action="store_true", help="send the policy's actions unchanged")
     p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
                                              "removed after a clean run)")
     p.add_argument("--timeout", type=positive_s, default=3600.0, help="abort the run after this many seconds")
@@ -240,7 +240,8 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
         fleet.children.append(Child("viewer", py + ["radio.viewer", args.live] + session + net
                                     + (["--wait-for-client"] if args.live_wait else []), logs / "viewer.log"))
     if args.record:
-        meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "episodes": args.episodes,
+        meta = {"preset": args.preset, "n_rovers": n_rovers, "policy": args.policy, "mode": args.fleet_mode or "centralized",
+                "episodes": args.episodes,
                 "seed": args.seed, "max_decisions": args.max_decisions, "topology": args.topology,
                 "blender_sync": not args.no_blender_sync, "launch_argv": shlex.join(sys.argv),
                 "impairment": impairment.describe(), "copies": args.copies, "spin_us": args.spin_us,
@@ -249,13 +250,12 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
                                     + session + net, logs / "recorder.log"))
     for i in range(n_rovers):
         hold = ["--hold-s", str(args.hold_s)] if args.hold_s else []
-        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)]
+        on_board = ["--policy", args.policy] if args.fleet_mode == DECENTRALIZED else []
+        fleet.children.append(Child(f"rover/{i}", py + ["rover_agent.agent", "--rover", str(i)] + on_board
                                     + run_argv("rover", values) + common + hold + net, logs / f"rover{i}.log"))
     coord = py + ["coordinator.coordinator", "--policy", args.policy, "--episodes", str(args.episodes),
                   "--seed", str(args.seed), "--summary", str(summary_path),
                   "--rejoin-timeout", str(args.rejoin_timeout)] + run_argv("coordinator", values) + common + net
-    if args.no_blender_sync:
-        coord.append("--no-blender-sync")
     fleet.children.append(Child("coordinator", coord, logs / "coordinator.log"))
     return fleet
 
@@ -282,10 +282,18 @@ def check_certs(certs: Path, n_rovers: int, topology: str, live: bool = False) -
             raise ValueError(f"--secure {certs}: no {name} (make them with lunarfleet certs {certs} --rovers {n_rovers})")
 
 
-def check_policy_fits(spec: str, cfg) -> None:
-    """Load the policy the coordinator will run and let it refuse this world (a checkpoint trained for
-    another grid or rover count) here, in one line that names the fix, not after every process has started."""
-    check_fits(load_policy(spec), spec, cfg)
+def check_policy_fits(spec: str, cfg, mode: str | None = None) -> None:
+    """Load the policy the coordinator (or, decentralized, every rover) will run and let it refuse this
+    world (a checkpoint trained for another grid or rover count), or refuse it on board (it needs the
+    full map), here, in one line that names the fix, not after every process has started."""
+    if mode == DECENTRALIZED and spec.startswith("zenoh:"):
+        raise ValueError(f"--policy {spec}: a served policy is asked by the coordinator; under --mode decentralized "
+                         "each rover runs its own policy: name one it can load")
+    policy = load_policy(spec)
+    check_fits(policy, spec, cfg)
+    refusal = on_board_refusal(policy, spec) if mode == DECENTRALIZED else ""
+    if refusal:
+        raise ValueError(refusal)
 
 
 def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
@@ -309,7 +317,7 @@ def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
         Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
     for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):
         check_writable(flag, path)
-    check_policy_fits(args.policy, cfg)
+    check_policy_fits(args.policy, cfg, args.fleet_mode)
     return cfg, impairment
 
 

@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from worldsim.config import WorldConfig
-from worldsim.engine import N_ACTIONS
+from worldsim.engine import N_ACTIONS, World
 from worldsim.maps import Map
 
 
@@ -49,6 +49,25 @@ def checked_reset(policy: Policy, cfg: WorldConfig, world_map: Map | None, seed:
         raise
     except Exception as e:  # a user's policy may raise anything
         raise PolicyError(f"{policy.name} raised {type(e).__name__} in reset: {e}") from None
+
+
+def warm_up(policy: Policy, cfg: WorldConfig, seed: int) -> None:
+    """One throwaway decision before the run, so that JIT compilation and cache loading
+    (0.5 s for the shipped Rainbow's numba kernels) are not counted as response time; each
+    episode resets the policy anyway. The coordinator and every on-board rover do it."""
+    world = World.from_seed(cfg, seed)
+    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
+    policy.act(world.observe())
+
+
+def on_board_refusal(policy: Policy, spec: str) -> str:
+    """Why `policy` cannot run on board a rover (decentralized mode), '' if it can: on board, a
+    policy sees one rover's knowledge, so one that reads the full map or plans jointly is refused."""
+    if getattr(policy, "needs_full_map", False):
+        return (f"--policy {spec} needs the full map (a joint planner) and cannot run on board a rover under "
+                "--mode decentralized: use one whose input is a rover's knowledge, e.g. rainbow-e2e, belief-greedy, "
+                "window-planner")
+    return ""
 
 
 def checked_act(policy: Policy, obs: np.ndarray, timeout_s: float | None = None) -> int:

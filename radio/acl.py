@@ -2,9 +2,9 @@
 for its own role, and a rover's only for its own rover (docs/security.md).
 
 A CN cannot be a pattern, so the ACL names every rover: rover i gets one rule that lets it
-put only what a rover sends, on its own keys (`…/rover/i/obs|act`, `…/alive/rover/i`,
+put only what a rover sends, on its own keys (`…/rover/i/obs|act|share`, `…/alive/rover/i`,
 `…/stats/rover/i`), and one rule that lets it receive only what is for it (its vision and
-command, the control plane, the world's announcements, liveliness). Everything else falls to
+command, every rover's share, the control plane, the world's announcements, liveliness). Everything else falls to
 `default_permission: deny`: there is no blanket allow for a deny to override, so adding a
 role or a key means adding an allow here. The coordinator, the world and the recorder are
 bound to their own keys alike; the live viewer may only listen. Who may put what, and who is sent
@@ -54,7 +54,7 @@ def rover_gets(i: int) -> tuple[str, ...]:
     """What rover i's session is sent (egress): what is addressed to it and what goes to all; nothing
     of another rover."""
     return tuple(_expr(r, i=str(i)) for r in ROUTES.values() if r.to == "rover") + tuple(
-        _expr(r) for r in ROUTES.values() if r.to == "all")
+        _expr(r) for r in ROUTES.values() if r.to in ("rovers", "all"))
 
 
 PUT_MESSAGES = ["put", "delete", "liveliness_token"]

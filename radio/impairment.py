@@ -1,7 +1,8 @@
 """Link impairment (SPEC §6): what a lossy, slow radio link does to the fleet's messages.
 
 Every directed link of the decision loop — world->rover, rover->coordinator,
-coordinator->rover, rover->world, each also per rover (``world->rover/1``) — can be
+coordinator->rover, rover->world, and in decentralized mode rover->rovers (one rover's share,
+to every other rover), each also per rover (``world->rover/1``, ``rover/1->rovers``) — can be
 given a fixed delay, a jitter (uniform or normal), independent loss, bursty loss
 (Gilbert–Elliott), duplication and reordering. The sender's publisher applies it
 (`radio.session.Node.publisher`), so no process knows it is impaired and nothing
@@ -33,10 +34,11 @@ import json5
 
 from .cli_types import in_unit
 
-LINKS = ("world->rover", "rover->coordinator", "coordinator->rover", "rover->world")
+LINKS = ("world->rover", "rover->coordinator", "coordinator->rover", "rover->world", "rover->rovers")
 JITTER_DISTS = ("uniform", "normal")
-_LINK_RE = re.compile(r"^(world->rover|rover->coordinator|coordinator->rover|rover->world)$|"
-                      r"^(world->rover/\d+|rover/\d+->coordinator|coordinator->rover/\d+|rover/\d+->world)$")
+_LINK_RE = re.compile(r"^(world->rover|rover->coordinator|coordinator->rover|rover->world|rover->rovers)$|"
+                      r"^(world->rover/\d+|rover/\d+->coordinator|coordinator->rover/\d+|rover/\d+->world|"
+                      r"rover/\d+->rovers)$")
 
 
 class ImpairmentError(ValueError):

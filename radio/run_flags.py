@@ -18,6 +18,8 @@ WORLD, ROVER, COORDINATOR = "world", "rover", "coordinator"
 FLEET = frozenset({WORLD, ROVER, COORDINATOR})
 RESENDERS = frozenset({WORLD, COORDINATOR})
 RESENT = {WORLD: "visions", COORDINATOR: "a command"}  # what each re-sender re-sends, for its help
+CENTRALIZED, DECENTRALIZED = "centralized", "decentralized"
+FLEET_MODES = (CENTRALIZED, DECENTRALIZED)
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,8 @@ class RunFlag:
     # what `lunarfleet launch` offers in place of `options` (merged over them); None: launch decides
     # the value itself and offers no flag
     launcher: Mapping[str, Any] | None = field(default_factory=dict)
+    # the launcher's own spelling of the flag, where the processes' is taken by Zenoh's (-m/--mode)
+    launcher_flag: str | None = None
 
     @property
     def dest(self) -> str:
@@ -53,7 +57,21 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
                                         "help": "the adaptive timeout never goes below this"}, launcher=None),
     RunFlag("--rto-max-ms", RESENDERS, {"type": positive_ms, "default": 1000.0,
                                         "help": "nor above this (each timeout backs off 1.5x up to it)"}, launcher=None),
-    RunFlag("--policy-timeout", frozenset({COORDINATOR}), {
+    # the processes' -m/--mode is Zenoh's session mode (SPEC §6): the fleet's mode is --fleet-mode there
+    RunFlag("--fleet-mode", FLEET, {"choices": FLEET_MODES, "default": CENTRALIZED,
+                                    "help": "who runs the policy: the coordinator (centralized, the paper's) or each "
+                                            "rover on its own vision and the other rovers' shares (decentralized)"},
+            launcher={"default": None, "help": "centralized (default, the paper's): the coordinator runs the policy; "
+                                               "decentralized: each rover runs it on its own vision and the other "
+                                               "rovers' shares (docs/fleet.md)"}, launcher_flag="--mode"),
+    RunFlag("--share-wait", frozenset({ROVER}), {
+        "type": positive_s, "default": 0.1,
+        "help": "decentralized mode: at its turn a rover waits this long for the other rovers' shares of the earlier "
+                "decisions, then decides on what it has (a stale decision, counted with its age; default 100ms)"},
+            launcher={"default": None}),
+    RunFlag("--no-blender-sync", frozenset({COORDINATOR, ROVER}), {
+        "action": "store_true", "help": "send the policy's actions unchanged (no blender guard)"}),
+    RunFlag("--policy-timeout", frozenset({COORDINATOR, ROVER}), {
         "type": positive_s, "help": "a decision that takes the policy longer than this stops the run safely, with one "
                                     "line naming the policy and the decision (default: none)"}),
 )
@@ -77,7 +95,8 @@ def add_launcher_args(p: argparse.ArgumentParser, presets: Collection[str]) -> N
             options["help"] = options["help"].format(resent="visions and commands")
             if f.flag == "--preset":
                 options["choices"] = sorted(presets)
-            p.add_argument(f.flag, **options)
+            names = (f.launcher_flag, f.flag) if f.launcher_flag else (f.flag,)
+            p.add_argument(*names, dest=f.dest, **options)
 
 
 def run_values(source: object, **decided: Any) -> dict[str, Any]:

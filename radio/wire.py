@@ -69,8 +69,8 @@ _PREFIX_RE = re.compile(r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$")
 class Route(NamedTuple):
     """One key expression of a run: its path under the prefix ("{i}" a rover id, "{role}" a role),
     the message kind it carries, who may put on it ("rover": rover i on its own keys, "any": every
-    role on its own {role} key) and who is sent it ("rover": rover i alone, "all": every role,
-    else the one role named)."""
+    role on its own {role} key) and who is sent it ("rover": rover i alone, "rovers": every rover,
+    "all": every role, else the one role named)."""
 
     path: str
     kind: str
@@ -85,6 +85,7 @@ ROUTES: dict[str, Route] = {
     "obs": Route("rover/{i}/obs", "obs", "rover", "coordinator"),  # what rover i reports
     "cmd": Route("rover/{i}/cmd", "cmd", "coordinator", "rover"),  # the action for decision d
     "act": Route("rover/{i}/act", "act", "rover", "world"),  # the action, forwarded
+    "share": Route("rover/{i}/share", "share", "rover", "rovers"),  # decentralized mode: rover i's state, to the fleet
     "start": Route("world/start", "start", "world", "all"),  # an episode begins (config, seed, first decision id)
     "map": Route("world/map", "map", "world", "all"),  # the full map (read only by policies with needs_full_map)
     "event": Route("world/event", "event", "world", "all"),  # one applied decision and the state after it
@@ -98,7 +99,7 @@ ROUTES: dict[str, Route] = {
     "alive": Route("alive/{role}", "liveliness", "any", "all"),  # liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
 }
 _HOPS = {"vision": "world->rover/{i}", "obs": "rover/{i}->coordinator", "cmd": "coordinator->rover/{i}",
-         "act": "rover/{i}->world"}  # the directed links a rover's messages travel (radio.impairment's names)
+         "act": "rover/{i}->world", "share": "rover/{i}->rovers"}  # the directed links a rover's messages travel (radio.impairment's names)
 
 
 def default_prefix(run: str) -> str:
@@ -151,6 +152,9 @@ class Keys:
     def act(self, i: int) -> str:
         return self.key("act", i=i)
 
+    def share(self, i: int) -> str:
+        return self.key("share", i=i)
+
     def rover_inbox(self, i: int) -> str:
         """What rover i subscribes to: its own keys (its vision and cmd; it declares with
         allowed_origin=REMOTE, so its own obs and act never come back)."""
@@ -158,6 +162,7 @@ class Keys:
 
     all_obs = property(lambda self: self.key("obs"))
     all_act = property(lambda self: self.key("act"))
+    all_share = property(lambda self: self.key("share"))
     start = property(lambda self: self.key("start"))
     map = property(lambda self: self.key("map"))
     event = property(lambda self: self.key("event"))
@@ -285,6 +290,7 @@ _STATE_FIELDS = {
 SCHEMAS: dict[str, dict[str, F]] = {
     "vision": _STATE_FIELDS,
     "obs": _STATE_FIELDS,
+    "share": _STATE_FIELDS,  # decentralized mode: the vision a rover was sent, passed on to every other rover
     "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
             "guard": F("bool", doc="the blender synchroniser replaced the policy's action"),
             "report_ns": _NS, "report_us": _REPORT_US},

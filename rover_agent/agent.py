@@ -19,6 +19,12 @@ its log and counters, and re-sends its report until a command comes.
 A restarted agent knows nothing: it takes no command before the world has re-sent
 its vision (the world does so when it sees the agent's liveliness come back).
 
+In decentralized mode (`--fleet-mode decentralized`) there are no reports and no commands: the
+rover passes every vision it is sent on to the other rovers (its share, `rover/<i>/share`), takes
+theirs, runs the policy on board (`rover_agent.onboard`) and puts its act for its own turns itself;
+a re-sent vision of a decision it has decided is answered with its act again. It re-shares its
+latest state when a rover comes back, so that a restarted rover learns the fleet again.
+
     python -m rover_agent.agent --rover 0 -e tcp/127.0.0.1:7447
 """
 from __future__ import annotations
@@ -33,15 +39,19 @@ from contextlib import ExitStack
 
 import zenoh
 
+from policies.base import on_board_refusal, warm_up
+from policies.registry import load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_s
 from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
-from radio.run_flags import ROVER, add_run_args
+from radio.run_flags import DECENTRALIZED, ROVER, add_run_args
 from radio.session import Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.config import PRESETS
 from worldsim.server import limits_of, run_config
+
+from .onboard import Onboard
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
@@ -70,7 +80,64 @@ class RoverAgent:
         # the rover's own request: its report, re-sent while its turn's command does not come
         self.resender = Resender(self.counters, "obs", initial_s=hold_s, min_s=min(0.05, hold_s), max_s=max(1.0, hold_s))
         node.presence.on_change = self._on_presence
+        self.onboard: Onboard | None = None  # decentralized mode: the policy on board (`decide_on_board`)
+        self._seen: set[str] = set()  # rovers whose liveliness came up once: a second time is a restart
+        self.last_share = b""
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
+
+    def decide_on_board(self, onboard: Onboard) -> None:
+        """Decentralized mode: share every vision, take the others' shares and the episode
+        starts, and let `onboard` decide this rover's turns."""
+        k = self.keys
+        self.onboard = onboard
+        self.share_key = k.share(self.i)
+        self.share_pub = self.node.publisher(self.share_key)
+        self.share_sub = self.node.session.declare_subscriber(k.all_share, self._on_share,
+                                                              allowed_origin=zenoh.Locality.REMOTE)
+        self.start_sub = self.node.session.declare_subscriber(k.start, self._on_start)
+
+    def _on_start(self, sample: zenoh.Sample) -> None:
+        msg = wire.receive_from(str(sample.key_expr), sample.payload.to_bytes(), "start", "world", self.counters,
+                                self.limits)
+        if not isinstance(msg, str):
+            self.onboard.start(msg.body["episode"], msg.body["seed"], msg.body["did0"])
+
+    def _on_share(self, sample: zenoh.Sample) -> None:
+        self.on_share(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_share(self, key: str, data: bytes) -> str:
+        """Another rover's share: checked (its key, body and sender name one rover, not this one;
+        its decision inside the window) and handed to the policy on board."""
+        msg = wire.receive_from_rover(key, data, "share", self.keys, self.limits, self.counters)
+        if isinstance(msg, str):
+            return msg
+        j = msg.body["rover"]
+        if msg.sender != rover_role(j) or j == self.i:
+            self.counters.drop(key, "wrong_sender", f"share of rover {j} sent by {msg.sender!r:.30}")
+            return "wrong_sender"
+        if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
+            self.counters.drop(key, "out_of_window", f"share for decision {msg.did}, {self.decision} is known")
+            return "out_of_window"
+        return self.onboard.on_state(j, msg.did, msg.ts, msg.body)
+
+    def send_act(self, did: int, action: int, policy_us: int, onboard_us: int, guarded: bool, report_ns: int,
+                 report_us: int) -> None:
+        """The act of this rover's own decision (`Onboard`'s SendAct): kept for re-sends, put."""
+        body = {"rover": self.i, "action": action, "policy_us": policy_us, "coord_us": onboard_us, "rover_us": 0,
+                "guard": guarded, "report_ns": report_ns, "report_us": report_us, "cmd_us": 0}
+        act = self.acts[did] = wire.encode("act", did, body, self.node.role)
+        while len(self.acts) > 2 * self.window + 2:
+            self.acts.popitem(last=False)
+        self.forwarded = max(self.forwarded, did)
+        self._echo_act.due(did)
+        self.act_pub.put(act)
+        self.counters.sent[self.act_key] += 1
+
+    def on_board_failure(self, line: str) -> None:
+        """The policy on board failed: one line, and this rover stops (the run with it)."""
+        print(f"error: {line}", file=sys.stderr, flush=True)
+        log.error("%s", line)
+        request_shutdown()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = wire.receive_from(str(sample.key_expr), sample.payload.to_bytes(), "control", COORDINATOR, self.counters)
@@ -82,7 +149,12 @@ class RoverAgent:
             request_shutdown()
 
     def _on_presence(self, role: str, alive: bool) -> None:
-        if role == COORDINATOR:
+        if self.onboard is not None and role.startswith("rover/") and alive:
+            if role in self._seen and self.last_share:
+                self.share_pub.put(self.last_share)  # a restarted rover learns this one's state again
+                self.counters.sent["resync:share"] += 1
+            self._seen.add(role)
+        if role == COORDINATOR and self.onboard is None:
             self.resender.hold(not alive)
             if not alive:
                 self._hold("the coordinator's liveliness is gone")
@@ -151,6 +223,8 @@ class RoverAgent:
             counters.duplicates["vision"] += 1  # the world re-sent it: report again (once per copy burst)
             outcome = "duplicate"
         self.decision = max(self.decision, msg.did)
+        if self.onboard is not None:
+            return self._share(msg, outcome)
         data = wire.encode("obs", msg.did, b, self.node.role)
         if self._echo_obs.due(msg.did):
             self.obs_pub.put(data)
@@ -163,6 +237,22 @@ class RoverAgent:
             elif self.awaiting is not None and msg.did > self.awaiting:
                 self.awaiting = None  # the decision it waited for is past
                 self.resender.clear()
+        return outcome
+
+    def _share(self, msg: wire.Msg, outcome: str) -> str:
+        """Decentralized mode: pass the vision on to the fleet, answer a re-sent vision of a
+        decision decided already with its act again, hand the rest to the policy on board."""
+        data = wire.encode("share", msg.did, msg.body, self.node.role)
+        if self._echo_obs.due(msg.did):
+            self.share_pub.put(data)
+            self.counters.sent[self.share_key] += 1
+            self.last_share = data
+        if msg.did in self.acts:
+            if self._echo_act.due(msg.did):
+                self.act_pub.put(self.acts[msg.did])
+                self.counters.sent["retransmits:act-on-vision"] += 1
+            return "duplicate"
+        self.onboard.on_state(self.i, msg.did, msg.ts, msg.body)
         return outcome
 
     def on_cmd(self, key: str, msg: wire.Msg, t0: int, t_ns: int) -> str:
@@ -206,6 +296,9 @@ class RoverAgent:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rover", type=non_negative_int, required=True, help="this rover's id (0-based)")
     add_run_args(p, ROVER, PRESETS)
+    p.add_argument("--policy", default="rainbow-e2e",
+                   help="decentralized mode: the policy this rover runs on board (a name, checkpoint or module:Class; "
+                        "one that needs the full map is refused)")
     p.add_argument("--hold-s", type=positive_s, default=0.5,
                    help="safe stop (hold position, say so, re-send the report) after this long without the command "
                         "of this rover's turn")
@@ -228,6 +321,15 @@ def run(args: argparse.Namespace) -> int:
         if args.hold_s <= 0:
             raise ValueError(f"--hold-s {args.hold_s} is invalid: must be > 0")
         agent = RoverAgent(node, args.rover, limits_of(cfg), expect, args.hold_s)
+        if args.fleet_mode == DECENTRALIZED:
+            policy = load_policy(args.policy)
+            refusal = on_board_refusal(policy, args.policy)
+            if refusal:
+                raise ValueError(refusal)
+            warm_up(policy, cfg, 0)
+            agent.decide_on_board(Onboard(args.rover, cfg, policy, node.counters, agent.send_act,
+                                          agent.on_board_failure, args.share_wait, not args.no_blender_sync,
+                                          args.policy_timeout))
         node.announce()
         agent.run(args.start_timeout)
 

@@ -16,7 +16,8 @@ import zenoh
 
 import numpy as np
 
-from coordinator.coordinator import ObsAssembler, blender_guard, run_in_process
+from coordinator.coordinator import run_in_process
+from worldsim.knowledge import ObsAssembler, blender_guard
 from policies.registry import load_policy
 from tests.fleet_helpers import free_port, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire

@@ -29,7 +29,8 @@ FORBIDDEN: dict[str, set[str]] = {
     "policies.planners": {"radio", "zenoh", "policies.learned", "policies.registry"} | UPPER,
     "policies.learned": {"radio", "zenoh", "policies.registry"} | UPPER,
     "coordinator": {"rover_agent", "experiments", "lunarfleet"},
-    "rover_agent": {"policies", "coordinator", "experiments", "lunarfleet"},
+    # in decentralized mode the rover runs the policy itself (SPEC §1): policies below it, never the coordinator
+    "rover_agent": {"coordinator", "experiments", "lunarfleet"},
     "experiments": {"radio", "zenoh", "coordinator", "rover_agent", "lunarfleet"},
     "lunarfleet": set(),
 }

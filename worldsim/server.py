@@ -13,6 +13,10 @@ comes back gets its vision of the pending decision again, and a (re)started
 coordinator's `sync` is answered with the results of the finished episodes, the
 running episode's start and map, and every rover's vision of the pending decision.
 
+In decentralized mode (`--fleet-mode decentralized`) the rovers decide on board: the rover whose
+turn it is is sent its vision of every decision too (it is how it learns that its turn has come),
+and a rover that comes back is sent the running episode's start again (its policy resets on it).
+
 Response time is measured here, on one clock: from publishing the state a decision
 is based on to applying that decision's action. The act carries the parts measured
 elsewhere (policy compute and the coordinator's and rover's residence times).
@@ -36,7 +40,7 @@ from radio import wire
 from radio.cli_types import positive_int
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
-from radio.run_flags import add_run_args, rto_of
+from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, rover_role
 
@@ -91,8 +95,10 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
 
 
 class WorldServer:
-    def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], rto_s: tuple[float, float, float]):
+    def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], rto_s: tuple[float, float, float],
+                 on_board: bool = False):
         self.node, self.cfg, self.preset_name, self.expect = node, cfg, preset_name, expect
+        self.on_board = on_board  # decentralized mode: the rovers decide
         self.keys, self.counters = node.keys, node.counters
         self.limits = limits_of(cfg)
         k = self.keys
@@ -196,6 +202,9 @@ class WorldServer:
             if world is None or world.done or j >= self.cfg.n_rovers:
                 return
             data = self._vision_msg(world, j, self._did, [j], DONE_RUNNING)
+            if self.on_board:  # its policy resets on the episode's start
+                for name, key, announced in self._announce:
+                    self._emit(self.pubs[name], key, announced)
         self.counters.sent["resync:rover"] += 1
         log.info("%s is back: re-sent its vision of decision %d", role, self._did)
         self._send_visions([(j, data)])
@@ -326,7 +335,10 @@ class WorldServer:
             self._actions.append(b["action"])
             done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
             self._did = did + 1
-            self._t_pub = self._publish_visions(world, changed_rovers(world, i, old), did + 1, done)
+            to = changed_rovers(world, i, old)
+            if self.on_board and done == DONE_RUNNING and int(world.turn) not in to:
+                to.append(int(world.turn))  # on board, the rover whose turn it is learns it from its vision
+            self._t_pub = self._publish_visions(world, to, did + 1, done)
         for name in ("policy_us", "coord_us", "rover_us"):
             self._parts[name].append(b[name])
         for name, us in hops.items():
@@ -417,7 +429,7 @@ def run(args: argparse.Namespace) -> int:
         node = Node(args, ROLE, listen_default=[DEFAULT_ENDPOINT], connect_default=[])
         closing.callback(node.close)
         expect = [rover_role(i) for i in range(cfg.n_rovers)] + ["coordinator"] + (["recorder"] if args.expect_recorder else [])
-        server = WorldServer(node, cfg, args.preset, expect, rto_of(args))
+        server = WorldServer(node, cfg, args.preset, expect, rto_of(args), args.fleet_mode == DECENTRALIZED)
         node.presence.on_change = server.on_presence
         node.announce()
         print(f"READY {ROLE}", flush=True)

@@ -1,0 +1,210 @@
+"""A rover's own decision maker in decentralized mode (SPEC §6): the policy on board, fed this
+rover's knowledge — its own vision and the other rovers' shares — and nothing of the world's.
+
+Same information, same actions. The coordinator's policy sees every decision's observation, in
+order, and a stateful policy (belief memory, visit counts, a seeded RNG) depends on that whole
+stream. So every rover feeds its own instance of the policy every decision's observation, in
+order, built by the same `ObsAssembler` from the same states: decision d's observation is
+complete once every rover the world sent a vision of d (its `updated` list) has shared it. The
+rover uses the action only at its own turn, after the same `blender_guard` on the same positions
+and carrying the coordinator would have had. With no faults the fleet plays the centralized
+episodes action for action (tests/test_decentralized.py).
+
+At its turn (its own vision of decision d says so: in decentralized mode the world always sends
+the rover whose turn it is its vision) a rover waits up to --share-wait for the shares of every
+decision up to d. Past it, it feeds the policy what it has for the decisions still incomplete and
+decides: a stale decision, counted (`stale_decisions`) with its age (`stale_age:<k>`): d minus the
+newest decision up to which its information was complete. A share that comes after its decision
+was fed still updates that rover's state for the decisions to come (`late_shares`).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from policies.base import Policy, PolicyError, checked_act, checked_reset
+from radio import wire
+from radio.wire import DONE_RUNNING, NO_DECISION, Counters
+from worldsim.config import WorldConfig
+from worldsim.knowledge import ObsAssembler, blender_guard
+
+log = logging.getLogger("lunarfleet.rover")
+# (decision, action, policy_us, onboard_us, guarded, report_ns, report_us): what the agent puts as the act
+SendAct = Callable[[int, int, int, int, bool, int, int], None]
+
+
+@dataclass
+class Pending:
+    """What a rover has of one decision not fed to its policy yet: the rovers the world sent a
+    vision of it, and the states shared so far (rover -> (send ns, receive ns, body))."""
+
+    need: set[int] = field(default_factory=set)
+    states: dict[int, tuple[int, int, dict[str, Any]]] = field(default_factory=dict)
+
+
+class Onboard:
+    """Rover `rover`'s policy and knowledge; every entry point takes the one lock, so that the
+    visions (the agent's loop), the shares and the episode starts (Zenoh's threads) and the
+    share-wait deadline (a thread of its own) meet one state. Whichever thread completes a
+    decision feeds it: no hand-off to another thread on the decision path."""
+
+    def __init__(self, rover: int, cfg: WorldConfig, policy: Policy, counters: Counters, send_act: SendAct,
+                 fail: Callable[[str], None], share_wait_s: float, blender_sync: bool,
+                 policy_timeout_s: float | None = None):
+        self.i, self.cfg, self.n, self.policy, self.counters = rover, cfg, cfg.n_rovers, policy, counters
+        self.fail = fail  # a failing policy: the rover's one line, and the run stops
+        self.send_act, self.share_wait_s, self.blender_sync = send_act, share_wait_s, blender_sync
+        self.policy_timeout_s = policy_timeout_s
+        self._cond = threading.Condition(threading.RLock())
+        self.episode, self.did0 = -1, 0
+        self.early: list[tuple[int, int, int, int, dict[str, Any]]] = []  # states of an episode not started here yet
+        self._fresh()
+        threading.Thread(target=self._deadlines, name="share-wait", daemon=True).start()
+
+    def _fresh(self) -> None:
+        """An episode's empty knowledge."""
+        self.obs = ObsAssembler(self.cfg)
+        self.positions, self.carrying, self.blender = [[0, 0] for _ in range(self.n)], [False] * self.n, [0, 0]
+        self.latest = [NO_DECISION] * self.n  # the decision of the newest state taken, per rover
+        self.fed = NO_DECISION  # the newest decision fed to the policy
+        self.pending: dict[int, Pending] = {}
+        self.turn: int | None = None  # the decision of this rover's turn, not decided yet
+        self.deadline = 0.0
+
+    def start(self, episode: int, seed: int, did0: int) -> None:
+        """The world's `start`: reset the policy, forget the last episode, take what came early."""
+        with self._cond:
+            if episode <= self.episode:
+                self.counters.duplicates["start"] += 1
+                return
+            try:
+                checked_reset(self.policy, self.cfg, None, seed)
+            except PolicyError as e:
+                self.fail(f"policy {self.policy.name} failed on board rover {self.i} at episode {episode}, reset: {e}")
+                return
+            self.episode, self.did0 = episode, did0
+            self._fresh()
+            self.fed = did0 - 1
+            early, self.early = [s for s in self.early if s[4]["episode"] == episode], []
+            for rover, did, ts, t_recv, body in early:
+                self._take(rover, did, ts, t_recv, body)
+            self.guarded_advance(False)
+
+    def on_state(self, rover: int, did: int, ts: int, body: dict[str, Any]) -> str:
+        """A state of decision `did`: this rover's own vision or rover `rover`'s share (checked by
+        the agent). Returns what happened to it."""
+        t_recv = time.time_ns()
+        with self._cond:
+            if body["episode"] > self.episode:
+                self.early.append((rover, did, ts, t_recv, body))
+                return "early"
+            if body["episode"] < self.episode:
+                self.counters.drop("share" if rover != self.i else "vision", "wrong_episode",
+                                   f"state of episode {body['episode']}, running {self.episode}")
+                return "wrong_episode"
+            outcome = self._take(rover, did, ts, t_recv, body)
+            self.guarded_advance(False)
+            return outcome
+
+    def _take(self, rover: int, did: int, ts: int, t_recv: int, body: dict[str, Any]) -> str:
+        if (self.fed == self.did0 - 1 and not any(d >= 0 for d in self.latest) and did > self.did0 + self.n
+                and not self.pending):
+            self.fed = did - 1  # joined mid-episode (a restart): nothing earlier can be fed any more
+            self.counters.recv["joined_mid_episode"] += 1
+        if did <= self.fed:
+            self._apply(rover, did, body)  # too late for its decision, not for the ones to come
+            self.counters.recv["late_shares"] += rover != self.i
+            return "late"
+        p = self.pending.setdefault(did, Pending())
+        p.need.update(body["updated"])
+        p.states[rover] = (ts, t_recv, body)
+        if rover == self.i and body["turn"] == self.i and body["done"] == DONE_RUNNING and self.turn != did:
+            self.turn, self.deadline = did, time.monotonic() + self.share_wait_s
+            self._cond.notify_all()
+        return "taken"
+
+    def _apply(self, rover: int, did: int, body: dict[str, Any]) -> None:
+        if did <= self.latest[rover]:
+            return
+        self.latest[rover] = did
+        self.obs.report(rover, body["vision"], body["pos"], body["mine"], body["blender"], body["carrying"])
+        self.positions[rover], self.carrying[rover], self.blender = body["pos"], body["carrying"], body["blender"]
+
+    def _complete(self, p: Pending | None) -> bool:
+        if p is None or not p.need <= p.states.keys():
+            return False
+        return all(d != NO_DECISION or r in p.states for r, d in enumerate(self.latest))
+
+    def _advance(self, force: bool) -> None:
+        """Feed the policy every decision whose information is complete, in order; with `force`
+        (the share wait is over), every decision up to this rover's turn, on what it has."""
+        first_forced: int | None = None
+        t0 = time.perf_counter_ns()
+        while True:
+            d = self.fed + 1
+            p = self.pending.get(d)
+            if not self._complete(p):
+                if not (force and self.turn is not None and d <= self.turn):
+                    return
+                first_forced = d if first_forced is None else first_forced
+            latest = (0, 0)
+            if p is not None:
+                if any(body["done"] != DONE_RUNNING for _, _, body in p.states.values()):
+                    return  # the episode's final state: nothing to decide
+                for rover, (ts, t_recv, body) in p.states.items():
+                    self._apply(rover, d, body)
+                    latest = max(latest, (t_recv, ts))
+            del_p = self.pending.pop(d, None)
+            self.fed = d
+            turn = (d - self.did0) % self.n
+            t_policy = time.perf_counter_ns()
+            action = checked_act(self.policy, self.obs.build(turn), self.policy_timeout_s)
+            if d == self.turn:
+                policy_us = (time.perf_counter_ns() - t_policy) // 1000
+                age = 0 if first_forced is None else d - first_forced + 1
+                self._decide(d, action, policy_us, t0, age, latest if del_p is not None else (0, 0))
+                return
+
+    def _decide(self, d: int, action: int, policy_us: int, t0: int, age: int, latest: tuple[int, int]) -> None:
+        """This rover's turn: the guard, the stale count, the act."""
+        guarded = False
+        if self.blender_sync:
+            action, guarded = blender_guard(action, self.i, self.positions, self.carrying, self.blender,
+                                            self.cfg.zone_radius)
+        if age:
+            self.counters.recv["stale_decisions"] += 1
+            self.counters.recv[f"stale_age:{age}"] += 1
+        self.counters.recv["decided"] += 1
+        self.counters.recv["guard_overrides"] += guarded
+        self.turn = None
+        t_recv, ts = latest
+        self.send_act(d, action, policy_us, (time.perf_counter_ns() - t0) // 1000, guarded, ts,
+                      max(0, t_recv - ts) // 1000)
+
+    def _deadlines(self) -> None:
+        """The share wait: at its end, decide on what is here."""
+        with self._cond:
+            while True:
+                if self.turn is None:
+                    self._cond.wait(0.5)
+                    continue
+                left = self.deadline - time.monotonic()
+                if left > 0:
+                    self._cond.wait(left)
+                    continue
+                self.guarded_advance(True)
+                self.turn = None  # decided, or the episode ended under it
+
+    def guarded_advance(self, force: bool) -> None:
+        """`_advance`, with a failing policy reported once (`fail`) instead of raised into a
+        Zenoh thread."""
+        try:
+            self._advance(force)
+        except PolicyError as e:
+            self.turn = None
+            at = self.fed - self.did0
+            self.fail(f"policy {self.policy.name} failed on board rover {self.i} at episode {self.episode}, "
+                      f"decision {at}: {e}")

@@ -531,7 +531,8 @@ def print_summary(s: dict[str, Any]) -> None:
     """The run as aligned text for people (`--json` writes the same figures for scripts)."""
     r, parts = s["response_us"], s["response_parts_us"]
     rows: list[tuple[str, str]] = []
-    lines = [f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}: "
+    lines = [f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}"
+             + (" on board (decentralized)" if s.get("mode") == DECENTRALIZED else "") + ": "
              f"{plural(len(s['episodes']), 'episode')}, success {s['success_rate']:.0%}"]
     for ep in s["episodes"]:
         m = ep["metrics"]
@@ -551,6 +552,10 @@ def print_summary(s: dict[str, Any]) -> None:
     rows.append(("protocol", f"re-sent {counts(pr['retransmits']).replace('none', 'nothing')}; duplicates "
                              f"{counts(pr['duplicates'])}; stale dropped {pr['stale_dropped']}; safe stops "
                              f"{pr['safe_stops']}; forged {counts(pr.get('forged') or {})}"))
+    if s.get("mode") == DECENTRALIZED:
+        ages = ", ".join(f"{n} of age {age}" for age, n in sorted(pr["stale_age"].items(), key=lambda kv: int(kv[0])))
+        rows.append(("on board", f"{pr['decided_on_board']} decisions by the rovers; stale {pr['stale_decisions']}"
+                                 + (f" ({ages})" if ages else "") + f"; late shares {pr['late_shares']}"))
     if pr["applied"] is None:
         rows.append(("applied", "not counted: the world's counters never came"))
     else:

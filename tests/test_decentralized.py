@@ -1,0 +1,143 @@
+"""Decentralized mode (`lunarfleet launch --mode decentralized`): every rover runs the policy on
+board, on its own vision and the other rovers' shares. With no faults it plays the centralized
+episodes action for action (on seeds no policy was tuned on); under delay and loss every episode
+finishes, nothing is applied twice, and the decisions taken on incomplete information are counted
+with their age; a policy that needs the full map is refused before anything starts; the recording
+of a decentralized run holds the shares and verifies."""
+from __future__ import annotations
+
+import time
+import uuid
+
+import pytest
+
+from coordinator.coordinator import run_in_process
+from policies.registry import load_policy
+from radio import wire
+from radio.acl import rover_gets, rover_puts
+from radio.recorder import read_recording
+from radio.wire import Counters
+from rover_agent.onboard import Onboard
+from tests.fleet_helpers import load_json, processes_with, run_cli
+from worldsim.config import preset
+from worldsim.engine import World
+from worldsim.server import changed_rovers, run_config
+
+SEED = 5000  # unseen: the shipped policies were trained and tuned on seeds below 5000
+POLICIES = ("rainbow-e2e", "belief-greedy", "tests.fleet_helpers:ObsOnlyPolicy")  # the last: a seeded RNG
+
+
+def launch(tmp_path, name: str, *extra: str, timeout: float = 240) -> dict:
+    run = f"t{uuid.uuid4().hex[:10]}"
+    out = tmp_path / f"{name}.json"
+    r = run_cli("launch", "--run", run, "--json", str(out), *extra, timeout=timeout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert not processes_with(f"lunar/{run}")
+    return load_json(out)
+
+
+@pytest.mark.parametrize("policy", POLICIES)
+def test_both_modes_play_the_same_episodes(tmp_path, policy):
+    """A stateful policy (belief memory, a seeded RNG) on board gives the centralized actions: each
+    rover feeds its instance every decision's observation, not only its own turns."""
+    common = ["--policy", policy, "--episodes", "3", "--seed", str(SEED)]
+    central = launch(tmp_path, "central", *common)
+    on_board = launch(tmp_path, "on_board", *common, "--mode", "decentralized")
+    ref = run_in_process(load_policy(policy), run_config("paper"), [SEED + k for k in range(3)])
+    assert [e["actions"] for e in on_board["episodes"]] == [e["actions"] for e in central["episodes"]]
+    assert [e["actions"] for e in on_board["episodes"]] == [r["actions"] for r in ref]
+    assert on_board["mode"] == "decentralized" and central["mode"] == "centralized"
+    p = on_board["protocol"]
+    assert p["decided_on_board"] == on_board["decisions"] == p["applied"] and p["stale_decisions"] == 0
+    assert p["double_applied"] == 0 and not p["forged"]
+
+
+def test_under_delay_and_loss_every_episode_finishes_once(tmp_path):
+    s = launch(tmp_path, "lossy", "--mode", "decentralized", "--policy", "rainbow-e2e", "--episodes", "3",
+               "--seed", str(SEED + 10), "--delay", "20ms", "--loss", "0.1", timeout=400)
+    p = s["protocol"]
+    assert len(s["episodes"]) == 3
+    assert p["applied"] == s["decisions"] and p["double_applied"] == 0 and not p["forged"]
+    assert p["impaired"].get("rover->rovers:lost", 0) > 0  # the shares are impaired like every link
+    assert "stale_decisions" in p and sum(p["stale_age"].values()) == p["stale_decisions"]
+    assert p["decided_on_board"] == s["decisions"]
+
+
+@pytest.mark.parametrize("policy", ["astar", "pibt", "bfs"])
+def test_a_full_map_policy_is_refused_in_one_line(policy):
+    r = run_cli("launch", "--mode", "decentralized", "--policy", policy, timeout=60)
+    assert r.returncode == 2
+    lines = (r.stdout + r.stderr).strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "full map" in lines[0], lines
+
+
+def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_path):
+    mcap = tmp_path / "r.mcap"
+    s = launch(tmp_path, "rec", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "2",
+               "--seed", str(SEED + 20), "--record", str(mcap))
+    assert s["recording"]["ok"]
+    shares = read_recording(mcap).by_kind("share")
+    assert {m.body["rover"] for _, m in shares} == {0, 1}
+    r = run_cli("replay", str(mcap), "--verify", timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_rover_may_put_only_its_own_share_and_gets_every_share():
+    puts, gets = rover_puts(1), rover_gets(1)
+    assert "lunar/**/rover/1/share" in puts and not any("rover/0/share" in k or "rover/*/share" in k for k in puts)
+    assert "lunar/**/rover/*/share" in gets
+    keys = wire.Keys("lunar/x")
+    assert keys.kind_of(keys.share(3)) == "share" and keys.link_of(keys.share(3)) == "rover/3->rovers"
+
+
+class Counting:
+    """A map-blind policy that records every observation it is fed and always waits."""
+
+    name, needs_full_map = "counting", False
+
+    def reset(self, cfg, world_map, seed: int) -> None:
+        self.fed: list[int] = []
+
+    def act(self, obs) -> int:
+        self.fed.append(len(self.fed))
+        return 4
+
+
+def visions_of(world: World, did: int, rovers: list[int]) -> list[tuple[int, dict]]:
+    m = world.map
+    return [(j, {"rover": j, "episode": 0, "t": int(world.t), "turn": int(world.turn), "pos": world.positions[j].tolist(),
+                 "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(), "blender": m.blender.tolist(),
+                 "vision": world.vision(j).tobytes(), "updated": rovers, "done": wire.DONE_RUNNING}) for j in rovers]
+
+
+def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
+    """Rover 1 of 2, on the world's messages alone (no processes): it feeds its policy decisions
+    0 and 1 in order, acts at its turn (decision 1) once rover 0's share is in; when a share of an
+    earlier decision never comes, it decides after the share wait, counted stale with its age."""
+    cfg = preset("paper")
+    world = World.from_seed(cfg, SEED)
+    acts: list[tuple[int, int]] = []
+    policy, counters = Counting(), Counters("rover/1")
+    onboard = Onboard(1, cfg, policy, counters, lambda d, a, *rest: acts.append((d, a)), lambda line: None,
+                      share_wait_s=0.05, blender_sync=True)
+    onboard.start(0, SEED, 0)
+    for j, body in visions_of(world, 0, [0, 1]):
+        onboard.on_state(j, 0, time.time_ns(), body)
+    assert policy.fed == [0] and not acts  # decision 0 is rover 0's
+    old = tuple(world.positions[0].tolist())
+    world.step(4)
+    rovers = sorted(set(changed_rovers(world, 0, old)) | {1})
+    states = dict(visions_of(world, 1, rovers))
+    onboard.on_state(1, 1, time.time_ns(), states[1])  # its own vision: its turn; rover 0's share not in yet
+    assert not acts
+    onboard.on_state(0, 1, time.time_ns(), states[0])
+    assert acts == [(1, 4)] and policy.fed == [0, 1] and counters.recv["stale_decisions"] == 0
+    world.step(4)  # decision 2, rover 0's: none of its states reaches rover 1
+    world.step(4)
+    states = dict(visions_of(world, 3, [0, 1]))
+    onboard.on_state(1, 3, time.time_ns(), states[1])
+    deadline = time.monotonic() + 2
+    while not acts[1:] and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert acts[1:] == [(3, 4)] and policy.fed == [0, 1, 2, 3]
+    assert counters.recv["stale_decisions"] == 1 and counters.recv["stale_age:2"] == 1

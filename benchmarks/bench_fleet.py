@@ -21,6 +21,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
         --out benchmarks/results/fleet_live.json                           # a live viewer + client vs none
     python benchmarks/bench_fleet.py --only paper-belief-greedy,paper-belief-greedy-served --interleave \
         --repeats 4 --out benchmarks/results/fleet_served.json              # a served policy vs in process
+    python benchmarks/bench_fleet.py --interleave --repeats 3 --out benchmarks/results/fleet_decentralized.json \
+        --only paper-rainbow-e2e,paper-rainbow-e2e-decentralized,paper-belief-greedy,paper-belief-greedy-decentralized
 """
 from __future__ import annotations
 
@@ -181,7 +183,8 @@ def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str],
               "episodes": len(s["episodes"]), "success_rate": s["success_rate"], "decisions": s["decisions"],
               "decisions_per_s": s["decisions_per_s"], "response_us": s["response_us"],
               "response_parts_us": {k: {q: v.get(q) for q in ("p50", "p99")} for k, v in s["response_parts_us"].items()},
-              "dropped": s["dropped"], "rss_mib": s["processes"]["rss_mib"],
+              "dropped": s["dropped"], "rss_mib": s["processes"]["rss_mib"], "mode": s.get("mode", "centralized"),
+              "stale_decisions": s["protocol"].get("stale_decisions"),
               "launch_wall_s": round(time.perf_counter() - t0, 1)}
     if record:
         result["recording_ok"] = s["recording"]["ok"]
@@ -244,6 +247,9 @@ def main() -> None:
         ("paper-playback-router", "paper", "playback", eps, ["--topology", "router"], False, None),
         # a live viewer (its own process) with a connected WebSocket client, against paper-rainbow-e2e
         ("paper-rainbow-e2e-live", "paper", "rainbow-e2e", eps, ["--live"], False, None),
+        # the policy on board every rover (docs/fleet.md): three hops a decision, world -> rover j -> rover k -> world
+        ("paper-rainbow-e2e-decentralized", "paper", "rainbow-e2e", eps, ["--mode", "decentralized"], False, None),
+        ("paper-belief-greedy-decentralized", "paper", "belief-greedy", eps, ["--mode", "decentralized"], False, None),
     ]
     scale = [(2, "paper"), (16, "large16")] if args.quick else [(2, "paper"), (16, "large16"), (64, "large64")]
     cap = 300 if args.quick else args.scale_decisions

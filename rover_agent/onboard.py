@@ -127,6 +127,7 @@ class Onboard:
         return "taken"
 
     def _apply(self, rover: int, did: int, body: dict[str, Any]) -> None:
+        """Rover `rover`'s state as of decision `did` into the observation, unless a newer one is in."""
         if did <= self.latest[rover]:
             return
         self.latest[rover] = did
@@ -134,6 +135,8 @@ class Onboard:
         self.positions[rover], self.carrying[rover], self.blender = body["pos"], body["carrying"], body["blender"]
 
     def _complete(self, p: Pending | None) -> bool:
+        """Whether a decision's observation can be built as the coordinator's would be: every state
+        the world sent for it is here, and every rover's state is known."""
         if p is None or not p.need <= p.states.keys():
             return False
         return all(d != NO_DECISION or r in p.states for r, d in enumerate(self.latest))
@@ -157,7 +160,7 @@ class Onboard:
                 for rover, (ts, t_recv, body) in p.states.items():
                     self._apply(rover, d, body)
                     latest = max(latest, (t_recv, ts))
-            del_p = self.pending.pop(d, None)
+            self.pending.pop(d, None)
             self.fed = d
             turn = (d - self.did0) % self.n
             t_policy = time.perf_counter_ns()
@@ -165,7 +168,7 @@ class Onboard:
             if d == self.turn:
                 policy_us = (time.perf_counter_ns() - t_policy) // 1000
                 age = 0 if first_forced is None else d - first_forced + 1
-                self._decide(d, action, policy_us, t0, age, latest if del_p is not None else (0, 0))
+                self._decide(d, action, policy_us, t0, age, latest)
                 return
 
     def _decide(self, d: int, action: int, policy_us: int, t0: int, age: int, latest: tuple[int, int]) -> None:

@@ -419,7 +419,8 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
             # --share-wait (by their age in decisions), and shares that came after their decision
             "decided_on_board": total("recv", "decided").get("", 0),
             "stale_decisions": total("recv", "stale_decisions").get("", 0), "stale_age": total("recv", "stale_age:"),
-            "late_shares": total("recv", "late_shares").get("", 0)}
+            "late_shares": total("recv", "late_shares").get("", 0),
+            "held_for_down": total("recv", "held_for_down").get("", 0)}
 
 
 def run_summary(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:

@@ -149,8 +149,9 @@ class RoverAgent:
             request_shutdown()
 
     def _on_presence(self, role: str, alive: bool) -> None:
-        if self.onboard is not None and role.startswith("rover/") and alive:
-            if role in self._seen and self.last_share:
+        if self.onboard is not None and role.startswith("rover/"):
+            self.onboard.presence(int(role.split("/")[1]), alive)
+            if alive and role in self._seen and self.last_share:
                 self.share_pub.put(self.last_share)  # a restarted rover learns this one's state again
                 self.counters.sent["resync:share"] += 1
             self._seen.add(role)

@@ -14,7 +14,9 @@ At its turn (its own vision of decision d says so: in decentralized mode the wor
 the rover whose turn it is its vision) a rover waits up to --share-wait for the shares of every
 decision up to d. Past it, it feeds the policy what it has for the decisions still incomplete and
 decides: a stale decision, counted (`stale_decisions`) with its age (`stale_age:<k>`): d minus the
-newest decision up to which its information was complete. A share that comes after its decision
+newest decision up to which its information was complete. While a rover whose share it lacks has
+no liveliness (it crashed), it waits on instead (`held_for_down`), as the centralized coordinator
+pauses: restarted, that rover is sent the pending decision's vision again and shares it. A share that comes after its decision
 was fed still updates that rover's state for the decisions to come (`late_shares`).
 """
 from __future__ import annotations
@@ -60,6 +62,7 @@ class Onboard:
         self.policy_timeout_s = policy_timeout_s
         self._cond = threading.Condition(threading.RLock())
         self.episode, self.did0 = -1, 0
+        self.down: set[int] = set()  # rovers whose liveliness is gone
         self.early: list[tuple[int, int, int, int, dict[str, Any]]] = []  # states of an episode not started here yet
         self._fresh()
         threading.Thread(target=self._deadlines, name="share-wait", daemon=True).start()
@@ -73,6 +76,19 @@ class Onboard:
         self.pending: dict[int, Pending] = {}
         self.turn: int | None = None  # the decision of this rover's turn, not decided yet
         self.deadline = 0.0
+
+    def presence(self, rover: int, alive: bool) -> None:
+        """Rover `rover`'s liveliness came or went (the agent's presence callback)."""
+        with self._cond:
+            (self.down.discard if alive else self.down.add)(rover)
+
+    def _missing(self) -> set[int]:
+        """The rovers whose states this rover still lacks for the decisions up to its turn."""
+        out = {r for r, d in enumerate(self.latest) if d == NO_DECISION}
+        for d in range(self.fed + 1, (self.turn if self.turn is not None else self.fed) + 1):
+            p = self.pending.get(d)
+            out |= p.need - p.states.keys() if p is not None else set()
+        return out
 
     def start(self, episode: int, seed: int, did0: int) -> None:
         """The world's `start`: reset the policy, forget the last episode, take what came early."""
@@ -197,6 +213,10 @@ class Onboard:
                 left = self.deadline - time.monotonic()
                 if left > 0:
                     self._cond.wait(left)
+                    continue
+                if self._missing() & self.down:  # it is coming back (or the coordinator stops the run)
+                    self.counters.recv["held_for_down"] += 1
+                    self.deadline = time.monotonic() + self.share_wait_s
                     continue
                 self.guarded_advance(True)
                 self.turn = None  # decided, or the episode ended under it

@@ -19,6 +19,7 @@ from radio.recorder import read_recording
 from radio.wire import Counters
 from rover_agent.onboard import Onboard
 from tests.fleet_helpers import load_json, processes_with, run_cli
+from tests.test_faults import _kill_mid_run, _recording_is_whole
 from worldsim.config import preset
 from worldsim.engine import World
 from worldsim.server import changed_rovers, run_config
@@ -141,3 +142,15 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
         time.sleep(0.01)
     assert acts[1:] == [(3, 4)] and policy.fed == [0, 1, 2, 3]
     assert counters.recv["stale_decisions"] == 1 and counters.recv["stale_age:2"] == 1
+
+
+@pytest.mark.parametrize("victim", ["--rover 1 ", "coordinator.coordinator"])
+def test_kill9_on_board_the_run_goes_on_with_the_same_actions(tmp_path, victim):
+    """kill -9 of a rover (it comes back, is sent the episode's start again, resets its policy and
+    learns the fleet from the others' re-shares) or of the coordinator, with --restart-on-crash: a
+    memoryless policy plays the undisturbed episodes, nothing applied twice, the recording verifies."""
+    s, out = _kill_mid_run(tmp_path, victim, ("--mode", "decentralized", "--policy", "window-planner"))
+    ref = run_in_process(load_policy("window-planner"), run_config("paper"), list(range(1000, 1006)))
+    assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
+    assert sum(s["processes"]["restarts"].values()) == 1 and s["protocol"]["double_applied"] == 0
+    _recording_is_whole(s, tmp_path / "r.mcap")

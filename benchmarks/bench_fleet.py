@@ -22,7 +22,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
     python benchmarks/bench_fleet.py --only paper-belief-greedy,paper-belief-greedy-served --interleave \
         --repeats 4 --out benchmarks/results/fleet_served.json              # a served policy vs in process
     python benchmarks/bench_fleet.py --interleave --repeats 3 --out benchmarks/results/fleet_decentralized.json \
-        --only paper-rainbow-e2e,paper-rainbow-e2e-decentralized,paper-belief-greedy,paper-belief-greedy-decentralized
+        --only paper-rainbow-e2e,paper-rainbow-e2e-decentralized,paper-belief-greedy,paper-belief-greedy-decentralized,\
+paper-randomwalk,paper-randomwalk-decentralized
 """
 from __future__ import annotations
 
@@ -250,6 +251,10 @@ def main() -> None:
         # the policy on board every rover (docs/fleet.md): three hops a decision, world -> rover j -> rover k -> world
         ("paper-rainbow-e2e-decentralized", "paper", "rainbow-e2e", eps, ["--mode", "decentralized"], False, None),
         ("paper-belief-greedy-decentralized", "paper", "belief-greedy", eps, ["--mode", "decentralized"], False, None),
+        # a policy that costs ~nothing, in both modes: the transport alone (every rover feeds every decision on board)
+        ("paper-randomwalk", "paper", "randomwalk", eps, ["--max-decisions", "100"], False, None),
+        ("paper-randomwalk-decentralized", "paper", "randomwalk", eps, ["--max-decisions", "100", "--mode",
+                                                                         "decentralized"], False, None),
     ]
     scale = [(2, "paper"), (16, "large16")] if args.quick else [(2, "paper"), (16, "large16"), (64, "large64")]
     cap = 300 if args.quick else args.scale_decisions

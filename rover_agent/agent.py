@@ -92,18 +92,22 @@ class RoverAgent:
         self.onboard = onboard
         self.share_key = k.share(self.i)
         self.share_pub = self.node.publisher(self.share_key)
-        self.share_sub = self.node.session.declare_subscriber(k.all_share, self._on_share,
-                                                              allowed_origin=zenoh.Locality.REMOTE)
+        # read by a thread of its own from a ring (a blocking recv(), as the main loop reads its inbox):
+        # measured faster than a Python callback subscriber on the decision path
+        self.share_sub = self.node.subscriber(k.all_share, allowed_origin=zenoh.Locality.REMOTE)
         self.start_sub = self.node.session.declare_subscriber(k.start, self._on_start)
+        threading.Thread(target=self._shares, name="shares", daemon=True).start()
+
+    def _shares(self) -> None:
+        while True:
+            sample = receive(self.share_sub, self.node.spin_s)
+            self.on_share(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         msg = wire.receive_from(str(sample.key_expr), sample.payload.to_bytes(), "start", "world", self.counters,
                                 self.limits)
         if not isinstance(msg, str):
             self.onboard.start(msg.body["episode"], msg.body["seed"], msg.body["did0"])
-
-    def _on_share(self, sample: zenoh.Sample) -> None:
-        self.on_share(str(sample.key_expr), sample.payload.to_bytes())
 
     def on_share(self, key: str, data: bytes) -> str:
         """Another rover's share: checked (its key, body and sender name one rover, not this one;
@@ -193,8 +197,8 @@ class RoverAgent:
         """One message on this rover's keys: a vision or a command, checked; returns what happened."""
         t0, t_ns = time.perf_counter_ns(), time.time_ns()
         leaf = key.rsplit("/", 1)[-1]
-        if leaf not in ("vision", "cmd"):
-            self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd")
+        if leaf not in ("vision", "cmd") or (leaf == "cmd" and self.onboard is not None):
+            self.counters.drop(key, "wrong_key", "a rover only takes vision and cmd (on board: vision only)")
             return "wrong_key"
         try:
             msg = wire.decode(data, leaf, self.limits)

@@ -99,8 +99,12 @@ class RoverAgent:
         threading.Thread(target=self._shares, name="shares", daemon=True).start()
 
     def _shares(self) -> None:
+        """The other rovers' shares, in order, until the session closes."""
         while True:
-            sample = receive(self.share_sub, self.node.spin_s)
+            try:
+                sample = receive(self.share_sub, self.node.spin_s)
+            except zenoh.ZError:  # the session closed under it: the process is ending
+                return
             self.on_share(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_start(self, sample: zenoh.Sample) -> None:
@@ -245,10 +249,11 @@ class RoverAgent:
         return outcome
 
     def _share(self, msg: wire.Msg, outcome: str) -> str:
-        """Decentralized mode: pass the vision on to the fleet, answer a re-sent vision of a
-        decision decided already with its act again, hand the rest to the policy on board."""
-        data = wire.encode("share", msg.did, msg.body, self.node.role)
-        if self._echo_obs.due(msg.did):
+        """Decentralized mode: pass the vision on to the fleet (where it changed: the others wait
+        for those), answer a re-sent vision of a decision decided already with its act again, hand
+        the rest to the policy on board."""
+        if self.i in msg.body["updated"] and self._echo_obs.due(msg.did):  # else its state is known: unchanged
+            data = wire.encode("share", msg.did, msg.body, self.node.role)
             self.share_pub.put(data)
             self.counters.sent[self.share_key] += 1
             self.last_share = data

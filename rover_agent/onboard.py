@@ -5,7 +5,8 @@ Same information, same actions. The coordinator's policy sees every decision's o
 order, and a stateful policy (belief memory, visit counts, a seeded RNG) depends on that whole
 stream. So every rover feeds its own instance of the policy every decision's observation, in
 order, built by the same `ObsAssembler` from the same states: decision d's observation is
-complete once every rover the world sent a vision of d (its `updated` list) has shared it. The
+complete once every rover whose state the last decision changed (the vision's `updated`) has
+shared it. The
 rover uses the action only at its own turn, after the same `blender_guard` on the same positions
 and carrying the coordinator would have had. With no faults the fleet plays the centralized
 episodes action for action (tests/test_decentralized.py).
@@ -165,8 +166,12 @@ class Onboard:
         while True:
             d = self.fed + 1
             p = self.pending.get(d)
+            turn = (d - self.did0) % self.n
+            forcing = force and self.turn is not None and d <= self.turn
+            if turn == self.i and self.turn != d and not forcing:
+                return  # its own turn: decided once its own vision says the decision is pending
             if not self._complete(p):
-                if not (force and self.turn is not None and d <= self.turn):
+                if not forcing:
                     return
                 first_forced = d if first_forced is None else first_forced
             latest = (0, 0)
@@ -178,7 +183,6 @@ class Onboard:
                     latest = max(latest, (t_recv, ts))
             self.pending.pop(d, None)
             self.fed = d
-            turn = (d - self.did0) % self.n
             t_policy = time.perf_counter_ns()
             action = checked_act(self.policy, self.obs.build(turn), self.policy_timeout_s)
             if d == self.turn:

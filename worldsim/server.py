@@ -14,7 +14,8 @@ coordinator's `sync` is answered with the results of the finished episodes, the
 running episode's start and map, and every rover's vision of the pending decision.
 
 In decentralized mode (`--fleet-mode decentralized`) the rovers decide on board: the rover whose
-turn it is is sent its vision of every decision too (it is how it learns that its turn has come),
+turn it is is sent its vision of every decision too (it is how it learns that its turn has come;
+`updated` still names only the rovers whose state changed, whose shares the others wait for),
 and a rover that comes back is sent the running episode's start again (its policy resets on it).
 
 Response time is measured here, on one clock: from publishing the state a decision
@@ -180,10 +181,11 @@ class WorldServer:
         for j, data in out:
             self._emit(self.vision_pubs[j], self.keys.vision(j), data)
 
-    def _publish_visions(self, world: World, rovers: list[int], did: int, done: int) -> int:
-        """Send the state decision `did` is based on to `rovers` (re-sent until answered);
-        returns the publish time (ns)."""
-        out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers]
+    def _publish_visions(self, world: World, rovers: list[int], did: int, done: int, also: tuple[int, ...] = ()) -> int:
+        """Send the state decision `did` is based on to `rovers` (`updated`: their state changed) and
+        to `also` (the turn rover on board, whose state did not), re-sent until answered; returns the
+        publish time (ns)."""
+        out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers + list(also)]
         t_pub, self._t_pub_ns = time.perf_counter_ns(), time.time_ns()
         self._send_visions(out)
         self.resender.arm(did, lambda: self._send_visions(out))  # final visions too: until the next control
@@ -335,10 +337,10 @@ class WorldServer:
             self._actions.append(b["action"])
             done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
             self._did = did + 1
-            to = changed_rovers(world, i, old)
-            if self.on_board and done == DONE_RUNNING and int(world.turn) not in to:
-                to.append(int(world.turn))  # on board, the rover whose turn it is learns it from its vision
-            self._t_pub = self._publish_visions(world, to, did + 1, done)
+            to, turn = changed_rovers(world, i, old), int(world.turn)
+            # on board, the rover whose turn it is learns it from its vision (no one waits for its share)
+            also = (turn,) if self.on_board and done == DONE_RUNNING and turn not in to else ()
+            self._t_pub = self._publish_visions(world, to, did + 1, done, also)
         for name in ("policy_us", "coord_us", "rover_us"):
             self._parts[name].append(b[name])
         for name, us in hops.items():

@@ -90,6 +90,11 @@ class RoverAgent:
         starts, and let `onboard` decide this rover's turns."""
         k = self.keys
         self.onboard = onboard
+        # a decision may go ahead without this rover's share (stale, after the wait), so its newest vision
+        # can be older than in centralized mode, where the world re-sends it until it is reported: it is
+        # at least its own last turn's, and every legitimate id lies within two cycles of that (an
+        # episode may end before its next turn, and the next one begin)
+        self.window *= 2
         self.share_key = k.share(self.i)
         self.share_pub = self.node.publisher(self.share_key)
         # read by a thread of its own from a ring (a blocking recv(), as the main loop reads its inbox):

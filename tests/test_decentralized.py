@@ -54,8 +54,10 @@ def test_both_modes_play_the_same_episodes(tmp_path, policy):
 
 
 def test_under_delay_and_loss_every_episode_finishes_once(tmp_path):
-    s = launch(tmp_path, "lossy", "--mode", "decentralized", "--policy", "rainbow-e2e", "--episodes", "3",
-               "--seed", str(SEED + 10), "--delay", "20ms", "--loss", "0.1", timeout=400)
+    """Also a rover whose newest vision is a lost one's elder, when the next episode begins: these
+    links' fates once left rover 1 dropping the next episode's messages as out of its window."""
+    s = launch(tmp_path, "lossy", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "3",
+               "--seed", str(SEED), "--delay", "20ms", "--loss", "0.1", timeout=400)
     p = s["protocol"]
     assert len(s["episodes"]) == 3
     assert p["applied"] == s["decisions"] and p["double_applied"] == 0 and not p["forged"]

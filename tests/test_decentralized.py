@@ -156,3 +156,14 @@ def test_kill9_on_board_the_run_goes_on_with_the_same_actions(tmp_path, victim):
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
     assert sum(s["processes"]["restarts"].values()) == 1 and s["protocol"]["double_applied"] == 0
     _recording_is_whole(s, tmp_path / "r.mcap")
+
+
+def test_under_secure_the_fleet_decides_on_board_with_the_same_actions(tmp_path):
+    """Mutual TLS and the generated ACL: each rover may put its own share and is sent every other's."""
+    certs = tmp_path / "certs"
+    r = run_cli("certs", str(certs), "--rovers", "2", timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    s = launch(tmp_path, "secure", "--mode", "decentralized", "--policy", "rainbow-e2e", "--episodes", "1",
+               "--seed", str(SEED), "--secure", str(certs))
+    ref = run_in_process(load_policy("rainbow-e2e"), run_config("paper"), [SEED])
+    assert s["episodes"][0]["actions"] == ref[0]["actions"] and not s["protocol"]["forged"] and not s["dropped"]

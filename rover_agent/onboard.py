@@ -41,8 +41,9 @@ SendAct = Callable[[int, int, int, int, bool, int, int], None]
 
 @dataclass
 class Pending:
-    """What a rover has of one decision not fed to its policy yet: the rovers the world sent a
-    vision of it, and the states shared so far (rover -> (send ns, receive ns, body))."""
+    """What a rover has of one decision not fed to its policy yet: the rovers whose state the last
+    decision changed (`updated`: their states are needed), and the states in so far (rover ->
+    (send ns, receive ns, body))."""
 
     need: set[int] = field(default_factory=set)
     states: dict[int, tuple[int, int, dict[str, Any]]] = field(default_factory=dict)

@@ -46,7 +46,7 @@ from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
-from radio.lifecycle import RECORDING_FAILED, add_subcommand
+from radio.lifecycle import POLICY_FAILED, RECORDING_FAILED, add_subcommand
 from radio.run_flags import DECENTRALIZED, add_launcher_args, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
@@ -427,6 +427,9 @@ class Launch:
             for c in [c for c in everyone if c.poll() is not None and not over]:
                 if c.role == "recorder" and c.rc == RECORDING_FAILED:
                     raise FleetError(self.recording_stopped(c))
+                if c.role.startswith("rover/") and c.rc == POLICY_FAILED:  # on board (--mode decentralized)
+                    said = next((ln for ln in reversed(c.text().splitlines()) if ln.startswith("error: ")), "error: ?")
+                    raise FleetError(f"{said.removeprefix('error: ')}; the fleet was stopped")
                 if not args.restart_on_crash:
                     raise FleetError(f"{c.role} {exit_text(c.rc)} {self.at()}; the run stops (no --restart-on-crash; "
                                      f"its log: {c.log})")

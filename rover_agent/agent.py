@@ -43,7 +43,7 @@ from policies.base import on_board_refusal, warm_up
 from policies.registry import load_policy
 from radio import wire
 from radio.cli_types import non_negative_int, positive_s
-from radio.lifecycle import add_subcommand, main_of, request_shutdown, run_process
+from radio.lifecycle import POLICY_FAILED, Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
 from radio.run_flags import DECENTRALIZED, ROVER, add_run_args
 from radio.session import Node, add_zenoh_args, receive
@@ -77,6 +77,7 @@ class RoverAgent:
         self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
         self.awaiting_since = 0.0
         self.holding = False
+        self.policy_failed = ""  # the one line of a policy on board that failed
         # the rover's own request: its report, re-sent while its turn's command does not come
         self.resender = Resender(self.counters, "obs", initial_s=hold_s, min_s=min(0.05, hold_s), max_s=max(1.0, hold_s))
         node.presence.on_change = self._on_presence
@@ -147,9 +148,10 @@ class RoverAgent:
         self.counters.sent[self.act_key] += 1
 
     def on_board_failure(self, line: str) -> None:
-        """The policy on board failed: one line, and this rover stops (the run with it)."""
+        """The policy on board failed: one line, and this rover stops with POLICY_FAILED (the run with it)."""
         print(f"error: {line}", file=sys.stderr, flush=True)
         log.error("%s", line)
+        self.policy_failed = line
         request_shutdown()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -335,6 +337,7 @@ def run(args: argparse.Namespace) -> int:
         expect = ["world", "coordinator"] + (["recorder"] if args.expect_recorder else [])
         if args.hold_s <= 0:
             raise ValueError(f"--hold-s {args.hold_s} is invalid: must be > 0")
+        nonlocal agent
         agent = RoverAgent(node, args.rover, limits_of(cfg), expect, args.hold_s)
         if args.fleet_mode == DECENTRALIZED:
             policy = load_policy(args.policy)
@@ -348,7 +351,11 @@ def run(args: argparse.Namespace) -> int:
         node.announce()
         agent.run(args.start_timeout)
 
-    return run_process(rover_role(args.rover), args.verbose, work)
+    def on_shutdown(s: Shutdown) -> int:
+        return POLICY_FAILED if agent is not None and agent.policy_failed else 0
+
+    agent: RoverAgent | None = None
+    return run_process(rover_role(args.rover), args.verbose, work, on_shutdown)
 
 
 def main(argv: list[str] | None = None) -> int:

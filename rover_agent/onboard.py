@@ -29,7 +29,6 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from policies.base import Policy, PolicyError, checked_act, checked_reset
-from radio import wire
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
 from worldsim.knowledge import ObsAssembler, blender_guard

@@ -278,3 +278,31 @@ def test_eval_on_ray_plays_a_users_module(user_dir: Path) -> None:
     rows = json.loads((user_dir / "e.json").read_text())["episodes"]
     ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002, 1003], blender_sync=False)
     assert [row["actions"] for row in rows] == [e["actions"] for e in ref]
+
+
+ON_BOARD_FAILING = """
+from policies.planners.belief_greedy import BeliefGreedyPolicy
+
+
+class Raises(BeliefGreedyPolicy):
+    def reset(self, cfg, world_map, seed):
+        super().reset(cfg, world_map, seed)
+        self.n = 0
+
+    def act(self, obs):
+        self.n += 1
+        if self.n == 12:
+            raise KeyError("boom")
+        return super().act(obs)
+"""
+
+
+def test_a_policy_failing_on_board_stops_the_decentralized_run_with_one_line(tmp_path: Path) -> None:
+    (tmp_path / "on_board.py").write_text(ON_BOARD_FAILING)
+    r = cli("launch", "--mode", "decentralized", "--policy", "on_board:Raises", "--episodes", "2",
+            "--record", str(tmp_path / "r.mcap"), cwd=tmp_path, timeout=120)
+    assert r.returncode != 0
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error")]
+    assert len(errors) == 1 and "failed on board rover" in errors[0] and "KeyError: 'boom'" in errors[0], r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    assert read_recording(tmp_path / "r.mcap").complete

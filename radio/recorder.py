@@ -220,9 +220,17 @@ class Recorder:
 
     def _on_presence(self, role: str, alive: bool) -> None:
         """The world is up (it declared its ack subscriber before its token): acknowledge what the
-        files of this recorder's predecessors hold, and ask for the rest."""
+        files of this recorder's predecessors hold, and ask for the rest — once the request can
+        reach it (a put made before the route to the subscriber exists is lost silently), off
+        Zenoh's callback thread."""
         if role == "world" and alive:
-            self._ack(self._resumed, resend=True)
+            threading.Thread(target=self._ask_for_the_rest, name="resend", daemon=True).start()
+
+    def _ask_for_the_rest(self, wait_s: float = 5.0) -> None:
+        deadline = time.monotonic() + wait_s
+        while not self.ack_pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.005)
+        self._ack(self._resumed, resend=True)
 
     def on_sample(self, key: str, data: bytes, attachment) -> None:
         """One sample: recorded under its key (a valid backfill under the key it carries)."""

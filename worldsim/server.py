@@ -95,6 +95,9 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
             if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n]
 
 
+OVERLOOKED_S = 1.0  # an unacknowledged world message this much older than the recorder's acks is re-sent
+
+
 class WorldServer:
     def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], rto_s: tuple[float, float, float],
                  on_board: bool = False):
@@ -114,7 +117,7 @@ class WorldServer:
         self._seq_lock = threading.Lock()
         self.seq = 0
         self.retain = "recorder" in expect
-        self._unacked: dict[int, tuple[str, bytes]] = {}
+        self._unacked: dict[int, tuple[str, bytes, float]] = {}  # seq -> (key, data, when sent: monotonic s)
         self.backfill_pub = node.publisher(k.backfill)
         self.ack_sub = node.session.declare_subscriber(k.recorder_ack, self._on_ack)
         self.finished = False  # `finish` answered: the coordinator's `exit` may follow
@@ -141,7 +144,7 @@ class WorldServer:
             self.seq += 1
             seq = self.seq
             if self.retain:
-                self._unacked[seq] = (key, data)
+                self._unacked[seq] = (key, data, time.monotonic())
             pub.put(data, attachment=wire.seq_attachment(seq))
         self.counters.sent[key] += 1
 
@@ -162,13 +165,22 @@ class WorldServer:
         with self._seq_lock:
             for seq in msg.body["seqs"]:
                 self._unacked.pop(seq, None)
-            todo = sorted(self._unacked.items()) if msg.body["resend"] else []
-        for seq, (k, d) in todo:
+            todo = sorted(self._unacked.items()) if msg.body["resend"] else self._overlooked(msg.body["seqs"])
+        for seq, (k, d, _) in todo:
             self.backfill_pub.put(wire.encode("backfill", wire.NO_DECISION, {"key": k, "seq": seq, "data": d}, ROLE))
             self.counters.sent["backfill"] += 1
         if todo:
             log.warning("a (re)started recorder: re-sent %d world messages it had not acknowledged", len(todo))
         return "resend" if msg.body["resend"] else "acked"
+
+    def _overlooked(self, acked: list[int]) -> list[tuple[int, tuple[str, bytes, float]]]:
+        """Messages older than everything just acknowledged, and unacknowledged for OVERLOOKED_S: a
+        (re)started recorder whose subscription was not yet routed when they went out never got
+        them, and its one request for the rest came before them. Re-sent as backfill (it deduplicates)."""
+        if not acked:
+            return []
+        oldest, now = min(acked), time.monotonic()
+        return sorted((seq, v) for seq, v in self._unacked.items() if seq < oldest and now - v[2] > OVERLOOKED_S)
 
     def _vision_msg(self, world: World, j: int, did: int, updated: list[int], done: int) -> bytes:
         m = world.map

@@ -40,7 +40,8 @@ class ServedPolicy:
         except zenoh.ZError as e:
             raise PolicyError(f"zenoh:{key}: cannot reach {endpoint} ({str(e).split(' at /')[0]}): is "
                               f"`lunarfleet serve-policy SPEC --key {key} -l {endpoint}` running?") from None
-        self.did, self.last_values = wire.NO_DECISION, None
+        # the running episode, and the decision index in it (-1: none asked yet), as the requests carry them
+        self.episode, self.t, self.last_values = -1, wire.NO_DECISION, None
         info = self._ask("policy_info", {})
         self.name, self.needs_full_map = f"zenoh:{key} ({info['name']})", info["needs_full_map"]
 
@@ -53,27 +54,27 @@ class ServedPolicy:
         return cls(key, endpoint or POLICY_ENDPOINT)
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
-        self.cfg, self.episode = cfg, getattr(self, "episode", -1) + 1
+        self.cfg, self.episode, self.t = cfg, self.episode + 1, wire.NO_DECISION
         self._ask("policy_reset", {"episode": self.episode, "seed": seed, "config": cfg.to_dict(),
                                    "map": {} if world_map is None else _map_body(world_map)})
 
     def act(self, obs: np.ndarray) -> int:
         parts = decode(obs, self.cfg)
         rover = int(parts["turn"])
-        self.did += 1
+        self.t += 1
         reply = self._ask("policy_act", {
-            "episode": self.episode, "t": self.did, "obs": np.asarray(obs, dtype="<f4").tobytes(), "rover": rover,
+            "episode": self.episode, "t": self.t, "obs": np.asarray(obs, dtype="<f4").tobytes(), "rover": rover,
             "positions": parts["positions"].tolist(), "carrying": parts["carrying"].tolist(),
             "mines": parts["mines"].tolist(), "blender": parts["blender"].tolist(), "zone_radius": self.cfg.zone_radius,
             "vision": parts["visions"][rover].tobytes()})
         if reply["action"] < 0:
-            raise PolicyError(f"zenoh:{self.key} answered decision {self.did} with no action (-1)")
+            raise PolicyError(f"zenoh:{self.key} answered decision {self.t} with no action (-1)")
         self.last_values = np.asarray(reply["values"], dtype=np.float32) if reply["values"] else None
         return reply["action"]
 
     def _ask(self, kind: str, body: dict) -> dict:
         """One query, one checked reply body; PolicyError for silence, garbage or the server's error."""
-        replies = self.session.get(self.key, payload=wire.encode(kind, self.did, body, ROLE), timeout=self.timeout_s)
+        replies = self.session.get(self.key, payload=wire.encode(kind, self.t, body, ROLE), timeout=self.timeout_s)
         for reply in replies:
             if reply.ok is None:
                 raise PolicyError(f"zenoh:{self.key} answered {kind} with an error: {reply.err.payload.to_string()!r:.200}")

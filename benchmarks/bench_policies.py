@@ -4,7 +4,9 @@ decision: `rainbow`, the end-to-end `rainbow-e2e`, the guided `rainbow-guided`),
 of a fresh process that loads each and plays one episode (peak RSS; the coordinator's
 share of the policy), multi-agent A* plan time per `paper` map, the BFS controller for
 reference, and the shipped checkpoints' training cost (decisions and wall time until 95%
-selection success, recorded by `lunarfleet train`).
+selection success, recorded by `lunarfleet train`); and `rainbow-fleet`: per decision on `paper`
+(the network alone) and, on `large64`, one round of 64 decisions as its shield batches them
+(every rover's crop and one forward pass of 64 rows).
 
     python benchmarks/bench_policies.py --out benchmarks/results/policies.json
 """
@@ -26,6 +28,7 @@ import numpy as np  # noqa: E402
 
 from policies.registry import load_policy  # noqa: E402
 from worldsim.config import VALIDATION_SEEDS, preset  # noqa: E402
+from benchmarks.machine import machine as machine_info  # noqa: E402
 from worldsim.engine import World  # noqa: E402
 from worldsim.maps import generate  # noqa: E402
 
@@ -69,6 +72,28 @@ def process_memory(name: str) -> dict:
     return {"peak_rss_mib": round(float(rss), 1), "imports_torch": torch == "True", "imports_numba": numba == "True"}
 
 
+def fleet_round_latency(seeds, rounds: int) -> dict:
+    """rainbow-fleet on large64: the wall time of one round's batched features and forward pass (64 rows),
+    along real episodes played by the shielded policy itself."""
+    policy = load_policy("rainbow-fleet")
+    cfg = preset("large64")
+    times = []
+    for s in seeds:
+        w = World(cfg, generate(cfg, s))
+        policy.reset(cfg, None, s)
+        for _ in range(rounds * cfg.n_rovers):
+            obs = w.observe()
+            if w.turn == 0:
+                t = time.perf_counter_ns()
+                policy.q_values(policy.tracker.features_all(obs))
+                times.append(time.perf_counter_ns() - t)
+                policy.tracker.visits[0] -= policy.tracker.visits[0] > 0  # undo the timed pass's visit counts
+            w.step(policy.act(obs))
+    ms = np.array(times[2:]) / 1e6
+    return {"rounds": int(len(ms)), "rovers": cfg.n_rovers, "p50_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+
+
 def machine_speed() -> dict:
     """Yardsticks of this machine's speed right now (a shared VM varies ~2x between hours): a fixed
     pure-Python loop and a fixed float32 matvec of the policy's size, to read the latencies against."""
@@ -110,12 +135,13 @@ def main() -> None:
     seeds = list(VALIDATION_SEEDS)[: args.maps]
     shipped = ["rainbow", "rainbow-e2e", "rainbow-guided"]
     out = {
-        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(), "threads": 1},
-        "targets": {"decision_p50_us": 100, "decision_p99_us": 300, "peak_rss_mib": 120, "astar_plan_ms": 5,
+        "machine": {**machine_info(), "threads": 1},
+        "targets": {"fleet_paper_decision_p50_us": 150, "fleet_large64_round_p50_ms": 5, "decision_p50_us": 100, "decision_p99_us": 300, "peak_rss_mib": 120, "astar_plan_ms": 5,
                     "train_decisions_to_95": 2_000_000, "train_wall_s_to_95": 1800},
         "machine_speed_before": machine_speed(),
-        "decision": {name: decision_latency(name, seeds[:50], args.repeats) for name in shipped + ["belief-greedy"]},
+        "decision": {name: decision_latency(name, seeds[:50], args.repeats)
+                     for name in shipped + ["rainbow-fleet", "belief-greedy"]},
+        "fleet_large64_round": fleet_round_latency([1000, 1001], rounds=40),
         "memory": {name: process_memory(name) for name in shipped + ["belief-greedy"]},
         "bfs_decision": decision_latency("bfs", seeds[:20], 1),
         "astar_plan": astar_plan_time(seeds),

@@ -11,6 +11,8 @@ Inputs (all committed, each made by the command the report names):
   docs/results/end_to_end/   the end-to-end policy (`lunarfleet train --base end-to-end`, scripts/end_to_end.sh):
       train_s<seed>.csv, eval_<policy>_<suite>.json for the policy and the hand-written baselines on the
       validation maps, fresh maps (seeds 5000-5199) and paper3's validation maps, notes.md
+  docs/results/fleet/        rainbow-fleet (scripts/fleet.sh): train_s<seed>.csv, eval_<policy>_<preset>_<suite>.json for
+      it and the baselines on validation and fresh seeds (7000+) of every preset, eval_seed<seed>.json, notes.md
   docs/results/large/        the large presets (scripts/large_presets.sh): eval_<policy>_<preset>.json, notes.md
   benchmarks/results/large_fleet.json   the real 16- and 64-rover fleets (benchmarks/bench_large_fleet.py)
 """
@@ -546,6 +548,142 @@ def _large_paths(d: Path, evals: list[dict]) -> str | None:
     return name
 
 
+FLEET = "fleet"
+FLEET_PRESETS = {"paper": ("belief-greedy", "belief-pibt", "astar", "rainbow-e2e"), "paper3": ("belief-greedy", "rainbow3"),
+                 "large16": ("pibt", "belief-pibt"), "large64": ("pibt", "belief-pibt")}
+FLEET_SUITES = {"validation": "validation seeds (from 1000)", "fresh": "fresh seeds (from 7000, never used before)"}
+FLEET_AGREE = ("belief-greedy", "belief-pibt")
+FLEET_ABOUT = (
+    "`rainbow-fleet` is one network, one set of weights, for every preset: Rainbow's dueling C51 network on the "
+    "`fleet` layout of the egocentric belief crop (`policies/features/ego.py`: what the fleet has seen around the "
+    "acting rover, its target, visit counts, the other rovers, size-free scalars; no planner output). **Learned:** "
+    "every action on `paper` and `paper3` (the greedy action of the network alone, no shield, no stall breaker, no "
+    "fallback) and, on `large16`/`large64`, the order of each rover's candidate moves. **Hand-written:** the teacher "
+    "it learned from (`policies/planners/teacher.py`: full-map cost-to-go with the APF concerns as step costs, "
+    "waiting in the zone; its map is only ever the label, never the input) and, from 4 rovers, the collision shield "
+    "(`policies/planners/pibt.py` `OrderedPibt`: PIBT on the fleet's belief map taking the network's scores as each "
+    "rover's order of cells; it decides who goes first and who waits, never a route). **Method:** DAgger "
+    "(`lunarfleet train-fleet`, `policies/learned/fleet.py`) in a mix of worlds on the batch engine — paper, paper3, "
+    "32×32 with 6 rovers, large16, large64 — the student driving its own rollouts (the teacher with probability beta, "
+    "annealed), the teacher labelling every state reached; cross-entropy on the expected action values. RL "
+    "fine-tuning was not run (see the ablations).")
+
+
+def _fleet_evals(d: Path) -> dict[str, dict]:
+    return {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted((d / FLEET).glob("eval_*_*_*.json"))}
+
+
+def _shield_share(e: dict) -> str:
+    rows = e["episodes"]
+    n = sum(r.get("shield_decisions", 0) for r in rows)
+    return f"{100 * sum(r.get('shield_changed', 0) for r in rows) / n:.1f}%" if n else "—"
+
+
+def _fleet_row(name: str, e: dict) -> str:
+    sm, cfg = e["summary"], preset(e["preset"])
+    cell = lambda k, scale=1.0: "—" if sm[k][0] != sm[k][0] else f"{sm[k][0] / scale:.2f}"
+    ag = e.get("agreement", {})
+    agree = " / ".join(f"{100 * ag[h]['rate']:.1f}% ({ag[h]['episodes_identical']}/{ag[h]['episodes']})" if h in ag
+                       else "—" for h in FLEET_AGREE)
+    return (f"| `{name}` | {100 * sm['success']:.1f}% ({sm['episodes']}) | {cell('path_length')} | "
+            f"{cell('path_length', cfg.n_rovers)} | {cell('small_crossings')} | {cell('near_large')} | "
+            f"{sm['mean_task_return']:.1f} | {agree} | {_shield_share(e)} |")
+
+
+def _fleet_targets(evals: dict[str, dict]) -> list[str]:
+    """Every target of the fleet policy, met or missed, with its number."""
+    lines = ["Targets, on each suite:", ""]
+    get = lambda name, p, suite: evals.get(f"{name}_{p}_{suite}")
+    for suite in FLEET_SUITES:
+        for p, need in (("paper", 0.995), ("paper3", 0.995), ("large16", 0.99), ("large64", 0.95)):
+            e = get("rainbow-fleet", p, suite)
+            if e is None:
+                continue
+            sm = e["summary"]
+            checks = [(f"success {100 * sm['success']:.1f}% >= {100 * need:.1f}%", sm["success"] >= need)]
+            ref = {"paper": None, "paper3": get("rainbow3", p, suite)}.get(p, get("pibt", p, suite))
+            if p == "paper":
+                checks += [(f"{k} {sm[k][0]:.2f} < {TABLE6[PAPER_RL][k][0]}", sm[k][0] < TABLE6[PAPER_RL][k][0])
+                           for k in PAPER_ROWS]
+            elif p == "paper3" and ref is not None:
+                checks += [(f"{k} {sm[k][0]:.2f} < rainbow3's {ref['summary'][k][0]:.2f}",
+                            sm[k][0] < ref["summary"][k][0]) for k in PAPER_ROWS]
+            elif ref is not None:
+                mine, theirs = sm["path_per_rover"][0], ref["summary"]["path_per_rover"][0]
+                checks.append((f"path/rover {mine:.1f} within 10% of pibt's {theirs:.1f} ({100 * (mine / theirs - 1):+.1f}%)",
+                               mine <= 1.1 * theirs))
+            ident = [e["agreement"][h]["episodes_identical"] / max(e["agreement"][h]["episodes"], 1)
+                     for h in FLEET_AGREE if h in e.get("agreement", {})]
+            if ident:
+                checks.append((f"episodes identical to a hand-written policy {100 * max(ident):.1f}% < 50%", max(ident) < 0.5))
+            lines.append(f"- {p}, {suite}: " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
+    return lines + [""]
+
+
+def _fleet_curves(d: Path) -> str | None:
+    runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted((d / FLEET).glob("train_s*.csv"))}
+    if not runs:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for seed, log in runs.items():
+        for w, style in (("paper", "-"), ("paper3", "--")):
+            axes[0].plot(log["decisions"], 100 * log[f"{w}_success"], style, label=f"{w}, seed {seed}")
+            axes[1].plot(log["decisions"], log[f"{w}_path"], style, label=f"{w}, seed {seed}")
+    axes[0].set(xlabel="decisions", ylabel="selection success %", title="rainbow-fleet (DAgger)")
+    axes[1].set(xlabel="decisions", ylabel="selection path length")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    name = "fleet_curves.png"
+    fig.savefig(d / FLEET / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
+def fleet(d: Path) -> list[str]:
+    """rainbow-fleet on every preset beside the baselines, its targets, waiting in the zone, its training."""
+    evals = _fleet_evals(d)
+    if not evals:
+        return []
+    lines = ["## One network for the whole fleet: `rainbow-fleet`", "", FLEET_ABOUT, "",
+             "Path and path/rover are means over successful episodes; agreement is the share of its decisions on which "
+             "the hand-written policy picks the same action in its state (episodes identical action for action); the "
+             "shield share is the share of decisions whose action the shield changed.", ""]
+    head = ("| policy | success (maps) | path | path/rover | small | near-large | task return | agreement: "
+            + " / ".join(FLEET_AGREE) + " | shield share |")
+    for p, baselines in FLEET_PRESETS.items():
+        for suite, title in FLEET_SUITES.items():
+            rows = [(n, evals.get(f"{n}_{p}_{suite}")) for n in ("rainbow-fleet", "rainbow-fleet-unshielded") + baselines]
+            rows = [(n, e) for n, e in rows if e is not None]
+            if not rows:
+                continue
+            lines += [f"**`{p}`, {title}**", "", head, "|---" * 9 + "|"] + [_fleet_row(n, e) for n, e in rows]
+            if p == "paper":
+                rl = TABLE6[PAPER_RL]
+                lines.append(f"| paper's RL (Table 6, its validation) | {100 * rl['success']:.1f}% | "
+                             f"{rl['path_length'][0]:.2f} | {rl['path_length'][0] / 2:.2f} | {rl['small_crossings'][0]:.2f} "
+                             f"| {rl['near_large'][0]:.2f} | — | — | — |")
+            lines.append("")
+    lines += _fleet_targets(evals)
+    lines += ["Waiting in the zone (successful `paper` validation episodes, per episode): decisions of a rover that "
+              "has already arrived, spent moving (counted in the path) or waiting:", ""]
+    for name in ("rainbow-fleet", "belief-greedy", "rainbow-e2e"):
+        e = evals.get(f"{name}_paper_validation")
+        if e is not None:
+            wm = waiting_moves(e)
+            lines.append(f"- `{name}`: {wm['moves']:.1f} moves, {wm['waits']:.1f} waits")
+    lines += ["", "Commands: `scripts/fleet.sh` (training, export, every evaluation above).", ""]
+    notes = d / FLEET / "notes.md"
+    if notes.exists():
+        lines += [notes.read_text(), ""]
+    name = _fleet_curves(d)
+    if name:
+        lines += [f"![rainbow-fleet: training curves](results/{FLEET}/{name})", ""]
+    return lines
+
+
 def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
     evals = _load_evals(d)
     parts = ["# Results", "",
@@ -560,6 +698,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
             parts.append(f"- `{e['policy']}`: `lunarfleet eval --policy {e['policy_arg']} --preset {preset_name} "
                          f"--suite validation --json {d}/eval_{e['policy']}.json`")
         parts.append("")
+    parts += fleet(d)
     parts += end_to_end(d)
     parts += large_presets(d)
     parts += paper_experiment(d, evals)

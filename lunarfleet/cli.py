@@ -60,6 +60,7 @@ TRAINING_COMMANDS = {  # subcommand -> (its module, its one-line help)
     "train": ("policies.learned.train", "train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints"),
     "export-policy": ("policies.learned.train", "slim a training checkpoint (weights + how it was trained) for shipping"),
     "train-mappo": ("policies.learned.mappo", "train the MAPPO baseline (decentralized actors, centralized critic)"),
+    "train-fleet": ("policies.learned.fleet", "train rainbow-fleet (2 to 64 rovers) by DAgger from a full-map teacher"),
 }
 TRAINING_MODULES = {module for module, _ in TRAINING_COMMANDS.values()}
 

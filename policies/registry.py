@@ -59,6 +59,13 @@ def _memoryless(name: str) -> Callable[[], Policy]:
     return make
 
 
+def _fleet(shield: bool | None = None) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from policies.learned.fleet_policy import FleetPolicy
+        return FleetPolicy(SHIPPED_DIR / "rainbow_fleet.npz", shield=shield)
+    return make
+
+
 def _mappo() -> Policy:
     from policies.learned.mappo_policy import MappoPolicy
     return MappoPolicy(SHIPPED_DIR / "mappo_paper.npz")
@@ -84,6 +91,10 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "rainbow3": _shipped("rainbow_paper3"),
     "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
     "mappo": _mappo,
+    # one network for 2 to 64 rovers on any map (the egocentric crop's fleet layout), learned from a full-map
+    # teacher by DAgger; from 4 rovers a PIBT shield resolves its conflicts (-unshielded: the network alone)
+    "rainbow-fleet": _fleet(),
+    "rainbow-fleet-unshielded": _fleet(shield=False),
     "apf-descent": _memoryless("apf-descent"),  # hand-written, memoryless, Eq. 12 information only
     "window-planner": _memoryless("window-planner"),
     # the paper's own experiment (Eq. 12, paper shaping, epsilon-greedy; docs/results.md): best of 3 seeds
@@ -166,6 +177,9 @@ def _checkpoint(p: Path) -> Policy:
     if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
         from policies.learned.mappo_policy import MappoPolicy
         return MappoPolicy(p)
+    if ck["rainbow_config"].get("observation") == "fleet":
+        from policies.learned.fleet_policy import FleetPolicy
+        return FleetPolicy(p)
     from policies.learned.rainbow_policy import RainbowPolicy
     return RainbowPolicy(p)
 

@@ -91,7 +91,7 @@ class WorldConfig:
         return cls(**d)
 
 
-def _scaled(side: int, n_rovers: int, zone_radius: int, max_decisions: int) -> WorldConfig:
+def scaled(side: int, n_rovers: int, zone_radius: int, max_decisions: int) -> WorldConfig:
     """A larger world with the paper's obstacle density (80 of 400 cells, 7:3 small:large)."""
     cells = side * side
     return WorldConfig(height=side, width=side, n_rovers=n_rovers, n_small=round(cells * 56 / 400),
@@ -102,8 +102,8 @@ def _scaled(side: int, n_rovers: int, zone_radius: int, max_decisions: int) -> W
 PRESETS: dict[str, WorldConfig] = {
     "paper": WorldConfig(),
     "paper3": WorldConfig(n_rovers=3, zone_capacity=3),
-    "large16": _scaled(64, 16, zone_radius=2, max_decisions=40_000),
-    "large64": _scaled(128, 64, zone_radius=4, max_decisions=300_000),
+    "large16": scaled(64, 16, zone_radius=2, max_decisions=40_000),
+    "large64": scaled(128, 64, zone_radius=4, max_decisions=300_000),
 }
 
 

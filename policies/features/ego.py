@@ -19,6 +19,10 @@ distance; flags carrying, on own mine, in zone, every material in the zone; the 
 rovers arrived; visits of the current cell; the rover's last action (one-hot). The layout
 does not depend on the number of rovers, so one network can drive paper and paper3.
 
+The `fleet` layout (the fleet policy's, for 2 to 64 rovers on maps of any size) adds scalars
+that read the same on every map size: the unit direction to the target, its log distance,
+the share of the zone's cells taken and the share of rovers carrying.
+
 Plain NumPy, vectorised over environments: the trainer calls it for 256 envs at once and
 the coordinator for one, and neither needs a compiler (the fleet's coordinator stays small).
 """
@@ -35,13 +39,21 @@ EGO_RADIUS = 6
 EGO_CHANNELS = ("large", "small", "unknown", "off_map", "visits", "rovers", "target")
 EGO_SCALARS = ("target_dr", "target_dc", "target_dist", "carrying", "on_own_mine", "in_zone", "all_in_zone",
                "arrived_share", "visits_here") + tuple(f"last_action[{a}]" for a in range(7))
+FLEET_SCALARS = ("target_dir_r", "target_dir_c", "target_log_dist", "zone_taken", "carrying_share")
+LAYOUTS = ("ego", "fleet")
 VISIT_SCALE = 0.25  # visit count k enters as min(k * VISIT_SCALE, 2)
 UNKNOWN, OFF_MAP = -1, 3  # belief values beside the terrain classes 0/1/2
 
 
-def ego_size(radius: int = EGO_RADIUS) -> int:
+def scalar_names(layout: str = "ego") -> tuple[str, ...]:
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout={layout!r} is invalid: must be one of {LAYOUTS}")
+    return EGO_SCALARS + (FLEET_SCALARS if layout == "fleet" else ())
+
+
+def ego_size(radius: int = EGO_RADIUS, layout: str = "ego") -> int:
     side = 2 * radius + 1
-    return len(EGO_CHANNELS) * side * side + len(EGO_SCALARS)
+    return len(EGO_CHANNELS) * side * side + len(scalar_names(layout))
 
 
 class LastActions:
@@ -73,8 +85,8 @@ class EgoTracker(LastActions):
     """Belief maps, visit counts and last actions of B environments, fed observations only,
     turned into egocentric crops (`features`)."""
 
-    def __init__(self, cfg: WorldConfig, n_envs: int, radius: int = EGO_RADIUS):
-        self.cfg, self.n_envs, self.radius = cfg, n_envs, radius
+    def __init__(self, cfg: WorldConfig, n_envs: int, radius: int = EGO_RADIUS, layout: str = "ego"):
+        self.cfg, self.n_envs, self.radius, self.layout = cfg, n_envs, radius, layout
         self.n, self.s, self.h, self.w = cfg.n_rovers, vision_side(cfg), cfg.height, cfg.width
         lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
         self._pos, self._blender, self._mines = lay["rover_pos"], lay["blender_pos"], lay["mine_pos"]
@@ -86,11 +98,14 @@ class EgoTracker(LastActions):
         self._ch_terrain, self._ch_off = VISION_CHANNELS.index("terrain"), VISION_CHANNELS.index("off_map")
         self.pad = max(radius, self.s // 2)  # every crop and every window is a slice of the padded maps
         hp, wp = self.h + 2 * self.pad, self.w + 2 * self.pad
-        self.obs_size = ego_size(radius)
+        self.obs_size = ego_size(radius, layout)
+        self._zone_cells = (2 * cfg.zone_radius + 1) ** 2
+        self._vision_start = np.array([sl.start for sl in self._vision], dtype=np.int64)
         self.belief = np.full((n_envs, hp, wp), OFF_MAP, dtype=np.int8)
         self.visits = np.zeros((n_envs, self.n, hp, wp), dtype=np.int16)
         self.phase = np.zeros((n_envs, self.n), dtype=np.int8)
         self.last_action = np.full((n_envs, self.n), -1, dtype=np.int64)
+        self.folded_at = np.full((n_envs, self.n, 2), -1, dtype=np.int64)  # where each rover's window was last folded
         side = 2 * radius + 1
         self._grid = np.arange(side)
         self._win = np.arange(self.s) - self.s // 2
@@ -106,6 +121,7 @@ class EgoTracker(LastActions):
         self.visits[ids] = 0
         self.phase[ids] = 0
         self.last_action[ids] = -1
+        self.folded_at[ids] = -1
 
     def features(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
         """(len(obs), obs_size) float32. Row k of `obs` belongs to env env_ids[k] (default: all
@@ -116,9 +132,12 @@ class EgoTracker(LastActions):
             return self._features_one(obs[0], int(b[0]))[None]
         f = self._decode(obs)
         self._fold(obs, b, f)
+        return self._crops(b, f)
+
+    def _crops(self, b: np.ndarray, f: _Fleet) -> np.ndarray:
         k, side = len(b), 2 * self.radius + 1
         area = side * side
-        out = np.zeros((k, ego_size(self.radius)), dtype=np.float32)
+        out = np.zeros((k, self.obs_size), dtype=np.float32)
         grid = out[:, :7 * area].reshape(k, 7, side, side)
         self._draw_memory(b, f, grid)
         d = self._draw_target(f, grid)
@@ -139,23 +158,51 @@ class EgoTracker(LastActions):
     def _fold(self, obs: np.ndarray, b: np.ndarray, f: _Fleet) -> None:
         """Every rover's window into the belief (on-map cells only); visit counts restart for a rover
         whose task phase changed; one visit of the acting rover."""
-        k, p = len(b), self.pad
-        for j in range(self.n):
-            v = obs[:, self._vision[j]]
-            terrain = v[:, self._ch_terrain * self._s2:(self._ch_terrain + 1) * self._s2].reshape(k, self.s, self.s)
-            on = v[:, self._ch_off * self._s2:(self._ch_off + 1) * self._s2].reshape(k, self.s, self.s) < 0.5
-            rr = (f.pos[:, j, 0, None, None] + p) + self._win[None, :, None]
-            cc = (f.pos[:, j, 1, None, None] + p) + self._win[None, None, :]
-            bb = np.broadcast_to(b[:, None, None], on.shape)
-            self.belief[bb[on], np.broadcast_to(rr, on.shape)[on], np.broadcast_to(cc, on.shape)[on]] = \
-                np.rint(terrain[on] * 2.0).astype(np.int8)
+        self._fold_windows(obs, b, f.pos)
+        self._new_phases(b, f)
+        self.visits[b, f.i, f.me[:, 0] + self.pad, f.me[:, 1] + self.pad] += 1
+
+    def _new_phases(self, b: np.ndarray, f: _Fleet) -> None:
+        """Visit counts restart for a rover whose task phase changed."""
         phase = f.carrying.astype(np.int8) + f.arrived
         changed = phase != self.phase[b]
         if changed.any():
             eb, ej = np.nonzero(changed)
             self.visits[b[eb], ej] = 0
             self.phase[b] = phase
-        self.visits[b, f.i, f.me[:, 0] + p, f.me[:, 1] + p] += 1
+
+    def features_all(self, obs: np.ndarray, env: int = 0) -> np.ndarray:
+        """(N, obs_size): the crop of every rover of env `env` as if it were acting, from one Eq. 12 row,
+        each counting its visit: the features of a whole round at once (its decisions batched), where
+        each rover's own cell is the one it decides from (only the rover itself moves it)."""
+        o = obs.reshape(1, -1)
+        b = np.array([env])
+        f = self._decode(o)
+        self._fold_windows(o, b, f.pos)
+        self._new_phases(b, f)
+        n, p = self.n, self.pad
+        rep = lambda a: np.repeat(a, n, axis=0)
+        fa = _Fleet(rep(f.pos), rep(f.mines), rep(f.blender), rep(f.carrying), np.arange(n), rep(f.in_zone),
+                    rep(f.arrived), f.pos[0])
+        self.visits[env, fa.i, fa.me[:, 0] + p, fa.me[:, 1] + p] += 1
+        return self._crops(np.full(n, env), fa)
+
+    def _fold_windows(self, obs: np.ndarray, b: np.ndarray, pos: np.ndarray) -> None:
+        """The terrain windows of the rovers that moved since their last fold (a window of an unmoved
+        rover shows the same terrain again), on-map cells only, all (env, rover) pairs at once."""
+        p, s = self.pad, self.s
+        er, ej = np.nonzero((pos != self.folded_at[b]).any(2))
+        if not len(er):
+            return
+        self.folded_at[b[er], ej] = pos[er, ej]
+        cols = self._vision_start[ej][:, None] + np.arange(len(VISION_CHANNELS) * self._s2)[None]
+        v = obs[er[:, None], cols].reshape(len(er), len(VISION_CHANNELS), s, s)
+        on = v[:, self._ch_off] < 0.5
+        rr = (pos[er, ej, 0, None, None] + p) + self._win[None, :, None]
+        cc = (pos[er, ej, 1, None, None] + p) + self._win[None, None, :]
+        bb = np.broadcast_to(b[er][:, None, None], on.shape)
+        self.belief[bb[on], np.broadcast_to(rr, on.shape)[on], np.broadcast_to(cc, on.shape)[on]] = \
+            np.rint(v[:, self._ch_terrain][on] * 2.0).astype(np.int8)
 
     def _draw_memory(self, b: np.ndarray, f: _Fleet, grid: np.ndarray) -> None:
         """The crop's channels large, small, unknown, off_map, visits and rovers."""
@@ -212,6 +259,12 @@ class EgoTracker(LastActions):
         la = self.last_action[b, i]
         acted = np.flatnonzero(la >= 0)
         sc[acted, 9 + la[acted]] = 1.0
+        if self.layout == "fleet":
+            dist = np.abs(d).sum(1)
+            sc[:, 16:18] = d / np.maximum(dist, 1)[:, None]
+            sc[:, 18] = np.log1p(dist) / 5.0
+            sc[:, 19] = f.in_zone.sum(1) / self._zone_cells
+            sc[:, 20] = f.carrying.sum(1) / self.n
 
     def _features_one(self, o: np.ndarray, b: int) -> np.ndarray:
         """`features` for one row, with slices instead of fancy indexing: the coordinator's
@@ -224,12 +277,15 @@ class EgoTracker(LastActions):
         z = self.cfg.zone_radius
         in_zone = [abs(r - br) <= z and abs(c - bc) <= z for r, c in pos]
         s2, half = self._s2, s // 2
+        folded = self.folded_at[b].tolist()
         for j in range(n):
-            v = o[self._vision[j]]
-            terrain = v[self._ch_terrain * s2:(self._ch_terrain + 1) * s2].reshape(s, s)
-            off = v[self._ch_off * s2:(self._ch_off + 1) * s2].reshape(s, s)
-            r0, c0 = pos[j][0] + p - half, pos[j][1] + p - half
-            np.copyto(self.belief[b, r0:r0 + s, c0:c0 + s], np.rint(terrain * 2.0).astype(np.int8), where=off < 0.5)
+            if list(pos[j]) != folded[j]:
+                self.folded_at[b, j] = pos[j]
+                v = o[self._vision[j]]
+                terrain = v[self._ch_terrain * s2:(self._ch_terrain + 1) * s2].reshape(s, s)
+                off = v[self._ch_off * s2:(self._ch_off + 1) * s2].reshape(s, s)
+                r0, c0 = pos[j][0] + p - half, pos[j][1] + p - half
+                np.copyto(self.belief[b, r0:r0 + s, c0:c0 + s], np.rint(terrain * 2.0).astype(np.int8), where=off < 0.5)
             ph = int(carrying[j]) + int(carrying[j] and in_zone[j])
             if ph != self.phase[b, j]:
                 self.visits[b, j] = 0
@@ -239,7 +295,7 @@ class EgoTracker(LastActions):
 
         side = 2 * R + 1
         area = side * side
-        out = np.zeros(ego_size(R), dtype=np.float32)
+        out = np.zeros(self.obs_size, dtype=np.float32)
         grid = out[:7 * area].reshape(7, side, side)
         crop = self.belief[b, mr + p - R:mr + p + R + 1, mc + p - R:mc + p + R + 1]
         np.equal(crop, 2, out=grid[0], casting="unsafe")
@@ -271,4 +327,8 @@ class EgoTracker(LastActions):
                   arrived == n, arrived / n, min(int(self.visits[b, i, mr + p, mc + p]) * VISIT_SCALE, 2.0))
         if la >= 0:
             sc[9 + la] = 1.0
+        if self.layout == "fleet":
+            dist = abs(dr) + abs(dc)
+            sc[16:] = (dr / max(dist, 1), dc / max(dist, 1), np.log1p(dist) / 5.0, sum(in_zone) / self._zone_cells,
+                       sum(carrying) / n)
         return out

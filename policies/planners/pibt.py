@@ -393,3 +393,24 @@ class BeliefPibtPolicy(PibtPolicy):
         if self.planner is None:
             self._see(obs, self._observe(obs)[0])
         return super().act(obs)
+
+
+class OrderedPibt(Pibt):
+    """PIBT whose candidate cells come in an order given per rover (a learned policy's action values)
+    instead of a cost-to-go field: it only resolves conflicts — who goes first, who is pushed,
+    who waits — and never chooses a route. `prefer[a][v]`: rover a's preference for cell v."""
+
+    def plan_ordered(self, cur: list[int], prefer: list[dict[int, float]], resting: list[bool],
+                     priority: list[float], first: int, inward: list[bool]) -> list[int]:
+        self._prefer = prefer
+        return self.plan(cur, [np.zeros(0)] * len(cur), resting, priority, first, inward)
+
+    def _candidates(self, a: int, parent: int | None) -> list[int]:
+        here = self._cur[a]
+        if self._resting[a] and parent is None:
+            return [here]
+        nbrs = self.nbrs[here]
+        if parent is not None and self._resting[a] and self._inward[parent]:
+            nbrs = tuple(v for v in nbrs if self.zone_all[v])
+        pref = self._prefer[a]
+        return sorted(nbrs + (here,), key=lambda v: -pref.get(v, -np.inf))

@@ -1,0 +1,356 @@
+"""rainbow-fleet: one network for 2 to 64 rovers on any map size, learned from a privileged teacher — one file.
+
+The network is Rainbow's (`rainbow.RainbowNet`: dueling C51 heads, noisy layers held at
+their mean), on the `fleet` layout of the egocentric belief crop (`policies.features.ego`:
+memory of what the fleet has seen, no planner output), whose size depends on neither the
+number of rovers nor the map. It learns by DAgger (Ross et al. 2011): in a mix of worlds
+(`paper`, `paper3`, 32x32 with 6 rovers, `large16`, `large64`) on the batch engine, the rollouts
+are driven by the student (by the teacher with probability beta, annealed), and every state
+they reach is labelled by the full-map teacher (`policies.planners.teacher`: cost-aware
+routes, the APF concerns as step costs, waiting in the zone). The labels aggregate in one
+dataset; the student is fitted to them by cross-entropy on its expected action values.
+The teacher's map never reaches the student: it sees only its crop.
+
+Reads top to bottom: `FleetConfig`; `setup` (worlds, teachers, trackers, network);
+the loop's phases `collect` (act, label, store, step), `learn`, `evaluate_and_checkpoint`
+(the selection suites of `paper` and `paper3`, never validation); `train`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from worldsim.batch import BatchWorld, MapPool, episode_metrics
+from worldsim.config import SELECTION_SEEDS, WorldConfig, preset, scaled
+from worldsim.engine import N_ACTIONS
+
+from policies import checkpoint
+from policies.features.ego import EGO_RADIUS, EgoTracker, ego_size
+from policies.learned.rainbow import RainbowNet, expected_q
+from policies.learned.train import field_docs, source_commit
+from policies.planners.teacher import Teacher, TeacherCosts
+
+LAYOUT = "fleet"
+
+
+def train_world(name: str) -> WorldConfig:
+    """The worlds trained in: the presets, and one between paper and large16."""
+    return scaled(32, 6, zone_radius=1, max_decisions=6000) if name == "mid6" else preset(name)
+
+
+@dataclass
+class FleetConfig:
+    """Every setting of a run; each attribute's docstring is its `lunarfleet train-fleet --help` text."""
+
+    worlds: tuple[str, ...] = ("paper", "paper3", "mid6", "large16", "large64")
+    """the worlds trained in (presets, and mid6: 32x32, 6 rovers)"""
+    envs: tuple[int, ...] = (128, 64, 24, 6, 2)
+    """worlds of each kind stepped side by side"""
+    maps: tuple[int, ...] = (4000, 4000, 400, 60, 16)
+    """distinct training maps of each kind (seeds train_seed_base ...)"""
+    train_seed_base: int = 100_000
+    """training maps use seeds >= this; never the validation (1000-1199), selection (2000-2199) or fresh (5000+) suites"""
+    total_decisions: int = 3_000_000
+    """decisions collected, all worlds together"""
+    seed: int = 1
+    """seed of the network, the rollouts and the map draws"""
+    beta0: float = 1.0
+    """probability that the teacher drives a decision at the start (DAgger's beta)"""
+    beta_decisions: int = 600_000
+    """decisions over which beta anneals linearly to beta_end"""
+    beta_end: float = 0.0
+    """beta after the anneal, in worlds of up to 3 rovers"""
+    beta_end_many: float = 0.2
+    """beta after the anneal in worlds of more rovers (the shield that resolves their conflicts at decision
+    time does not run in training, so the teacher keeps some of their episodes moving)"""
+    dataset: int = 1_000_000
+    """labelled states kept (the aggregate dataset; oldest out first)"""
+    hidden: tuple[int, ...] = (256, 256)
+    """widths of the trunk's hidden layers"""
+    atoms: int = 51
+    """C51 atoms of the dueling head"""
+    v_min: float = -5.0
+    """lowest value of the C51 support"""
+    v_max: float = 15.0
+    """highest value of the C51 support"""
+    lr: float = 1e-3
+    """Adam learning rate"""
+    batch_size: int = 512
+    """labelled states per gradient step"""
+    replay_ratio: float = 2.0
+    """states replayed per decision collected"""
+    learning_starts: int = 20_000
+    """decisions before the first update"""
+    torch_threads: int = 1
+    """torch intra-op threads (1: the batch engine and the learner take turns on one core; two OpenMP threads
+    crawl when other processes share the cores)"""
+    small_cost: float = TeacherCosts.small_cost
+    """teacher: extra cost of entering a small obstacle"""
+    near_cost: float = TeacherCosts.near_cost
+    """teacher: extra cost of entering a cell beside a large obstacle"""
+    eval_every: int = 250_000
+    """decisions between selection-suite evaluations"""
+    eval_maps: int = 200
+    """selection maps per evaluation, for each of paper and paper3"""
+
+    def __post_init__(self) -> None:
+        if not len(self.worlds) == len(self.envs) == len(self.maps):
+            raise ValueError("worlds, envs and maps must have one entry per world")
+        for name in self.worlds:
+            train_world(name)  # an unknown name fails here, naming the presets
+        if min(self.envs) < 1 or min(self.maps) < 1 or self.total_decisions < 1 or self.batch_size < 1:
+            raise ValueError("envs, maps, total_decisions and batch_size must be >= 1")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    def rainbow_fields(self) -> dict:
+        """What `RainbowPolicy` reads of a checkpoint's training config."""
+        return {"observation": LAYOUT, "ego_radius": EGO_RADIUS, "hidden": list(self.hidden), "atoms": self.atoms,
+                "v_min": self.v_min, "v_max": self.v_max}
+
+
+@dataclass
+class Kind:
+    """One kind of world: its batch, the teacher of its maps, the student's belief tracker."""
+
+    name: str
+    world: BatchWorld
+    teacher: Teacher
+    tracker: EgoTracker
+    beta_end: float
+
+
+@dataclass
+class Run:
+    cfg: FleetConfig
+    out_dir: Path
+    kinds: list[Kind]
+    net: RainbowNet
+    optim: torch.optim.Optimizer
+    support: torch.Tensor
+    feats: np.ndarray  # (dataset, obs_size) float16: the aggregate dataset
+    labels: np.ndarray  # (dataset,) int64: the teacher's actions
+    rng: np.random.Generator
+    log_file: TextIO
+    log: Any
+    bar: tqdm
+    t0: float
+    source: dict
+
+
+@dataclass
+class LoopState:
+    decisions: int = 0
+    stored: int = 0  # labelled states written (the dataset is a ring over them)
+    next_eval: int = 0
+    updates: int = 0
+    update_credit: float = 0.0
+    loss: float = float("nan")
+    agree: float = float("nan")  # share of the rollouts' student actions that equal the label
+    episodes: dict = field(default_factory=dict)  # world name -> [episodes, successes]
+    best_key: tuple | None = None
+    history: list = field(default_factory=list)
+
+
+def _pool(cfg: WorldConfig, seeds: range) -> MapPool:
+    return MapPool.generate(cfg, list(seeds))
+
+
+def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopState]:
+    """Seed; build every kind of world with its teacher and tracker; the network, the dataset, the log."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    costs = TeacherCosts(small_cost=cfg.small_cost, near_cost=cfg.near_cost)
+    kinds, base = [], cfg.train_seed_base
+    for k, (name, n_envs, n_maps) in enumerate(zip(cfg.worlds, cfg.envs, cfg.maps)):
+        wcfg = train_world(name)
+        pool = _pool(wcfg, range(base + k * 100_000, base + k * 100_000 + n_maps))
+        kinds.append(Kind(name, BatchWorld(pool, n_envs, seed=cfg.seed + k), Teacher(pool, costs),
+                          EgoTracker(wcfg, n_envs, layout=LAYOUT), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
+    size = ego_size(EGO_RADIUS, LAYOUT)
+    net = RainbowNet(size, N_ACTIONS, cfg.hidden, cfg.atoms, sigma0=0.0)
+    net.eval()
+    optim = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
+    log_file = open(out_dir / "train_log.csv", "w", newline="")
+    log = csv.writer(log_file)
+    log.writerow(["decisions", "wall_s", "beta", "loss", "rollout_agreement", "updates"]
+                 + [f"{w}_{m}" for w in ("paper", "paper3") for m in ("success", "path", "small", "near_large", "waits")])
+    bar = tqdm(total=cfg.total_decisions, unit="dec", disable=not progress, smoothing=0.05, dynamic_ncols=True)
+    run = Run(cfg, out_dir, kinds, net, optim, torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms),
+              np.zeros((cfg.dataset, size), np.float16), np.zeros(cfg.dataset, np.int64), rng, log_file, log, bar,
+              time.perf_counter(), source_commit())
+    return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds})
+
+
+def beta(cfg: FleetConfig, decisions: int, end: float) -> float:
+    frac = min(1.0, decisions / cfg.beta_decisions) if cfg.beta_decisions else 1.0
+    return cfg.beta0 + frac * (end - cfg.beta0)
+
+
+@torch.no_grad()
+def student_actions(run: Run, feats: np.ndarray) -> np.ndarray:
+    return expected_q(run.net(torch.from_numpy(feats)), run.support).argmax(1).numpy()
+
+
+def collect(run: Run, s: LoopState) -> None:
+    """One step of every kind of world: features, the teacher's labels, the driver's actions, the step."""
+    agree = []
+    for kind in run.kinds:
+        w = kind.world
+        obs = w.observe()
+        feats = kind.tracker.features(obs)
+        labels = kind.teacher.actions(w)
+        student = student_actions(run, feats) if s.updates else labels
+        agree.append(student == labels)
+        drive = run.rng.random(w.n_envs) < beta(run.cfg, s.decisions, kind.beta_end)
+        actions = np.where(drive, labels, student)
+        kind.tracker.record_actions(obs, actions)
+        idx = (s.stored + np.arange(w.n_envs)) % run.cfg.dataset
+        run.feats[idx], run.labels[idx] = feats, labels
+        s.stored += w.n_envs
+        _, _, _, info = w.step(actions)
+        if len(info["env_ids"]):
+            kind.tracker.reset(info["env_ids"])
+            s.episodes[kind.name][0] += len(info["env_ids"])
+            s.episodes[kind.name][1] += int(info["metrics"]["success"].sum())
+        s.decisions += w.n_envs
+    if s.updates:
+        s.agree = float(np.concatenate(agree).mean())
+
+
+def learn(run: Run, s: LoopState, new_decisions: int) -> None:
+    """Cross-entropy of the teacher's label under the softmax of the expected action values,
+    `replay_ratio` states per decision collected."""
+    cfg = run.cfg
+    if s.decisions < cfg.learning_starts:
+        return
+    s.update_credit += new_decisions * cfg.replay_ratio / cfg.batch_size
+    size = min(s.stored, cfg.dataset)
+    while s.update_credit >= 1.0:
+        s.update_credit -= 1.0
+        idx = run.rng.integers(size, size=cfg.batch_size)
+        x = torch.from_numpy(run.feats[idx].astype(np.float32))
+        q = expected_q(run.net(x), run.support)
+        loss = F.cross_entropy(q, torch.from_numpy(run.labels[idx]))
+        run.optim.zero_grad()
+        loss.backward()
+        run.optim.step()
+        s.updates += 1
+        s.loss = float(loss.detach())
+
+
+@torch.no_grad()
+def evaluate(run: Run, preset_name: str, seeds: list[int]) -> dict[str, float]:
+    """The student alone (greedy, no teacher) on each map of `seeds` once, batched."""
+    wcfg = preset(preset_name)
+    pool = MapPool.generate(wcfg, seeds)
+    world = BatchWorld(pool, len(seeds), schedule=list(range(len(seeds))))
+    tracker = EgoTracker(wcfg, len(seeds), layout=LAYOUT)
+    done: dict[int, Any] = {}
+    while len(done) < len(seeds):
+        obs = world.observe()
+        actions = student_actions(run, tracker.features(obs))
+        tracker.record_actions(obs, actions)
+        _, _, _, info = world.step(actions)
+        for e, m in zip(info["env_ids"], episode_metrics(info["metrics"])):
+            done.setdefault(int(e), m)
+        tracker.reset(info["env_ids"])
+    ok = [m for m in done.values() if m.success]
+    mean = lambda k: float(np.mean([getattr(m, k) for m in ok])) if ok else float("nan")
+    return {"success": len(ok) / len(seeds), "path": mean("path_length"), "small": mean("small_crossings"),
+            "near_large": mean("near_large"), "waits": mean("waits")}
+
+
+def selection_key(ev: dict[str, dict]) -> tuple:
+    """Best checkpoint: success on both selection suites, then the shorter paths."""
+    return (min(e["success"] for e in ev.values()), -sum(e["path"] for e in ev.values()))
+
+
+def save(run: Run, s: LoopState, name: str, ev: dict) -> None:
+    cfg = run.cfg
+    checkpoint.save(run.out_dir / name, {
+        "world_config": preset("paper").to_dict(), "rainbow_config": cfg.rainbow_fields(), "fleet_config": cfg.to_dict(),
+        "obs_size": ego_size(EGO_RADIUS, LAYOUT), "n_actions": N_ACTIONS, "state_dict": run.net.state_dict(),
+        "train": {"method": "dagger", "decisions": s.decisions, "updates": s.updates, "seed": cfg.seed,
+                  "command": " ".join(sys.argv), "wall_s": round(time.perf_counter() - run.t0, 1), "selection": ev,
+                  **run.source}})
+
+
+def evaluate_and_checkpoint(run: Run, s: LoopState) -> None:
+    cfg = run.cfg
+    s.next_eval += cfg.eval_every
+    seeds = list(SELECTION_SEEDS)[: cfg.eval_maps]
+    ev = {name: evaluate(run, name, seeds) for name in ("paper", "paper3")}
+    b = beta(cfg, s.decisions, cfg.beta_end)
+    run.log.writerow([s.decisions, round(time.perf_counter() - run.t0, 1), round(b, 3), s.loss, s.agree, s.updates]
+                     + [round(ev[w][m], 4) for w in ("paper", "paper3") for m in ("success", "path", "small", "near_large", "waits")])
+    run.log_file.flush()
+    s.history.append({"decisions": s.decisions, **ev})
+    key = selection_key(ev)
+    if s.best_key is None or key > s.best_key:
+        s.best_key = key
+        save(run, s, "best.pt", ev)
+    save(run, s, "last.pt", ev)
+    tqdm.write(f"[{s.decisions:>9,d}] " + "  ".join(
+        f"{w}: success {e['success']:.3f} path {e['path']:.2f} small {e['small']:.2f} near {e['near_large']:.2f}"
+        for w, e in ev.items()), file=sys.stderr)
+
+
+def train(cfg: FleetConfig, out_dir: Path, progress: bool = True) -> dict:
+    run, s = setup(cfg, out_dir, progress)
+    while s.decisions < cfg.total_decisions:
+        before = s.decisions
+        collect(run, s)
+        learn(run, s, s.decisions - before)
+        run.bar.update(s.decisions - before)
+        if s.decisions >= s.next_eval:
+            evaluate_and_checkpoint(run, s)
+        if s.updates and s.decisions % 20_000 < s.decisions - before:
+            run.bar.set_postfix(loss=f"{s.loss:.3f}", agree=f"{s.agree:.3f}", beta=f"{beta(cfg, s.decisions, 0):.2f}")
+    evaluate_and_checkpoint(run, s)
+    run.bar.close()
+    run.log_file.close()
+    return {"decisions": s.decisions, "updates": s.updates, "wall_s": round(time.perf_counter() - run.t0, 1),
+            "episodes": s.episodes, "history": s.history}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/fleet"),
+                   help="directory for best.pt, last.pt, train_log.csv, summary.json (default: runs/fleet)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    defaults, meaning = FleetConfig(), field_docs(FleetConfig)
+    for f in fields(FleetConfig):
+        v = getattr(defaults, f.name)
+        shown = " ".join(map(str, v)) if isinstance(v, tuple) else v
+        kind = (str if f.name == "worlds" else int) if isinstance(v, tuple) else type(v)
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, nargs="+" if isinstance(v, tuple) else None,
+                       default=None, help=f"{meaning[f.name]} (default: {shown})")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    changes = {f.name: getattr(args, f.name) for f in fields(FleetConfig) if getattr(args, f.name) is not None}
+    try:
+        cfg = FleetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
+    except (ValueError, KeyError) as e:
+        print(f"lunarfleet train-fleet: {e}", file=sys.stderr)
+        return 2
+    summary = train(cfg, args.out, progress=not args.no_progress)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=1))
+    return 0

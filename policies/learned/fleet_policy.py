@@ -1,0 +1,161 @@
+"""rainbow-fleet behind the Policy interface: one network for 2 to 64 rovers, NumPy inference.
+
+With up to `SHIELD_FROM - 1` rovers (`paper`, `paper3`) the network's greedy action decides alone.
+With more, a collision shield runs beside it (as learned-policy + CS-PIBT work does for MAPF):
+at the start of each round of N decisions the network scores every rover's moves in one
+batched forward pass, and PIBT over the fleet's belief map (`planners.pibt.OrderedPibt`) takes
+those scores as each rover's order of candidate cells — it only decides who goes first, who
+is pushed and who waits, never a route. `episode_stats` reports the share of decisions it changed.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from worldsim.config import WorldConfig
+from worldsim.engine import Action
+from worldsim.maps import Map
+from worldsim.observation import centralized_layout
+
+from policies.checkpoint import CheckpointError
+from policies.features.ego import EgoTracker, OFF_MAP, ego_size
+from policies.learned.rainbow_policy import RainbowPolicy
+from policies.planners.pibt import STALL_ROUNDS, OrderedPibt
+
+SHIELD_FROM = 4  # rovers from which the shield resolves conflicts
+_WAIT, _COLLECT, _MIX = int(Action.WAIT), int(Action.COLLECT), int(Action.MIX)
+_FIX = "retrain it with `lunarfleet train-fleet` or use the shipped rainbow-fleet"
+
+
+class FleetPolicy(RainbowPolicy):
+    """A `fleet`-layout checkpoint; `shield=None`: on from SHIELD_FROM rovers, True/False to force it."""
+
+    def __init__(self, path: Path | str, shield: bool | None = None):
+        super().__init__(path, stall_limit=None)
+        self.radius = int(self.meta["rainbow_config"].get("ego_radius", -1))
+        if self.observation != "fleet" or self.meta["obs_size"] != ego_size(max(self.radius, 0), "fleet"):
+            raise CheckpointError(f"{self.path}: trained for input layout {self.observation!r} with crop radius "
+                                  f"{self.radius} ({self.meta['obs_size']} inputs), not the fleet layout this "
+                                  f"policy reads; {_FIX}")
+        self.shield = shield
+        self.name = f"rainbow-fleet:{self.path.name}"
+
+    def check_world(self, cfg: WorldConfig) -> None:
+        """The crop reads any map size and fleet; only the vision radius must be the trained one."""
+        if cfg.vision_radius != self.world["vision_radius"]:
+            raise CheckpointError(f"{self.path}: trained for vision_radius={self.world['vision_radius']} but the "
+                                  f"world has vision_radius={cfg.vision_radius}; {_FIX}")
+
+    def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+        self.check_world(cfg)
+        if self.tracker is None or self.tracker.cfg != cfg:
+            self.tracker = EgoTracker(cfg, 1, radius=self.radius, layout="fleet")
+            lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
+            self._slots = lay["rover_pos"], lay["carrying"], lay["turn"], lay["mine_pos"], lay["blender_pos"]
+        self.tracker.reset()
+        self.cfg, self.shielded = cfg, (cfg.n_rovers >= SHIELD_FROM if self.shield is None else self.shield)
+        self._rng = np.random.default_rng(seed)
+        self._planner: OrderedPibt | None = None
+        self._plan: list[int] | None = None
+        self._used = [True] * cfg.n_rovers
+        self._q = np.zeros((cfg.n_rovers, 7), np.float32)
+        self._prio = (self._rng.random(cfg.n_rovers) * 1e-3).tolist()
+        self._best = [np.inf] * cfg.n_rovers
+        self._stall = [0] * cfg.n_rovers
+        self._goal = [False] * cfg.n_rovers
+        self.decisions = self.changed = 0
+
+    def episode_stats(self) -> dict[str, float]:
+        """The shield's share: decisions whose action differs from the network's greedy one."""
+        if not self.shielded:
+            return {}
+        return {"shield_decisions": self.decisions, "shield_changed": self.changed,
+                "shield_share": self.changed / max(self.decisions, 1)}
+
+    def act(self, obs: np.ndarray) -> int:
+        if not self.shielded:
+            return super().act(obs)
+        o = obs.reshape(-1).astype(np.float32, copy=False)
+        cur, carrying, i = self._state(o)
+        if self._used[i] or self._plan is None:
+            self._q = self.q_values(self.tracker.features_all(o))
+            self._replan(o, cur, carrying, i)
+        self._used[i] = True
+        q = self._q[i]
+        self.last_values = q
+        a = self._shielded_action(q, cur, i)
+        self.decisions += 1
+        self.changed += a != int(np.argmax(q))
+        self.tracker.record_actions(o[None], np.array([a]))
+        return a
+
+    def _shielded_action(self, q: np.ndarray, cur: list[int], i: int) -> int:
+        """The plan's step; staying, the best of the network's WAIT / COLLECT / MIX."""
+        nxt = self._plan[i]
+        if nxt == cur[i] or nxt in cur:
+            return _WAIT + int(np.argmax(q[_WAIT:]))
+        w = self.cfg.width
+        return {-w: int(Action.UP), w: int(Action.DOWN), -1: int(Action.LEFT), 1: int(Action.RIGHT)}[nxt - cur[i]]
+
+    def _state(self, o: np.ndarray) -> tuple[list[int], list[bool], int]:
+        pos_sl, carry_sl, turn_sl = self._slots[:3]
+        scale = np.array([max(self.cfg.height - 1, 1), max(self.cfg.width - 1, 1)])
+        rc = np.rint(o[pos_sl].reshape(-1, 2) * scale).astype(np.int64)
+        return (rc[:, 0] * self.cfg.width + rc[:, 1]).tolist(), (o[carry_sl] > 0.5).tolist(), int(np.argmax(o[turn_sl]))
+
+    def _targets(self, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        scale = np.array([max(self.cfg.height - 1, 1), max(self.cfg.width - 1, 1)])
+        mines = np.rint(o[self._slots[3]].reshape(-1, 2) * scale).astype(np.int64)
+        return mines, np.rint(o[self._slots[4]] * scale).astype(np.int64)
+
+    def _known_costs(self) -> np.ndarray:
+        """1 per cell, inf where the fleet has seen a large obstacle (unseen cells count as free)."""
+        p, h, w = self.tracker.pad, self.cfg.height, self.cfg.width
+        seen = self.tracker.belief[0, p:p + h, p:p + w]
+        return np.where((seen == 2) | (seen == OFF_MAP), np.inf, 1.0)
+
+    def _replan(self, o: np.ndarray, cur: list[int], carrying: list[bool], first: int) -> None:
+        """One round's plan: the network's scores order each rover's cells, PIBT resolves the conflicts."""
+        cfg, n, w = self.cfg, self.cfg.n_rovers, self.cfg.width
+        mines, blender = self._targets(o)
+        if self._planner is None:
+            zone = Map(np.zeros((cfg.height, cfg.width), np.int8), mines, mines, blender, cfg.zone_radius).zone_mask()
+            self._planner = OrderedPibt(self._known_costs(), zone, mines)
+        else:
+            self._planner.raise_costs(self._known_costs())
+        zone = self._planner.zone_all
+        resting = [c and bool(zone[x]) for c, x in zip(carrying, cur)]
+        self._update_priorities(cur, carrying, resting, mines, blender)
+        at_mine = [not carrying[a] and cur[a] == mines[a, 0] * w + mines[a, 1] for a in range(n)]
+        prio = [1e9 if at_mine[a] else self._prio[a] for a in range(n)]
+        prefer = [self._preferences(a, cur[a]) for a in range(n)]
+        inward = [carrying[a] and not resting[a] for a in range(n)]
+        self._plan = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward)
+        self._used = [False] * n
+
+    def _preferences(self, a: int, here: int) -> dict[int, float]:
+        w, q = self.cfg.width, self._q[a]
+        return {here - w: q[0], here + w: q[1], here - 1: q[2], here + 1: q[3], here: q[_WAIT:].max()}
+
+    def _update_priorities(self, cur: list[int], carrying: list[bool], resting: list[bool], mines: np.ndarray,
+                           blender: np.ndarray) -> None:
+        """PIBT's priorities: a round pursued raises them; a rover no closer (Manhattan, to the target
+        Eq. 12 names) for STALL_ROUNDS yields with a fresh, low one."""
+        w = self.cfg.width
+        for a, c in enumerate(cur):
+            r, col = divmod(c, w)
+            t = blender if carrying[a] else mines[a]
+            d = abs(r - int(t[0])) + abs(col - int(t[1]))
+            if resting[a] or carrying[a] != self._goal[a]:
+                self._prio[a] %= 1.0
+                self._best[a], self._stall[a], self._goal[a] = d, 0, carrying[a]
+            elif d < self._best[a]:
+                self._best[a], self._stall[a] = d, 0
+                self._prio[a] += 1.0
+            elif self._stall[a] + 1 >= STALL_ROUNDS:
+                self._prio[a] = float(self._rng.random()) * 1e-3
+                self._stall[a] = 0
+            else:
+                self._stall[a] += 1
+                self._prio[a] += 1.0

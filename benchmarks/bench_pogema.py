@@ -1,62 +1,102 @@
-"""Our planners and POGEMA's bundled baseline on the same POGEMA instances, POGEMA's rules judging (JSON out).
+"""Our planners on the POGEMA benchmark's own random-map instances, under POGEMA's rules and metrics, beside the
+results published for the same instances (JSON out).
 
-Instances are POGEMA's own random maps (GridConfig: size 20, density 0.3, one seed per instance) in its
-MAPF mode as its benchmark sets it (on_target="nothing": success is every agent on its target at once;
-collision_system="soft": simultaneous moves; max_episode_steps=128; obs_radius 5). Per instance:
+Instances: benchmarks/data/pogema, copies of the POGEMA benchmark's files: the 128 maps of random-maps.yaml
+(validation-random-seed-000 ... -127, about 20x20) x the agent counts of random-config.yaml (8, 16, 24, 32, 48, 64),
+each posed as random-config.yaml poses it, GridConfig(map=..., num_agents=n, seed=0, max_episode_steps=128,
+on_target="nothing", collision_system="soft", observation_type="MAPF"): success is every agent on its target at
+once, all agents move at once. CSR, ISR, SoC and makespan are POGEMA's own metric wrappers' (SoC counts 128 for
+an agent off its target at the end, as in the published figures), so the means stand beside
+published-random.json's, which the output quotes per agent count (LaCAM, SCRIMP, DCC, MAMBA, QMIX, ...).
 
-  pogema-astar   POGEMA's BatchAStarAgent (partial observation: its own obs_radius window), stepping the env
-  pibt           our PibtPolicy's joint rounds for simultaneous moves (full map), stepping the same env
-  lacam          policies.planners.lacam (full map): one search, its plan replayed step by step in the same env
-  cycling-pibt   our cycling World (one rover per decision) on the adapted instance, PibtPolicy, for reference
+Runners (--runners, comma-separated):
+  lacam          policies.planners.lacam on the full map: one search, its plan replayed step by step
+  pibt           PibtPolicy's joint rounds for simultaneous moves, full map (the same as policy:pibt)
+  pogema-astar   POGEMA's bundled BatchAStarAgent, on its own 11x11 window
+  policy:SPEC    any policy policies.registry.load_policy(SPEC) gives that offers
+                 joint_step(cur_cells: list[int]) -> list[int] (flat cells r*W+c, one simultaneous step);
+                 reset first with the adapted instance's WorldConfig and Map; skipped, saying so, without it
 
-Success (CSR), ISR, sum of costs and makespan are POGEMA's metric wrappers' for the three env runs, and
-the same definitions in rounds for the cycling world. Needs pogema, so run it in .venv-pogema:
+ms_per_step is the CPU time spent deciding per step (not POGEMA's own step; CPU, not wall, as the machine is
+shared). Needs pogema, so run it in .venv-pogema (docs/pogema.md):
 
     .venv-pogema/bin/python benchmarks/bench_pogema.py --out benchmarks/results/pogema.json
+    .venv-pogema/bin/python benchmarks/bench_pogema.py --maps 8 --agents 8,64 --runners lacam,policy:pibt
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import platform
+import re
 import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # benchmarks.machine, and the project when it is not installed
+from benchmarks.machine import machine  # noqa: E402
 from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams  # noqa: E402
-from policies.planners.pibt import PibtPolicy  # noqa: E402
-from worldsim.engine import World  # noqa: E402
-from worldsim.pogema_adapter import from_env, from_map, pogema_actions, to_map, world_config  # noqa: E402
+from policies.registry import check_fits, load_policy  # noqa: E402
+from worldsim.pogema_adapter import from_env, pogema_actions, to_map, world_config  # noqa: E402
 
 try:
+    import pogema
     from pogema import BatchAStarAgent, GridConfig, pogema_v0
 except ImportError as e:  # the adapter's message says how to make the venv
     from worldsim.pogema_adapter import POGEMA_MISSING
     raise SystemExit(POGEMA_MISSING) from e
 
-RUNNERS = ("pogema-astar", "pibt", "lacam", "cycling-pibt")
+DATA = ROOT / "benchmarks" / "data" / "pogema"
+BUILTIN_RUNNERS = ("lacam", "pibt", "pogema-astar")
+METRICS = ("CSR", "ISR", "SoC", "makespan", "ms_per_step")
+Act = Callable[[list, list[int]], list[int]]  # (POGEMA's observations, every agent's flat cell) -> actions
 
 
-def make_env(n: int, seed: int, size: int, density: float, steps: int) -> Any:
-    return pogema_v0(GridConfig(size=size, density=density, num_agents=n, seed=seed, on_target="nothing",
-                                max_episode_steps=steps, obs_radius=5, collision_system="soft",
-                                observation_type="MAPF"))
+@dataclass(frozen=True)
+class Suite:
+    """The benchmark as random-config.yaml states it: the maps in its order, the agent counts, the env options."""
+
+    maps: dict[str, str]
+    agents: list[int]
+    env: dict[str, Any]
+
+    def grid_config(self, name: str, n: int) -> Any:
+        return GridConfig(map=self.maps[name], num_agents=n, **self.env)
+
+
+def load_suite(data: Path = DATA) -> Suite:
+    cfg = yaml.safe_load((data / "random-config.yaml").read_text())["environment"]
+    maps = yaml.safe_load((data / "random-maps.yaml").read_text())
+    order = cfg["map_name"]["grid_search"]
+    env = {k: cfg[k] for k in ("seed", "max_episode_steps", "on_target", "collision_system", "observation_type")}
+    return Suite({name: maps[name] for name in order}, list(cfg["num_agents"]["grid_search"]), env)
+
+
+def published(data: Path = DATA) -> dict[str, dict[str, dict]]:
+    """Solver -> agent count (str) -> {instances, CSR, SoC}, as published for these instances."""
+    return json.loads((data / "published-random.json").read_text())["results"]
 
 
 def cells(env: Any, w: int) -> list[int]:
     return [int(r) * w + int(c) for r, c in env.unwrapped.get_agents_xy(ignore_borders=True)]
 
 
-def play(env: Any, obs: list, act: Callable[[list, list[int]], list[int]], w: int) -> dict:
-    """Step the env to its end with act(obs, cells) -> actions; POGEMA's metrics and the deciding CPU time per step
-    (CPU, not wall, time: the machine is shared, and POGEMA's own step is not counted)."""
-    spent, steps = 0.0, 0
+def width(env: Any) -> int:
+    return env.unwrapped.get_obstacles(ignore_borders=True).shape[1]
+
+
+def play(env: Any, obs: list, act: Act) -> dict:
+    """Step the env to its end with act; POGEMA's metrics and the CPU time per step spent in act."""
+    w, spent, steps = width(env), 0.0, 0
     while True:
         t = time.process_time()
         actions = act(obs, cells(env, w))
@@ -65,148 +105,178 @@ def play(env: Any, obs: list, act: Callable[[list, list[int]], list[int]], w: in
         steps += 1
         if all(term) or all(trunc):
             m = infos[0]["metrics"]
-            return {"success": m["CSR"], "isr": m["ISR"], "soc": m["SoC"], "makespan": m["makespan"],
+            return {"CSR": m["CSR"], "ISR": m["ISR"], "SoC": m["SoC"], "makespan": m["makespan"],
                     "ms_per_step": 1e3 * spent / steps}
 
 
-def run_astar(env: Any, obs: list, w: int) -> dict:
+def run_astar(env: Any, obs: list) -> dict:
     agent = BatchAStarAgent()
-    return play(env, obs, lambda o, _: agent.act(o), w)
+    return play(env, obs, lambda o, _: agent.act(o))
 
 
-def run_pibt(env: Any, obs: list, w: int, seed: int) -> dict:
-    """PibtPolicy's own joint round (its priorities, stall yielding and costs) with first=None: simultaneous."""
-    m = to_map(from_env(env))
-    cfg = world_config(m, env.grid_config.max_episode_steps)
-    policy = PibtPolicy()
-    policy.reset(cfg, m, seed)
-    off_plan = [0]
-    planned: list[list[int]] = []
-
-    def act(_: list, cur: list[int]) -> list[int]:
-        if planned and cur != planned[-1]:
-            off_plan[0] += 1  # POGEMA refused a move we planned
-        planned.append(policy.joint_step(cur))
-        return pogema_actions(cur, planned[-1], w)
-
-    return {**play(env, obs, act, w), "refused_steps": off_plan[0]}
-
-
-def run_lacam(env: Any, obs: list, w: int, seed: int, time_limit_s: float) -> dict:
-    """Search once, then replay; the search time is spread over the steps played (and given whole)."""
-    inst = from_env(env)
+def run_lacam(env: Any, obs: list, time_limit_s: float) -> dict:
+    """Search once, then replay; the search CPU time is spread over the steps played. A search over its budget
+    leaves every agent waiting, which POGEMA scores as the failure it is."""
+    inst, w = from_env(env), width(env)
     t = time.process_time()
     try:
-        res = Lacam(inst.obstacles, inst.starts, inst.targets, LacamParams(time_limit_s=time_limit_s, seed=seed)).solve()
-        plan, note = res.configs, None
+        plan = Lacam(inst.obstacles, inst.starts, inst.targets, LacamParams(time_limit_s=time_limit_s)).solve().configs
+        note = None if plan else "no solution"
     except LacamBudgetError as e:
         plan, note = None, str(e)
     search_s = time.process_time() - t
-    if plan is None:  # no plan in budget: everyone waits, and POGEMA scores that
-        plan = [tuple(cells(env, w))]
+    plan = plan or [tuple(cells(env, w))]
     k = [0]
 
     def act(_: list, cur: list[int]) -> list[int]:
-        i = min(k[0] + 1, len(plan) - 1)
         k[0] += 1
-        return pogema_actions(cur, list(plan[i]), w)
+        return pogema_actions(cur, list(plan[min(k[0], len(plan) - 1)]), w)
 
-    out = play(env, obs, act, w)
-    out["ms_per_step"] += 1e3 * search_s / max(k[0], 1)
-    out.update(search_s=search_s, **({"failed": note} if note else {}))
-    return out
+    out = play(env, obs, act)
+    out["ms_per_step"] += 1e3 * search_s / k[0]
+    return {**out, "search_s": search_s, **({"failed": note} if note else {})}
 
 
-def run_cycling(env: Any, seed: int) -> dict:
-    """The adapted instance in our cycling World (N decisions a round), PibtPolicy, POGEMA's metrics in rounds."""
-    m = to_map(from_env(env))
-    assert from_map(m).same_as(from_env(env)), "the adapter did not round-trip this instance"
+def run_joint(env: Any, obs: list, policy: Any, spec: str) -> dict:
+    """A joint_step policy on the adapted instance, full map; counts the steps where POGEMA did not make the
+    moves it planned (a planner for POGEMA's rules has none)."""
+    m, w = to_map(from_env(env)), width(env)
     cfg = world_config(m, env.grid_config.max_episode_steps)
-    world, policy = World(cfg, m), PibtPolicy()
-    policy.reset(cfg, m, seed)
-    spent = 0.0
-    while not world.done:
-        obs = world.observe()
-        t = time.process_time()
-        a = policy.act(obs)
-        spent += time.process_time() - t
-        world.step(a)
-    n = cfg.n_rovers
-    traj = np.stack(world.trajectory)  # positions after each decision, the start first
-    on_goal = np.all(traj == m.mines[None], axis=2)  # (decisions + 1, N)
-    rounds = -(-world.t // n)
-    arrival = []  # the round from which each rover stays on its target (all rounds if it is off it at the end)
-    for i in range(n):
-        off = np.flatnonzero(~on_goal[:, i])
-        k = int(off[-1]) + 1 if off.size else 0
-        arrival.append(max(-(-k // n), 1) if k < len(traj) else rounds)
-    return {"success": float(world.metrics.success), "isr": float(on_goal[-1].mean()),
-            "soc": int(sum(arrival)), "makespan": int(max(arrival)),
-            "ms_per_step": 1e3 * spent / max(rounds, 1)}
+    check_fits(policy, spec, cfg)
+    policy.reset(cfg, m, env.grid_config.seed)
+    planned: list[list[int]] = []
+    refused = [0]
+
+    def act(_: list, cur: list[int]) -> list[int]:
+        refused[0] += bool(planned) and cur != planned[-1]
+        planned.append(list(policy.joint_step(cur)))
+        return pogema_actions(cur, planned[-1], w)
+
+    return {**play(env, obs, act), "refused_steps": refused[0]}
 
 
-def pogema_summary(rows: list[dict]) -> dict:
-    keys = ("success", "isr", "soc", "makespan", "ms_per_step")
-    out: dict[str, Any] = {"instances": len(rows)}
-    out.update({k: float(np.mean([r[k] for r in rows])) for k in keys})
-    solved = [r for r in rows if r["success"] == 1.0]
-    out["soc_solved"] = float(np.mean([r["soc"] for r in solved])) if solved else None
-    return out
+Runner = Callable[[Any, list], dict]  # (a reset env, its first observations) -> one row
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--agents", default="8,16,32,64", help="agent counts, comma-separated (default 8,16,32,64)")
-    ap.add_argument("--seeds", type=int, default=10, help="instances per agent count: POGEMA seeds 0..SEEDS-1")
-    ap.add_argument("--size", type=int, default=20, help="map side (default 20)")
-    ap.add_argument("--density", type=float, default=0.3, help="obstacle density (default 0.3)")
-    ap.add_argument("--steps", type=int, default=128, help="max_episode_steps (POGEMA's MAPF benchmark: 128)")
-    ap.add_argument("--lacam-time", type=float, default=10.0, help="LaCAM search limit per instance, CPU s (default 10)")
-    ap.add_argument("--runners", default=",".join(RUNNERS), help=f"subset of {','.join(RUNNERS)}")
-    ap.add_argument("--out", help="write the JSON here as well")
-    args = ap.parse_args()
-    agents = [int(x) for x in args.agents.split(",")]
-    runners = [r for r in args.runners.split(",") if r]
-    unknown = set(runners) - set(RUNNERS)
-    if unknown:
-        ap.error(f"unknown runners {sorted(unknown)}: choose from {RUNNERS}")
+def make_runner(name: str, lacam_time_s: float) -> Runner | str:
+    """The runner a --runners name gives, or why it is skipped; ValueError for a policy load_policy refuses."""
+    if name == "lacam":
+        return lambda env, obs: run_lacam(env, obs, lacam_time_s)
+    if name == "pogema-astar":
+        return run_astar
+    spec = "pibt" if name == "pibt" else name.removeprefix("policy:")
+    policy = load_policy(spec)
+    if not callable(getattr(policy, "joint_step", None)):
+        return (f"a {type(policy).__name__} has no joint_step(cur_cells) -> next_cells, so it cannot "
+                "play POGEMA's simultaneous moves (it decides for one rover per turn)")
+    return lambda env, obs: run_joint(env, obs, policy, spec)
+
+
+def parse_runners(text: str, lacam_time_s: float) -> tuple[dict[str, Runner], dict[str, str]]:
+    """The runners to play and the skipped ones with why; ValueError names an unknown runner."""
+    runners, skipped = {}, {}
+    for name in filter(None, text.split(",")):
+        if name not in BUILTIN_RUNNERS and not name.startswith("policy:"):
+            raise ValueError(f"unknown runner {name!r}: choose from {', '.join(BUILTIN_RUNNERS)} or policy:SPEC")
+        r = make_runner(name, lacam_time_s)
+        if isinstance(r, str):
+            skipped[name] = r
+        else:
+            runners[name] = r
+    return runners, skipped
+
+
+def rounded(d: dict) -> dict:
+    """Floats to 4 decimals: CPU times are not measured finer, and a row stays one short line."""
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in d.items()}
+
+
+def summary(rows: list[dict]) -> dict:
+    """Means over the instances, as the published figures are; failures and refused moves as counts."""
+    out: dict[str, Any] = {"instances": len(rows), **{k: float(np.mean([r[k] for r in rows])) for k in METRICS}}
+    if "search_s" in rows[0]:
+        out["search_s_max"] = max(r["search_s"] for r in rows)
+        out["search_failed"] = sum("failed" in r for r in rows)
+    if "refused_steps" in rows[0]:
+        out["refused_steps"] = sum(r["refused_steps"] for r in rows)
+    return rounded(out)
+
+
+def run_all(suite: Suite, names: list[str], agents: list[int], runners: dict[str, Runner]) -> dict:
+    """Runner -> agent count -> one row per instance; each runner gets a fresh env per instance."""
     rows: dict[str, dict[int, list[dict]]] = {r: {n: [] for n in agents} for r in runners}
-    t0 = time.time()
-    warm = make_env(2, 0, args.size, args.density, args.steps)  # numba compiles the cost-to-go kernel once
-    warm.reset()
-    run_cycling(warm, 0)
-    jobs = [(n, s) for n in agents for s in range(args.seeds)]
-    for n, seed in tqdm(jobs, desc="instances", file=sys.stderr):
-        for r in runners:
-            env = make_env(n, seed, args.size, args.density, args.steps)
+    jobs = [(n, i, name) for n in agents for i, name in enumerate(names)]
+    for n, i, name in tqdm(jobs, desc="instances", unit="inst", file=sys.stderr):
+        for r, run in runners.items():
+            env = pogema_v0(suite.grid_config(name, n))
             obs, _ = env.reset()
-            w = env.unwrapped.get_obstacles(ignore_borders=True).shape[1]
-            if r == "pogema-astar":
-                row = run_astar(env, obs, w)
-            elif r == "pibt":
-                row = run_pibt(env, obs, w, seed)
-            elif r == "lacam":
-                row = run_lacam(env, obs, w, seed, args.lacam_time)
-            else:
-                row = run_cycling(env, seed)
-            rows[r][n].append({"seed": seed, **row})
-    import pogema
-    result = {
-        "instances": {"generator": "pogema GridConfig", "size": args.size, "density": args.density,
-                      "on_target": "nothing", "collision_system": "soft", "obs_radius": 5,
-                      "max_episode_steps": args.steps, "seeds": list(range(args.seeds)), "agents": agents},
-        "lacam_time_limit_s": args.lacam_time,
-        "summary": {r: {str(n): pogema_summary(rows[r][n]) for n in agents} for r in runners},
-        "rows": {r: {str(n): rows[r][n] for n in agents} for r in runners},
-        "machine": {"python": platform.python_version(), "pogema": pogema.__version__, "cpus": os.cpu_count(),
-                    "loadavg_1m": os.getloadavg()[0]},
-        "wall_s": time.time() - t0,
+            rows[r][n].append(rounded({"map": i, **run(env, obs)}))
+    return rows
+
+
+def warm_up(suite: Suite, runners: dict[str, Runner]) -> None:
+    """Play the smallest instance once untimed: numba compiles the cost-to-go kernels on first use."""
+    for run in runners.values():
+        env = pogema_v0(suite.grid_config(next(iter(suite.maps)), min(suite.agents)))
+        run(env, env.reset()[0])
+
+
+def report(suite: Suite, names: list[str], agents: list[int], rows: dict, skipped: dict[str, str],
+           lacam_time_s: float, wall_s: float) -> dict:
+    pub = published()
+    return {
+        "instances": {"data": "benchmarks/data/pogema (the POGEMA benchmark's random maps)", "maps": len(names),
+                      "of_maps": len(suite.maps), "map_names": f"{names[0]} ... {names[-1]}", "agents": agents,
+                      "grid_config": {"map": "random-maps.yaml[map_name]", "num_agents": "n", **suite.env}},
+        "lacam_time_limit_s": lacam_time_s,
+        "skipped": skipped,
+        "results": {str(n): {"ours": {r: summary(rows[r][n]) for r in rows},
+                             "published": {s: pub[s][str(n)] for s in pub if str(n) in pub[s]}} for n in agents},
+        "rows": {r: {str(n): rows[r][n] for n in agents} for r in rows},
+        "machine": {**machine(), "pogema": pogema.__version__, "loadavg_1m": os.getloadavg()[0]},
+        "wall_s": wall_s,
     }
+
+
+def dumps(result: dict) -> str:
+    """Indented JSON with every innermost object or list on one line, so a row is a line."""
     text = json.dumps(result, indent=1)
+    return re.sub(r"([\[{])\s+([^\[\]{}]*?)\s+([\]}])", lambda m: m[1] + " ".join(m[2].split()) + m[3], text)
+
+
+def main(argv: list[str] | None = None) -> None:
+    suite = load_suite()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agents", default=",".join(map(str, suite.agents)),
+                    help=f"agent counts, comma-separated, a subset of {suite.agents} (default: all)")
+    ap.add_argument("--maps", type=int, default=len(suite.maps),
+                    help=f"play the first MAPS maps only, for a quick run (default: all {len(suite.maps)})")
+    ap.add_argument("--runners", default="lacam,pibt,pogema-astar",
+                    help="comma-separated: lacam, pibt, pogema-astar, policy:SPEC (default: lacam,pibt,pogema-astar)")
+    ap.add_argument("--lacam-time", type=float, default=10.0, help="LaCAM search limit per instance, CPU s (default 10)")
+    ap.add_argument("--out", help="write the JSON here as well")
+    args = ap.parse_args(argv)
+    agents = [int(x) for x in args.agents.split(",")]
+    if set(agents) - set(suite.agents):
+        ap.error(f"--agents {args.agents}: the benchmark has {suite.agents} only")
+    if not 1 <= args.maps <= len(suite.maps):
+        ap.error(f"--maps must be 1..{len(suite.maps)}")
+    try:
+        runners, skipped = parse_runners(args.runners, args.lacam_time)
+    except ValueError as e:
+        ap.error(str(e))
+    for name, why in skipped.items():
+        print(f"{name}: skipped: {why}", file=sys.stderr)
+    if not runners:
+        ap.error("no runner left to play")
+    t0 = time.time()
+    warm_up(suite, runners)
+    names = list(suite.maps)[:args.maps]
+    rows = run_all(suite, names, agents, runners)
+    text = dumps(report(suite, names, agents, rows, skipped, args.lacam_time, time.time() - t0))
     print(text)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(text + "\n")
+        Path(args.out).write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ each posed as random-config.yaml poses it, GridConfig(map=..., num_agents=n, see
 on_target="nothing", collision_system="soft", observation_type="MAPF"): success is every agent on its target at
 once, all agents move at once. CSR, ISR, SoC and makespan are POGEMA's own metric wrappers' (SoC counts 128 for
 an agent off its target at the end, as in the published figures), so the means stand beside
-published-random.json's, which the output quotes per agent count (LaCAM, SCRIMP, DCC, MAMBA, QMIX, ...).
+published-random.json's, which the output quotes per agent count (LaCAM, SCRIMP, DCC, MAMBA, QMIX, ...), with
+SoC_lower_bound: the mean sum of shortest paths, below which no solver's SoC can be.
 
 Runners (--runners, comma-separated):
   lacam          policies.planners.lacam on the full map: one search, its plan replayed step by step
@@ -44,9 +45,10 @@ from tqdm import tqdm  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.machine, and the project when it is not installed
 from benchmarks.machine import machine  # noqa: E402
-from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams  # noqa: E402
+from policies.features.belief import cost_to_go  # noqa: E402
+from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams, uniform_costs  # noqa: E402
 from policies.registry import check_fits, load_policy  # noqa: E402
-from worldsim.pogema_adapter import from_env, pogema_actions, to_map, world_config  # noqa: E402
+from worldsim.pogema_adapter import PogemaInstance, from_env, pogema_actions, to_map, world_config  # noqa: E402
 
 try:
     import pogema
@@ -84,6 +86,22 @@ def load_suite(data: Path = DATA) -> Suite:
 def published(data: Path = DATA) -> dict[str, dict[str, dict]]:
     """Solver -> agent count (str) -> {instances, CSR, SoC}, as published for these instances."""
     return json.loads((data / "published-random.json").read_text())["results"]
+
+
+def soc_lower_bound(inst: PogemaInstance) -> int:
+    """Every agent's shortest path summed as POGEMA counts SoC (an agent on its target costs 1): no plan costs
+    less, so it shows how far a SoC is from optimal."""
+    cost = uniform_costs(inst.obstacles)
+    return int(sum(max(cost_to_go(cost, t[None], 1)[tuple(s)], 1) for s, t in zip(inst.starts, inst.targets)))
+
+
+def lower_bounds(suite: Suite, names: list[str], agents: list[int]) -> dict[int, float]:
+    """Agent count -> the mean SoC lower bound over the instances played."""
+    def bound(name: str, n: int) -> int:
+        env = pogema_v0(suite.grid_config(name, n))
+        env.reset()
+        return soc_lower_bound(from_env(env))
+    return {n: float(np.mean([bound(name, n) for name in names])) for n in agents}
 
 
 def cells(env: Any, w: int) -> list[int]:
@@ -223,6 +241,7 @@ def warm_up(suite: Suite, runners: dict[str, Runner]) -> None:
 
 def report(suite: Suite, names: list[str], agents: list[int], rows: dict, skipped: dict[str, str],
            lacam_time_s: float, wall_s: float) -> dict:
+    bounds = lower_bounds(suite, names, agents)
     pub = published()
     return {
         "instances": {"data": "benchmarks/data/pogema (the POGEMA benchmark's random maps)", "maps": len(names),
@@ -230,7 +249,7 @@ def report(suite: Suite, names: list[str], agents: list[int], rows: dict, skippe
                       "grid_config": {"map": "random-maps.yaml[map_name]", "num_agents": "n", **suite.env}},
         "lacam_time_limit_s": lacam_time_s,
         "skipped": skipped,
-        "results": {str(n): {"ours": {r: summary(rows[r][n]) for r in rows},
+        "results": {str(n): {"SoC_lower_bound": bounds[n], "ours": {r: summary(rows[r][n]) for r in rows},
                              "published": {s: pub[s][str(n)] for s in pub if str(n) in pub[s]}} for n in agents},
         "rows": {r: {str(n): rows[r][n] for n in agents} for r in rows},
         "machine": {**machine(), "pogema": pogema.__version__, "loadavg_1m": os.getloadavg()[0]},

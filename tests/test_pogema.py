@@ -2,11 +2,15 @@
 
 pogema 1.4 pins gymnasium 0.28 and this package needs gymnasium >= 1.0, so the real round trip runs
 in a separate interpreter: `.venv-pogema` at the repository root where it exists (docs/pogema.md),
-else a throwaway venv with pogema installed from the package registry (about 20 s, once per session).
+else a throwaway venv with what docs/pogema.md installs there, from the package registry (once per session).
+The benchmark's shipped POGEMA instances are checked here too, and played once through benchmarks/bench_pogema.py.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import re
 import subprocess
 import sys
 import venv
@@ -22,7 +26,8 @@ from worldsim.pogema_adapter import (POGEMA_ACTION, POGEMA_MOVES, PogemaInstance
                                      world_config, zone_radius_for)
 
 ROOT = Path(__file__).resolve().parents[1]
-POGEMA_PIN = "pogema==1.4.0"
+POGEMA_VENV = ("pogema==1.4.0", "numba", "msgpack", "tqdm", "pyyaml")  # docs/pogema.md's venv
+BENCH_DATA = ROOT / "benchmarks" / "data" / "pogema"
 
 
 def _reach_map(n: int, seed: int):
@@ -134,13 +139,37 @@ def pogema_python(tmp_path_factory) -> str:
     target = tmp_path_factory.mktemp("venv-pogema")
     venv.create(target, with_pip=True)
     python = str(target / "bin" / "python")
-    pip = subprocess.run([python, "-m", "pip", "install", "-q", POGEMA_PIN], capture_output=True, text=True,
+    pip = subprocess.run([python, "-m", "pip", "install", "-q", *POGEMA_VENV], capture_output=True, text=True,
                          timeout=240)
     if pip.returncode != 0:
-        pytest.skip(f"could not install {POGEMA_PIN} from the package registry into a throwaway venv "
+        pytest.skip(f"could not install {' '.join(POGEMA_VENV)} from the package registry into a throwaway venv "
                     f"({pip.stderr.strip()[-300:]}); create .venv-pogema as docs/pogema.md says")
     return python
 
 
 def test_real_pogema_instance_round_trips(pogema_python):
     _run_with(pogema_python)
+
+
+def test_shipped_benchmark_data_is_the_pogema_benchmarks():
+    """The copies in benchmarks/data/pogema hash as their README says (the files of shared/data/pogema)."""
+    listed = dict(re.findall(r"^- (\S+) ([0-9a-f]{64})$", (BENCH_DATA / "README.md").read_text(), re.M))
+    assert sorted(listed) == ["LICENSE", "published-random.json", "random-config.yaml", "random-maps.yaml"]
+    for name, digest in listed.items():
+        assert hashlib.sha256((BENCH_DATA / name).read_bytes()).hexdigest() == digest, name
+    pub = json.loads((BENCH_DATA / "published-random.json").read_text())["results"]
+    assert all(sorted(map(int, per)) == [8, 16, 24, 32, 48, 64] for per in pub.values()) and "LaCAM" in pub
+
+
+def test_benchmark_plays_a_pogema_instance(pogema_python):
+    """One shipped instance through the benchmark: LaCAM solves it, PIBT's planned moves are POGEMA's, the
+    published figures stand beside ours, and a policy without joint_step is skipped, saying why."""
+    cmd = [pogema_python, "benchmarks/bench_pogema.py", "--maps", "1", "--agents", "8",
+           "--runners", "lacam,pibt,pogema-astar,policy:rainbow"]
+    out = subprocess.run(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout)["results"]["8"]
+    assert res["ours"]["lacam"]["CSR"] == 1.0 and res["ours"]["pibt"]["refused_steps"] == 0
+    assert set(res["ours"]) == {"lacam", "pibt", "pogema-astar"} and res["published"]["LaCAM"]["instances"] == 128
+    assert "policy:rainbow: skipped: a RainbowPolicy has no joint_step" in out.stderr

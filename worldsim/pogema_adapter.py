@@ -31,7 +31,7 @@ POGEMA_MOVES = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))  # GridConfig.MOVES of
 POGEMA_ACTION = {Action.WAIT: 0, Action.UP: 1, Action.DOWN: 2, Action.LEFT: 3, Action.RIGHT: 4}
 POGEMA_MISSING = ("pogema is not installed here: it pins gymnasium 0.28, so it lives in its own venv: "
                   "python3 -m venv .venv-pogema && .venv-pogema/bin/pip install pogema==1.4.0 numba msgpack tqdm "
-                  "&& .venv-pogema/bin/pip install --no-deps -e .")
+                  "pyyaml && .venv-pogema/bin/pip install --no-deps -e .")
 
 
 @dataclass(frozen=True, eq=False)

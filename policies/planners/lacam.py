@@ -1,8 +1,8 @@
 """LaCAM: complete multi-agent path finding for simultaneous moves, with PIBT as its successor generator.
 
 PIBT alone (policies.planners.pibt) is incomplete on MAPF with fixed goals: in a dead end a higher-priority
-rover and a lower one that must pass each other livelock, and on POGEMA's random 20x20 maps its
-success falls from 1.0 at 8 agents to 0 at 64 (docs/pogema.md). LaCAM (Okumura, AAAI 2023) makes
+rover and a lower one that must pass each other livelock, and on the POGEMA benchmark's random maps
+its success falls from 0.99 at 8 agents to 0.49 at 64 (docs/pogema.md). LaCAM (Okumura, AAAI 2023) makes
 it complete by searching over *configurations* (every agent's cell at once):
 
   * a high-level node is a configuration reached by the search, with PIBT priorities and a lazily
@@ -11,7 +11,8 @@ it complete by searching over *configurations* (every agent's cell at once):
   * expanding a node pops its next constraint set, and PIBT completes it into a successor
     configuration (agents under a constraint are pre-assigned; the rest plan as usual), with
     LaCAM2's swap rule: two agents that must pass each other in a corridor back off together to
-    the nearest branch (without it 64 agents on POGEMA's 20x20 maps took > 10 s, with it ~30 ms);
+    the nearest branch (without it 64 agents on POGEMA's generated 20x20 maps at density 0.3 took
+    > 10 s, with it ~30 ms);
   * depth-first over an OPEN stack; a configuration met again is pushed again rather than
     duplicated, so every node's constraint tree is eventually enumerated — no reachable
     configuration is missed, and an exhausted search proves that there is no solution.

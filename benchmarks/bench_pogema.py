@@ -19,7 +19,8 @@ Runners (--runners, comma-separated):
                  reset first with the adapted instance's WorldConfig and Map; skipped, saying so, without it
 
 ms_per_step is the CPU time spent deciding per step (not POGEMA's own step; CPU, not wall, as the machine is
-shared). Needs pogema, so run it in .venv-pogema (docs/pogema.md):
+shared). The JSON goes to stdout (and --out), a progress bar to stderr. Needs pogema, so run it in .venv-pogema
+(docs/pogema.md):
 
     .venv-pogema/bin/python benchmarks/bench_pogema.py --out benchmarks/results/pogema.json
     .venv-pogema/bin/python benchmarks/bench_pogema.py --maps 8 --agents 8,64 --runners lacam,policy:pibt

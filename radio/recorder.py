@@ -92,6 +92,7 @@ class McapSink:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.keys, self.flush_s, self.on_flushed = keys, flush_s, on_flushed
         self.seen: set[int] = set(seen or ())  # world sequence numbers on disk (this file or its predecessors')
+        self.high = max(self.seen, default=0)  # the highest of them
         self._written: list[int] = []  # ... of which not yet flushed
         self.duplicates = 0
         self._file = open(path, "wb")  # Writer.flush() pushes it to the OS
@@ -142,6 +143,7 @@ class McapSink:
                     self.duplicates += 1  # a copy (--copies) or a re-sent backfill of what is on disk
                     return
                 self.seen.add(world_seq)
+                self.high = max(self.high, world_seq)
                 self._written.append(world_seq)
             try:
                 self._add(key, data, log_time, publish_time, world_seq if world else None)
@@ -215,7 +217,8 @@ class Recorder:
         self.live = node.session.liveliness().declare_subscriber(self.keys.all_alive, self._liveliness, history=True)
 
     def _ack(self, seqs: list[int], resend: bool = False) -> None:
-        self.ack_pub.put(wire.encode("ack", wire.NO_DECISION, {"seqs": seqs, "resend": resend}, ROLE))
+        body = {"seqs": seqs, "resend": resend, "high": self.sink.high}
+        self.ack_pub.put(wire.encode("ack", wire.NO_DECISION, body, ROLE))
         self.counters.sent[self.keys.recorder_ack] += 1
 
     def _on_presence(self, role: str, alive: bool) -> None:

@@ -321,7 +321,9 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "backfill": {"key": F("str"), "seq": F("int", 1, None, doc="the world's sequence number of the message"),
                  "data": F("bytes", doc="the message's wire bytes, as first sent")},
     "ack": {"seqs": F("ints", 1, None, doc="world sequence numbers written to disk since the last ack"),
-            "resend": F("bool", doc="a (re)started recorder: re-send everything not acknowledged")},
+            "resend": F("bool", doc="a (re)started recorder: re-send everything not acknowledged"),
+            "high": F("int", 0, None, doc="the highest world sequence number it holds: a restarted world numbers on "
+                                          "from it")},
     "liveliness": {"key": F("str"), "alive": F("bool")},
     # a policy served over Zenoh (`lunarfleet serve-policy`, `--policy zenoh:KEY`): requests on the server's
     # one key, each answered by a `policy_reply`; docs/policies.md and `lunarfleet schemas` give them whole

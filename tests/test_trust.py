@@ -245,7 +245,7 @@ def test_generated_lies_from_a_rover_certificate_never_reach_the_world(secure_wo
         st.tuples(st.just(keys.recorder_ack), senders, st.just(-1), st.just("ack")))
     bodies = {"act": ACT, "control": {"op": "exit", "episode": 0, "seed": 0, "nonce": 0},
               "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
-              "ack": {"seqs": [1, 2, 3], "resend": True}}
+              "ack": {"seqs": [1, 2, 3], "resend": True, "high": 3}}
     sentinel = [0]
 
     @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
@@ -288,7 +288,7 @@ VISION = {"rover": 0, "episode": 0, "t": 0, "turn": 0, "pos": [0, 0], "carrying"
 LIE_BODIES = {"cmd": CMD, "act": ACT, "vision": VISION, "obs": VISION,
               "control": {"op": "exit", "episode": 0, "seed": 0, "nonce": 0},
               "stats": {"role": "world", "counters": {"recv": {"applied": 12345}}, "nonce": 0},
-              "ack": {"seqs": [1, 2, 3], "resend": True},
+              "ack": {"seqs": [1, 2, 3], "resend": True, "high": 3},
               "values": {"episode": 0, "rover": 0, "action": 1, "meaning": "q", "values": [0.0] * 7}}
 
 

@@ -117,28 +117,24 @@ class Coordinator:
         threading.Thread(target=self._rejoin_watch, name="rejoin", daemon=True).start()
 
     def on_presence(self, role: str, alive: bool) -> None:
-        """Liveliness: a rover that goes pauses the decisions that need it until it (or its
-        restart) is back; the world going ends the run (it holds the only true state)."""
+        """Liveliness: a rover (or the world) that goes pauses the decisions that need it until it,
+        or its restart, is back (a restarted world rebuilds the run from its journal and re-sends the
+        pending decision's visions); one that stays away past --rejoin-timeout ends the run."""
         if role not in self.expect or self.finishing:
             return
+        pending = role == "world" or (self.pending_rover is not None and role == rover_role(self.pending_rover))
         if alive:
             if self.down.pop(role, None) is not None:
                 self.counters.recv[f"rejoined:{role}"] += 1
                 log.warning("%s is back: resuming", role)
-                if self.pending_rover is not None and role == rover_role(self.pending_rover):
-                    self.resender.hold(False)  # re-send its command now
+                if pending:
+                    self.resender.hold(False)  # re-send the command now
             return
         self.down[role] = time.monotonic()
         self.counters.recv[f"lost:{role}"] += 1
-        if role == "world":
-            log.error("the world disappeared: stopping the run")
-            self.lost.append(role)
-            request_shutdown()
-        else:
-            log.warning("%s disappeared: pausing the decisions that need it (up to %.0f s)", role,
-                        self.rejoin_timeout)
-            if self.pending_rover is not None and role == rover_role(self.pending_rover):
-                self.resender.hold(True)
+        log.warning("%s disappeared: pausing the decisions that need it (up to %.0f s)", role, self.rejoin_timeout)
+        if pending:
+            self.resender.hold(True)
 
     def _rejoin_watch(self) -> None:
         while True:
@@ -323,7 +319,7 @@ class Coordinator:
         self._send_cmd(turn, data)
         self.pending_rover = turn
         self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
-        self.resender.hold(rover_role(turn) in self.down)  # its rover away: re-send when it is back
+        self.resender.hold(rover_role(turn) in self.down or "world" in self.down)  # re-sent when they are back
         st.last_cmd = (st.did, turn, data)
         self._send_values(st, turn, action)
         st.did, st.need, st.got = st.did + 1, set(), set()

@@ -167,7 +167,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "kills and restarts per role")
     p.add_argument("--kill-roles", default=",".join(CHAOS_KINDS), metavar="ROLES",
                    help=f"the roles --kill-every may kill, comma-separated, of {', '.join(CHAOS_KINDS)} (rover: any "
-                        "rover; the world holds the only true state and is not restartable yet)")
+                        "rover; the world comes back from its journal)")
+    p.add_argument("--no-journal", action="store_true",
+                   help="the world keeps no journal of the decisions it applied (what it costs: benchmarks/bench_fleet.py); "
+                        "it then cannot be restarted, and its crash ends the run")
     p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
                    help="seconds the coordinator waits for a vanished rover before stopping the run")
     p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
@@ -245,6 +248,8 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     world_argv = py + ["worldsim.server"] + run_argv("world", values) + common + world_net
     if args.max_decisions:
         world_argv += ["--max-decisions", str(args.max_decisions)]
+    if not args.no_journal:  # what a restarted world rebuilds the run from
+        world_argv += ["--journal", str(journal_path(logs))]
     fleet.children.append(Child("world", world_argv, logs / "world.log"))
     if args.live:
         fleet.children.append(Child("viewer", py + ["radio.viewer", args.live] + session + net
@@ -268,6 +273,10 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
                   "--rejoin-timeout", str(args.rejoin_timeout)] + run_argv("coordinator", values) + common + net
     fleet.children.append(Child("coordinator", coord, logs / "coordinator.log"))
     return fleet
+
+
+def journal_path(logs: Path) -> Path:
+    return logs / "world.journal"
 
 
 def check_writable(flag: str, path: Path | None) -> None:
@@ -373,6 +382,7 @@ class Launch:
         summary_path.unlink(missing_ok=True)  # its existence is the run's end
         progress = progress_path(summary_path)
         progress.unlink(missing_ok=True)
+        journal_path(logs).unlink(missing_ok=True)  # an earlier run's in the same folder is not this run's
         return cls(args, cfg, impairment, prefix, port, logs, summary_path, progress,
                    build_fleet(args, cfg.n_rovers, prefix, port, logs, summary_path, impairment),
                    [args.record] if args.record else [], dict(os.environ, PYTHONUNBUFFERED="1"),
@@ -478,8 +488,9 @@ class Launch:
         that keeps dying on its own is a bug: MAX_RESTARTS of those, not counting chaos's kills."""
         planned = self.chaos is not None and self.chaos.planned(c)
         self.crashes[c.role] += not planned
-        if c.role in ("world", "router") or self.crashes[c.role] > MAX_RESTARTS:
-            why = "the world holds the only true state" if c.role == "world" else f"it crashed {MAX_RESTARTS} times"
+        if (c.role == "world" and self.args.no_journal) or c.role == "router" or self.crashes[c.role] > MAX_RESTARTS:
+            why = ("it kept no journal (--no-journal)" if c.role == "world" else "a router holds every session's links"
+                   if c.role == "router" else f"it crashed {MAX_RESTARTS} times")
             raise FleetError(f"{c.role} {exit_text(c.rc)} {self.at()} and is not restarted ({why}; its log: {c.log})")
         if c.role == "recorder":  # never over the crashed file: it is the evidence up to the crash
             record = self.args.record
@@ -528,7 +539,7 @@ class Launch:
             "exit_codes": {c.role: c.rc for c in everyone if c.rc},
             "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
         if self.chaos:
-            summary["chaos"] = self.chaos.summary()
+            summary["chaos"] = self.chaos.summary(everyone)
         summary["impairment"] = self.impairment.describe() | {"copies": args.copies}
         summary["spin_us"] = args.spin_us
         if args.record:  # the files together (a restarted recorder's first)

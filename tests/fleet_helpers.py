@@ -65,8 +65,9 @@ def free_port() -> int:
 
 
 def lunarfleet(*args: str, **kw) -> subprocess.Popen:
+    kw.setdefault("stderr", subprocess.STDOUT)
     return subprocess.Popen([sys.executable, "-m", "lunarfleet.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **kw)
+                            text=True, **kw)
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

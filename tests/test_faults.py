@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
@@ -148,24 +149,53 @@ def test_kill9_recorder_loses_no_world_message(tmp_path):
     assert [ep["start"]["episode"] for ep in eps] == list(range(len(eps))) and sum(len(ep["events"]) for ep in eps) > 20
 
 
-def test_kill9_world_ends_the_run_with_exit_2(tmp_path):
-    """The world holds the only true state: killed, it is not restarted, and launch exits 2 naming
-    it (docs/faults.md), even with --restart-on-crash."""
+def recorded_events(path) -> int:
+    if not path.exists():
+        return 0
+    rec = read_recording(path)
+    return sum(1 for m in rec.messages if rec.topic(m).endswith("/world/event"))
+
+
+def test_kill9_world_twice_restarted_plays_the_undisturbed_episodes(tmp_path):
+    """kill -9 of the world twice mid-run, restarted each time: it rebuilds the run from its journal,
+    the fleet resynchronises, and every episode is the undisturbed one (BFS in process), no decision
+    applied twice; the recording numbers on without a gap and `replay --verify` passes."""
     run, path = fresh_run(), tmp_path / "r.mcap"
-    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--restart-on-crash",
-                      "--record", str(path))
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "6", "--delay", "4ms",
+                      "--restart-on-crash", "--record", str(path), "--json", str(tmp_path / "s.json"))
+    killed = []
+    for after in (40, 140):
+        wait_for(lambda: recorded_events(path) >= after, 120, f"{after} decisions recorded")
+        (pid,) = [pid for pid, cmd in processes_with(f"lunar/{run}") if "worldsim.server" in cmd and pid not in killed]
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+    out, _ = proc.communicate(timeout=180)
+    assert proc.returncode == 0, out
+    assert out.count("world exited with -9: restarting it") == 2, out
+    s = load_json(tmp_path / "s.json")
+    assert s["processes"]["restarts"] == {"world": 2}
+    assert [ep["actions"] for ep in s["episodes"]] == bfs_actions(list(range(1000, 1006)))
+    pr = s["protocol"]
+    assert pr["applied"] == s["decisions"] and pr["double_applied"] == 0 and pr["lost"].get("world") == 2, pr
+    _recording_is_whole(s, path)
+    r = run_cli("replay", str(path), "--verify")
+    assert r.returncode == 0 and "nothing is missing" in r.stdout, r.stdout
+    assert not processes_with(f"lunar/{run}")
 
-    def deciding() -> bool:
-        if not path.exists():
-            return False
-        rec = read_recording(path)
-        return sum(1 for m in rec.messages if rec.topic(m).endswith("/world/event")) >= 20
 
-    wait_for(deciding, 120, "20 decisions recorded")
+def test_kill9_world_without_restart_ends_the_run_in_one_line(tmp_path):
+    """Without --restart-on-crash a world crash stops the fleet: launch exits 2 with one line naming the
+    world and the decision (docs/faults.md)."""
+    run, path = fresh_run(), tmp_path / "r.mcap"
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", "500", "--record", str(path),
+                      stderr=subprocess.PIPE)
+    wait_for(lambda: recorded_events(path) >= 20, 120, "20 decisions recorded")
     (pid,) = [pid for pid, cmd in processes_with(f"lunar/{run}") if "worldsim.server" in cmd]
     os.kill(pid, signal.SIGKILL)
-    out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 2 and "world was killed (SIGKILL) at decision" in out and "is not restarted" in out, out
+    _, err = proc.communicate(timeout=60)
+    (line,) = err.strip().splitlines()
+    assert proc.returncode == 2 and line.startswith("error: world was killed (SIGKILL) at decision "), err
+    assert "no --restart-on-crash" in line, line
     assert not processes_with(f"lunar/{run}")
 
 

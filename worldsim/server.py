@@ -13,6 +13,14 @@ comes back gets its vision of the pending decision again, and a (re)started
 coordinator's `sync` is answered with the results of the finished episodes, the
 running episode's start and map, and every rover's vision of the pending decision.
 
+It can be restarted itself (`--journal FILE`): its state is a function of the config, the seeds and
+the decisions applied, so it journals (`radio.journal`) each episode's `start`, the coordinator's
+`ready`, every decision's `event` — before anything that shows the decision applied goes out — and
+each `result`. A restarted world replays the journal into the running episode, numbers its messages
+on from the highest sequence number the journal or the recorder holds (re-sending the recorder, as
+backfill, the journaled messages it lacks), and sends the rovers their visions of the pending
+decision: the fleet carries on from it, the decision ids resumed, none applied twice.
+
 In decentralized mode (`--fleet-mode decentralized`) the rovers decide on board: the rover whose
 turn it is is sent its vision of every decision too (it is how it learns that its turn has come;
 `updated` still names only the rovers whose state changed, whose shares the others wait for),
@@ -33,12 +41,15 @@ import sys
 import threading
 import time
 from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from radio import wire
 from radio.cli_types import positive_int
+from radio.journal import Journal, Record, open_journal
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
@@ -98,10 +109,55 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
 OVERLOOKED_S = 1.0  # an unacknowledged world message this much older than the recorder's acks is re-sent
 
 
+def done_code(world: World) -> int:
+    return DONE_SUCCESS if world.terminated else DONE_TRUNCATED if world.truncated else DONE_RUNNING
+
+
+@dataclass
+class Journaled:
+    """What a world's journal says of its run: the finished episodes' results, the running
+    episode's start, `ready` and events, and what a restart numbers on from."""
+
+    results: list[bytes] = field(default_factory=list)
+    start: wire.Msg | None = None  # the running episode's (None between episodes)
+    start_data: bytes = b""
+    ready_ns: int | None = None  # when the coordinator said `ready` (None: not yet)
+    events: list[wire.Msg] = field(default_factory=list)
+    applied: int = 0  # decisions applied in the whole run
+    next_did: int = 0
+    max_seq: int = 0
+    world_records: list[Record] = field(default_factory=list)  # the journaled world messages (backfill)
+
+
+def read_run(records: list[Record], cfg: WorldConfig) -> Journaled:
+    """The journal's records as the run they describe; ConfigError if it is another world's."""
+    j = Journaled()
+    for rec in records:
+        kind, did, ts, _, body = wire.decode_header(rec.data)
+        j.max_seq = max(j.max_seq, rec.seq)
+        if rec.seq:
+            j.world_records.append(rec)
+        if kind == "start":
+            if body["config"] != cfg.to_dict():
+                raise ConfigError("the journal is another world's run (its config differs): give a fresh --journal")
+            j.start, j.start_data, j.ready_ns, j.events = wire.Msg(kind, did, ts, ROLE, body), rec.data, None, []
+        elif kind == "control":
+            j.ready_ns = ts
+        elif kind == "event":
+            j.events.append(wire.Msg(kind, did, ts, ROLE, body))
+            j.applied += 1
+        elif kind == "result":
+            j.results.append(rec.data)
+            j.next_did = (j.events[-1].did if j.events else j.start.did) + 2
+            j.start, j.events = None, []
+    return j
+
+
 class WorldServer:
     def __init__(self, node: Node, cfg: WorldConfig, preset_name: str, expect: list[str], rto_s: tuple[float, float, float],
-                 on_board: bool = False):
+                 on_board: bool = False, journal: Journal | None = None, journaled: Journaled | None = None):
         self.node, self.cfg, self.preset_name, self.expect = node, cfg, preset_name, expect
+        self.journal, self.journaled = journal, journaled  # journaled: a restart's run so far
         self.on_board = on_board  # decentralized mode: the rovers decide
         self.keys, self.counters = node.keys, node.counters
         self.limits = limits_of(cfg)
@@ -111,7 +167,7 @@ class WorldServer:
                      (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
                       ("sync", k.sync), ("stats", k.stats(ROLE)))}
         self.act_sub = node.subscriber(k.all_act)
-        self._controls: queue.Queue[wire.Msg] = queue.Queue()
+        self._controls: queue.Queue[tuple[wire.Msg, bytes]] = queue.Queue()
         self.control_sub = node.session.declare_subscriber(k.control, self._on_control)
         # every message is numbered; with a recorder in the run, kept until the recorder says it is on disk
         self._seq_lock = threading.Lock()
@@ -120,6 +176,8 @@ class WorldServer:
         self._unacked: dict[int, tuple[str, bytes, float]] = {}  # seq -> (key, data, when sent: monotonic s)
         self.backfill_pub = node.publisher(k.backfill)
         self.ack_sub = node.session.declare_subscriber(k.recorder_ack, self._on_ack)
+        self._recorder_high: int | None = None  # the recorder's highest sequence number, from its (re)send request
+        self._asked = threading.Condition()
         self.finished = False  # `finish` answered: the coordinator's `exit` may follow
         self.next_did = 0
         self.resender = Resender(self.counters, "vision", *rto_s)
@@ -133,24 +191,30 @@ class WorldServer:
         self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
         self._t_pub = 0  # when the pending decision's visions went out (ns)
         self._t_pub_ns = 0  # the same, as time.time_ns (the clock of the messages' send times)
+        self._t_go_ns = 0  # when the episode's first visions went out (or, resumed, its `ready` came)
+        self._restored = journaled is None  # a restart answers `sync` only once the journal is replayed
+        self._sync_asked = False
         self._parts: dict[str, list[int]] = {}
         self._actions: list[int] = []
 
     # ---- publishing ----------------------------------------------------------------------
-    def _emit(self, pub: Any, key: str, data: bytes) -> None:
+    def _emit(self, pub: Any, key: str, data: bytes, journal: bool = False) -> None:
         """Every put of the world: numbered (the attachment), counted, and kept for the recorder
-        until it acknowledges it, so that a recorder that dies loses nothing (`_on_ack`)."""
+        until it acknowledges it, so that a recorder that dies loses nothing (`_on_ack`); with
+        `journal`, journaled with its number first (what a restart rebuilds from)."""
         with self._seq_lock:
             self.seq += 1
             seq = self.seq
+            if journal and self.journal is not None:
+                self.journal.append(seq, data)
             if self.retain:
                 self._unacked[seq] = (key, data, time.monotonic())
             pub.put(data, attachment=wire.seq_attachment(seq))
         self.counters.sent[key] += 1
 
-    def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any]) -> bytes:
+    def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any], journal: bool = False) -> bytes:
         data = wire.encode(kind, did, body, ROLE)
-        self._emit(self.pubs[name], key, data)
+        self._emit(self.pubs[name], key, data, journal)
         return data
 
     def _on_ack(self, sample: Any) -> None:
@@ -166,12 +230,19 @@ class WorldServer:
             for seq in msg.body["seqs"]:
                 self._unacked.pop(seq, None)
             todo = sorted(self._unacked.items()) if msg.body["resend"] else self._overlooked(msg.body["seqs"])
-        for seq, (k, d, _) in todo:
-            self.backfill_pub.put(wire.encode("backfill", wire.NO_DECISION, {"key": k, "seq": seq, "data": d}, ROLE))
-            self.counters.sent["backfill"] += 1
+        self._backfill([(seq, k, d) for seq, (k, d, _) in todo])
         if todo:
             log.warning("a (re)started recorder: re-sent %d world messages it had not acknowledged", len(todo))
+        if msg.body["resend"]:
+            with self._asked:
+                self._recorder_high = msg.body["high"]
+                self._asked.notify_all()
         return "resend" if msg.body["resend"] else "acked"
+
+    def _backfill(self, todo: list[tuple[int, str, bytes]]) -> None:
+        for seq, k, d in todo:
+            self.backfill_pub.put(wire.encode("backfill", wire.NO_DECISION, {"key": k, "seq": seq, "data": d}, ROLE))
+            self.counters.sent["backfill"] += 1
 
     def _overlooked(self, acked: list[int]) -> list[tuple[int, tuple[str, bytes, float]]]:
         """Messages older than everything just acknowledged, and unacknowledged for OVERLOOKED_S: a
@@ -233,9 +304,12 @@ class WorldServer:
         if isinstance(msg, str):
             return msg
         if msg.body["op"] == "sync":
-            self._answer_sync()
+            with self._lock:
+                self._sync_asked = not self._restored  # a restart answers once it knows where the run stands
+            if not self._sync_asked:
+                self._answer_sync()
             return "sync"
-        self._controls.put(msg)
+        self._controls.put((msg, data))
         return "queued"
 
     def _answer_sync(self) -> None:
@@ -263,22 +337,29 @@ class WorldServer:
             self.resender.arm(did, lambda: self._send_visions(out))
 
     # ---- an episode ----------------------------------------------------------------------
+    def _map_msg(self, episode: int, seed: int, world: World) -> bytes:
+        cfg, m = self.cfg, world.map
+        return wire.encode("map", wire.NO_DECISION,
+                           {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
+                            "grid": m.grid.astype(np.int8).tobytes(), "starts": m.starts.tolist(),
+                            "mines": m.mines.tolist(), "blender": m.blender.tolist(), "zone_radius": m.zone_radius,
+                            "hash": m.hash()}, ROLE)
+
     def begin_episode(self, episode: int, seed: int) -> World:
-        """The episode's world, announced (map, start); acts wait for `go`."""
+        """The episode's world, announced (map, start; the start journaled); acts wait for `go`."""
         cfg, keys = self.cfg, self.keys
         world = World.from_seed(cfg, seed)
         m = world.map
         did0 = did = self.next_did
         with self._lock:
             self._episode, self._did = (episode, seed, did0), did
+            map_msg = self._map_msg(episode, seed, world)
+            self._emit(self.pubs["map"], keys.map, map_msg)
             self._announce = [
-                ("map", keys.map, self._put("map", keys.map, "map", wire.NO_DECISION,
-                    {"episode": episode, "seed": seed, "height": cfg.height, "width": cfg.width,
-                     "grid": m.grid.astype(np.int8).tobytes(), "starts": m.starts.tolist(), "mines": m.mines.tolist(),
-                     "blender": m.blender.tolist(), "zone_radius": m.zone_radius, "hash": m.hash()})),
+                ("map", keys.map, map_msg),
                 ("start", keys.start, self._put("start", keys.start, "start", did0,
                     {"episode": episode, "seed": seed, "did0": did0, "preset": self.preset_name,
-                     "config": cfg.to_dict(), "map_hash": m.hash(), "n_rovers": cfg.n_rovers}))]
+                     "config": cfg.to_dict(), "map_hash": m.hash(), "n_rovers": cfg.n_rovers}, journal=True))]
         log.info("episode %d: seed %d, map %s, first decision %d", episode, seed, m.hash(), did0)
         return world
 
@@ -286,31 +367,101 @@ class WorldServer:
         """Send the first decision's visions: from now on acts are taken."""
         self._parts = {name: [] for name in RESPONSE_PARTS}
         self._actions = []
+        self._t_go_ns = time.time_ns()
         with self._lock:
             self._world = world
             self._t_pub = self._publish_visions(world, list(range(self.cfg.n_rovers)), self._did, DONE_RUNNING)
 
     def run_episode(self, episode: int, seed: int) -> None:
-        keys = self.keys
         world = self.begin_episode(episode, seed)
-        m = world.map
         self._await_ready(episode)
-        t_start = time.perf_counter()
         self.go(world)
+        self.play(world)
+
+    def play(self, world: World) -> None:
+        """Take acts until the episode is done, then announce its result (journaled)."""
         while not world.done:
             sample = receive(self.act_sub, self.node.spin_s)
             self.on_act(str(sample.key_expr), sample.payload.to_bytes())
-        wall_ms = (time.perf_counter() - t_start) * 1e3
-        parts = self._parts
+        wall_ms = (time.time_ns() - self._t_go_ns) / 1e6
+        parts, (episode, seed, _) = self._parts, self._episode
         with self._lock:
             self.next_did = self._did + 1  # the final visions carried that id; no decision ever uses it
             self._results.append(self._put(
-                "result", keys.result, "result", wire.NO_DECISION,
-                {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(), "map_hash": m.hash(),
+                "result", self.keys.result, "result", wire.NO_DECISION,
+                {"episode": episode, "seed": seed, "metrics": world.metrics.to_dict(), "map_hash": world.map.hash(),
                  "actions": self._actions, "response": {**parts, "summary": summarize_us(parts["response_us"])},
-                 "wall_ms": wall_ms}))
+                 "wall_ms": wall_ms}, journal=True))
         log.info("episode %d done: %s in %d decisions, %.0f ms", episode,
                  "success" if world.terminated else "truncated", world.t, wall_ms)
+
+    # ---- a restart: the journal replayed ---------------------------------------------------
+    def _await_recorder_high(self, timeout: float) -> int:
+        """The recorder's highest world sequence number, from the request it makes of every world that
+        comes up (0 without a recorder, or none within `timeout`)."""
+        if not self.retain:
+            return 0
+        with self._asked:
+            if not self._asked.wait_for(lambda: self._recorder_high is not None, timeout):
+                log.warning("no word from the recorder in %.0f s: numbering on from the journal", timeout)
+                return 0
+            return self._recorder_high
+
+    def resume(self, j: Journaled, timeout: float) -> None:
+        """Rebuild the run from its journal: number on past every message the journal or the recorder
+        holds (the journaled ones the recorder lacks re-sent to it), then answer a waiting `sync` and
+        pick up the running episode (or re-announce the last result: it may not have gone out)."""
+        high = self._await_recorder_high(timeout)
+        keys = {"start": self.keys.start, "event": self.keys.event, "result": self.keys.result}
+        lacking = [(r.seq, keys[wire.decode_header(r.data)[0]], r.data) for r in j.world_records if r.seq > high]
+        with self._seq_lock:
+            self.seq = max(j.max_seq, high)
+            if self.retain:
+                self._unacked.update({seq: (k, d, time.monotonic()) for seq, k, d in lacking})
+        self._backfill(lacking)
+        world = self._rebuild_episode(j) if j.start is not None else None
+        with self._lock:
+            self._results, self.next_did, self.applied = list(j.results), j.next_did, j.applied
+            self._restored, asked = True, self._sync_asked
+        log.warning("restarted from the journal: %d episodes done, %s; numbering on from %d", len(j.results),
+                    f"episode {self._episode[0]} at decision {self._did}" if world else "none running", self.seq)
+        if asked:
+            self._answer_sync()
+        if world is None:
+            if j.results:
+                self._emit(self.pubs["result"], self.keys.result, j.results[-1])
+            return
+        if j.ready_ns is None:  # the coordinator re-sends `ready` until the first report: no vision went out
+            for name, key, data in self._announce:
+                self._emit(self.pubs[name], key, data)
+            self._await_ready(self._episode[0])
+            self.go(world)
+        else:
+            self._t_go_ns = j.ready_ns
+            with self._lock:
+                self._world = world
+                rovers = list(range(self.cfg.n_rovers))
+                self._t_pub = self._publish_visions(world, rovers, self._did, done_code(world))
+        self.play(world)
+
+    def _rebuild_episode(self, j: Journaled) -> World:
+        """The running episode's world, its journaled decisions applied again (each checked against the
+        state its event recorded); the response parts the events carry restored (not the hops)."""
+        st = j.start.body
+        world = World.from_seed(self.cfg, st["seed"])
+        self._parts = {name: [] for name in RESPONSE_PARTS}
+        for ev in j.events:
+            world.step(ev.body["action"])
+            if world.positions.tolist() != ev.body["positions"]:
+                raise RuntimeError(f"the journal's decision {ev.did} does not replay: it is not this world's")
+            for name in ("response_us", "policy_us", "coord_us", "rover_us"):
+                self._parts[name].append(ev.body[name])
+        self._actions = [ev.body["action"] for ev in j.events]
+        with self._lock:
+            self._episode, self._did = (st["episode"], st["seed"], st["did0"]), st["did0"] + len(j.events)
+            self._announce = [("map", self.keys.map, self._map_msg(st["episode"], st["seed"], world)),
+                              ("start", self.keys.start, j.start_data)]
+        return world
 
     def on_act(self, key: str, data: bytes) -> str:
         """One act message of the running episode: applied once if it is the pending decision's,
@@ -347,8 +498,17 @@ class WorldServer:
             res = world.step(b["action"])
             self.applied += 1
             self._actions.append(b["action"])
-            done = DONE_SUCCESS if res.terminated else DONE_TRUNCATED if res.truncated else DONE_RUNNING
+            done = done_code(world)
             self._did = did + 1
+            # the event first, journaled: nothing shows the decision applied before the journal holds it
+            self._put("event", self.keys.event, "event", did,
+                      {"episode": self._episode[0], "t": int(world.t) - 1, "rover": i, "action": b["action"],
+                       "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
+                       "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
+                       "arrived": world.arrived.tolist(), "turn": int(world.turn),
+                       "terminated": bool(world.terminated), "truncated": bool(world.truncated),
+                       "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
+                       "rover_us": b["rover_us"]}, journal=True)
             to, turn = changed_rovers(world, i, old), int(world.turn)
             # on board, the rover whose turn it is learns it from its vision (no one waits for its share)
             also = (turn,) if self.on_board and done == DONE_RUNNING and turn not in to else ()
@@ -358,33 +518,29 @@ class WorldServer:
         for name, us in hops.items():
             self._parts[name].append(us)
         self._parts["response_us"].append(response_us)
-        self._put("event", self.keys.event, "event", did,
-                  {"episode": self._episode[0], "t": int(world.t) - 1, "rover": i, "action": b["action"],
-                   "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
-                   "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
-                   "arrived": world.arrived.tolist(), "turn": int(world.turn),
-                   "terminated": bool(world.terminated), "truncated": bool(world.truncated),
-                   "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                   "rover_us": b["rover_us"]})
         return "applied"
 
-    def _control(self) -> wire.Msg:
+    def _control(self) -> tuple[wire.Msg, bytes]:
+        """The next control message, decoded and as received."""
         while True:
             try:
-                msg = self._controls.get(timeout=0.5)  # a timeout keeps SIGTERM's Shutdown prompt
+                got = self._controls.get(timeout=0.5)  # a timeout keeps SIGTERM's Shutdown prompt
                 break
             except queue.Empty:
                 continue
         self.resender.clear()  # the coordinator has moved on: nothing to re-send
-        return msg
+        return got
 
     def _await_ready(self, episode: int) -> None:
         """Wait for the coordinator's `ready` (its policy is reset: planning time is not response
-        time). `exit` is not taken here: it comes only after `finish`."""
+        time); journaled, since a restart must know whether the first visions may have gone out.
+        `exit` is not taken here: it comes only after `finish`."""
         while True:
-            msg = self._control()
+            msg, data = self._control()
             op = msg.body["op"]
             if op == "ready" and msg.body["episode"] == episode:
+                if self.journal is not None:
+                    self.journal.append(0, data)
                 return
             if op == "episode" and msg.body["episode"] == episode:  # re-sent, or a restarted coordinator asks again
                 self.counters.duplicates["control"] += 1
@@ -397,10 +553,12 @@ class WorldServer:
             self.counters.drop(self.keys.control, "unexpected", f"control {op} while episode {episode} starts")
 
     def serve(self, start_timeout: float) -> None:
-        """Answer control messages until `exit`."""
+        """Answer control messages until `exit` (a restart first takes up where its journal ends)."""
         self.node.presence.wait_for(self.expect, start_timeout, ROLE)
+        if self.journaled is not None:
+            self.resume(self.journaled, start_timeout)
         while True:
-            msg = self._control()
+            msg, _ = self._control()
             op = msg.body["op"]
             if op == "episode":
                 if msg.body["episode"] < len(self._results):  # a re-sent request for an episode run already
@@ -433,6 +591,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def configure_parser(p: argparse.ArgumentParser) -> None:
     add_run_args(p, ROLE, PRESETS)
     p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
+    p.add_argument("--journal", type=Path, metavar="FILE",
+                   help="journal the decisions applied here; if FILE holds a run, resume it (a restarted world)")
+    p.add_argument("--journal-fsync", action="store_true",
+                   help="fsync every journal record (survives an OS crash too; costs a disk flush per decision)")
     add_zenoh_args(p)
     p.set_defaults(func=run)
 
@@ -443,7 +605,13 @@ def run(args: argparse.Namespace) -> int:
         node = Node(args, ROLE, listen_default=[DEFAULT_ENDPOINT], connect_default=[])
         closing.callback(node.close)
         expect = [rover_role(i) for i in range(cfg.n_rovers)] + ["coordinator"] + (["recorder"] if args.expect_recorder else [])
-        server = WorldServer(node, cfg, args.preset, expect, rto_of(args), args.fleet_mode == DECENTRALIZED)
+        journal, journaled = None, None
+        if args.journal:
+            journal, records = open_journal(args.journal, args.journal_fsync)
+            closing.callback(journal.close)
+            journaled = read_run(records, cfg) if records else None
+        server = WorldServer(node, cfg, args.preset, expect, rto_of(args), args.fleet_mode == DECENTRALIZED,
+                             journal, journaled)
         node.presence.on_change = server.on_presence
         node.announce()
         print(f"READY {ROLE}", flush=True)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from lunarfleet.fleet import Child
 
-KINDS = ("coordinator", "rover", "recorder", "viewer")  # every role a restart brings back (not the world, yet)
+KINDS = ("world", "coordinator", "rover", "recorder", "viewer")  # every role a restart brings back
 
 
 def kind_of(role: str) -> str:
@@ -22,9 +22,6 @@ def kind_of(role: str) -> str:
 def parse_kinds(text: str) -> tuple[str, ...]:
     """--kill-roles: ValueError in one line for a role chaos cannot kill."""
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    if "world" in kinds:
-        raise ValueError("--kill-roles world: the world holds the only true state and cannot be restarted yet; "
-                         f"choose among {', '.join(KINDS)}")
     bad = [k for k in kinds if k not in KINDS]
     if bad or not kinds:
         raise ValueError(f"--kill-roles {text!r}: choose among {', '.join(KINDS)}, comma-separated")
@@ -63,9 +60,14 @@ class Chaos:
     def planned(self, c: Child) -> bool:
         return c.proc is not None and c.proc.pid in self.victims
 
-    def summary(self) -> dict:
-        by_kind = Counter()
+    def summary(self, children: list[Child]) -> dict:
+        """Kills per role and per kind, and the restarts per kind beside them (every kill comes back
+        with --restart-on-crash; a child may also have died on its own)."""
+        by_kind, restarts = Counter(), Counter()
         for role, n in self.kills.items():
             by_kind[kind_of(role)] += n
+        for c in children:
+            restarts[kind_of(c.role)] += c.restarts
         return {"kill_every_s": self.period_s, "roles": list(self.kinds), "kills": dict(sorted(self.kills.items())),
-                "kills_by_kind": dict(by_kind), "kills_total": sum(self.kills.values())}
+                "kills_by_kind": dict(by_kind), "kills_total": sum(self.kills.values()),
+                "restarts_by_kind": {k: n for k, n in restarts.items() if n}}

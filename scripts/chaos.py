@@ -64,8 +64,7 @@ def main() -> None:
         for kind, n in run.get("chaos", {}).get("kills_by_kind", {}).items():
             kills[kind] = kills.get(kind, 0) + n
     out = {"experiment": "launch --kill-every (docs/faults.md)", "command": " ".join(["python"] + sys.argv),
-           "machine": machine(), "runs": runs, "kills_by_kind_total": kills, "kills_total": sum(kills.values()),
-           "not_killed": "world: it holds the only true state and cannot be restarted yet"}
+           "machine": machine(), "runs": runs, "kills_by_kind_total": kills, "kills_total": sum(kills.values())}
     text = json.dumps(out, indent=1)
     print(text)
     if args.out:

@@ -6,29 +6,48 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from tests.fleet_helpers import fresh_run, processes_with, run_cli
 from worldsim.server import run_config
 
 
-def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: Path) -> None:
-    run, record, episodes = fresh_run(), tmp_path / "r.mcap", 30
-    r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", str(episodes), "--kill-every", "400ms",
-                "--restart-on-crash", "--record", str(record), "--json", str(tmp_path / "s.json"), timeout=600)
+def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str) -> dict:
+    """A --kill-every run with --restart-on-crash: every episode the undisturbed run's, nothing applied
+    twice, every kill came back, the recorder's files verify together; returns the chaos summary."""
+    run, record = fresh_run(), tmp_path / "r.mcap"
+    r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", str(episodes), "--kill-every", every,
+                *(["--kill-roles", ",".join(roles)] if roles else []), "--restart-on-crash", "--record", str(record),
+                "--json", str(tmp_path / "s.json"), timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000 + k for k in range(episodes)])
     assert [e["actions"] for e in s["episodes"]] == [e["actions"] for e in ref]
     assert s["protocol"]["double_applied"] == 0 and s["protocol"]["applied"] == s["decisions"]
     chaos = s["chaos"]
-    assert chaos["kills_total"] >= 5 and len(chaos["kills_by_kind"]) >= 2, chaos
     assert sum(s["processes"]["restarts"].values()) >= chaos["kills_total"]  # every kill came back
+    assert all(chaos["restarts_by_kind"].get(kind, 0) >= n for kind, n in chaos["kills_by_kind"].items()), chaos
     assert s["recording"]["ok"], s["recording"]
     files = [p["path"] for p in s["recording"]["parts"]]
     v = run_cli("replay", *files, "--verify", timeout=300)
     assert v.returncode == 0 and "nothing is missing" in v.stdout, v.stdout + v.stderr
     assert not processes_with(f"lunar/{run}")
+    return chaos
+
+
+def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: Path) -> None:
+    chaos = chaos_run(tmp_path, 30, "400ms", "coordinator", "rover", "recorder")
+    assert chaos["kills_total"] >= 5 and len(chaos["kills_by_kind"]) >= 2, chaos
+
+
+@pytest.mark.slow
+def test_kill_every_over_every_role_the_world_included(tmp_path: Path) -> None:
+    """The default roles, the world among them (it comes back from its journal): ~30 kills in ~40 s."""
+    chaos = chaos_run(tmp_path, 30, "1200ms")
+    assert chaos["roles"][0] == "world" and chaos["kills_by_kind"].get("world", 0) >= 1, chaos
+    assert len(chaos["kills_by_kind"]) >= 3 and chaos["kills_total"] >= 10, chaos
 
 
 def test_kill_every_without_restart_ends_the_run_in_one_line(tmp_path: Path) -> None:
@@ -42,7 +61,7 @@ def test_kill_every_without_restart_ends_the_run_in_one_line(tmp_path: Path) -> 
 
 
 def test_kill_roles_are_checked_before_any_process_starts() -> None:
-    for roles, says in (("world", "cannot be restarted yet"), ("rover,moon", "choose among")):
+    for roles, says in (("rover,moon", "choose among"), (",", "choose among")):
         r = run_cli("launch", "--kill-every", "1s", "--kill-roles", roles, timeout=60)
         assert r.returncode == 2 and says in r.stderr and r.stderr.count("\n") == 1, r.stderr
         assert "launching" not in r.stdout

@@ -17,6 +17,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
 
     python benchmarks/bench_fleet.py --out benchmarks/results/fleet.json   # a few minutes
     python benchmarks/bench_fleet.py --quick                               # smoke run
+    python benchmarks/bench_fleet.py --only paper-playback,paper-playback-nojournal --interleave --repeats 4
+                                                                           # the world's journal vs none
     python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --interleave --repeats 6 \
         --out benchmarks/results/fleet_live.json                           # a live viewer + client vs none
     python benchmarks/bench_fleet.py --only paper-belief-greedy,paper-belief-greedy-served --interleave \
@@ -102,6 +104,29 @@ while (b := sub.recv().payload.to_bytes()) != b"stop":
     pub.put(b)
 s.close()
 """
+
+
+def journal_cost(records: int = 2000) -> dict:
+    """What the world's journal costs per decision: one event record (its real size) appended, with
+    and without fsync (radio/journal.py; the fleet journals without), on this machine's disk."""
+    from radio import wire
+    from radio.journal import Journal
+
+    event = wire.encode("event", 123, {"episode": 0, "t": 12, "rover": 1, "action": 2, "event": 0, "entered": False,
+                                       "reward": -0.5, "positions": [[3, 4], [5, 6]], "carrying": [False, True],
+                                       "arrived": [False, False], "turn": 0, "terminated": False, "truncated": False,
+                                       "response_us": 2500, "policy_us": 600, "coord_us": 700, "rover_us": 80}, "world")
+    out = {"record_bytes": len(event) + 16}
+    with tempfile.TemporaryDirectory() as d:
+        for fsync in (False, True):
+            journal = Journal(Path(d) / f"j{fsync}", fsync)
+            n = records if not fsync else records // 10
+            t0 = time.perf_counter_ns()
+            for seq in range(n):
+                journal.append(seq, event)
+            out["fsync_us" if fsync else "append_us"] = round((time.perf_counter_ns() - t0) / n / 1e3, 2)
+            journal.close()
+    return out
 
 
 def zenoh_round_trip(pings: int = 3000, payload: int = 200, express: bool = False, gap_s: float = 0.0) -> dict:
@@ -244,6 +269,8 @@ def main() -> None:
         ("paper-belief-greedy-served", "paper", "belief-greedy-served", eps, [], False, None),
         ("paper-bfs", "paper", "bfs", eps, [], False, None),
         ("paper-playback", "paper", "playback", eps, [], False, None),
+        # the world without its journal (then not restartable): what journaling costs a decision end to end
+        ("paper-playback-nojournal", "paper", "playback", eps, ["--no-journal"], False, None),
         ("paper-playback-recorded", "paper", "playback", eps, [], True, None),
         ("paper-playback-router", "paper", "playback", eps, ["--topology", "router"], False, None),
         # a live viewer (its own process) with a connected WebSocket client, against paper-rainbow-e2e
@@ -290,6 +317,7 @@ def main() -> None:
            "zenoh_round_trip_us": {"runs": rtt, "p50_median": rtt_p50,
                                    "p50_median_express": float(np.median([r["p50_us"] for r in rtt if r["express"]])),
                                    "p50_after_1_5_ms_idle": rtt[-1]["p50_us"]},
+           "journal_us_per_decision": journal_cost(),
            "wall_s": round(time.perf_counter() - t0, 1), "cases": results,
            "scale": [{"n_rovers": r.get("n_rovers"), "rover_rss_mib_mean": r.get("rss_mib", {}).get("rover_mean"),
                       "response_p50_us": r.get("response_us", {}).get("p50"),

@@ -120,6 +120,17 @@ def test_learning_step_moves_q_toward_the_target_and_target_net_resamples():
     assert q[0, 0].item() == pytest.approx(3.0, abs=0.3)
 
 
+def test_auto_precision_is_bf16_only_where_the_cpu_runs_it_natively(monkeypatch):
+    import policies.learned.rainbow as rb
+    monkeypatch.setattr(rb, "native_bf16_flags", lambda: [])
+    assert rb.resolve_precision("auto")[0] == "fp32"
+    assert Agent(RainbowConfig(hidden=(8,), atoms=5), obs_size=4, n_actions=2).precision == "fp32"
+    monkeypatch.setattr(rb, "native_bf16_flags", lambda: ["amx_bf16"])
+    precision, why = rb.resolve_precision("auto")
+    assert precision == "bf16" and "amx_bf16" in why
+    assert rb.resolve_precision("fp32") == ("fp32", "set explicitly")  # an explicit choice stands
+
+
 # ---- checkpoints ------------------------------------------------------------------------
 
 class _Boom:

@@ -59,7 +59,7 @@ def test_policy_refuses_another_world(tmp_path):
 
 
 def fast_tiny(**kw) -> RainbowConfig:
-    """The paper-experiment settings (batch engine, bf16 learner, epsilon-greedy, Eq. 12, paper shaping), tiny."""
+    """The paper-experiment settings (batch engine, the CPU's precision, epsilon-greedy, Eq. 12, paper shaping), tiny."""
     from policies.learned.rainbow import PAPER_EXPERIMENT
     base = {**PAPER_EXPERIMENT.to_dict(), "hidden": (64, 32), "n_envs": 16, "batch_size": 32, "total_decisions": 3000,
             "learning_starts": 500, "buffer_size": 4000, "eval_every": 3000, "eval_maps": 4, "n_train_maps": 20,
@@ -79,6 +79,9 @@ def test_fast_trainer_is_reproducible_and_records_how_it_was_trained(tmp_path):
     assert not all(torch.equal(a["state_dict"][k], other[k]) for k in other)  # the seed matters
     assert len(a["train"]["commit"]) == 40 and a["train"]["dirty"] in (True, False)
     assert a["rainbow_config"] == fast_tiny().to_dict() and a["world_config"]["shaping"] == "paper"
+    # precision "auto" resolved once, by the CPU: the checkpoint and the summary say to what and why
+    assert a["train"]["precision"] in ("fp32", "bf16") and a["train"]["precision_reason"].startswith("auto")
+    assert sa["precision"] == a["train"]["precision"]
     # replay ratio as set: 4 replayed samples per decision while learning
     assert sa["replayed_samples_per_decision"] == pytest.approx(4.0, rel=0.1)
     assert c["decisions_per_s"] > 0

@@ -7,9 +7,11 @@ noisy layers held at their mean. Hyperparameters live in `RainbowConfig`; `PAPER
 the paper's Table 3 values, `PAPER_EXPERIMENT` the paper's experiment at this project's
 budget, the defaults are the tuned belief-observation ones (docs/results.md compares them).
 
-Speed (benchmarks/bench_training.py): the learner's matrix products run in bfloat16
-under autocast (`precision="bf16"`, AMX/AVX-512 on this CPU; master weights and Adam
-stay float32), Adam is fused, and n-step returns are assembled for all envs at once.
+Speed (benchmarks/bench_training.py): precision follows the CPU (`precision="auto"`): the
+trunk's matrix products run in bfloat16 under autocast only where the CPU multiplies bfloat16
+natively (AMX or AVX-512 BF16; master weights and Adam stay float32), in float32 elsewhere
+(an AVX2-only EPYC emulates bfloat16: measured 7x slower than float32 there); Adam is fused, and
+n-step returns are assembled for all envs at once.
 """
 from __future__ import annotations
 
@@ -66,8 +68,9 @@ class RainbowConfig:
     """gradient steps per vector step of n_envs decisions (when replay_ratio is 0)"""
     replay_ratio: float = 0.0
     """replayed samples per decision: batch_size * updates / decisions; 0: use updates_per_step"""
-    precision: str = "fp32"
-    """"bf16": learner and acting forward passes under bfloat16 autocast, or "fp32" """
+    precision: str = "auto"
+    """"bf16": learner and acting forward passes under bfloat16 autocast; "fp32"; "auto": bf16 where the CPU
+    multiplies bfloat16 natively (amx_bf16 or avx512_bf16 flags), else fp32 (the run prints and records the choice)"""
     torch_threads: int = 2
     """torch intra-op threads"""
     learning_starts: int = 20_000
@@ -129,7 +132,7 @@ class RainbowConfig:
 
 
     def __post_init__(self) -> None:
-        for name, allowed in (("engine", ("scalar", "batch")), ("precision", ("fp32", "bf16")),
+        for name, allowed in (("engine", ("scalar", "batch")), ("precision", ("auto", "fp32", "bf16")),
                               ("exploration", ("noisy", "epsilon")), ("observation", ("paper", "belief", "ego"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is invalid: must be one of {allowed}")
@@ -154,11 +157,11 @@ PAPER = RainbowConfig(lr=3e-5, gamma=0.9, batch_size=64, hidden=(512, 256), targ
 # The paper's experiment at this project's budget (docs/results.md, "The paper's experiment"): Eq. 12,
 # paper shaping, epsilon-greedy, Table 3 with the changes that reach >= 4 replayed samples per decision
 # at thousands of decisions/s on CPU cores: batch 512 (8x Table 3's; lr 3e-5 -> 1e-4, between the
-# square-root and linear scaling rules), a bfloat16 learner, one torch thread (two seeds train side
+# square-root and linear scaling rules), the CPU's native precision, one torch thread (two seeds train side
 # by side on this 2-core machine); epsilon decays 0.6 -> 0.05 over the first 2e6 decisions
 PAPER_EXPERIMENT = RainbowConfig(**{
     **PAPER.to_dict(), "hidden": PAPER.hidden, "observation": "paper", "shaping": "paper", "engine": "batch",
-    "n_envs": 512, "batch_size": 512, "lr": 1e-4, "replay_ratio": 4.0, "precision": "bf16", "torch_threads": 1,
+    "n_envs": 512, "batch_size": 512, "lr": 1e-4, "replay_ratio": 4.0, "precision": "auto", "torch_threads": 1,
     "learning_starts": 20_000, "total_decisions": 5_000_000, "n_train_maps": 2000, "eval_every": 250_000,
     "eps_decay": 2_000_000})
 
@@ -170,10 +173,32 @@ PAPER_EXPERIMENT = RainbowConfig(**{
 # n_step 3 and 4, had no selection success by 400k decisions, epsilon-greedy 3% at 500k); the batch
 # engine's speed; [256, 256] keeps NumPy inference at batch 1 inside the 0.1 ms budget
 END_TO_END = RainbowConfig(observation="ego", shaping="potential", engine="batch", n_envs=256, batch_size=256,
-                           hidden=(256, 256), atoms=101, n_step=4, lr=2.5e-4, replay_ratio=4.0, precision="bf16",
+                           hidden=(256, 256), atoms=101, n_step=4, lr=2.5e-4, replay_ratio=4.0, precision="auto",
                            torch_threads=1, exploration="epsilon", eps_start=0.5, eps_end=0.01, eps_decay=1_000_000,
                            guide_prob=0.0, demo_weight=0.0, total_decisions=8_000_000, n_train_maps=4000,
                            eval_every=250_000, learning_starts=20_000)
+
+
+def native_bf16_flags() -> list[str]:
+    """The CPU flags that say it multiplies bfloat16 matrices in hardware (amx_bf16, avx512_bf16);
+    without them oneDNN emulates bfloat16 in float32 arithmetic, slower than float32 itself."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next(line.split(":", 1)[1].split() for line in f if line.startswith("flags"))
+    except (OSError, StopIteration):  # not Linux: none known, so float32
+        return []
+    return [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+
+
+def resolve_precision(precision: str) -> tuple[str, str]:
+    """The precision a run computes in and why: "auto" is "bf16" only on a CPU with native bfloat16."""
+    if precision != "auto":
+        return precision, "set explicitly"
+    flags = native_bf16_flags()
+    if flags:
+        return "bf16", f"auto: the CPU multiplies bfloat16 natively ({', '.join(flags)})"
+    return "fp32", "auto: no amx_bf16 or avx512_bf16 on this CPU, where bfloat16 would be emulated"
+
 
 # ---------------------------------------------------------------------------------------------
 # Noisy linear layer (Fortunato et al. 2018), factorised Gaussian noise
@@ -421,9 +446,10 @@ class Agent:
                 net.value.eps_in.zero_(), net.value.eps_out.zero_()
                 net.advantage.eps_in.zero_(), net.advantage.eps_out.zero_()
         self.updates = 0
+        self.precision, self.precision_reason = resolve_precision(c.precision)
 
     def _autocast(self):
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16")
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:

@@ -184,6 +184,7 @@ def setup(cfg: RainbowConfig, out_dir: Path, resume: Path | None, progress: bool
     obs = vec.observe()
     feats = enc(obs)
     agent = Agent(cfg, feats.shape[1], N_ACTIONS)
+    print(f"lunarfleet train: precision {agent.precision} ({agent.precision_reason})", file=sys.stderr)
     decisions = 0
     if resume is not None:
         ck = checkpoint.load(resume)
@@ -260,6 +261,11 @@ def show_progress(run: Run, s: LoopState) -> None:
                             len=f"{r[:, 2].mean():.0f}")
 
 
+def precision_of(agent: Agent) -> dict[str, str]:
+    """The precision the run resolved to and why (`precision="auto"` depends on the CPU)."""
+    return {"precision": agent.precision, "precision_reason": agent.precision_reason}
+
+
 def save_checkpoint(run: Run, s: LoopState, name: str, extra: dict) -> None:
     """What a resume needs (weights, target, optimizer, counts) and how the run got here."""
     checkpoint.save(run.out_dir / name, {
@@ -267,7 +273,7 @@ def save_checkpoint(run: Run, s: LoopState, name: str, extra: dict) -> None:
         "n_actions": N_ACTIONS, "state_dict": run.agent.online.state_dict(),
         "target_state_dict": run.agent.target.state_dict(), "optimizer": run.agent.optim.state_dict(),
         "train": {"decisions": s.decisions, "updates": run.agent.updates, "seed": run.cfg.seed, "command": run.command,
-                  "wall_s": time.perf_counter() - run.t0, **run.source, **extra}})
+                  "wall_s": time.perf_counter() - run.t0, **run.source, **precision_of(run.agent), **extra}})
 
 
 def evaluate_and_checkpoint(run: Run, s: LoopState) -> None:
@@ -304,6 +310,7 @@ def summarise(run: Run, s: LoopState) -> dict:
         speed = {"decisions_per_s": round(d / learn_s, 1), "updates_per_s": round(u / learn_s, 2),
                  "replayed_samples_per_decision": round(u * run.cfg.batch_size / d, 3)}
     summary = {"decisions": s.decisions, "wall_s": round(time.perf_counter() - run.t0, 1), **speed,
+               **precision_of(run.agent),
                "best_selection": s.best, "first_95_selection": s.first_95, "out_dir": str(run.out_dir)}
     (run.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

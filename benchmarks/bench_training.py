@@ -5,7 +5,9 @@ Each configuration is a real `policies.learned.train.train` run on `paper` maps:
 Figures are measured while learning (after `learning_starts`, evaluations excluded) and come from
 the run's own summary: env decisions/s, updates/s, replayed samples per decision, wall time per 1e6
 decisions. `side-by-side` runs two one-thread seeds at once and sums them: how this project trains
-three seeds on two cores. Each figure is the median of `--repeats` runs; the load average is kept.
+three seeds on two cores. Each figure is the median of `--repeats` runs; the load average is kept,
+and so are the CPU model and flags and the precision each configuration resolved to
+(`precision="auto"` is bfloat16 only on a CPU with amx_bf16 or avx512_bf16).
 
     python benchmarks/bench_training.py --out benchmarks/results/training.json
 """
@@ -15,20 +17,21 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
+from benchmarks.machine import machine
 from policies.learned.rainbow import PAPER_EXPERIMENT, RainbowConfig
 
 CONFIGS: dict[str, dict] = {
-    # the shipped paper-experiment settings (batch 512, bf16, one torch thread), alone on the machine
+    # the shipped paper-experiment settings (batch 512, the CPU's precision, one torch thread), alone on the machine
     "paper-experiment": {},
     "paper-experiment-2threads": {"torch_threads": 2},
-    "batch256-bf16-2threads": {"batch_size": 256, "torch_threads": 2},
+    # each precision forced, whatever the CPU runs natively
+    "batch256-bf16-2threads": {"batch_size": 256, "precision": "bf16", "torch_threads": 2},
     "fp32-2threads": {"precision": "fp32", "torch_threads": 2},
     # the previous trainer's set-up: scalar engine, float32 learner, for the ratio
     "scalar-fp32-2threads": {"engine": "scalar", "precision": "fp32", "torch_threads": 2, "n_envs": 64,
@@ -55,7 +58,7 @@ def finish(proc) -> dict:
     if proc.returncode:
         raise SystemExit(f"bench_training: a training run failed (exit {proc.returncode})")
     s = json.loads(out.strip().splitlines()[-1])
-    return {k: s[k] for k in ("decisions_per_s", "updates_per_s", "replayed_samples_per_decision")}
+    return {k: s[k] for k in ("decisions_per_s", "updates_per_s", "replayed_samples_per_decision", "precision")}
 
 
 def measure(name: str, decisions: int, repeats: int) -> dict:
@@ -66,15 +69,17 @@ def measure(name: str, decisions: int, repeats: int) -> dict:
                                         start("paper-experiment", decisions, 2 + 2 * r)])
             runs.append({"decisions_per_s": a["decisions_per_s"] + b["decisions_per_s"],
                          "updates_per_s": a["updates_per_s"] + b["updates_per_s"],
-                         "replayed_samples_per_decision": a["replayed_samples_per_decision"]})
+                         "replayed_samples_per_decision": a["replayed_samples_per_decision"],
+                         "precision": a["precision"]})
         else:
             runs.append(finish(start(name, decisions, 1 + r)))
-    med = {k: statistics.median(x[k] for x in runs) for k in runs[0]}
+    med = {k: statistics.median(x[k] for x in runs) for k in runs[0] if k != "precision"}
     cfg = {**PAPER_EXPERIMENT.to_dict(), **CONFIGS.get(name, {})}
     return {**med, "wall_s_per_1e6_decisions": round(1e6 / med["decisions_per_s"], 1),
             "meets_target": med["decisions_per_s"] >= 5000 and med["replayed_samples_per_decision"] >= 4,
             "settings": {k: cfg[k] for k in ("engine", "n_envs", "batch_size", "replay_ratio", "atoms", "hidden",
                                              "precision", "torch_threads")},
+            "precision_resolved": runs[0]["precision"],
             "runs": runs}
 
 
@@ -91,8 +96,7 @@ def main() -> int:
     out = {"benchmark": "training", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "target": {"decisions_per_s": 5000, "replayed_samples_per_decision": 4},
            "decisions_per_run": args.decisions, "repeats": args.repeats, "configs": results,
-           "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "processor": platform.processor(),
-                       "loadavg_before": load_before, "loadavg_after": os.getloadavg()}}
+           "machine": {**machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg()}}
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:

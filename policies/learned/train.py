@@ -346,7 +346,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--base", choices=sorted(BASES), default="tuned",
                    help="the settings every option below changes: 'tuned' (belief observation, guided; the "
                         "shipped policy), 'paper' (Table 3 as written), 'paper-experiment' (the paper's experiment "
-                        "on the batch engine at >= 5,000 decisions/s), 'end-to-end' (the egocentric belief crop, "
+                        "on the batch engine, in the CPU's native precision), 'end-to-end' (the egocentric belief crop, "
                         "no guide: rainbow-e2e) (default: tuned)")
     p.add_argument("--resume", type=Path, help="continue from a checkpoint (its weights and optimizer; fresh replay)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -90,12 +90,13 @@ def main() -> int:
     p.add_argument("--configs", nargs="+", default=list(CONFIGS) + ["side-by-side"],
                    choices=list(CONFIGS) + ["side-by-side"])
     p.add_argument("--out", type=Path, help="write the JSON here too")
+    p.add_argument("--notes", default="", help="what the figures need beside them, e.g. the other jobs sharing the CPU")
     args = p.parse_args()
     load_before = os.getloadavg()
     results = {name: measure(name, args.decisions, args.repeats) for name in args.configs}
     out = {"benchmark": "training", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "target": {"decisions_per_s": 5000, "replayed_samples_per_decision": 4},
-           "decisions_per_run": args.decisions, "repeats": args.repeats, "configs": results,
+           "decisions_per_run": args.decisions, "repeats": args.repeats, "notes": args.notes, "configs": results,
            "machine": {**machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg()}}
     text = json.dumps(out, indent=2)
     print(text)

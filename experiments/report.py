@@ -565,7 +565,7 @@ FLEET_ABOUT = (
     "rover's order of cells; it decides who goes first and who waits, never a route). **Method:** DAgger "
     "(`lunarfleet train-fleet`, `policies/learned/fleet.py`) in a mix of worlds on the batch engine — paper, paper3, "
     "32×32 with 6 rovers, large16, large64 — the student driving its own rollouts (the teacher with probability beta, "
-    "annealed), the teacher labelling every state reached; cross-entropy on the expected action values. RL "
+    "annealed), the teacher labelling every state reached; the student's expected action values regress the teacher's advantage of every action (so that, seeing part of the map, it picks the least expected cost, not the teacher's most frequent action). RL "
     "fine-tuning was not run (see the ablations).")
 
 

@@ -7,9 +7,11 @@ number of rovers nor the map. It learns by DAgger (Ross et al. 2011): in a mix o
 (`paper`, `paper3`, 32x32 with 6 rovers, `large16`, `large64`) on the batch engine, the rollouts
 are driven by the student (by the teacher with probability beta, annealed), and every state
 they reach is labelled by the full-map teacher (`policies.planners.teacher`: cost-aware
-routes, the APF concerns as step costs, waiting in the zone). The labels aggregate in one
-dataset; the student is fitted to them by cross-entropy on its expected action values.
-The teacher's map never reaches the student: it sees only its crop.
+routes, the APF concerns as step costs, waiting in the zone) with its advantage of every
+action. The labels aggregate in one dataset; the student's expected action values regress
+them (Huber error, plus the cross-entropy of the teacher's best action), so that, seeing only part of the map, it picks the action of the least
+expected cost rather than the teacher's most frequent one. The teacher's map never reaches
+the student: it sees only its crop.
 
 Reads top to bottom: `FleetConfig`; `setup` (worlds, teachers, trackers, network);
 the loop's phases `collect` (act, label, store, step), `learn`, `evaluate_and_checkpoint`
@@ -80,12 +82,17 @@ class FleetConfig:
     """widths of the trunk's hidden layers"""
     atoms: int = 51
     """C51 atoms of the dueling head"""
-    v_min: float = -5.0
-    """lowest value of the C51 support"""
-    v_max: float = 15.0
+    v_min: float = -10.0
+    """lowest value of the C51 support (the teacher's advantages lie in [-8, 0])"""
+    v_max: float = 2.0
     """highest value of the C51 support"""
     lr: float = 1e-3
     """Adam learning rate"""
+    label_weight: float = 1.0
+    """weight of the cross-entropy of the teacher's best action beside the values' Huber error: it keeps the
+    rare decisive states (COLLECT on the mine, MIX) from drowning in the many routing ones"""
+    grad_clip: float = 10.0
+    """gradient-norm clip"""
     batch_size: int = 512
     """labelled states per gradient step"""
     replay_ratio: float = 2.0
@@ -103,6 +110,9 @@ class FleetConfig:
     """decisions between selection-suite evaluations"""
     eval_maps: int = 200
     """selection maps per evaluation, for each of paper and paper3"""
+    init: str = ""
+    """start from this checkpoint's weights (a further DAgger round: set --beta0 0 so the student drives from the
+    start); empty: fresh weights"""
 
     def __post_init__(self) -> None:
         if not len(self.worlds) == len(self.envs) == len(self.maps):
@@ -141,7 +151,7 @@ class Run:
     optim: torch.optim.Optimizer
     support: torch.Tensor
     feats: np.ndarray  # (dataset, obs_size) float16: the aggregate dataset
-    labels: np.ndarray  # (dataset,) int64: the teacher's actions
+    values: np.ndarray  # (dataset, 7) float16: the teacher's advantage of each action
     rng: np.random.Generator
     log_file: TextIO
     log: Any
@@ -183,6 +193,12 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
                           EgoTracker(wcfg, n_envs, layout=LAYOUT), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
     size = ego_size(EGO_RADIUS, LAYOUT)
     net = RainbowNet(size, N_ACTIONS, cfg.hidden, cfg.atoms, sigma0=0.0)
+    if cfg.init:
+        ck = checkpoint.load(Path(cfg.init))
+        if ck["rainbow_config"] != cfg.rainbow_fields():
+            raise ValueError(f"--init {cfg.init}: its network ({ck['rainbow_config']}) is not this run's "
+                             f"({cfg.rainbow_fields()})")
+        net.load_state_dict({k: torch.as_tensor(v) for k, v in ck["state_dict"].items()})
     net.eval()
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
     log_file = open(out_dir / "train_log.csv", "w", newline="")
@@ -191,7 +207,8 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
                  + [f"{w}_{m}" for w in ("paper", "paper3") for m in ("success", "path", "small", "near_large", "waits")])
     bar = tqdm(total=cfg.total_decisions, unit="dec", disable=not progress, smoothing=0.05, dynamic_ncols=True)
     run = Run(cfg, out_dir, kinds, net, optim, torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms),
-              np.zeros((cfg.dataset, size), np.float16), np.zeros(cfg.dataset, np.int64), rng, log_file, log, bar,
+              np.zeros((cfg.dataset, size), np.float16), np.zeros((cfg.dataset, N_ACTIONS), np.float16), rng, log_file,
+              log, bar,
               time.perf_counter(), source_commit())
     return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds})
 
@@ -213,6 +230,7 @@ def collect(run: Run, s: LoopState) -> None:
         w = kind.world
         obs = w.observe()
         feats = kind.tracker.features(obs)
+        values = kind.teacher.values(w)
         labels = kind.teacher.actions(w)
         student = student_actions(run, feats) if s.updates else labels
         agree.append(student == labels)
@@ -220,7 +238,7 @@ def collect(run: Run, s: LoopState) -> None:
         actions = np.where(drive, labels, student)
         kind.tracker.record_actions(obs, actions)
         idx = (s.stored + np.arange(w.n_envs)) % run.cfg.dataset
-        run.feats[idx], run.labels[idx] = feats, labels
+        run.feats[idx], run.values[idx] = feats, values
         s.stored += w.n_envs
         _, _, _, info = w.step(actions)
         if len(info["env_ids"]):
@@ -233,8 +251,8 @@ def collect(run: Run, s: LoopState) -> None:
 
 
 def learn(run: Run, s: LoopState, new_decisions: int) -> None:
-    """Cross-entropy of the teacher's label under the softmax of the expected action values,
-    `replay_ratio` states per decision collected."""
+    """Huber error of the expected action values against the teacher's advantages plus the cross-entropy
+    of its best action under their softmax, `replay_ratio` states per decision collected."""
     cfg = run.cfg
     if s.decisions < cfg.learning_starts:
         return
@@ -245,9 +263,11 @@ def learn(run: Run, s: LoopState, new_decisions: int) -> None:
         idx = run.rng.integers(size, size=cfg.batch_size)
         x = torch.from_numpy(run.feats[idx].astype(np.float32))
         q = expected_q(run.net(x), run.support)
-        loss = F.cross_entropy(q, torch.from_numpy(run.labels[idx]))
+        values = torch.from_numpy(run.values[idx].astype(np.float32))
+        loss = F.smooth_l1_loss(q, values) + cfg.label_weight * F.cross_entropy(q, values.argmax(1))
         run.optim.zero_grad()
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(run.net.parameters(), cfg.grad_clip)
         run.optim.step()
         s.updates += 1
         s.loss = float(loss.detach())

@@ -28,7 +28,8 @@ from worldsim.maps import LARGE, SMALL
 
 from policies.features.belief import cost_to_go
 
-_UP, _WAIT, _COLLECT, _MIX = int(Action.UP), int(Action.WAIT), int(Action.COLLECT), int(Action.MIX)
+_WAIT, _COLLECT, _MIX = int(Action.WAIT), int(Action.COLLECT), int(Action.MIX)
+LOSS = 8.0  # the worst advantage: a blocked move or a crash (Table 4: -8), an invalid COLLECT / MIX
 
 
 @dataclass(frozen=True)
@@ -79,19 +80,38 @@ class Teacher:
         self._zone_cache: dict[tuple[int, bytes], np.ndarray] = {}
 
     def actions(self, world: BatchWorld) -> np.ndarray:
-        """The teacher's action for the acting rover of every env of `world` (its pool must be ours)."""
+        """The teacher's action for the acting rover of every env of `world` (its pool must be ours): the
+        best of `values`, moves first on a tie; it remembers who waited."""
+        act = np.argmax(self.values(world), axis=1)
+        b, i = np.arange(world.n_envs), world.turn
+        waited = self._waits(world)
+        waited[b, i] = np.where(act == _WAIT, waited[b, i] + 1, 0)
+        return act
+
+    def values(self, world: BatchWorld) -> np.ndarray:
+        """(B, 7) float32: each action's advantage to the teacher, 0 for the best, -LOSS at worst (a move
+        into a large obstacle or a rover, an invalid COLLECT / MIX). A move's is minus what it adds to
+        the route's cost-to-go; what the student learns to predict, so that under partial observation
+        it picks the action of the least expected cost, not the teacher's most frequent choice."""
         b = np.arange(world.n_envs)
         m, i = world.map_ids, world.turn
         here = world._cells[b, i]  # padded flat cells
         carrying, all_in = world.carrying[b, i], (world._n_carrying == self.n) & (world._in_zone == self.n)
         in_zone = self.pool.zone[m, here]
-        act = np.where(carrying & in_zone, self._in_zone_moves(world, m, here), self._route(world, b, m, i, here))
-        act = np.where(~carrying & (here == self.pool.mine_cells[m, i]), _COLLECT, act)
-        return np.where(all_in, _MIX, act).astype(np.int64)
+        adv = np.full((world.n_envs, 7), -LOSS, dtype=np.float32)
+        adv[:, :5] = self._route(world, b, m, i, here)
+        resting = carrying & in_zone & ~all_in
+        adv[resting, :5] = self._in_zone_values(world, m[resting], here[resting])
+        collect = ~carrying & (here == self.pool.mine_cells[m, i])
+        for rows, a in ((collect, _COLLECT), (all_in, _MIX)):
+            adv[rows, :5] = np.minimum(adv[rows, :5], -2.0)
+            adv[rows, a] = 0.0
+        return adv
 
     def _route(self, world: BatchWorld, b: np.ndarray, m: np.ndarray, i: np.ndarray, here: np.ndarray) -> np.ndarray:
-        """The best free neighbour along the cost-to-go; WAIT for a rover in the way, unless it rests
-        (carrying in the zone) or this rover has already waited `patience` turns in a row for it."""
+        """(B, 5) values of the moves and WAIT along the cost-to-go. WAIT is worth a `detour` (and a bit):
+        waiting for a rover in the way beats going round it, unless it rests (carrying in the zone) or this
+        rover has already waited `patience` turns in a row for it."""
         waited = self._waits(world)
         field = self.fields[m, np.where(world.carrying[b, i], self.n, i)]  # (B, P)
         for e in np.flatnonzero(world.carrying[b, i] & ~self.pool.zone[m, here] & (world._in_zone > 0)):
@@ -99,15 +119,33 @@ class Teacher:
         nxt = here[:, None] + self.delta[None]  # (B, 4)
         val = self.cell_cost[m[:, None], nxt] + np.take_along_axis(field, nxt, 1)
         taken = world._occupied[b[:, None], nxt]
-        free_val = np.where(taken, np.inf, val)
-        best, free_best = np.argmin(val, axis=1), np.argmin(free_val, axis=1)
+        best = np.argmin(val, axis=1)
         blocked = taken[b, best]
         occupant_rests = self.pool.zone[m, nxt[b, best]] & blocked  # a rover in the zone only leaves when pushed
         give_way = ~blocked | occupant_rests | (waited[b, i] >= self.costs.patience)
-        ok = np.isfinite(free_val[b, free_best]) & (give_way | (free_val[b, free_best] <= field[b, here] + self.costs.detour))
-        act = np.where(ok, free_best, _WAIT)
-        waited[b, i] = np.where(act == _WAIT, waited[b, i] + 1, 0)
-        return act
+        out = np.empty((len(b), 5), dtype=np.float32)
+        with np.errstate(invalid="ignore"):  # no route at all (inf - inf): every move is worth the least
+            gain = field[b, here][:, None] - np.where(taken, np.inf, val)
+        out[:, :4] = np.clip(np.nan_to_num(gain, nan=-LOSS), -LOSS, 0.0)
+        out[:, 4] = np.where(give_way, -LOSS + 1.0, -self.costs.detour - 0.01)
+        return out
+
+    def _in_zone_values(self, world: BatchWorld, m: np.ndarray, here: np.ndarray) -> np.ndarray:
+        """(k, 5): WAIT is best; a move costs one. With many rovers a free zone cell nearer the blender is
+        as good as waiting, and taken first, so the later arrivals find room at the edge."""
+        k = len(here)
+        nxt, occupied = here[:, None] + self.delta[None], world._occupied
+        free = ~occupied[np.arange(k)[:, None], nxt] & np.isfinite(self.cell_cost[m[:, None], nxt])
+        out = np.where(free, -1.0, -LOSS).astype(np.float32)
+        out = np.concatenate([out, np.zeros((k, 1), np.float32)], axis=1)
+        if self.n >= self.costs.inward_from:
+            blender = self._blender[m]
+            ring = lambda c: np.maximum(np.abs(c // self._wp - (blender // self._wp)[:, None]),
+                                        np.abs(c % self._wp - (blender % self._wp)[:, None]))
+            inward = free & self.pool.zone[m[:, None], nxt] & (ring(nxt) < ring(here[:, None]))
+            out[:, :4] = np.where(inward, 0.0, out[:, :4])
+            out[:, 4] = np.where(inward.any(1), -0.5, 0.0)
+        return out
 
     def _free_zone_field(self, world: BatchWorld, e: int) -> np.ndarray:
         """Cost-to-go to the zone cells nobody rests on, around the rovers that rest there (cached per

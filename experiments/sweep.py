@@ -1,11 +1,11 @@
 """The sweep behind `lunarfleet experiment`: what communication does to the fleet, point by point.
 
-A grid of link impairments (delay x jitter x loss x burst x copies), and chaos (kill-every: a process
-SIGKILLed about that often, restarted); every point runs the same
-maps, split into shards (first seed, episodes), each one fleet run; a point's row pools its
+A grid of link impairments (delay x jitter x loss x burst x copies), chaos (kill-every: a process
+SIGKILLed about that often, restarted) and the fleet's mode (who runs the policy); every point runs
+the same maps, split into shards (first seed, episodes), each one fleet run; a point's row pools its
 shards' summaries (success, path, decisions/s, response percentiles against the physical floor
-of 4 one-way hops x delay, what the protocol did); the rows become points.csv, points.json,
-points.md and plots. Locally the shards run side by side; with Ray each is a task on a node.
+of the mode's one-way hops x delay, stale decisions, what the protocol did); the rows become
+points.csv, points.json, points.md and plots. Locally the shards run side by side; with Ray each is a task on a node.
 
 Starting a fleet is the console's (experiments/ may not import it): `lunarfleet experiment`
 hands the sweep its `Fleets`, how to run one shard here and on a node.
@@ -28,7 +28,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-HOPS = 4  # world->rover->coordinator->rover->world: one-way hops per decision
+# one-way hops per decision, by fleet mode (launch --mode): centralized world->rover->coordinator->rover->world,
+# decentralized world->rover j->rover k (its turn)->world
+HOPS = {"centralized": 4, "decentralized": 3}
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,7 @@ class Point:
     burst: str  # "" or "p,r[,h]"
     copies: int = 1
     kill_every: str = ""  # "" or a duration: chaos, a process SIGKILLed about that often (and restarted)
+    mode: str = "centralized"  # who runs the policy: the coordinator, or every rover on board
     delay_s: float = 0.0  # the delay as the links read it
 
     @property
@@ -46,13 +49,14 @@ class Point:
         b = f" burst {self.burst}" if self.burst else ""
         c = f" x{self.copies}" if self.copies > 1 else ""
         k = f" kill={self.kill_every}" if self.kill_every else ""
-        return f"d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}{k}"
+        return f"{self.mode} d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}{k}"
 
     def floor_ms(self) -> float:
-        return HOPS * self.delay_s * 1e3
+        return HOPS[self.mode] * self.delay_s * 1e3
 
     def flags(self) -> list[str]:
-        out = ["--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss), "--copies", str(self.copies)]
+        out = ["--mode", self.mode, "--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss),
+               "--copies", str(self.copies)]
         out += ["--kill-every", self.kill_every, "--restart-on-crash"] if self.kill_every else []
         return out + (["--burst", self.burst] if self.burst else [])
 
@@ -77,8 +81,12 @@ def grid(args: argparse.Namespace, link_delay_s: Callable[[Point], float]) -> li
     if min(copies) < 1:
         raise ValueError("--copies values must be >= 1")
     kills = [k if k != "none" else "" for k in split(getattr(args, "kill_every", "none"))]
-    points = [Point(d, j, l, b, c, k) for k, c, d, j, l, b in
-              itertools.product(kills, copies, delays, jitters, losses, bursts)]
+    modes = split(getattr(args, "mode", "centralized"))
+    if set(modes) - set(HOPS):
+        raise ValueError(f"--mode {args.mode!r}: choose among {', '.join(HOPS)}")
+    # the modes innermost: each grid point's modes side by side in the tables
+    points = [Point(d, j, l, b, c, k, m) for k, c, d, j, l, b, m in
+              itertools.product(kills, copies, delays, jitters, losses, bursts, modes)]
     for p in points:
         if p.burst and len(p.burst.split(",")) not in (2, 3):
             raise ValueError(f"--burst {p.burst!r}: expected 'p,r' or 'p,r,h' per point, ';' between points")
@@ -166,8 +174,8 @@ def combine(point: Point, parts: list[dict[str, Any]],
     floor = point.floor_ms()
     planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
     return {
-        "delay": point.delay, "jitter": point.jitter, "loss": point.loss, "burst": point.burst or None,
-        "copies": point.copies, "kill_every": point.kill_every or None,
+        "mode": point.mode, "delay": point.delay, "jitter": point.jitter, "loss": point.loss,
+        "burst": point.burst or None, "copies": point.copies, "kill_every": point.kill_every or None,
         "kills": sum(p.get("chaos", {}).get("kills_total", 0) for p in ok),
         "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
         "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
@@ -180,6 +188,9 @@ def combine(point: Point, parts: list[dict[str, Any]],
         "retransmits": total("retransmits"), "duplicates": total("duplicates"), "stale_dropped": total("stale_dropped"),
         "safe_stops": total("safe_stops"), "applied": total("applied"),
         "double_applied": total("double_applied"), "impaired": _sum_dicts([pr["impaired"] for pr in proto]),
+        # decentralized: decisions a rover took past --share-wait without every share, by age; shares after it
+        "stale_decisions": total("stale_decisions"), "stale_age": _sum_dicts([pr["stale_age"] for pr in proto]),
+        "late_shares": total("late_shares"),
         "response_samples_us": samples,
     }
 
@@ -192,10 +203,10 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-CSV_FIELDS = ["delay", "jitter", "loss", "burst", "copies", "kill_every", "kills", "episodes", "episodes_planned", "success_rate", "path_mean",
+CSV_FIELDS = ["mode", "delay", "jitter", "loss", "burst", "copies", "kill_every", "kills", "episodes", "episodes_planned", "success_rate", "path_mean",
               "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
               "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
-              "double_applied"]
+              "double_applied", "stale_decisions", "late_shares"]
 
 
 def _rounded(v: Any) -> Any:
@@ -219,23 +230,36 @@ def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -
     return [out / "points.csv", out / "points.json", table(rows, out)] + plot(rows, out)
 
 
+def _delay_ms(r: dict[str, Any]) -> float:
+    """A row's one-way delay per hop, from its floor (rows written before the mode axis were centralized)."""
+    return r["floor_ms"] / HOPS[r.get("mode", "centralized")]
+
+
 def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    paths = []
+    paths = [_response_boxes(plt, rows, out / "response_per_point.png")]
+    paths.append(_metric_lines(plt, rows, "delay", out / "metrics_vs_delay.png"))
+    paths.append(_metric_lines(plt, rows, "loss", out / "metrics_vs_loss.png"))
+    return paths
+
+
+def _response_boxes(plt, rows: list[dict[str, Any]], path: Path) -> Path:
+    """Every point's response distribution against its mode's floor, one panel per redundancy."""
     copies = sorted({r["copies"] for r in rows})
     groups = [[r for r in rows if r["copies"] == c] for c in copies]
+    several_modes = len({r.get("mode", "centralized") for r in rows}) > 1
     width = max(6.0, 0.6 * max(len(g) for g in groups) + 1.5)
     fig, axes = plt.subplots(len(groups), 1, figsize=(width, 3.6 * len(groups)), squeeze=False, sharey=True)
     for ax, c, g in zip(axes[:, 0], copies, groups):
-        labels = [f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}" + (f"\nburst {r['burst']}" if r["burst"] else "")
-                  for r in g]
+        labels = [(f"{r['mode'][:7]}.\n" if several_modes else "") + f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}"
+                  + (f"\nburst {r['burst']}" if r["burst"] else "") for r in g]
         data = [np.asarray(r["response_samples_us"]) / 1e3 for r in g]
         ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
         ax.scatter(range(1, len(g) + 1), [r["floor_ms"] for r in g], marker="_", s=300, color="red",
-                   label=f"floor: {HOPS} hops x delay", zorder=3)
+                   label="floor: the mode's hops x delay", zorder=3)
         ax.set_yscale("symlog", linthresh=1)
         ax.set_xticks(range(1, len(g) + 1), labels, fontsize=7)
         ax.set_ylabel("response (ms)")
@@ -245,67 +269,80 @@ def plot(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     axes[0, 0].legend(loc="upper left", fontsize=8)
     fig.suptitle("Response time per point (delay/jitter per hop, loss per message)")
     fig.tight_layout()
-    paths.append(out / "response_per_point.png")
-    fig.savefig(paths[-1], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
 
-    fig, axes = plt.subplots(1, 5, figsize=(20, 3.8))
-    losses = sorted({r["loss"] for r in rows})
-    for loss, copies in itertools.product(losses, sorted({r["copies"] for r in rows})):
-        sel = sorted([r for r in rows if r["loss"] == loss and r["copies"] == copies and not r["burst"]],
-                     key=lambda r: r["floor_ms"])
-        if not sel:
-            continue
-        x = [r["floor_ms"] / HOPS for r in sel]  # the delay per hop, in ms
-        for ax, key, f in ((axes[0], "success_rate", lambda r: 100 * r["success_rate"]),
-                           (axes[1], "path", lambda r: r["path_mean"]),
-                           (axes[2], "dps", lambda r: r["decisions_per_s_per_fleet"]),
-                           (axes[3], "p99", lambda r: r["response_ms"].get("p99", np.nan)),
-                           (axes[4], "stops", lambda r: r["safe_stops"] / max(r["episodes"], 1))):
-            ax.plot(x, [f(r) for r in sel], "o-" if copies == 1 else "s--",
-                    label=f"loss {loss:g}" + (f", {copies} copies" if copies > 1 else ""))
-    for ax, title in zip(axes, ("success (%)", "path length (mean)", "decisions/s (per fleet)",
-                                "response p99 (ms)", "safe stops per episode")):
-        ax.set_xlabel("one-way delay per hop (ms)")
+
+PANELS = (("success (%)", lambda r: 100 * r["success_rate"]), ("path length (mean)", lambda r: r["path_mean"]),
+          ("decisions/s (per fleet)", lambda r: r["decisions_per_s_per_fleet"]),
+          ("response p50 (ms)", lambda r: r["response_ms"].get("p50", np.nan)),
+          ("response p99 (ms)", lambda r: r["response_ms"].get("p99", np.nan)),
+          ("stale decisions per 100 decisions", lambda r: 100 * r.get("stale_decisions", 0) / max(r["decisions"], 1)),
+          ("safe stops per episode", lambda r: r["safe_stops"] / max(r["episodes"], 1)))
+LOG_PANELS = {"decisions/s (per fleet)", "response p50 (ms)", "response p99 (ms)"}
+
+
+def _metric_lines(plt, rows: list[dict[str, Any]], axis: str, path: Path) -> Path:
+    """Each metric against delay (one line per loss) or loss (one per delay), for every redundancy and
+    mode: solid centralized, dashed decentralized, so the two modes read side by side."""
+    x_of = _delay_ms if axis == "delay" else (lambda r: r["loss"])
+    other = (lambda r: f"loss {r['loss']:g}") if axis == "delay" else (lambda r: f"delay {r['delay']}/{r['jitter']}")
+    plain = [r for r in rows if not r["burst"]]
+    series: dict[tuple, list[dict[str, Any]]] = {}
+    for r in plain:
+        series.setdefault((other(r), r["copies"], r.get("mode", "centralized")), []).append(r)
+    fig, axes = plt.subplots(2, 4, figsize=(20, 7.6))
+    colors = {name: f"C{k}" for k, name in enumerate(dict.fromkeys(other(r) for r in plain))}
+    for (name, copies, mode), sel in series.items():
+        sel.sort(key=x_of)
+        style = dict(color=colors[name], ls="-" if mode == "centralized" else "--", marker="o" if copies == 1 else "s",
+                     label=f"{mode}, {name}" + (f", {copies} copies" if copies > 1 else ""))
+        for ax, (_, f) in zip(axes.flat, PANELS):
+            ax.plot([x_of(r) for r in sel], [f(r) for r in sel], **style)
+    for ax, (title, _) in zip(axes.flat, PANELS):
+        ax.set_xlabel("one-way delay per hop (ms)" if axis == "delay" else "loss per message")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    axes[0].set_ylim(0, 105)
-    axes[2].set_yscale("log")
-    axes[3].set_yscale("log")
-    axes[0].legend()
+        if title in LOG_PANELS:
+            ax.set_yscale("log")
+    axes.flat[0].set_ylim(0, 105)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    axes.flat[-1].axis("off")
+    axes.flat[-1].legend(handles, labels, loc="center", fontsize=8)
     fig.tight_layout()
-    paths.append(out / "metrics_vs_delay.png")
-    fig.savefig(paths[-1], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return paths
+    return path
 
 
 def text_table(rows: list[dict[str, Any]]) -> str:
     """The sweep for the terminal: one aligned row per point under a header row."""
-    head = ("delay", "jitter", "loss", "burst", "copies", "kill every", "kills", "success", "episodes", "path", "dec/s",
-            "p50 ms", "floor ms", "p99 ms", "re-sent", "safe stops", "twice")
+    head = ("delay", "jitter", "loss", "burst", "copies", "mode", "kill every", "kills", "success", "episodes", "path",
+            "dec/s", "p50 ms", "floor ms", "p99 ms", "re-sent", "safe stops", "stale", "twice")
     body = [(str(r["delay"]), str(r["jitter"]), f"{r['loss']:g}", str(r["burst"] or "-"), str(r["copies"]),
-             str(r.get("kill_every") or "-"), str(r.get("kills", 0)),
+             r.get("mode", "centralized"), str(r.get("kill_every") or "-"), str(r.get("kills", 0)),
              f"{100 * r['success_rate']:.1f}%", f"{r['episodes']}/{r['episodes_planned']}", f"{r['path_mean'] or 0:.2f}",
              f"{r['decisions_per_s_per_fleet']:.1f}", f"{r['response_ms'].get('p50', 0):.1f}", f"{r['floor_ms']:.0f}",
              f"{r['response_ms'].get('p99', 0):.1f}", str(r["retransmits"]), str(r["safe_stops"]),
-             str(r["double_applied"])) for r in rows]
+             str(r.get("stale_decisions", 0)), str(r["double_applied"])) for r in rows]
     widths = [max(len(x) for x in col) for col in zip(head, *body)]
     return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in [head, *body])
 
 
 def table(rows: list[dict[str, Any]], out: Path) -> Path:
     """points.md: the sweep as a Markdown table, for the docs."""
-    lines = ["| delay | jitter | loss | burst | copies | success | path | decisions/s per fleet | response p50 (ms) "
-             "| p99 | floor | p50 - floor | re-sent | safe stops | applied / decided |",
-             "|" + " --- |" * 15]
+    lines = ["| delay | jitter | loss | burst | copies | mode | success | path | decisions/s per fleet | response p50 (ms) "
+             "| p99 | floor | p50 - floor | re-sent | safe stops | stale decisions | applied / decided |",
+             "|" + " --- |" * 17]
     for r in rows:
         rm = r["response_ms"]
         lines.append(f"| {r['delay']} | {r['jitter']} | {r['loss']:g} | {r['burst'] or '-'} | {r['copies']} "
+                     f"| {r.get('mode', 'centralized')} "
                      f"| {100 * r['success_rate']:.1f}% ({r['episodes']}/{r['episodes_planned']}) "
                      f"| {r['path_mean']:.2f} | {r['decisions_per_s_per_fleet']:.1f} | {rm.get('p50', 0):.1f} "
                      f"| {rm.get('p99', 0):.1f} | {r['floor_ms']:.0f} | {r['overhead_p50_ms']:.1f} | {r['retransmits']} "
-                     f"| {r['safe_stops']} | {r['applied']} / {r['decisions']} |")
+                     f"| {r['safe_stops']} | {r.get('stale_decisions', 0)} | {r['applied']} / {r['decisions']} |")
     (out / "points.md").write_text("\n".join(lines) + "\n")
     return out / "points.md"
 

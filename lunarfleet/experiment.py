@@ -1,10 +1,12 @@
 """`lunarfleet experiment`: what communication does to the fleet, as a sweep.
 
-A grid of link impairments (delay x jitter x loss x burst x copies) — every point runs the same
+A grid of link impairments (delay x jitter x loss x burst x copies) and fleet modes (--mode
+centralized,decentralized: the coordinator or every rover runs the policy) — every point runs the same
 K maps (seeds SEED..SEED+K-1) with the same policy through the real multi-process
 fleet (`lunarfleet launch`), split over --parallel fleets side by side, each under its
 own key prefix and port. Per point it reports success rate, path length, decisions/s,
-response-time percentiles against the physical floor (4 one-way hops x delay), and
+response-time percentiles against the physical floor (the mode's one-way hops x delay: 4
+centralized, 3 decentralized), stale decisions (decentralized: taken without every share), and
 what the protocol did (re-sends, duplicates, stale drops, safe stops, actions applied
 against decisions made). Writes points.csv, points.json (with every response sample),
 points.md and plots into --out; --replot redraws them from points.json. With --ray ADDRESS
@@ -12,6 +14,8 @@ every (point, shard) is a Ray task instead, its fleet on one node of a cluster (
 
     lunarfleet experiment --policy rainbow --episodes 10 --parallel 4 \\
         --delay 0,10ms,20ms --jitter 0 --loss 0,0.05,0.1 --copies 1,2 --out docs/results/sweep
+    lunarfleet experiment --policy rainbow-e2e --mode centralized,decentralized --delay 0,20ms --loss 0,0.1 \\
+        --out docs/results/faults/modes
 """
 from __future__ import annotations
 
@@ -33,6 +37,7 @@ from policies.registry import default_policy, known_policies
 from radio.cli_types import non_negative_int, positive_float, positive_int, positive_s
 from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand, die_with_parent
+from radio.run_flags import DECENTRALIZED, FLEET_MODES
 from worldsim.config import PRESETS, preset
 from worldsim.server import summarize_us
 
@@ -100,6 +105,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kill-every", default="none", metavar="LIST",
                    help="comma-separated chaos settings: 'none' or a duration, e.g. none,2s (launch --kill-every with "
                         "--restart-on-crash: a random restartable process SIGKILLed about that often)")
+    p.add_argument("--mode", default="centralized", metavar="LIST",
+                   help=f"comma-separated fleet modes ({', '.join(FLEET_MODES)}; launch --mode): who runs the policy")
     p.add_argument("--parallel", type=positive_int, default=4, help="fleets side by side per point")
     p.add_argument("--shard-episodes", type=positive_int, default=5, help="most episodes per fleet run")
     p.add_argument("--impair-seed", type=non_negative_int, default=0, help="the links' seed (the same at every point)")
@@ -136,6 +143,9 @@ def run(args: argparse.Namespace) -> int:
         points = grid(args, link_delay_s)
         if args.policy is None:
             args.policy = default_policy(args.preset, preset(args.preset))
+        if any(p.mode == DECENTRALIZED for p in points):  # a policy refused on board would fail every shard
+            from lunarfleet.launcher import check_policy_fits
+            check_policy_fits(args.policy, preset(args.preset), DECENTRALIZED)
     except (ImpairmentError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -18,8 +18,9 @@ from tests.fleet_helpers import ROOT, load_json, processes_with, run_cli
 ray = pytest.importorskip("ray", reason="Ray is not installed here (pip install 'lunarfleet[ray]')")
 from ray.cluster_utils import Cluster  # noqa: E402
 
-SWEEP = ("--policy", "bfs", "--episodes", "2", "--shard-episodes", "1", "--delay", "0,3ms", "--loss", "0.05",
-         "--no-progress", "--json")
+# both modes (decentralized: every rover runs the policy on board, the same actions with no loss)
+SWEEP = ("--policy", "belief-greedy", "--episodes", "2", "--shard-episodes", "1", "--delay", "3ms", "--loss", "0",
+         "--mode", "centralized,decentralized", "--no-progress", "--json")
 SAME = ("success_rate", "path_mean", "applied", "decisions", "episodes", "double_applied")
 EVAL_TIMINGS = {"calculating_ms", "responding_ms", "decision_p50_ms", "round_ms_p50", "round_ms_p99", "round_ms_max",
                 "peak_rss_mib"}
@@ -48,11 +49,12 @@ def test_experiment_on_ray_matches_the_local_run(tmp_path, cluster):
     a, b = _points(tmp_path / "local"), _points(tmp_path / "ray")
     assert [{k: p[k] for k in SAME} for p in a] == [{k: p[k] for k in SAME} for p in b]
     assert all(p["success_rate"] == 1.0 and p["fleet_errors"] == [] for p in b)
+    assert [p["mode"] for p in b] == ["centralized", "decentralized"] and b[0]["decisions"] == b[1]["decisions"]
     meta = load_json(tmp_path / "ray" / "points.json")["ray"]
     assert meta["shards"] == 4 and meta["retried"] == 0 and meta["failed"] == 0
     assert sum(meta["nodes"].values()) == 4 and meta["cpus_per_task"] == 4  # world, coordinator, 2 rovers
     assert "4 shards on" in on_ray.stderr and "0 retried" in on_ray.stderr
-    for name in ("points.csv", "points.md", "response_per_point.png", "metrics_vs_delay.png"):
+    for name in ("points.csv", "points.md", "response_per_point.png", "metrics_vs_delay.png", "metrics_vs_loss.png"):
         assert (tmp_path / "ray" / name).stat().st_size > 0
 
 

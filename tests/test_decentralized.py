@@ -74,6 +74,27 @@ def test_a_full_map_policy_is_refused_in_one_line(policy):
     assert len(lines) == 1 and lines[0].startswith("error:") and "full map" in lines[0], lines
 
 
+def test_experiment_sweeps_the_mode_side_by_side(tmp_path):
+    """Each point in both modes: the floor counts the mode's hops, loss-free both modes take the same
+    decisions, the stale decisions have their column, and the plots against delay and loss are drawn."""
+    out = tmp_path / "sweep"
+    r = run_cli("experiment", "--policy", "belief-greedy", "--episodes", "1", "--parallel", "1", "--delay", "3ms",
+                "--loss", "0,0.1", "--mode", "centralized,decentralized", "--no-progress", "--out", str(out),
+                timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import csv
+    rows = list(csv.DictReader((out / "points.csv").open()))
+    assert [(row["mode"], row["loss"], row["floor_ms"]) for row in rows] == [
+        ("centralized", "0.0", "12.0"), ("decentralized", "0.0", "9.0"),
+        ("centralized", "0.1", "12.0"), ("decentralized", "0.1", "9.0")]
+    assert rows[0]["decisions"] == rows[1]["decisions"] and rows[0]["path_mean"] == rows[1]["path_mean"]
+    assert rows[1]["stale_decisions"] == "0" and all(row["double_applied"] == "0" for row in rows)
+    for png in ("response_per_point.png", "metrics_vs_delay.png", "metrics_vs_loss.png"):
+        assert (out / png).stat().st_size > 10_000
+    refused = run_cli("experiment", "--policy", "bfs", "--mode", "decentralized", "--out", str(out), timeout=60)
+    assert refused.returncode == 2 and "full map" in refused.stderr and refused.stderr.count("\n") == 1, refused.stderr
+
+
 def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_path):
     mcap = tmp_path / "r.mcap"
     s = launch(tmp_path, "rec", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "2",

@@ -88,6 +88,32 @@ def checked_act(policy: Policy, obs: np.ndarray, timeout_s: float | None = None)
     return int(action)
 
 
+# Optional, for policies whose memory needs no action of theirs:
+#   observe(obs) -> None   fold in an observation whose action nobody will use, as `act` would, without choosing
+# On board (decentralized mode) a rover feeds its policy every decision, its own turns through `act` and the
+# others' through `observe` where the policy has it: the others' actions are theirs to choose.
+
+
+def checked_observe(policy: Policy, obs: np.ndarray, timeout_s: float | None = None) -> None:
+    """`policy.observe(obs)` where the policy has it, else its `act` (the action dropped); a failure
+    as a PolicyError, as `checked_act` reports it."""
+    observe = getattr(policy, "observe", None)
+    if observe is None:
+        checked_act(policy, obs, timeout_s)
+        return
+    t0 = time.perf_counter()
+    try:
+        observe(obs)
+    except PolicyError:
+        raise
+    except Exception as e:
+        raise PolicyError(f"{policy.name} raised {type(e).__name__} in observe: {e}") from None
+    took = time.perf_counter() - t0
+    if timeout_s is not None and took > timeout_s:
+        raise PolicyError(f"{policy.name} took {took * 1e3:.0f} ms to observe, over the policy timeout of "
+                          f"{timeout_s * 1e3:.0f} ms")
+
+
 # Optional, for policies that rank actions by numbers (the live view shows them, SPEC-free):
 #   last_values: np.ndarray | None   one number per action behind the last `act`, None before the first
 #   values_meaning: str              what they are: "q" (expected return) or "logit" (radio.wire.VALUE_MEANINGS)

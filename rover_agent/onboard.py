@@ -6,7 +6,8 @@ order, and a stateful policy (belief memory, visit counts, a seeded RNG) depends
 stream. So every rover feeds its own instance of the policy every decision's observation, in
 order, built by the same `ObsAssembler` from the same states: decision d's observation is
 complete once every rover whose state the last decision changed (the vision's `updated`) has
-shared it. The
+shared it. The other rovers' decisions go through the policy's `observe` where it has one (its
+memory without the forward pass: policies.base), else its `act`. The
 rover uses the action only at its own turn, after the same `blender_guard` on the same positions
 and carrying the coordinator would have had. With no faults the fleet plays the centralized
 episodes action for action (tests/test_decentralized.py).
@@ -28,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from policies.base import Policy, PolicyError, checked_act, checked_reset
+from policies.base import Policy, PolicyError, checked_act, checked_observe, checked_reset
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
 from worldsim.knowledge import ObsAssembler, blender_guard
@@ -183,8 +184,12 @@ class Onboard:
                     latest = max(latest, (t_recv, ts))
             self.pending.pop(d, None)
             self.fed = d
+            obs = self.obs.build(turn)
+            if turn != self.i:  # another rover's turn, for the memory only: `observe` skips a network's forward pass
+                checked_observe(self.policy, obs, self.policy_timeout_s)
+                continue
             t_policy = time.perf_counter_ns()
-            action = checked_act(self.policy, self.obs.build(turn), self.policy_timeout_s)
+            action = checked_act(self.policy, obs, self.policy_timeout_s)
             if d == self.turn:
                 policy_us = (time.perf_counter_ns() - t_policy) // 1000
                 age = 0 if first_forced is None else d - first_forced + 1

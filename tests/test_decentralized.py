@@ -106,6 +106,26 @@ def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.parametrize("name", ["rainbow-e2e", "rainbow"])
+def test_observe_keeps_the_memory_a_rovers_own_turns_read(name):
+    """A rover's instance that observes the other rover's turns (no forward pass) and acts on its own
+    picks, at its own turns, the actions of an instance that acted at every decision."""
+    cfg = run_config("paper")
+    for seed in (SEED, SEED + 1):
+        everyone, mine = load_policy(name), load_policy(name)
+        world = World.from_seed(cfg, seed)
+        for p in (everyone, mine):
+            p.reset(cfg, None, seed)
+        while not world.done:
+            obs = world.observe()
+            a = everyone.act(obs)
+            if world.turn == 1:
+                assert mine.act(obs) == a
+            else:
+                mine.observe(obs)
+            world.step(a)
+
+
 def test_a_rover_may_put_only_its_own_share_and_gets_every_share():
     puts, gets = rover_puts(1), rover_gets(1)
     assert "lunar/**/rover/1/share" in puts and not any("rover/0/share" in k or "rover/*/share" in k for k in puts)

@@ -127,6 +127,13 @@ class RainbowPolicy:
             x = np.maximum(x @ w + b, 0.0)
         return _expected_q((x @ self.w_head + self.b_head).reshape(len(x), self.n_actions, self.atoms), self.support)
 
+    def observe(self, obs: np.ndarray) -> None:
+        """Another rover's turn, its action not wanted (on board): the belief and visit counts as `act`
+        folds them, without the network. The only thing `act` adds to memory is the acting rover's
+        last action, which only that rover's own turns read."""
+        if self.tracker is not None:
+            self.tracker.features(obs.reshape(1, -1).astype(np.float32, copy=False))
+
     def act(self, obs: np.ndarray) -> int:
         o = obs.reshape(1, -1).astype(np.float32, copy=False)
         feats = self.tracker.features(o) if self.tracker is not None else o

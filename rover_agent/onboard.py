@@ -66,6 +66,8 @@ class Onboard:
         self.episode, self.did0 = -1, 0
         self.down: set[int] = set()  # rovers whose liveliness is gone
         self.early: list[tuple[int, int, int, int, dict[str, Any]]] = []  # states of an episode not started here yet
+        # the share-wait thread, idle, looks this often (sooner than any new deadline), and when it will look next
+        self._poll_s, self._wake_at = min(share_wait_s / 2, 0.25), float("inf")
         self._fresh()
         threading.Thread(target=self._deadlines, name="share-wait", daemon=True).start()
 
@@ -141,7 +143,8 @@ class Onboard:
         p.states[rover] = (ts, t_recv, body)
         if rover == self.i and body["turn"] == self.i and body["done"] == DONE_RUNNING and self.turn != did:
             self.turn, self.deadline = did, time.monotonic() + self.share_wait_s
-            self._cond.notify_all()
+            if self.deadline < self._wake_at:  # never, idle: it looks again sooner (no thread switch here)
+                self._cond.notify_all()
         return "taken"
 
     def _apply(self, rover: int, did: int, body: dict[str, Any]) -> None:
@@ -213,16 +216,22 @@ class Onboard:
                       max(0, t_recv - ts) // 1000)
 
     def _deadlines(self) -> None:
-        """The share wait: at its end, decide on what is here."""
+        """The share wait: at its end, decide on what is here. Idle, the thread looks every half
+        wait, so that a turn's start need not wake it: a wake-up per turn cost the decision path a
+        thread switch and a GIL hand-over just as the share it waits for came in."""
         with self._cond:
             while True:
+                now = time.monotonic()
                 if self.turn is None:
-                    self._cond.wait(0.5)
+                    self._wake_at = now + self._poll_s
+                    self._cond.wait(self._poll_s)
                     continue
-                left = self.deadline - time.monotonic()
+                left = self.deadline - now
                 if left > 0:
+                    self._wake_at = self.deadline
                     self._cond.wait(left)
                     continue
+                self._wake_at = float("inf")
                 if self._missing() & self.down:  # it is coming back (or the coordinator stops the run)
                     self.counters.recv["held_for_down"] += 1
                     self.deadline = time.monotonic() + self.share_wait_s

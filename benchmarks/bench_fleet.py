@@ -15,6 +15,15 @@ loopback (ping, echo, pong, back to back; the fleet's own session settings and b
 response time is also given in round trips (`response_p50_round_trips`): a decision is four
 one-way hops (vision, report, command, action), two round trips at the least.
 
+`--relays` adds, after each case in every round, a bare relay of the case's hops (benchmarks/relay.py:
+processes that only forward a ~200-byte message over Zenoh, back to back; 4 hops centralized, world ->
+rover -> coordinator -> rover -> world; 3 decentralized, world -> rover j -> rover k -> world), the
+case's policy timed in process on the same maps, and the ratio fleet p50 / (relay p50 + policy p50):
+what the fleet's own work costs beyond the transport and the policy. Beside them, variants of the
+4-hop relay that isolate one difference from the fleet each (the vision's 530 bytes, a process
+subscribed to every key, a fifth busy process, idling between messages as a fleet's process does,
+the wire's decoding and encoding at each hop).
+
     python benchmarks/bench_fleet.py --out benchmarks/results/fleet.json   # a few minutes
     python benchmarks/bench_fleet.py --quick                               # smoke run
     python benchmarks/bench_fleet.py --only paper-rainbow-e2e,paper-rainbow-e2e-live --interleave --repeats 6 \
@@ -24,6 +33,8 @@ one-way hops (vision, report, command, action), two round trips at the least.
     python benchmarks/bench_fleet.py --interleave --repeats 3 --out benchmarks/results/fleet_decentralized.json \
         --only paper-rainbow-e2e,paper-rainbow-e2e-decentralized,paper-belief-greedy,paper-belief-greedy-decentralized,\
 paper-randomwalk,paper-randomwalk-decentralized
+    python benchmarks/bench_fleet.py --interleave --repeats 5 --relays --out benchmarks/results/fleet_relays.json \
+        --only paper-rainbow-e2e,paper-rainbow-e2e-decentralized   # both modes against bare relays
 """
 from __future__ import annotations
 
@@ -42,9 +53,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import machine  # noqa: E402
+from benchmarks.relay import relay  # noqa: E402
 from coordinator.coordinator import run_in_process  # noqa: E402
+from policies.base import warm_up  # noqa: E402
 from policies.planners.bfs import GreedyBFSPolicy  # noqa: E402
+from policies.registry import load_policy  # noqa: E402
 from worldsim.config import WorldConfig  # noqa: E402
+from worldsim.engine import World  # noqa: E402
+from worldsim.knowledge import blender_guard  # noqa: E402
+from worldsim.server import run_config  # noqa: E402
 
 
 class PlaybackPolicy:
@@ -76,6 +93,9 @@ class RandomWalkPolicy:
 POLICY = {"bfs": "bfs", "playback": "benchmarks.bench_fleet:PlaybackPolicy",
           "randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy", "rainbow": "rainbow", "rainbow-e2e": "rainbow-e2e",
           "belief-greedy": "belief-greedy"}
+HOPS = {"centralized": 4, "decentralized": 3}  # one-way hops of a decision, by launch --mode
+RATIO_TARGETS = {"centralized": 1.5, "decentralized": 1.3}  # fleet p50 / (relay p50 + policy p50), at most
+DECISIONS_PER_S_TARGET = {"decentralized": 1000}  # with 2 rovers, at least
 SERVED = "-served"  # a policy name ending so: the same policy served by `lunarfleet serve-policy`, asked over Zenoh
 
 
@@ -149,6 +169,63 @@ def zenoh_round_trip(pings: int = 3000, payload: int = 200, express: bool = Fals
             "p90_us": round(float(q[1]), 1), "p99_us": round(float(q[2]), 1)}
 
 
+def policy_p50_us(policy: str, seed: int, episodes: int) -> float:
+    """The policy's `act` in process, back to back, on the maps a case plays (the fleet's trajectories:
+    the same guard); the median in us."""
+    p, cfg = load_policy(POLICY[policy]), run_config("paper")
+    warm_up(p, cfg, seed)
+    took = []
+    for s in range(seed, seed + episodes):
+        world = World.from_seed(cfg, s)
+        p.reset(cfg, world.map if p.needs_full_map else None, s)
+        while not world.done:
+            obs = world.observe()
+            t = time.perf_counter_ns()
+            a = p.act(obs)
+            took.append((time.perf_counter_ns() - t) / 1000)
+            world.step(blender_guard(a, world.turn, world.positions, world.carrying, world.map.blender,
+                                     cfg.zone_radius)[0])
+    return float(np.median(took))
+
+
+# the 4-hop relay with one of the fleet's differences each: its vision's size, a process reading every key
+# (as a recorder would), a fifth process busy on the 2 cores (a policy computing beside the hops), the
+# processes idle about a decision between messages (the fleet's cycle is ~1 ms, a bare relay's ~0.4)
+RELAY_VARIANTS = {"4-hop, 530 B (a vision)": {"hops": 4, "payload": 530},
+                  "4-hop, one more subscriber to every key": {"hops": 4, "listeners": 1},
+                  "4-hop, a fifth process spinning on a core": {"hops": 4, "busy": 1},
+                  "4-hop, 600 us idle before each message": {"hops": 4, "gap_us": 600},
+                  "4-hop, a vision decoded, checked and encoded at each hop": {"hops": 4, "decode": True}}
+
+
+def relay_round(case: dict, variants: bool) -> dict:
+    """The bare relay of the case's mode and the case's policy in process, measured right after the
+    case; the variants where asked."""
+    out = {"relay": relay(HOPS[case["mode"]]), "policy_p50_us": policy_p50_us(case["policy"], 1000, case["episodes"])}
+    if variants:
+        out["variants"] = {name: relay(**kw) for name, kw in RELAY_VARIANTS.items()}
+    return out
+
+
+def with_relays(result: dict, rounds: list[dict]) -> dict:
+    """A case's summary with its relays' medians and the ratio fleet p50 / (relay p50 + policy p50)."""
+    relay_p50 = float(np.median([r["relay"]["p50_us"] for r in rounds]))
+    policy = float(np.median([r["policy_p50_us"] for r in rounds]))
+    fleet = result["median_of_runs"]
+    mode = result["mode"]
+    ratio = fleet["response_p50_us"] / (relay_p50 + policy)
+    out = {"hops": HOPS[mode], "relay_p50_us": relay_p50, "relay_runs": [r["relay"] for r in rounds],
+           "policy_in_process_p50_us": round(policy, 1), "ratio_p50": round(ratio, 2),
+           "ratio_target": RATIO_TARGETS[mode], "ratio_met": ratio <= RATIO_TARGETS[mode]}
+    if mode in DECISIONS_PER_S_TARGET:
+        out |= {"decisions_per_s_target": DECISIONS_PER_S_TARGET[mode],
+                "decisions_per_s_met": fleet["decisions_per_s"] >= DECISIONS_PER_S_TARGET[mode]}
+    variants = [r["variants"] for r in rounds if "variants" in r]
+    if variants:
+        out["relay_variants_p50_us"] = {k: float(np.median([v[k]["p50_us"] for v in variants])) for k in variants[0]}
+    return dict(result, relays=out)
+
+
 def launch(name: str, preset: str, policy: str, episodes: int, extra: list[str], record: bool,
            timeout: float, env: dict[str, str] | None = None) -> dict:
     """One `lunarfleet launch` run; `--live` in extra gets a free port and a real Foxglove WebSocket
@@ -202,14 +279,19 @@ def repeated(repeats: int, *case, timeout: float) -> dict:
     return summarized([launch(*case, timeout=timeout, env=env) for _ in range(repeats)])
 
 
-def interleaved(repeats: int, cases: list[tuple], timeout: float) -> list[dict]:
+def interleaved(repeats: int, cases: list[tuple], timeout: float, relays: bool = False) -> list[dict]:
     """The cases run in turn, `repeats` rounds (A B A B ...): a comparison that the shared machine's
-    drift between rounds does not bias."""
+    drift between rounds does not bias; with `relays`, each case followed by its bare relay (the
+    variants after the first case of a round)."""
     runs: list[list[dict]] = [[] for _ in cases]
+    rounds: list[list[dict]] = [[] for _ in cases]
     for _ in range(repeats):
         for i, (*case, env) in enumerate(cases):
             runs[i].append(launch(*case, timeout=timeout, env=env))
-    return [summarized(r) for r in runs]
+            if relays and "error" not in runs[i][-1]:
+                rounds[i].append(relay_round(runs[i][-1], variants=i == 0))
+                print(json.dumps(rounds[i][-1]), file=sys.stderr, flush=True)
+    return [with_relays(summarized(r), k) if k else summarized(r) for r, k in zip(runs, rounds)]
 
 
 def summarized(runs: list[dict]) -> dict:
@@ -224,6 +306,16 @@ def summarized(runs: list[dict]) -> dict:
     return out
 
 
+def relay_line(r: dict) -> dict:
+    """A case against its relay, the headline of --relays (medians of the rounds)."""
+    m, k = r["median_of_runs"], r["relays"]
+    return {"case": r["case"], "mode": r["mode"], "policy": r["policy"], "response_p50_us": m["response_p50_us"],
+            "response_p99_us": m["response_p99_us"], "relay_p50_us": k["relay_p50_us"],
+            "policy_in_process_p50_us": k["policy_in_process_p50_us"], "ratio_p50": k["ratio_p50"],
+            "ratio_target": k["ratio_target"], "ratio_met": k["ratio_met"], "decisions_per_s": m["decisions_per_s"],
+            **{key: k[key] for key in ("decisions_per_s_target", "decisions_per_s_met") if key in k}}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="small runs only (smoke test)")
@@ -233,6 +325,8 @@ def main() -> None:
     p.add_argument("--only", help="comma-separated case names to run (default: all)")
     p.add_argument("--interleave", action="store_true",
                    help="run the (--only) cases in turn, --repeats rounds, instead of each case's runs back to back")
+    p.add_argument("--relays", action="store_true",
+                   help="with --interleave: after each case, a bare relay of its hops and its policy in process")
     args = p.parse_args()
     eps = 2 if args.quick else 20
     cases = [
@@ -267,7 +361,7 @@ def main() -> None:
     repeats = 1 if args.quick else args.repeats
     rtt = [zenoh_round_trip(), zenoh_round_trip(express=True)]
     if args.interleave:
-        results = interleaved(repeats, cases, timeout=900)
+        results = interleaved(repeats, cases, timeout=900, relays=args.relays)
     else:
         results = [repeated(repeats if c[1] == "paper" and not c[0].startswith("scale") else 1, *c, timeout=900)
                    for c in cases]
@@ -291,6 +385,7 @@ def main() -> None:
                                    "p50_median_express": float(np.median([r["p50_us"] for r in rtt if r["express"]])),
                                    "p50_after_1_5_ms_idle": rtt[-1]["p50_us"]},
            "wall_s": round(time.perf_counter() - t0, 1), "cases": results,
+           "relay_comparison": [relay_line(r) for r in results if "relays" in r],
            "scale": [{"n_rovers": r.get("n_rovers"), "rover_rss_mib_mean": r.get("rss_mib", {}).get("rover_mean"),
                       "response_p50_us": r.get("response_us", {}).get("p50"),
                       "response_p99_us": r.get("response_us", {}).get("p99"),

@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.machine import machine  # noqa: E402
 from benchmarks.relay import relay  # noqa: E402
 from coordinator.coordinator import run_in_process  # noqa: E402
+from experiments.sweep import HOPS  # noqa: E402  (one-way hops of a decision, by launch --mode)
 from policies.base import warm_up  # noqa: E402
 from policies.planners.bfs import GreedyBFSPolicy  # noqa: E402
 from policies.registry import load_policy  # noqa: E402
@@ -93,7 +94,6 @@ class RandomWalkPolicy:
 POLICY = {"bfs": "bfs", "playback": "benchmarks.bench_fleet:PlaybackPolicy",
           "randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy", "rainbow": "rainbow", "rainbow-e2e": "rainbow-e2e",
           "belief-greedy": "belief-greedy"}
-HOPS = {"centralized": 4, "decentralized": 3}  # one-way hops of a decision, by launch --mode
 RATIO_TARGETS = {"centralized": 1.5, "decentralized": 1.3}  # fleet p50 / (relay p50 + policy p50), at most
 DECISIONS_PER_S_TARGET = {"decentralized": 1000}  # with 2 rovers, at least
 SERVED = "-served"  # a policy name ending so: the same policy served by `lunarfleet serve-policy`, asked over Zenoh

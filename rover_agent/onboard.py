@@ -6,7 +6,8 @@ order, and a stateful policy (belief memory, visit counts, a seeded RNG) depends
 stream. So every rover feeds its own instance of the policy every decision's observation, in
 order, built by the same `ObsAssembler` from the same states: decision d's observation is
 complete once every rover whose state the last decision changed (the vision's `updated`) has
-shared it. The
+shared it. The other rovers' decisions go through the policy's `observe` where it has one (its
+memory without the forward pass: policies.base), else its `act`. The
 rover uses the action only at its own turn, after the same `blender_guard` on the same positions
 and carrying the coordinator would have had. With no faults the fleet plays the centralized
 episodes action for action (tests/test_decentralized.py).
@@ -28,7 +29,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from policies.base import Policy, PolicyError, checked_act, checked_reset
+from policies.base import Policy, PolicyError, checked_act, checked_observe, checked_reset
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
 from worldsim.knowledge import ObsAssembler, blender_guard
@@ -65,6 +66,8 @@ class Onboard:
         self.episode, self.did0 = -1, 0
         self.down: set[int] = set()  # rovers whose liveliness is gone
         self.early: list[tuple[int, int, int, int, dict[str, Any]]] = []  # states of an episode not started here yet
+        # the share-wait thread, idle, looks this often (sooner than any new deadline), and when it will look next
+        self._poll_s, self._wake_at = min(share_wait_s / 2, 0.25), float("inf")
         self._fresh()
         threading.Thread(target=self._deadlines, name="share-wait", daemon=True).start()
 
@@ -140,7 +143,8 @@ class Onboard:
         p.states[rover] = (ts, t_recv, body)
         if rover == self.i and body["turn"] == self.i and body["done"] == DONE_RUNNING and self.turn != did:
             self.turn, self.deadline = did, time.monotonic() + self.share_wait_s
-            self._cond.notify_all()
+            if self.deadline < self._wake_at:  # never, idle: it looks again sooner (no thread switch here)
+                self._cond.notify_all()
         return "taken"
 
     def _apply(self, rover: int, did: int, body: dict[str, Any]) -> None:
@@ -183,8 +187,12 @@ class Onboard:
                     latest = max(latest, (t_recv, ts))
             self.pending.pop(d, None)
             self.fed = d
+            obs = self.obs.build(turn)
+            if turn != self.i:  # another rover's turn, for the memory only: `observe` skips a network's forward pass
+                checked_observe(self.policy, obs, self.policy_timeout_s)
+                continue
             t_policy = time.perf_counter_ns()
-            action = checked_act(self.policy, self.obs.build(turn), self.policy_timeout_s)
+            action = checked_act(self.policy, obs, self.policy_timeout_s)
             if d == self.turn:
                 policy_us = (time.perf_counter_ns() - t_policy) // 1000
                 age = 0 if first_forced is None else d - first_forced + 1
@@ -208,16 +216,22 @@ class Onboard:
                       max(0, t_recv - ts) // 1000)
 
     def _deadlines(self) -> None:
-        """The share wait: at its end, decide on what is here."""
+        """The share wait: at its end, decide on what is here. Idle, the thread looks every half
+        wait, so that a turn's start need not wake it: a wake-up per turn cost the decision path a
+        thread switch and a GIL hand-over just as the share it waits for came in."""
         with self._cond:
             while True:
+                now = time.monotonic()
                 if self.turn is None:
-                    self._cond.wait(0.5)
+                    self._wake_at = now + self._poll_s
+                    self._cond.wait(self._poll_s)
                     continue
-                left = self.deadline - time.monotonic()
+                left = self.deadline - now
                 if left > 0:
+                    self._wake_at = self.deadline
                     self._cond.wait(left)
                     continue
+                self._wake_at = float("inf")
                 if self._missing() & self.down:  # it is coming back (or the coordinator stops the run)
                     self.counters.recv["held_for_down"] += 1
                     self.deadline = time.monotonic() + self.share_wait_s

@@ -74,6 +74,27 @@ def test_a_full_map_policy_is_refused_in_one_line(policy):
     assert len(lines) == 1 and lines[0].startswith("error:") and "full map" in lines[0], lines
 
 
+def test_experiment_sweeps_the_mode_side_by_side(tmp_path):
+    """Each point in both modes: the floor counts the mode's hops, loss-free both modes take the same
+    decisions, the stale decisions have their column, and the plots against delay and loss are drawn."""
+    out = tmp_path / "sweep"
+    r = run_cli("experiment", "--policy", "belief-greedy", "--episodes", "1", "--parallel", "1", "--delay", "3ms",
+                "--loss", "0,0.1", "--mode", "centralized,decentralized", "--no-progress", "--out", str(out),
+                timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import csv
+    rows = list(csv.DictReader((out / "points.csv").open()))
+    assert [(row["mode"], row["loss"], row["floor_ms"]) for row in rows] == [
+        ("centralized", "0.0", "12.0"), ("decentralized", "0.0", "9.0"),
+        ("centralized", "0.1", "12.0"), ("decentralized", "0.1", "9.0")]
+    assert rows[0]["decisions"] == rows[1]["decisions"] and rows[0]["path_mean"] == rows[1]["path_mean"]
+    assert rows[1]["stale_decisions"] == "0" and all(row["double_applied"] == "0" for row in rows)
+    for png in ("response_per_point.png", "metrics_vs_delay.png", "metrics_vs_loss.png"):
+        assert (out / png).stat().st_size > 10_000
+    refused = run_cli("experiment", "--policy", "bfs", "--mode", "decentralized", "--out", str(out), timeout=60)
+    assert refused.returncode == 2 and "full map" in refused.stderr and refused.stderr.count("\n") == 1, refused.stderr
+
+
 def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_path):
     mcap = tmp_path / "r.mcap"
     s = launch(tmp_path, "rec", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "2",
@@ -83,6 +104,26 @@ def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_
     assert {m.body["rover"] for _, m in shares} == {0, 1}
     r = run_cli("replay", str(mcap), "--verify", timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("name", ["rainbow-e2e", "rainbow"])
+def test_observe_keeps_the_memory_a_rovers_own_turns_read(name):
+    """A rover's instance that observes the other rover's turns (no forward pass) and acts on its own
+    picks, at its own turns, the actions of an instance that acted at every decision."""
+    cfg = run_config("paper")
+    for seed in (SEED, SEED + 1):
+        everyone, mine = load_policy(name), load_policy(name)
+        world = World.from_seed(cfg, seed)
+        for p in (everyone, mine):
+            p.reset(cfg, None, seed)
+        while not world.done:
+            obs = world.observe()
+            a = everyone.act(obs)
+            if world.turn == 1:
+                assert mine.act(obs) == a
+            else:
+                mine.observe(obs)
+            world.step(a)
 
 
 def test_a_rover_may_put_only_its_own_share_and_gets_every_share():

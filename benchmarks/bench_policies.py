@@ -26,6 +26,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root: benchmarks.machine
 from policies.registry import load_policy  # noqa: E402
 from worldsim.config import VALIDATION_SEEDS, preset  # noqa: E402
 from benchmarks.machine import machine as machine_info  # noqa: E402
@@ -131,8 +132,17 @@ def main() -> None:
     ap.add_argument("--out", help="also write the JSON here")
     ap.add_argument("--maps", type=int, default=200, help="validation maps to use")
     ap.add_argument("--repeats", type=int, default=3, help="passes over the latency maps (all decisions pooled)")
+    ap.add_argument("--fleet-only", action="store_true",
+                    help="only rainbow-fleet's rows (paper per decision, large64 per round) beside belief-greedy")
     args = ap.parse_args()
     seeds = list(VALIDATION_SEEDS)[: args.maps]
+    if args.fleet_only:
+        return _write({"machine": {**machine_info(), "threads": 1}, "machine_speed_before": machine_speed(),
+                       "targets": {"fleet_paper_decision_p50_us": 150, "fleet_large64_round_p50_ms": 5},
+                       "decision": {name: decision_latency(name, seeds[:50], args.repeats)
+                                    for name in ("rainbow-fleet", "belief-greedy")},
+                       "fleet_large64_round": fleet_round_latency([1000, 1001], rounds=40),
+                       "machine_speed_after": machine_speed()}, args.out)
     shipped = ["rainbow", "rainbow-e2e", "rainbow-guided"]
     out = {
         "machine": {**machine_info(), "threads": 1},
@@ -149,10 +159,14 @@ def main() -> None:
         "training": {name: {k: load_policy(name).meta["train"].get(k) for k in ("first_95", "decisions", "wall_s",
                                                                               "command", "seed")} for name in shipped},
     }
+    _write(out, args.out)
+
+
+def _write(out: dict, path: str | None) -> None:
     text = json.dumps(out, indent=2)
     print(text)
-    if args.out:
-        with open(args.out, "w") as f:
+    if path:
+        with open(path, "w") as f:
             f.write(text + "\n")
 
 

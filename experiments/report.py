@@ -553,6 +553,7 @@ FLEET_PRESETS = {"paper": ("belief-greedy", "belief-pibt", "astar", "rainbow-e2e
                  "large16": ("pibt", "belief-pibt"), "large64": ("pibt", "belief-pibt")}
 FLEET_SUITES = {"validation": "validation seeds (from 1000)", "fresh": "fresh seeds (from 7000, never used before)"}
 FLEET_AGREE = ("belief-greedy", "belief-pibt")
+FLEET_LEARNED = ("rainbow-fleet", "rainbow-fleet-unshielded", "rainbow-fleet-ce")  # the policy and its ablations
 FLEET_ABOUT = (
     "`rainbow-fleet` is one network, one set of weights, for every preset: Rainbow's dueling C51 network on the "
     "`fleet` layout of the egocentric belief crop (`policies/features/ego.py`: what the fleet has seen around the "
@@ -570,7 +571,11 @@ FLEET_ABOUT = (
 
 
 def _fleet_evals(d: Path) -> dict[str, dict]:
-    return {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted((d / FLEET).glob("eval_*_*_*.json"))}
+    """The fleet's evaluations; the planners' large-preset validation rows are those of docs/results/large."""
+    evals = {p.stem.removeprefix("eval_"): json.loads(p.read_text()) for p in sorted((d / FLEET).glob("eval_*_*_*.json"))}
+    for p in sorted((d / LARGE).glob("eval_*_large*.json")):
+        evals.setdefault(p.stem.removeprefix("eval_") + "_validation", json.loads(p.read_text()))
+    return evals
 
 
 def _shield_share(e: dict) -> str:
@@ -588,6 +593,13 @@ def _fleet_row(name: str, e: dict) -> str:
     return (f"| `{name}` | {100 * sm['success']:.1f}% ({sm['episodes']}) | {cell('path_length')} | "
             f"{cell('path_length', cfg.n_rovers)} | {cell('small_crossings')} | {cell('near_large')} | "
             f"{sm['mean_task_return']:.1f} | {agree} | {_shield_share(e)} |")
+
+
+def _path_per_rover(e: dict, on: dict) -> float:
+    """e's mean path per rover over its successful episodes on the seeds `on` played."""
+    seeds, n = {r["seed"] for r in on["episodes"]}, preset(e["preset"]).n_rovers
+    paths = [r["path_length"] / n for r in e["episodes"] if r["success"] and r["seed"] in seeds]
+    return float(np.mean(paths)) if paths else float("nan")
 
 
 def _fleet_targets(evals: dict[str, dict]) -> list[str]:
@@ -609,9 +621,9 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
                 checks += [(f"{k} {sm[k][0]:.2f} < rainbow3's {ref['summary'][k][0]:.2f}",
                             sm[k][0] < ref["summary"][k][0]) for k in PAPER_ROWS]
             elif ref is not None:
-                mine, theirs = sm["path_per_rover"][0], ref["summary"]["path_per_rover"][0]
-                checks.append((f"path/rover {mine:.1f} within 10% of pibt's {theirs:.1f} ({100 * (mine / theirs - 1):+.1f}%)",
-                               mine <= 1.1 * theirs))
+                mine, theirs = _path_per_rover(e, e), _path_per_rover(ref, e)
+                checks.append((f"path/rover {mine:.1f} within 10% of pibt's {theirs:.1f} on the same maps "
+                               f"({100 * (mine / theirs - 1):+.1f}%)", mine <= 1.1 * theirs))
             ident = [e["agreement"][h]["episodes_identical"] / max(e["agreement"][h]["episodes"], 1)
                      for h in FLEET_AGREE if h in e.get("agreement", {})]
             if ident:
@@ -621,7 +633,8 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
 
 
 def _fleet_curves(d: Path) -> str | None:
-    runs = {int(p.stem.removeprefix("train_s")): _read_csv(p) for p in sorted((d / FLEET).glob("train_s*.csv"))}
+    label = lambda stem: ("action labels only, " if stem.startswith("train_ce_") else "") + "seed " + stem.rsplit("_s", 1)[1]
+    runs = {label(p.stem): _read_csv(p) for p in sorted((d / FLEET).glob("train_*.csv"))}
     if not runs:
         return None
     import matplotlib
@@ -630,8 +643,8 @@ def _fleet_curves(d: Path) -> str | None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for seed, log in runs.items():
         for w, style in (("paper", "-"), ("paper3", "--")):
-            axes[0].plot(log["decisions"], 100 * log[f"{w}_success"], style, label=f"{w}, seed {seed}")
-            axes[1].plot(log["decisions"], log[f"{w}_path"], style, label=f"{w}, seed {seed}")
+            axes[0].plot(log["decisions"], 100 * log[f"{w}_success"], style, label=f"{w}, {seed}")
+            axes[1].plot(log["decisions"], log[f"{w}_path"], style, label=f"{w}, {seed}")
     axes[0].set(xlabel="decisions", ylabel="selection success %", title="rainbow-fleet (DAgger)")
     axes[1].set(xlabel="decisions", ylabel="selection path length")
     axes[0].legend(fontsize=7)
@@ -655,7 +668,7 @@ def fleet(d: Path) -> list[str]:
             + " / ".join(FLEET_AGREE) + " | shield share |")
     for p, baselines in FLEET_PRESETS.items():
         for suite, title in FLEET_SUITES.items():
-            rows = [(n, evals.get(f"{n}_{p}_{suite}")) for n in ("rainbow-fleet", "rainbow-fleet-unshielded") + baselines]
+            rows = [(n, evals.get(f"{n}_{p}_{suite}")) for n in FLEET_LEARNED + baselines]
             rows = [(n, e) for n, e in rows if e is not None]
             if not rows:
                 continue

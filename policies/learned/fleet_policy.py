@@ -73,6 +73,13 @@ class FleetPolicy(RainbowPolicy):
         return {"shield_decisions": self.decisions, "shield_changed": self.changed,
                 "shield_share": self.changed / max(self.decisions, 1)}
 
+    def observe(self, obs: np.ndarray) -> None:
+        """Another rover's turn (on board): shielded, the round's plan and priorities advance as in `act`."""
+        if self.shielded:
+            self.act(obs)
+        else:
+            super().observe(obs)
+
     def act(self, obs: np.ndarray) -> int:
         if not self.shielded:
             return super().act(obs)

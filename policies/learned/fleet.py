@@ -174,10 +174,6 @@ class LoopState:
     history: list = field(default_factory=list)
 
 
-def _pool(cfg: WorldConfig, seeds: range) -> MapPool:
-    return MapPool.generate(cfg, list(seeds))
-
-
 def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopState]:
     """Seed; build every kind of world with its teacher and tracker; the network, the dataset, the log."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -188,7 +184,7 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
     kinds, base = [], cfg.train_seed_base
     for k, (name, n_envs, n_maps) in enumerate(zip(cfg.worlds, cfg.envs, cfg.maps)):
         wcfg = train_world(name)
-        pool = _pool(wcfg, range(base + k * 100_000, base + k * 100_000 + n_maps))
+        pool = MapPool.generate(wcfg, range(base + k * 100_000, base + k * 100_000 + n_maps))
         kinds.append(Kind(name, BatchWorld(pool, n_envs, seed=cfg.seed + k), Teacher(pool, costs),
                           EgoTracker(wcfg, n_envs, layout=LAYOUT), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
     size = ego_size(EGO_RADIUS, LAYOUT)

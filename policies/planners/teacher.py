@@ -63,7 +63,6 @@ class Teacher:
         cfg = pool.cfg
         self.pool, self.costs, self.n = pool, costs, cfg.n_rovers
         h, w = cfg.height, cfg.width
-        self.p = (h + 2) * (w + 2)
         fields, cell_cost = [], []
         for m in pool.maps:
             cost = entry_costs(m.grid, costs)

@@ -596,8 +596,8 @@ def _fleet_row(name: str, e: dict) -> str:
 
 
 def _path_per_rover(e: dict, on: dict) -> float:
-    """e's mean path per rover over its successful episodes on the seeds `on` played."""
-    seeds, n = {r["seed"] for r in on["episodes"]}, preset(e["preset"]).n_rovers
+    """e's mean path per rover over its successful episodes on the maps `on` solved."""
+    seeds, n = {r["seed"] for r in on["episodes"] if r["success"]}, preset(e["preset"]).n_rovers
     paths = [r["path_length"] / n for r in e["episodes"] if r["success"] and r["seed"] in seeds]
     return float(np.mean(paths)) if paths else float("nan")
 
@@ -622,7 +622,7 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
                             sm[k][0] < ref["summary"][k][0]) for k in PAPER_ROWS]
             elif ref is not None:
                 mine, theirs = _path_per_rover(e, e), _path_per_rover(ref, e)
-                checks.append((f"path/rover {mine:.1f} within 10% of pibt's {theirs:.1f} on the same maps "
+                checks.append((f"path/rover {mine:.1f} within 10% of pibt's {theirs:.1f} on the maps it solved "
                                f"({100 * (mine / theirs - 1):+.1f}%)", mine <= 1.1 * theirs))
             ident = [e["agreement"][h]["episodes_identical"] / max(e["agreement"][h]["episodes"], 1)
                      for h in FLEET_AGREE if h in e.get("agreement", {})]

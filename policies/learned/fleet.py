@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from worldsim.batch import BatchWorld, MapPool, episode_metrics
-from worldsim.config import SELECTION_SEEDS, WorldConfig, preset, scaled
+from worldsim.config import PRESETS, SELECTION_SEEDS, WorldConfig, preset, scaled
 from worldsim.engine import N_ACTIONS
 
 from policies import checkpoint
@@ -48,7 +48,11 @@ LAYOUT = "fleet"
 
 def train_world(name: str) -> WorldConfig:
     """The worlds trained in: the presets, and one between paper and large16."""
-    return scaled(32, 6, zone_radius=1, max_decisions=6000) if name == "mid6" else preset(name)
+    if name == "mid6":
+        return scaled(32, 6, zone_radius=1, max_decisions=6000)
+    if name not in PRESETS:
+        raise ValueError(f"unknown world {name!r}: choose among {sorted(PRESETS) + ['mid6']}")
+    return preset(name)
 
 
 @dataclass

@@ -493,9 +493,10 @@ def report_progress(coord: "Coordinator", path: Path, done: dict[int, Any]) -> N
 
 
 def write_whole(path: Path, text: str) -> None:
-    """Write by rename, so a reader never sees half a file."""
+    """Write by rename, so a reader never sees half a file; each thread through its own temporary file
+    (the progress thread and the last word may write at once)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{threading.get_ident()}.tmp")
     tmp.write_text(text)
     tmp.replace(path)
 

@@ -231,7 +231,7 @@ def collect(run: Run, s: LoopState) -> None:
         obs = w.observe()
         feats = kind.tracker.features(obs)
         values = kind.teacher.values(w)
-        labels = kind.teacher.actions(w)
+        labels = kind.teacher.actions(w, values)
         student = student_actions(run, feats) if s.updates else labels
         agree.append(student == labels)
         drive = run.rng.random(w.n_envs) < beta(run.cfg, s.decisions, kind.beta_end)

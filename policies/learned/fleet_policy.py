@@ -55,6 +55,7 @@ class FleetPolicy(RainbowPolicy):
             self._slots = lay["rover_pos"], lay["carrying"], lay["turn"], lay["mine_pos"], lay["blender_pos"]
         self.tracker.reset()
         self.cfg, self.shielded = cfg, (cfg.n_rovers >= SHIELD_FROM if self.shield is None else self.shield)
+        self._scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)])  # Eq. 12's coordinates -> cells
         self._rng = np.random.default_rng(seed)
         self._planner: OrderedPibt | None = None
         self._plan: list[int] | None = None
@@ -107,14 +108,12 @@ class FleetPolicy(RainbowPolicy):
 
     def _state(self, o: np.ndarray) -> tuple[list[int], list[bool], int]:
         pos_sl, carry_sl, turn_sl = self._slots[:3]
-        scale = np.array([max(self.cfg.height - 1, 1), max(self.cfg.width - 1, 1)])
-        rc = np.rint(o[pos_sl].reshape(-1, 2) * scale).astype(np.int64)
+        rc = np.rint(o[pos_sl].reshape(-1, 2) * self._scale).astype(np.int64)
         return (rc[:, 0] * self.cfg.width + rc[:, 1]).tolist(), (o[carry_sl] > 0.5).tolist(), int(np.argmax(o[turn_sl]))
 
     def _targets(self, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        scale = np.array([max(self.cfg.height - 1, 1), max(self.cfg.width - 1, 1)])
-        mines = np.rint(o[self._slots[3]].reshape(-1, 2) * scale).astype(np.int64)
-        return mines, np.rint(o[self._slots[4]] * scale).astype(np.int64)
+        mines = np.rint(o[self._slots[3]].reshape(-1, 2) * self._scale).astype(np.int64)
+        return mines, np.rint(o[self._slots[4]] * self._scale).astype(np.int64)
 
     def _known_costs(self) -> np.ndarray:
         """1 per cell, inf where the fleet has seen a large obstacle (unseen cells count as free)."""

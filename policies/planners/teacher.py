@@ -78,10 +78,10 @@ class Teacher:
         self._wp = w + 2
         self._zone_cache: dict[tuple[int, bytes], np.ndarray] = {}
 
-    def actions(self, world: BatchWorld) -> np.ndarray:
+    def actions(self, world: BatchWorld, values: np.ndarray | None = None) -> np.ndarray:
         """The teacher's action for the acting rover of every env of `world` (its pool must be ours): the
-        best of `values`, moves first on a tie; it remembers who waited."""
-        act = np.argmax(self.values(world), axis=1)
+        best of `values` (this state's, computed if not given), moves first on a tie; it remembers who waited."""
+        act = np.argmax(self.values(world) if values is None else values, axis=1)
         b, i = np.arange(world.n_envs), world.turn
         waited = self._waits(world)
         waited[b, i] = np.where(act == _WAIT, waited[b, i] + 1, 0)

@@ -134,3 +134,30 @@ def test_the_shield_never_lets_a_rover_crash_on_large16():
     assert world.metrics.crashes == 0 and world.metrics.blocked == 0
     assert world.arrived.sum() >= world.cfg.n_rovers // 2
     assert stats["shield_decisions"] == world.metrics.decisions and 0 < stats["shield_changed"] < world.metrics.decisions
+
+
+def test_joint_step_plays_pogemas_simultaneous_moves_without_a_conflict():
+    """On a reach-task instance (POGEMA's rules, no pogema needed) every round is legal for simultaneous moves —
+    each rover stays or steps to a free neighbour, no two end on one cell, no two swap — and the fleet gets on."""
+    from worldsim.pogema_adapter import PogemaInstance, to_map, world_config
+
+    rng = np.random.default_rng(3)
+    obstacles = rng.random((12, 12)) < 0.15
+    free = np.argwhere(~obstacles)
+    picks = rng.choice(len(free), 16, replace=False)
+    m = to_map(PogemaInstance(obstacles, free[picks[:8]], free[picks[8:]], "test"))
+    cfg = world_config(m, 64)
+    policy = FleetPolicy(SHIPPED_DIR / "rainbow_fleet.npz")
+    policy.reset(cfg, m, 0)
+    w = cfg.width
+    cur = [int(r) * w + int(c) for r, c in m.starts]
+    goal = [int(r) * w + int(c) for r, c in m.mines]
+    for _ in range(64):
+        nxt = policy.joint_step(cur)
+        assert len(set(nxt)) == len(nxt)
+        for a, (c, v) in enumerate(zip(cur, nxt)):
+            assert v == c or (abs(v - c) in (1, w) and not obstacles[divmod(v, w)]), (a, c, v)
+            assert not (v != c and v in cur and nxt[cur.index(v)] == c), "a swap"
+        cur = nxt
+    assert sum(c == g for c, g in zip(cur, goal)) >= 6
+    assert policy.episode_stats()["shield_decisions"] == 64 * 8

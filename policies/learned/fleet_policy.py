@@ -5,7 +5,12 @@ With more, a collision shield runs beside it (as learned-policy + CS-PIBT work d
 at the start of each round of N decisions the network scores every rover's moves in one
 batched forward pass, and PIBT over the fleet's belief map (`planners.pibt.OrderedPibt`) takes
 those scores as each rover's order of candidate cells — it only decides who goes first, who
-is pushed and who waits, never a route. `episode_stats` reports the share of decisions it changed.
+is pushed and who waits, never a route. A cell another rover holds is scored by the network's values
+with the other rovers left out of its crop: the network has learned that moving into a rover is a
+crash and ranks it last, so PIBT would never push, and an arrival would wait for ever at a zone
+walled by the rovers resting at its edge. `episode_stats` reports the share of decisions it changed.
+
+`joint_step` plays simultaneous rounds (POGEMA's rules) with the same network and shield.
 """
 from __future__ import annotations
 
@@ -14,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from worldsim.config import WorldConfig
-from worldsim.engine import Action
+from worldsim.engine import Action, World
 from worldsim.maps import Map
 from worldsim.observation import centralized_layout
 
 from policies.checkpoint import CheckpointError
-from policies.features.ego import EgoTracker, OFF_MAP, ego_size
+from policies.features.ego import EGO_CHANNELS, EgoTracker, OFF_MAP, ego_size
 from policies.learned.rainbow_policy import RainbowPolicy
 from policies.planners.pibt import STALL_ROUNDS, OrderedPibt
 
@@ -53,6 +58,9 @@ class FleetPolicy(RainbowPolicy):
             self.tracker = EgoTracker(cfg, 1, radius=self.radius, layout="fleet")
             lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
             self._slots = lay["rover_pos"], lay["carrying"], lay["turn"], lay["mine_pos"], lay["blender_pos"]
+            area = (2 * self.radius + 1) ** 2
+            k = EGO_CHANNELS.index("rovers")
+            self._rovers_ch = slice(k * area, (k + 1) * area)
         self.tracker.reset()
         self.cfg, self.shielded = cfg, (cfg.n_rovers >= SHIELD_FROM if self.shield is None else self.shield)
         self._scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)])  # Eq. 12's coordinates -> cells
@@ -66,6 +74,7 @@ class FleetPolicy(RainbowPolicy):
         self._stall = [0] * cfg.n_rovers
         self._goal = [False] * cfg.n_rovers
         self.decisions = self.changed = 0
+        self._world = None if world_map is None else World(cfg, world_map)  # only joint_step draws visions
 
     def episode_stats(self) -> dict[str, float]:
         """The shield's share: decisions whose action differs from the network's greedy one."""
@@ -87,7 +96,9 @@ class FleetPolicy(RainbowPolicy):
         o = obs.reshape(-1).astype(np.float32, copy=False)
         cur, carrying, i = self._state(o)
         if self._used[i] or self._plan is None:
-            self._q = self.q_values(self.tracker.features_all(o))
+            x = self.tracker.features_all(o)
+            self._q = self.q_values(x)
+            self._q_free = self._rover_free_values(x, cur)
             self._replan(o, cur, carrying, i)
         self._used[i] = True
         q = self._q[i]
@@ -98,13 +109,41 @@ class FleetPolicy(RainbowPolicy):
         self.tracker.record_actions(o[None], np.array([a]))
         return a
 
+    def joint_step(self, cur: list[int]) -> list[int]:
+        """One round of simultaneous moves (POGEMA's rules, the reach task) for rovers at flat cells `cur`:
+        the network scores every rover from its crop, the shield resolves the conflicts. The map given
+        at reset only draws each rover's own vision window, what POGEMA shows every agent."""
+        if self._world is None or self.cfg.task != "reach":
+            raise ValueError("joint_step plays the reach task on the map given at reset")
+        w = self.cfg.width
+        self._world.positions[:] = np.stack(np.divmod(np.asarray(cur), w), axis=1)
+        o = self._world.observe().astype(np.float32)
+        x = self.tracker.features_all(o)
+        self._q = self.q_values(x)
+        self._q_free = self._rover_free_values(x, cur)
+        mines, blender = self._targets(o)
+        resting = [c == int(r) * w + int(col) for c, (r, col) in zip(cur, mines)]
+        self._update_priorities(cur, [False] * len(cur), resting, mines, blender)
+        self._held = set(cur)
+        prefer = [self._preferences(a, c) for a, c in enumerate(cur)]
+        nxt = self._shield(mines, blender).plan_ordered(cur, prefer, resting, list(self._prio), None,
+                                                        [False] * len(cur))
+        acts = np.array([_WAIT if v == c else self._move(c, v) for c, v in zip(cur, nxt)])
+        self.tracker.last_action[0, :] = acts
+        self.decisions += len(cur)
+        self.changed += int(np.sum(acts != np.argmax(self._q, axis=1)))
+        return list(nxt)
+
+    def _move(self, here: int, there: int) -> int:
+        w = self.cfg.width
+        return {-w: int(Action.UP), w: int(Action.DOWN), -1: int(Action.LEFT), 1: int(Action.RIGHT)}[there - here]
+
     def _shielded_action(self, q: np.ndarray, cur: list[int], i: int) -> int:
         """The plan's step; staying, the best of the network's WAIT / COLLECT / MIX."""
         nxt = self._plan[i]
         if nxt == cur[i] or nxt in cur:
             return _WAIT + int(np.argmax(q[_WAIT:]))
-        w = self.cfg.width
-        return {-w: int(Action.UP), w: int(Action.DOWN), -1: int(Action.LEFT), 1: int(Action.RIGHT)}[nxt - cur[i]]
+        return self._move(cur[i], nxt)
 
     def _state(self, o: np.ndarray) -> tuple[list[int], list[bool], int]:
         pos_sl, carry_sl, turn_sl = self._slots[:3]
@@ -123,26 +162,48 @@ class FleetPolicy(RainbowPolicy):
 
     def _replan(self, o: np.ndarray, cur: list[int], carrying: list[bool], first: int) -> None:
         """One round's plan: the network's scores order each rover's cells, PIBT resolves the conflicts."""
-        cfg, n, w = self.cfg, self.cfg.n_rovers, self.cfg.width
+        n, w = self.cfg.n_rovers, self.cfg.width
         mines, blender = self._targets(o)
-        if self._planner is None:
-            zone = Map(np.zeros((cfg.height, cfg.width), np.int8), mines, mines, blender, cfg.zone_radius).zone_mask()
-            self._planner = OrderedPibt(self._known_costs(), zone, mines)
-        else:
-            self._planner.raise_costs(self._known_costs())
-        zone = self._planner.zone_all
+        zone = self._shield(mines, blender).zone_all
         resting = [c and bool(zone[x]) for c, x in zip(carrying, cur)]
         self._update_priorities(cur, carrying, resting, mines, blender)
         at_mine = [not carrying[a] and cur[a] == mines[a, 0] * w + mines[a, 1] for a in range(n)]
         prio = [1e9 if at_mine[a] else self._prio[a] for a in range(n)]
+        self._held = set(cur)
         prefer = [self._preferences(a, cur[a]) for a in range(n)]
         inward = [carrying[a] and not resting[a] for a in range(n)]
         self._plan = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward)
         self._used = [False] * n
 
+    def _rover_free_values(self, x: np.ndarray, cur: list[int]) -> np.ndarray:
+        """The network's values with the other rovers left out of the crop, for rovers beside one: how
+        good a cell another rover holds is as a route (the shield's question), not as a collision."""
+        w, taken = self.cfg.width, set(cur)
+        beside = [a for a, c in enumerate(cur) if taken & {c - w, c + w, c - 1, c + 1}]
+        q = self._q.copy()
+        if beside:
+            free = x[beside]
+            free[:, self._rovers_ch] = 0.0
+            q[beside] = self.q_values(free)
+        return q
+
+    def _shield(self, mines: np.ndarray, blender: np.ndarray) -> OrderedPibt:
+        """The conflict resolver over the fleet's belief map, made once, its costs raised as obstacles are seen."""
+        if self._planner is None:
+            cfg = self.cfg
+            zone = Map(np.zeros((cfg.height, cfg.width), np.int8), mines, mines, blender, cfg.zone_radius).zone_mask()
+            self._planner = OrderedPibt(self._known_costs(), zone, mines)
+        else:
+            self._planner.raise_costs(self._known_costs())
+        return self._planner
+
     def _preferences(self, a: int, here: int) -> dict[int, float]:
-        w, q = self.cfg.width, self._q[a]
-        return {here - w: q[0], here + w: q[1], here - 1: q[2], here + 1: q[3], here: q[_WAIT:].max()}
+        """Rover a's cells, best first: the network's values, a held cell's as if it were free (PIBT pushes)."""
+        w, q, qf = self.cfg.width, self._q[a], self._q_free[a]
+        moves = (here - w, here + w, here - 1, here + 1)  # UP, DOWN, LEFT, RIGHT
+        pref = {v: (qf[k] if v in self._held else q[k]) for k, v in enumerate(moves)}
+        pref[here] = q[_WAIT:].max()
+        return pref
 
     def _update_priorities(self, cur: list[int], carrying: list[bool], resting: list[bool], mines: np.ndarray,
                            blender: np.ndarray) -> None:

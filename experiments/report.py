@@ -632,6 +632,52 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
     return lines + [""]
 
 
+def _fleet_seeds(d: Path) -> list[str]:
+    """Each seed's best selection checkpoint on the `paper` validation maps, and their mean (std)."""
+    rows = []
+    for p in sorted((d / FLEET).glob("eval_seed*.json")):
+        seed = p.stem.removeprefix("eval_seed")
+        sm, log = json.loads(p.read_text())["summary"], _read_csv(d / FLEET / f"train_s{seed}.csv")
+        best = int(np.argmax([min(a, b) * 1e4 - pa - pb for a, b, pa, pb in zip(
+            log["paper_success"], log["paper3_success"], log["paper_path"], log["paper3_path"])]))
+        rows.append((seed, int(log["decisions"][best]), log["wall_s"][-1], sm))
+    if not rows:
+        return []
+    keys = ("path_length", "small_crossings", "near_large")
+    lines = ["Seeds (`paper` validation, each seed's best selection checkpoint; the first ships):", "",
+             "| seed | best at (decisions) | training wall s | success | path | small | near-large |", "|---" * 7 + "|"]
+    for seed, at, wall, sm in rows:
+        lines.append(f"| {seed} | {at:,} | {wall:.0f} | {100 * sm['success']:.1f}% | "
+                     + " | ".join(f"{sm[k][0]:.2f}" for k in keys) + " |")
+    mean = lambda v: f"{np.mean(v):.2f} ({np.std(v):.2f})"
+    lines.append(f"| mean (std) | | | {mean([100 * r[3]['success'] for r in rows])}% | "
+                 + " | ".join(mean([r[3][k][0] for r in rows]) for k in keys) + " |")
+    return lines + [""]
+
+
+def _fleet_pogema(path: Path = Path("benchmarks/results/pogema_fleet.json"),
+                  ours: Path = Path("benchmarks/results/pogema.json")) -> list[str]:
+    """rainbow-fleet on the POGEMA benchmark's instances beside our planners and the published solvers."""
+    if not path.exists():
+        return []
+    fleet, planners = json.loads(path.read_text())["results"], json.loads(ours.read_text())["results"] if ours.exists() else {}
+    lines = [f"On the POGEMA benchmark's random maps (`benchmarks/bench_pogema.py --runners policy:rainbow-fleet`, "
+             f"zero-shot: trained on none of POGEMA's maps, played on its MAPF rules), CSR (SoC) per agent count:", "",
+             "| agents | rainbow-fleet | our PIBT | our LaCAM | SCRIMP (published) | DCC (published) |", "|---" * 6 + "|"]
+    cell = lambda r: f"{r['CSR']:.3f} ({r['SoC']:.0f})" if r else "—"
+    for n, res in fleet.items():
+        mine = planners.get(n, {}).get("ours", {})
+        pub = res["published"]
+        lines.append(f"| {n} | {cell(res['ours'].get('policy:rainbow-fleet'))} | {cell(mine.get('pibt'))} | "
+                     f"{cell(mine.get('lacam'))} | {cell(pub.get('SCRIMP'))} | {cell(pub.get('DCC'))} |")
+    top = fleet.get("64")
+    if top:
+        csr, scrimp = top["ours"]["policy:rainbow-fleet"]["CSR"], top["published"]["SCRIMP"]["CSR"]
+        lines += ["", f"- POGEMA, 64 agents ({top['ours']['policy:rainbow-fleet']['instances']} instances): CSR {csr:.3f} "
+                      f"> SCRIMP's {scrimp:.3f} **{'met' if csr > scrimp else 'missed'}**"]
+    return lines + [""]
+
+
 def _fleet_curves(d: Path) -> str | None:
     label = lambda stem: ("action labels only, " if stem.startswith("train_ce_") else "") + "seed " + stem.rsplit("_s", 1)[1]
     runs = {label(p.stem): _read_csv(p) for p in sorted((d / FLEET).glob("train_*.csv"))}
@@ -680,6 +726,8 @@ def fleet(d: Path) -> list[str]:
                              f"| {rl['near_large'][0]:.2f} | — | — | — |")
             lines.append("")
     lines += _fleet_targets(evals)
+    lines += _fleet_seeds(d)
+    lines += _fleet_pogema()
     lines += ["Waiting in the zone (successful `paper` validation episodes, per episode): decisions of a rover that "
               "has already arrived, spent moving (counted in the path) or waiting:", ""]
     for name in ("rainbow-fleet", "belief-greedy", "rainbow-e2e"):

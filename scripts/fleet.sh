@@ -46,10 +46,10 @@ for suite in "validation 1000:1200" "fresh 7000:7200"; do
   for b in belief-greedy belief-pibt astar rainbow-e2e; do ev "${b}_paper_$1" "$b" paper "$2"; done
   for b in belief-greedy rainbow3; do ev "${b}_paper3_$1" "$b" paper3 "$2"; done
 done
-# rainbow-fleet on large16: 100 validation maps, 20 fresh; on large64: 5 validation maps, no fresh ones (an episode of 64 rovers is
-# ~20,000 decisions, minutes in process on 2 cores); the planners on 100 / 100 and 50 / 10 maps; the report
-# compares each row with the planners' episodes on the same seeds
-for suite in "validation 1000:1100 1000:1005 1000:1100 1000:1050" "fresh 7000:7020 - 7000:7100 7000:7010"; do
+# rainbow-fleet on large16: 100 validation maps, 100 fresh; on large64: 5 validation maps, 5 fresh (an episode of 64
+# rovers is ~20,000 decisions, a failed one 300,000: minutes in process on 2 cores); the planners on 100 / 100 and
+# 50 / 10 maps; the report compares each row with the planners' episodes on the same seeds
+for suite in "validation 1000:1100 1000:1005 1000:1100 1000:1050" "fresh 7000:7100 7000:7005 7000:7100 7000:7010"; do
   set -- $suite
   ev "rainbow-fleet_large16_$1" rainbow-fleet large16 "$2" belief-pibt
   [ "$3" = - ] || ev "rainbow-fleet_large64_$1" rainbow-fleet large64 "$3"

@@ -98,8 +98,7 @@ class FleetPolicy(RainbowPolicy):
         if self._used[i] or self._plan is None:
             x = self.tracker.features_all(o)
             self._q = self.q_values(x)
-            self._q_free = self._rover_free_values(x, cur)
-            self._replan(o, cur, carrying, i)
+            self._replan(o, x, cur, carrying, i)
         self._used[i] = True
         q = self._q[i]
         self.last_values = q
@@ -120,9 +119,9 @@ class FleetPolicy(RainbowPolicy):
         o = self._world.observe().astype(np.float32)
         x = self.tracker.features_all(o)
         self._q = self.q_values(x)
-        self._q_free = self._rover_free_values(x, cur)
         mines, blender = self._targets(o)
         resting = [c == int(r) * w + int(col) for c, (r, col) in zip(cur, mines)]
+        self._q_free = self._rover_free_values(x, cur, resting)
         self._update_priorities(cur, [False] * len(cur), resting, mines, blender)
         self._held = set(cur)
         prefer = [self._preferences(a, c) for a, c in enumerate(cur)]
@@ -160,12 +159,13 @@ class FleetPolicy(RainbowPolicy):
         seen = self.tracker.belief[0, p:p + h, p:p + w]
         return np.where((seen == 2) | (seen == OFF_MAP), np.inf, 1.0)
 
-    def _replan(self, o: np.ndarray, cur: list[int], carrying: list[bool], first: int) -> None:
+    def _replan(self, o: np.ndarray, x: np.ndarray, cur: list[int], carrying: list[bool], first: int) -> None:
         """One round's plan: the network's scores order each rover's cells, PIBT resolves the conflicts."""
         n, w = self.cfg.n_rovers, self.cfg.width
         mines, blender = self._targets(o)
         zone = self._shield(mines, blender).zone_all
-        resting = [c and bool(zone[x]) for c, x in zip(carrying, cur)]
+        resting = [c and bool(zone[v]) for c, v in zip(carrying, cur)]
+        self._q_free = self._rover_free_values(x, cur, resting)
         self._update_priorities(cur, carrying, resting, mines, blender)
         at_mine = [not carrying[a] and cur[a] == mines[a, 0] * w + mines[a, 1] for a in range(n)]
         prio = [1e9 if at_mine[a] else self._prio[a] for a in range(n)]
@@ -175,11 +175,12 @@ class FleetPolicy(RainbowPolicy):
         self._plan = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward)
         self._used = [False] * n
 
-    def _rover_free_values(self, x: np.ndarray, cur: list[int]) -> np.ndarray:
-        """The network's values with the other rovers left out of the crop, for rovers beside one: how
-        good a cell another rover holds is as a route (the shield's question), not as a collision."""
+    def _rover_free_values(self, x: np.ndarray, cur: list[int], resting: list[bool]) -> np.ndarray:
+        """The network's values with the other rovers left out of the crop, for the rovers on their way
+        beside one: how good a cell another rover holds is as a route (the shield's question), not as a
+        collision. (A resting rover moves only when pushed, and then to any cell the push leaves it.)"""
         w, taken = self.cfg.width, set(cur)
-        beside = [a for a, c in enumerate(cur) if taken & {c - w, c + w, c - 1, c + 1}]
+        beside = [a for a, c in enumerate(cur) if not resting[a] and taken & {c - w, c + w, c - 1, c + 1}]
         q = self._q.copy()
         if beside:
             free = x[beside]

@@ -172,16 +172,3 @@ class Teacher:
             self._waited = np.zeros((world.n_envs, self.n), dtype=np.int64)
         self._waited[world.t < self.n] = 0
         return self._waited
-
-    def _in_zone_moves(self, world: BatchWorld, m: np.ndarray, here: np.ndarray) -> np.ndarray:
-        """WAIT, or (many rovers) a step to a free zone cell nearer the blender."""
-        k = len(here)
-        if self.n < self.costs.inward_from:
-            return np.full(k, _WAIT)
-        nxt, occupied = here[:, None] + self.delta[None], world._occupied
-        blender = self._blender[m]
-        ring = lambda c: np.maximum(np.abs(c // self._wp - (blender // self._wp)[:, None]),
-                                    np.abs(c % self._wp - (blender % self._wp)[:, None]))
-        closer = ring(nxt) < ring(here[:, None])
-        free = ~occupied[np.arange(k)[:, None], nxt] & self.pool.zone[m[:, None], nxt] & closer
-        return np.where(free.any(1), np.argmax(free, 1), _WAIT)

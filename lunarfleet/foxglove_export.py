@@ -11,7 +11,7 @@ from pathlib import Path
 
 import foxglove
 
-from radio.foxglove_channels import TOPICS, FoxgloveView
+from radio.foxglove_channels import FoxgloveView, topic
 from radio.recorder import Recording
 
 
@@ -21,10 +21,12 @@ def export(rec: Recording, out: Path) -> int:
     view = FoxgloveView(rec.keys("lunar/replay"))
     n = 0
     with foxglove.open_mcap(str(out), allow_overwrite=True, context=(ctx := foxglove.Context())):
-        channels = {t.name: foxglove.Channel(t.name, schema=t.schema, message_encoding=t.message_encoding, context=ctx)
-                    for t in TOPICS.values()}
+        channels: dict[str, foxglove.Channel] = {}
         for m in sorted(rec.wire_messages(), key=lambda m: m.log_time):
-            for topic, payload in view.feed(rec.topic(m), m.data, m.log_time):
-                channels[topic].log(payload, log_time=m.log_time)
+            for name, payload in view.feed(rec.topic(m), m.data, m.log_time):
+                if name not in channels:
+                    t = topic(name)
+                    channels[name] = foxglove.Channel(name, schema=t.schema, message_encoding=t.message_encoding, context=ctx)
+                channels[name].log(payload, log_time=m.log_time)
                 n += 1
     return n

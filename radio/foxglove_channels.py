@@ -12,6 +12,8 @@ Pure wire: it reads only what `radio.wire` decodes, so the recorder needs nothin
     /response  JSON                  response time and its parts, per applied decision
     /events    foxglove.Log          episodes, decisions, and link events: repeats (re-sends or copies),
                                      the hop a re-send says was lost, processes gone, counters on finish
+    /belief/rover<i>  foxglove.Grid  decentralized mode: the map as rover i knows it (3: unseen), a channel
+                                     per rover, made when its first `belief` comes
 
 Frame `map`: x = column, y = row, one unit per cell (a cell's centre is at +0.5).
 """
@@ -33,7 +35,8 @@ TRAIL = 400  # positions kept per rover trail (a long episode would otherwise gr
 COLORS = [(0.12, 0.47, 0.71), (0.84, 0.15, 0.16), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74), (1.0, 0.5, 0.05),
           (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5)]
 HOPS = ("vision", "obs", "cmd", "act")  # one decision's messages for one rover, in the order they travel
-SHOWN = frozenset(HOPS) | {"map", "event", "start", "result", "stats", "liveliness", "values"}  # the kinds drawn
+SHOWN = frozenset(HOPS) | {"map", "event", "start", "result", "stats", "liveliness", "values", "belief"}  # the kinds drawn
+BELIEF = "/belief/rover{i}"
 
 
 def _json_schema(title: str, props: dict[str, str]) -> foxglove.Schema:
@@ -63,6 +66,15 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
         "transport_us": "integer"}), "json"),
     Topic("/events", fm.Log.get_schema(), "protobuf"),
 )}
+
+
+def topic(name: str) -> Topic:
+    """The topic of a channel `FoxgloveView.feed` names: a fixed one, or a rover's belief."""
+    if name in TOPICS:
+        return TOPICS[name]
+    if name.startswith(BELIEF.split("{")[0]):
+        return Topic(name, fm.Grid.get_schema(), "protobuf")
+    raise KeyError(name)
 
 
 def values_row(b: dict[str, Any], did: int) -> dict[str, Any]:
@@ -151,6 +163,8 @@ class FoxgloveView:
             return self._on_stats(b, log_time)
         if kind == "values":
             return [("/values", json.dumps(values_row(b, did)).encode())]
+        if kind == "belief":
+            return self._on_belief(b, log_time)
         if kind == "liveliness" and not b["alive"]:
             role = self.keys.role_of_alive(b["key"]) or b["key"]
             return [self._log(log_time, "link", f"{role} is gone (liveliness lost)", fm.LogLevel.Warning)]
@@ -204,6 +218,12 @@ class FoxgloveView:
         return [self._log(log_time, "link", f"decision {did}: {kind} of rover {k} again after {after_ms:.0f} ms "
                                             f"(re-sent){lost}", fm.LogLevel.Warning)]
 
+    def _on_belief(self, b: dict[str, Any], log_time: int) -> list[tuple[str, bytes]]:
+        m = self.map
+        if m is None or b["episode"] != m["episode"] or len(b["grid"]) != m["height"] * m["width"]:
+            return []  # not this episode's map: nothing to draw it on
+        return [(BELIEF.format(i=b["rover"]), self._grid(log_time, m["width"], "known", b["grid"]))]
+
     def _on_stats(self, b: dict[str, Any], log_time: int) -> list[tuple[str, bytes]]:
         parts = {part: b["counters"].get(part) for part in ("dropped", "duplicates", "sent", "recv")}
         notable = {f"{part}:{name}": n for part, counts in parts.items() if isinstance(counts, dict)  # any sender's map
@@ -217,12 +237,14 @@ class FoxgloveView:
     # ---- the Foxglove messages -----------------------------------------------------------------
     def grid(self, log_time: int) -> bytes:
         """The running episode's terrain (also what the viewer re-sends to a client that joins late)."""
-        b = self.map
-        return fm.Grid(timestamp=_stamp(log_time), frame_id=FRAME, column_count=b["width"],
-                       cell_size=fm.Vector2(x=1.0, y=1.0), row_stride=b["width"], cell_stride=1,
-                       fields=[fm.PackedElementField(name="terrain", offset=0,
-                                                     type=fm.PackedElementFieldNumericType.Uint8)],
-                       data=b["grid"]).encode()
+        return self._grid(log_time, self.map["width"], "terrain", self.map["grid"])
+
+    @staticmethod
+    def _grid(log_time: int, width: int, field: str, data: bytes) -> bytes:
+        return fm.Grid(timestamp=_stamp(log_time), frame_id=FRAME, column_count=width,
+                       cell_size=fm.Vector2(x=1.0, y=1.0), row_stride=width, cell_stride=1,
+                       fields=[fm.PackedElementField(name=field, offset=0, type=fm.PackedElementFieldNumericType.Uint8)],
+                       data=data).encode()
 
     def _scene(self, log_time: int) -> tuple[str, bytes]:
         b, ts, self.scene_at = self.map, _stamp(log_time), log_time

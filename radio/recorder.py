@@ -53,7 +53,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from . import wire
-from .foxglove_channels import TOPICS, FoxgloveView
+from .foxglove_channels import TOPICS, FoxgloveView, topic
 from .lifecycle import RECORDING_FAILED, Shutdown, add_subcommand, main_of, run_process
 from .cli_types import non_negative_int, non_negative_ms, positive_int, positive_ms
 from .session import Node, SessionError, add_zenoh_args
@@ -105,13 +105,27 @@ class McapSink:
         self._seq: Counter[int] = Counter()
         self.counts: Counter[str] = Counter()
         self._view = FoxgloveView(keys)  # Foxglove's channels beside the wire's: the file opens in Foxglove as it is
-        self._fox = {t.name: self._writer.register_channel(t.name, t.message_encoding, self._writer.register_schema(
-            t.schema.name, t.schema.encoding, t.schema.data)) for t in TOPICS.values()}
+        self._fox: dict[str, int] = {}
+        self._fox_schemas: dict[str, int] = {}
+        for name in TOPICS:
+            self._fox_channel(name)
         self._lock = threading.Lock()
         self._dirty = False
         self._closed = False
         self.failed: OSError | None = None  # the write that failed (a full disk): nothing is written after it
         threading.Thread(target=self._flusher, name="flush", daemon=True).start()
+
+    def _fox_channel(self, name: str) -> int:
+        """A Foxglove topic's channel (a rover's belief: registered with its first message)."""
+        cid = self._fox.get(name)
+        if cid is None:
+            t = topic(name)
+            sid = self._fox_schemas.get(t.schema.name)
+            if sid is None:
+                sid = self._fox_schemas[t.schema.name] = self._writer.register_schema(t.schema.name, t.schema.encoding,
+                                                                                       t.schema.data)
+            cid = self._fox[name] = self._writer.register_channel(name, t.message_encoding, sid)
+        return cid
 
     def _channel(self, key: str) -> int:
         cid = self._channels.get(key)
@@ -159,9 +173,10 @@ class McapSink:
         cid = self._channel(key)
         self._seq[cid] += 1
         self._writer.add_message(cid, log_time, data, publish_time, self._seq[cid] if world_seq is None else world_seq)
-        for topic, payload in self._view.feed(key, data, log_time):
-            self._seq[self._fox[topic]] += 1
-            self._writer.add_message(self._fox[topic], log_time, payload, log_time, self._seq[self._fox[topic]])
+        for name, payload in self._view.feed(key, data, log_time):
+            fid = self._fox_channel(name)
+            self._seq[fid] += 1
+            self._writer.add_message(fid, log_time, payload, log_time, self._seq[fid])
 
     def _fail(self, e: OSError) -> None:
         """A write failed (the disk is full, or the file may grow no more): stop writing. What reached

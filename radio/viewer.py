@@ -27,7 +27,7 @@ from foxglove.websocket import ChannelView, Client
 
 from . import wire
 from .cli_types import non_negative_float, non_negative_s, parse_address, positive_int
-from .foxglove_channels import TOPICS, FoxgloveView
+from .foxglove_channels import TOPICS, FoxgloveView, topic
 from .lifecycle import add_subcommand, main_of, run_process
 from .session import Node, SessionError, add_zenoh_args
 
@@ -59,8 +59,16 @@ class LiveServer:
     def feed(self, key: str, data: bytes) -> None:
         now = time.time_ns()
         with self._lock:
-            for topic, payload in self._view.feed(key, data, now):
-                self._channels[topic].log(payload, log_time=now)
+            for name, payload in self._view.feed(key, data, now):
+                self._channel(name).log(payload, log_time=now)
+
+    def _channel(self, name: str) -> foxglove.Channel:
+        ch = self._channels.get(name)
+        if ch is None:  # a rover's belief: its channel comes with its first message
+            t = topic(name)
+            ch = self._channels[name] = foxglove.Channel(name, schema=t.schema, message_encoding=t.message_encoding,
+                                                         context=self._ctx)
+        return ch
 
     # foxglove.websocket.ServerListener
     def on_subscribe(self, client: Client, channel: ChannelView) -> None:

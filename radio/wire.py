@@ -86,6 +86,7 @@ ROUTES: dict[str, Route] = {
     "cmd": Route("rover/{i}/cmd", "cmd", "coordinator", "rover"),  # the action for decision d
     "act": Route("rover/{i}/act", "act", "rover", "world"),  # the action, forwarded
     "share": Route("rover/{i}/share", "share", "rover", "rovers"),  # decentralized mode: rover i's state, to the fleet
+    "belief": Route("rover/{i}/belief", "belief", "rover", "viewer"),  # decentralized mode: the map as rover i knows it, off the decision path
     "start": Route("world/start", "start", "world", "all"),  # an episode begins (config, seed, first decision id)
     "map": Route("world/map", "map", "world", "all"),  # the full map (read only by policies with needs_full_map)
     "event": Route("world/event", "event", "world", "all"),  # one applied decision and the state after it
@@ -154,6 +155,9 @@ class Keys:
 
     def share(self, i: int) -> str:
         return self.key("share", i=i)
+
+    def belief(self, i: int) -> str:
+        return self.key("belief", i=i)
 
     def rover_inbox(self, i: int) -> str:
         """What rover i subscribes to: its own keys (its vision and cmd; it declares with
@@ -253,11 +257,12 @@ class Limits:
     height: int | None = None
     width: int | None = None
     vision_len: int | None = None
+    cells: int | None = None
 
     @classmethod
     def of(cls, n_rovers: int, height: int, width: int, vision_radius: int) -> "Limits":
         s = 2 * vision_radius + 1
-        return cls(n_rovers, height, width, 5 * s * s)
+        return cls(n_rovers, height, width, 5 * s * s, height * width)
 
 
 @dataclass(frozen=True)
@@ -291,6 +296,9 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "vision": _STATE_FIELDS,
     "obs": _STATE_FIELDS,
     "share": _STATE_FIELDS,  # decentralized mode: the vision a rover was sent, passed on to every other rover
+    "belief": {"rover": _ROVER, "episode": _COUNT, "fed": F("int", -1, None, doc="the newest decision folded in"),
+               "grid": F("bytes", size="cells", doc="uint8 (H, W), C order: 0 free, 1 small, 2 large obstacle, "
+                                                    "3 seen by none of the visions this rover was given")},
     "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
             "guard": F("bool", doc="the blender synchroniser replaced the policy's action"),
             "report_ns": _NS, "report_us": _REPORT_US},

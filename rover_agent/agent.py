@@ -55,6 +55,7 @@ from .onboard import Onboard
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
+BELIEF_PERIOD_S = 0.5  # decentralized mode: how often a rover shows the live view what it knows of the map
 
 
 class RoverAgent:
@@ -102,7 +103,24 @@ class RoverAgent:
         # measured faster than a Python callback subscriber on the decision path
         self.share_sub = self.node.subscriber(k.all_share, allowed_origin=zenoh.Locality.REMOTE)
         self.start_sub = self.node.session.declare_subscriber(k.start, self._on_start)
+        self.belief_pub = self.node.publisher(k.belief(self.i))
         threading.Thread(target=self._shares, name="shares", daemon=True).start()
+        threading.Thread(target=self._beliefs, name="beliefs", daemon=True).start()
+
+    def _beliefs(self) -> None:
+        """What this rover knows of the map, for the live view: at most every BELIEF_PERIOD_S, off the decision path."""
+        while not self.node.session.is_closed():
+            time.sleep(BELIEF_PERIOD_S)
+            try:
+                self._put_belief()
+            except zenoh.ZError:  # the session closed under it: the process is ending
+                return
+
+    def _put_belief(self) -> None:
+        body = self.onboard.belief()
+        if body is not None:
+            self.belief_pub.put(wire.encode("belief", body["fed"], body, self.node.role))
+            self.counters.sent[self.keys.belief(self.i)] += 1
 
     def _shares(self) -> None:
         """The other rovers' shares, in order, until the session closes."""
@@ -159,6 +177,8 @@ class RoverAgent:
         if isinstance(msg, str):
             return
         if msg.body["op"] == "finish":
+            if self.onboard is not None:
+                self._put_belief()  # the last of what it knew, before its counters
             self.stats_pub.put(wire.finish_answer(msg, self.node.role, self.counters.snapshot()))
         elif msg.body["op"] == "exit":
             request_shutdown()

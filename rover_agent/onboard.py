@@ -32,7 +32,7 @@ from typing import Any, Callable
 from policies.base import Policy, PolicyError, checked_act, checked_observe, checked_reset
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
-from worldsim.knowledge import ObsAssembler, blender_guard
+from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard
 
 log = logging.getLogger("lunarfleet.rover")
 # (decision, action, policy_us, onboard_us, guarded, report_ns, report_us): what the agent puts as the act
@@ -74,12 +74,22 @@ class Onboard:
     def _fresh(self) -> None:
         """An episode's empty knowledge."""
         self.obs = ObsAssembler(self.cfg)
+        self.known = KnownMap(self.cfg)
+        self._shown = NO_DECISION  # the newest decision a `belief` went out with
         self.positions, self.carrying, self.blender = [[0, 0] for _ in range(self.n)], [False] * self.n, [0, 0]
         self.latest = [NO_DECISION] * self.n  # the decision of the newest state taken, per rover
         self.fed = NO_DECISION  # the newest decision fed to the policy
         self.pending: dict[int, Pending] = {}
         self.turn: int | None = None  # the decision of this rover's turn, not decided yet
         self.deadline = 0.0
+
+    def belief(self) -> dict[str, Any] | None:
+        """The `belief` body of what this rover knows of the map, if it learned of a decision since the last."""
+        with self._cond:
+            if self.fed == self._shown or self.episode < 0:
+                return None
+            self._shown = self.fed
+            return {"rover": self.i, "episode": self.episode, "fed": self.fed, "grid": self.known.cells()}
 
     def presence(self, rover: int, alive: bool) -> None:
         """Rover `rover`'s liveliness came or went (the agent's presence callback)."""
@@ -153,6 +163,7 @@ class Onboard:
             return
         self.latest[rover] = did
         self.obs.report(rover, body["vision"], body["pos"], body["mine"], body["blender"], body["carrying"])
+        self.known.fold(body["vision"], body["pos"])
         self.positions[rover], self.carrying[rover], self.blender = body["pos"], body["carrying"], body["blender"]
 
     def _complete(self, p: Pending | None) -> bool:

@@ -1,6 +1,6 @@
 """A Foxglove WebSocket client for the tests and the fleet benchmark: it speaks the protocol the
 app speaks (serverInfo, advertise, subscribe, binary message frames), subscribes to every
-channel advertised, and decodes protobuf messages with the schemas the server sent."""
+channel advertised (at connection and after), and decodes protobuf messages with the schemas the server sent."""
 from __future__ import annotations
 
 import base64
@@ -46,12 +46,18 @@ class Client:
         self.server_info = json.loads(self.ws.recv(timeout=10))
         advertise = json.loads(self.ws.recv(timeout=10))
         assert self.server_info["op"] == "serverInfo" and advertise["op"] == "advertise", (self.server_info, advertise)
-        self.channels = {c["id"]: c for c in advertise["channels"]}
-        self.decoders = {cid: self._decoder(c) for cid, c in self.channels.items()}
-        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-            {"id": cid, "channelId": cid} for cid in self.channels]}))  # subscription id = channel id
+        self.channels: dict[int, dict[str, Any]] = {}
+        self.decoders: dict[int, Any] = {}
+        self._subscribe(advertise["channels"])
         self.received: list[tuple[str, int, Any]] = []
         self.frames = 0
+
+    def _subscribe(self, channels: list[dict[str, Any]]) -> None:
+        """Subscribe to channels as they are advertised (at connection, or later: a channel made mid-run)."""
+        for c in channels:
+            self.channels[c["id"]], self.decoders[c["id"]] = c, self._decoder(c)
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": c["id"], "channelId": c["id"]} for c in channels]}))  # subscription id = channel id
 
     @staticmethod
     def _decoder(c: dict[str, Any]):
@@ -65,7 +71,9 @@ class Client:
         def loop() -> None:
             try:
                 for frame in self.ws:
-                    if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                    if isinstance(frame, str) and json.loads(frame).get("op") == "advertise":
+                        self._subscribe(json.loads(frame)["channels"])
+                    elif isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
                         sub, log_time = struct.unpack_from("<IQ", frame, 1)
                         self.frames += 1
                         if decode:

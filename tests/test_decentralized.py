@@ -106,6 +106,33 @@ def test_the_recording_of_a_decentralized_run_holds_the_shares_and_verifies(tmp_
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def test_each_rovers_belief_is_its_own_foxglove_channel_and_true_to_the_map(tmp_path):
+    """On board, each rover shows what it knows of the map (`rover/<i>/belief`, at most every half second and at
+    the end): the recording holds it on the wire and as `/belief/rover<i>` grids, every cell it says it has seen
+    is the map's, and it has seen more than its own first window."""
+    import numpy as np
+
+    from radio.foxglove_channels import BELIEF
+    from worldsim.knowledge import UNSEEN
+
+    mcap = tmp_path / "r.mcap"
+    s = launch(tmp_path, "belief", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "1",
+               "--seed", str(SEED + 30), "--delay", "5ms", "--record", str(mcap))
+    assert s["success_rate"] == 1.0 and s["recording"]["ok"]
+    rec = read_recording(mcap)
+    (_, m), = rec.by_kind("map")
+    truth = np.frombuffer(m.body["grid"], np.int8).reshape(m.body["height"], m.body["width"])
+    beliefs = rec.by_kind("belief")
+    assert {b.body["rover"] for _, b in beliefs} == {0, 1}
+    for _, b in beliefs:
+        known = np.frombuffer(b.body["grid"], np.uint8).reshape(truth.shape)
+        seen = known != UNSEEN
+        assert (known[seen] == truth[seen]).all()
+    assert max(int((np.frombuffer(b.body["grid"], np.uint8) != UNSEEN).sum()) for _, b in beliefs) > 81
+    topics = {rec.topic(msg) for msg in rec.messages}
+    assert {BELIEF.format(i=0), BELIEF.format(i=1)} <= topics
+
+
 @pytest.mark.parametrize("name", ["rainbow-e2e", "rainbow"])
 def test_observe_keeps_the_memory_a_rovers_own_turns_read(name):
     """A rover's instance that observes the other rover's turns (no forward pass) and acts on its own

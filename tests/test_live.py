@@ -116,6 +116,25 @@ def test_live_view_of_a_real_fleet(tmp_path):
     assert [ep["actions"] for ep in live["episodes"]] == [ep["actions"] for ep in none["episodes"]]
 
 
+def test_live_view_on_board_gives_each_rover_its_own_belief_channel():
+    """Decentralized mode: `/belief/rover<i>`, a grid per rover of what it knows of the map, 3 where it has seen
+    nothing; each grows as the rover and the shares it takes show it more."""
+    run, port = f"l{uuid.uuid4().hex[:10]}", free_port()
+    proc = lunarfleet("launch", "--run", run, "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "1",
+                      "--seed", "5040", "--delay", "5ms", "--live", str(port))
+    client = Client(f"ws://127.0.0.1:{port}")
+    reader = client.read()
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, out
+    reader.join(timeout=30)
+    topics = {c["topic"]: c["schemaName"] for c in client.channels.values()}
+    assert topics.get("/belief/rover0") == topics.get("/belief/rover1") == "foxglove.Grid"
+    grids = client.topic("/belief/rover0")
+    assert grids and all(g.fields[0].name == "known" and g.column_count == 20 for g in grids)
+    seen = [sum(v != 3 for v in g.data) for g in grids]
+    assert seen == sorted(seen) and seen[-1] > 81
+
+
 @pytest.mark.parametrize("address", ["notaport", "70000", "host:", "[::1:80"])
 def test_bad_live_address_is_refused_before_any_process_starts(address):
     run = f"b{uuid.uuid4().hex[:10]}"

@@ -13,7 +13,9 @@ import numpy as np
 
 from .config import WorldConfig
 from .engine import Action
-from .observation import CH_TERRAIN, TERRAIN_SCALE, centralized_layout, centralized_size
+from .observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout, centralized_size
+
+UNSEEN = 3  # a KnownMap cell none of the visions showed
 
 
 def blender_guard(action: int, rover: int, positions: Sequence[Sequence[int]], carrying: Sequence[bool],
@@ -60,3 +62,26 @@ class ObsAssembler:
         self.obs[self.turn: self.turn + self.n] = 0.0
         self.obs[self.turn + turn] = 1.0
         return self.obs.copy()
+
+
+class KnownMap:
+    """The terrain as one decision maker knows it, folded from the visions it was given (0 free,
+    1 small, 2 large obstacle, UNSEEN): in decentralized mode each rover's own, which the live
+    view draws as that rover's channel."""
+
+    def __init__(self, cfg: WorldConfig):
+        self.h, self.w, self.r = cfg.height, cfg.width, cfg.vision_radius
+        self.side = 2 * self.r + 1
+        self.grid = np.full((self.h + 2 * self.r, self.w + 2 * self.r), UNSEEN, dtype=np.uint8)  # padded by r
+
+    def fold(self, vision: bytes, pos: Sequence[int]) -> None:
+        s = self.side
+        v = np.frombuffer(vision, dtype=np.int8).reshape(len(VISION_CHANNELS), s, s)
+        r, c = int(pos[0]), int(pos[1])  # the window's top-left in padded cells
+        np.copyto(self.grid[r: r + s, c: c + s], v[CH_TERRAIN].astype(np.uint8), where=v[CH_OFF_MAP] == 0)
+
+    def cells(self) -> bytes:
+        """(H, W) uint8, C order."""
+        r = self.r
+        return self.grid[r: r + self.h, r: r + self.w].tobytes()
+

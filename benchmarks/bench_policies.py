@@ -74,25 +74,35 @@ def process_memory(name: str) -> dict:
 
 
 def fleet_round_latency(seeds, rounds: int) -> dict:
-    """rainbow-fleet on large64: the wall time of one round's batched features and forward pass (64 rows),
-    along real episodes played by the shielded policy itself."""
+    """rainbow-fleet on large64 along real episodes played by the shielded policy itself: the wall time of a whole
+    round, its 64 decisions (`round_*`: the batched crops, both forward passes, the shield's plan and every act),
+    and of the network's part alone (`p50_ms` ...: one round's batched crops and forward pass, timed beside)."""
     policy = load_policy("rainbow-fleet")
     cfg = preset("large64")
-    times = []
+    net, whole = [], []
     for s in seeds:
         w = World(cfg, generate(cfg, s))
         policy.reset(cfg, None, s)
+        spent = 0
         for _ in range(rounds * cfg.n_rovers):
             obs = w.observe()
             if w.turn == 0:
                 t = time.perf_counter_ns()
                 policy.q_values(policy.tracker.features_all(obs))
-                times.append(time.perf_counter_ns() - t)
+                net.append(time.perf_counter_ns() - t)
                 policy.tracker.visits[0] -= policy.tracker.visits[0] > 0  # undo the timed pass's visit counts
-            w.step(policy.act(obs))
-    ms = np.array(times[2:]) / 1e6
+            t = time.perf_counter_ns()
+            a = policy.act(obs)
+            spent += time.perf_counter_ns() - t
+            if w.turn == cfg.n_rovers - 1:
+                whole.append(spent)
+                spent = 0
+            w.step(a)
+    ms, round_ms = np.array(net[2:]) / 1e6, np.array(whole[2:]) / 1e6
     return {"rounds": int(len(ms)), "rovers": cfg.n_rovers, "p50_ms": float(np.median(ms)),
-            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+            "round_p50_ms": float(np.median(round_ms)), "round_p99_ms": float(np.percentile(round_ms, 99)),
+            "round_max_ms": float(round_ms.max())}
 
 
 def machine_speed() -> dict:

@@ -553,7 +553,7 @@ FLEET_PRESETS = {"paper": ("belief-greedy", "belief-pibt", "astar", "rainbow-e2e
                  "large16": ("pibt", "belief-pibt"), "large64": ("pibt", "belief-pibt")}
 FLEET_SUITES = {"validation": "validation seeds (from 1000)", "fresh": "fresh seeds (from 7000, never used before)"}
 FLEET_AGREE = ("belief-greedy", "belief-pibt")
-FLEET_LEARNED = ("rainbow-fleet", "rainbow-fleet-unshielded", "rainbow-fleet-ce")  # the policy and its ablations
+FLEET_LEARNED = ("rainbow-fleet", "rainbow-fleet-round1", "rainbow-fleet-unshielded", "rainbow-fleet-ce")  # the policy and its ablations
 FLEET_ABOUT = (
     "`rainbow-fleet` is one network, one set of weights, for every preset: Rainbow's dueling C51 network on the "
     "`fleet` layout of the egocentric belief crop (`policies/features/ego.py`: what the fleet has seen around the "
@@ -563,11 +563,14 @@ FLEET_ABOUT = (
     "it learned from (`policies/planners/teacher.py`: full-map cost-to-go with the APF concerns as step costs, "
     "waiting in the zone; its map is only ever the label, never the input) and, from 4 rovers, the collision shield "
     "(`policies/planners/pibt.py` `OrderedPibt`: PIBT on the fleet's belief map taking the network's scores as each "
-    "rover's order of cells; it decides who goes first and who waits, never a route). **Method:** DAgger "
-    "(`lunarfleet train-fleet`, `policies/learned/fleet.py`) in a mix of worlds on the batch engine — paper, paper3, "
-    "32×32 with 6 rovers, large16, large64 — the student driving its own rollouts (the teacher with probability beta, "
-    "annealed), the teacher labelling every state reached; the student's expected action values regress the teacher's advantage of every action (so that, seeing part of the map, it picks the least expected cost, not the teacher's most frequent action). RL "
-    "fine-tuning was not run (see the ablations).")
+    "rover's order of cells; a cell another rover holds is scored by the network's values with the other rovers left "
+    "out of its crop, so that PIBT can push; it decides who goes first, who is pushed and who waits, never a route). "
+    "**Method:** two rounds of DAgger (`lunarfleet train-fleet`, `policies/learned/fleet.py`) in a mix of worlds on "
+    "the batch engine — paper, paper3, 32×32 with 6 rovers, large16, large64 — the teacher labelling every state "
+    "reached: round 1 with the teacher driving a share of the decisions (beta, annealed), round 2 from round 1's best "
+    "with the student driving every decision and more worlds with many rovers; the student's expected action values "
+    "regress the teacher's advantage of every action (so that, seeing part of the map, it picks the least expected "
+    "cost, not the teacher's most frequent action). RL fine-tuning was not run (see the ablations).")
 
 
 def _fleet_evals(d: Path) -> dict[str, dict]:
@@ -632,26 +635,56 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
     return lines + [""]
 
 
+def _fleet_bench_targets(bench: Path = Path("benchmarks/results")) -> list[str]:
+    """The fleet's latency and training-speed targets, from the committed benchmark JSON."""
+    lines = []
+    lat = bench / "policies_fleet.json"
+    if lat.exists():
+        b = json.loads(lat.read_text())
+        dec, rnd = b["decision"]["rainbow-fleet"]["p50_us"], b["fleet_large64_round"]
+        lines.append(f"- latency, NumPy in process ({b['machine']['cpu']}; `benchmarks/bench_policies.py --fleet-only`): "
+                     f"`paper` p50 {dec:.1f} us per decision <= 150 us **{'met' if dec <= 150 else 'missed'}**; `large64` "
+                     f"one round of 64 decisions p50 {rnd.get('round_p50_ms', float('nan')):.2f} ms (shield included; "
+                     f"the network's batched pass {rnd['p50_ms']:.2f} ms of it) <= 5 ms "
+                     f"**{'met' if rnd.get('round_p50_ms', 1e9) <= 5 else 'missed'}**")
+    tr = bench / "training.json"
+    if tr.exists():
+        b = json.loads(tr.read_text())
+        best = max(b["configs"].values(), key=lambda c: c["decisions_per_s"])
+        lines.append(f"- training speed ({b['machine']['cpu']}, {', '.join(b['machine']['cpu_flags'])}; "
+                     f"`benchmarks/bench_training.py`): best {best['decisions_per_s']:,.0f} decisions/s at "
+                     f"{best['replayed_samples_per_decision']:.2f} replayed per decision, precision "
+                     f"{best['precision_resolved']} (auto) >= 5,000 **{'met' if best['decisions_per_s'] >= 5000 else 'missed'}**")
+    return lines + ([""] if lines else [])
+
+
 def _fleet_seeds(d: Path) -> list[str]:
-    """Each seed's best selection checkpoint on the `paper` validation maps, and their mean (std)."""
+    """Each seed's best selection checkpoint of each DAgger round on the `paper` validation maps, and their mean
+    (std) per round: eval_seed<s>_round1.json / train_s<s>.csv, eval_seed<s>.json / train_s<s>_round2.csv."""
     rows = []
     for p in sorted((d / FLEET).glob("eval_seed*.json")):
-        seed = p.stem.removeprefix("eval_seed")
-        sm, log = json.loads(p.read_text())["summary"], _read_csv(d / FLEET / f"train_s{seed}.csv")
+        seed, _, rnd = p.stem.removeprefix("eval_seed").partition("_")
+        csv_path = d / FLEET / (f"train_s{seed}.csv" if rnd == "round1" else f"train_s{seed}_round2.csv")
+        if not csv_path.exists():
+            continue
+        sm, log = json.loads(p.read_text())["summary"], _read_csv(csv_path)
         best = int(np.argmax([min(a, b) * 1e4 - pa - pb for a, b, pa, pb in zip(
             log["paper_success"], log["paper3_success"], log["paper_path"], log["paper3_path"])]))
-        rows.append((seed, int(log["decisions"][best]), log["wall_s"][-1], sm))
+        rows.append((1 if rnd == "round1" else 2, seed, int(log["decisions"][best]), log["wall_s"][-1], sm))
     if not rows:
         return []
     keys = ("path_length", "small_crossings", "near_large")
-    lines = ["Seeds (`paper` validation, each seed's best selection checkpoint; the first ships):", "",
-             "| seed | best at (decisions) | training wall s | success | path | small | near-large |", "|---" * 7 + "|"]
-    for seed, at, wall, sm in rows:
-        lines.append(f"| {seed} | {at:,} | {wall:.0f} | {100 * sm['success']:.1f}% | "
-                     + " | ".join(f"{sm[k][0]:.2f}" for k in keys) + " |")
     mean = lambda v: f"{np.mean(v):.2f} ({np.std(v):.2f})"
-    lines.append(f"| mean (std) | | | {mean([100 * r[3]['success'] for r in rows])}% | "
-                 + " | ".join(mean([r[3][k][0] for r in rows]) for k in keys) + " |")
+    lines = ["Seeds and rounds (`paper` validation; each round's best selection checkpoint; round 2 of the first seed "
+             "ships):", "", "| round | seed | best at (decisions of the round) | round's training wall s | success | "
+             "path | small | near-large |", "|---" * 8 + "|"]
+    for rnd in sorted({r[0] for r in rows}):
+        mine = sorted((r for r in rows if r[0] == rnd), key=lambda r: r[1])
+        for _, seed, at, wall, sm in mine:
+            lines.append(f"| {rnd} | {seed} | {at:,} | {wall:.0f} | {100 * sm['success']:.1f}% | "
+                         + " | ".join(f"{sm[k][0]:.2f}" for k in keys) + " |")
+        lines.append(f"| {rnd} | mean (std) | | | {mean([100 * r[4]['success'] for r in mine])}% | "
+                     + " | ".join(mean([r[4][k][0] for r in mine]) for k in keys) + " |")
     return lines + [""]
 
 
@@ -679,7 +712,9 @@ def _fleet_pogema(path: Path = Path("benchmarks/results/pogema_fleet.json"),
 
 
 def _fleet_curves(d: Path) -> str | None:
-    label = lambda stem: ("action labels only, " if stem.startswith("train_ce_") else "") + "seed " + stem.rsplit("_s", 1)[1]
+    def label(stem: str) -> str:
+        seed, _, rnd = stem.rsplit("_s", 1)[1].partition("_")
+        return ("action labels only, " if stem.startswith("train_ce_") else "") + f"seed {seed}" + (", round 2" if rnd else "")
     runs = {label(p.stem): _read_csv(p) for p in sorted((d / FLEET).glob("train_*.csv"))}
     if not runs:
         return None
@@ -725,7 +760,7 @@ def fleet(d: Path) -> list[str]:
                              f"{rl['path_length'][0]:.2f} | {rl['path_length'][0] / 2:.2f} | {rl['small_crossings'][0]:.2f} "
                              f"| {rl['near_large'][0]:.2f} | — | — | — |")
             lines.append("")
-    lines += _fleet_targets(evals)
+    lines += _fleet_targets(evals)[:-1] + _fleet_bench_targets() + [""]
     lines += _fleet_seeds(d)
     lines += _fleet_pogema()
     lines += ["Waiting in the zone (successful `paper` validation episodes, per episode): decisions of a rover that "

@@ -5,10 +5,13 @@ With more, a collision shield runs beside it (as learned-policy + CS-PIBT work d
 at the start of each round of N decisions the network scores every rover's moves in one
 batched forward pass, and PIBT over the fleet's belief map (`planners.pibt.OrderedPibt`) takes
 those scores as each rover's order of candidate cells — it only decides who goes first, who
-is pushed and who waits, never a route. A cell another rover holds is scored by the network's values
-with the other rovers left out of its crop: the network has learned that moving into a rover is a
-crash and ranks it last, so PIBT would never push, and an arrival would wait for ever at a zone
-walled by the rovers resting at its edge. `episode_stats` reports the share of decisions it changed.
+is pushed and who waits, never a route. A cell another rover holds is scored by the network's
+values with the other rovers left out of its crop: the network has learned that moving into a
+rover is a crash and ranks it last, so PIBT would never push, and an arrival would wait for
+ever at a zone walled by the rovers resting at its edge. The shield also applies the fleet's
+blender synchronisation (`blender_guard`, the coordinator's rule for every policy: MIX once
+every material is in the zone), which the network never learned on the largest maps, where no
+training episode got that far. `episode_stats` reports the share of decisions it changed.
 
 `joint_step` plays simultaneous rounds (POGEMA's rules) with the same network and shield.
 """
@@ -20,6 +23,7 @@ import numpy as np
 
 from worldsim.config import WorldConfig
 from worldsim.engine import Action, World
+from worldsim.knowledge import blender_guard
 from worldsim.maps import Map
 from worldsim.observation import centralized_layout
 
@@ -102,7 +106,7 @@ class FleetPolicy(RainbowPolicy):
         self._used[i] = True
         q = self._q[i]
         self.last_values = q
-        a = self._shielded_action(q, cur, i)
+        a = self._shielded_action(q, cur, carrying, i)
         self.decisions += 1
         self.changed += a != int(np.argmax(q))
         self.tracker.record_actions(o[None], np.array([a]))
@@ -137,12 +141,14 @@ class FleetPolicy(RainbowPolicy):
         w = self.cfg.width
         return {-w: int(Action.UP), w: int(Action.DOWN), -1: int(Action.LEFT), 1: int(Action.RIGHT)}[there - here]
 
-    def _shielded_action(self, q: np.ndarray, cur: list[int], i: int) -> int:
-        """The plan's step; staying, the best of the network's WAIT / COLLECT / MIX."""
+    def _shielded_action(self, q: np.ndarray, cur: list[int], carrying: list[bool], i: int) -> int:
+        """The plan's step (staying: the best of the network's WAIT / COLLECT / MIX) under the fleet's blender
+        synchronisation: the coordinator's rule for every policy, MIX once every material is in the zone."""
         nxt = self._plan[i]
-        if nxt == cur[i] or nxt in cur:
-            return _WAIT + int(np.argmax(q[_WAIT:]))
-        return self._move(cur[i], nxt)
+        stay = nxt == cur[i] or nxt in cur
+        a = _WAIT + int(np.argmax(q[_WAIT:])) if stay else self._move(cur[i], nxt)
+        w = self.cfg.width
+        return blender_guard(a, i, [divmod(c, w) for c in cur], carrying, self._blender, self.cfg.zone_radius)[0]
 
     def _state(self, o: np.ndarray) -> tuple[list[int], list[bool], int]:
         pos_sl, carry_sl, turn_sl = self._slots[:3]
@@ -163,6 +169,7 @@ class FleetPolicy(RainbowPolicy):
         """One round's plan: the network's scores order each rover's cells, PIBT resolves the conflicts."""
         n, w = self.cfg.n_rovers, self.cfg.width
         mines, blender = self._targets(o)
+        self._blender = blender
         zone = self._shield(mines, blender).zone_all
         resting = [c and bool(zone[v]) for c, v in zip(carrying, cur)]
         self._q_free = self._rover_free_values(x, cur, resting)

@@ -410,7 +410,7 @@ class OrderedPibt(Pibt):
         if self._resting[a] and parent is None:
             return [here]
         nbrs = self.nbrs[here]
-        if parent is not None and self._resting[a] and self._inward[parent]:
-            nbrs = tuple(v for v in nbrs if self.zone_all[v])
+        if parent is not None and self._resting[a] and (self._inward[parent] or self._resting[parent]):
+            nbrs = tuple(v for v in nbrs if self.zone_all[v])  # a push passed on among resting rovers stays inside
         pref = self._prefer[a]
         return sorted(nbrs + (here,), key=lambda v: -pref.get(v, -np.inf))

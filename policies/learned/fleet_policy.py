@@ -11,7 +11,9 @@ rover is a crash and ranks it last, so PIBT would never push, and an arrival wou
 ever at a zone walled by the rovers resting at its edge. The shield also applies the fleet's
 blender synchronisation (`blender_guard`, the coordinator's rule for every policy: MIX once
 every material is in the zone), which the network never learned on the largest maps, where no
-training episode got that far. `episode_stats` reports the share of decisions it changed.
+training episode got that far, and a stall breaker: a cell's score drops with the rounds the rover
+has stood on it (`VISIT_PENALTY`), so a rover its values hold between two cells tries the others.
+`episode_stats` reports the share of decisions the shield changed.
 
 `joint_step` plays simultaneous rounds (POGEMA's rules) with the same network and shield.
 """
@@ -33,6 +35,11 @@ from policies.learned.rainbow_policy import RainbowPolicy
 from policies.planners.pibt import STALL_ROUNDS, OrderedPibt
 
 SHIELD_FROM = 4  # rovers from which the shield resolves conflicts
+# the shield's stall breaker (hand-written, many rovers only): a cell's score drops by VISIT_PENALTY for each round
+# the rover has stood on it in this task phase beyond FREE_VISITS, so a rover its values hold between two cells
+# (or in a pocket) tries the others in time (tuned on the selection suite: large16 seeds 2000-2029)
+VISIT_PENALTY = 0.25
+FREE_VISITS = 2
 _WAIT, _COLLECT, _MIX = int(Action.WAIT), int(Action.COLLECT), int(Action.MIX)
 _FIX = "retrain it with `lunarfleet train-fleet` or use the shipped rainbow-fleet"
 
@@ -206,11 +213,16 @@ class FleetPolicy(RainbowPolicy):
         return self._planner
 
     def _preferences(self, a: int, here: int) -> dict[int, float]:
-        """Rover a's cells, best first: the network's values, a held cell's as if it were free (PIBT pushes)."""
+        """Rover a's cells, best first: the network's values, a held cell's as if it were free (PIBT pushes),
+        less the stall breaker's visit penalty."""
         w, q, qf = self.cfg.width, self._q[a], self._q_free[a]
         moves = (here - w, here + w, here - 1, here + 1)  # UP, DOWN, LEFT, RIGHT
         pref = {v: (qf[k] if v in self._held else q[k]) for k, v in enumerate(moves)}
         pref[here] = q[_WAIT:].max()
+        p, seen = self.tracker.pad, self.tracker.visits[0, a]
+        for v in pref:
+            r, c = divmod(v, w)
+            pref[v] -= VISIT_PENALTY * max(0, int(seen[r + p, c + p]) - FREE_VISITS)
         return pref
 
     def _update_priorities(self, cur: list[int], carrying: list[bool], resting: list[bool], mines: np.ndarray,

@@ -497,7 +497,7 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
                      f"({s['episodes']}) | {cell(s['decisions'])} | {cell(s['path_per_rover'])} "
                      f"| {cell(s['small_crossings'])} | {cell(s['near_large'])} | {cell(s['arrival_spread'])} "
                      f"| {cell(s['crashes'])} | {plan} | {s['peak_rss_mib']:.0f} |")
-    lines += ["", "Targets (the default planner `pibt`: a fleet of 16 or 64 rovers must still finish nearly every "
+    lines += ["", "Targets (the planner `pibt`: a fleet of 16 or 64 rovers must still finish nearly every "
               "map):", ""]
     for preset_name, target in LARGE_TARGETS.items():
         got = [e for e in evals if e["preset"] == preset_name and e["policy"] == "pibt"]
@@ -514,7 +514,8 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
         bench = json.loads(fleet.read_text())
         runs = bench["runs"]
         lines += ["### The real fleet: one process per rover", "",
-                  f"`python benchmarks/bench_large_fleet.py --out {fleet}` (the default policy over Zenoh, "
+                  f"`python benchmarks/bench_large_fleet.py --out {fleet}` (the presets' default policy when it ran, "
+                  f"{', '.join(sorted({'`' + r['policy'] + '`' for r in runs if 'policy' in r}))}, over Zenoh, "
                   f"on this {bench['cpus']}-core machine):", "",
                   "| preset | rovers | processes | episodes | success | wall s / episode | decisions/s | response p50 / p99 µs "
                   "| RSS MiB: world / coordinator / rover mean / max |", "|" + " --- |" * 9]
@@ -564,7 +565,9 @@ FLEET_ABOUT = (
     "waiting in the zone; its map is only ever the label, never the input) and, from 4 rovers, the collision shield "
     "(`policies/planners/pibt.py` `OrderedPibt`: PIBT on the fleet's belief map taking the network's scores as each "
     "rover's order of cells; a cell another rover holds is scored by the network's values with the other rovers left "
-    "out of its crop, so that PIBT can push; it decides who goes first, who is pushed and who waits, never a route). "
+    "out of its crop, so that PIBT can push; it decides who goes first, who is pushed and who waits, never a route; "
+    "it also applies the fleet's blender synchronisation, as the coordinator does for every policy, and a stall "
+    "breaker: a cell's score drops with the rounds the rover has stood on it). "
     "**Method:** two rounds of DAgger (`lunarfleet train-fleet`, `policies/learned/fleet.py`) in a mix of worlds on "
     "the batch engine — paper, paper3, 32×32 with 6 rovers, large16, large64 — the teacher labelling every state "
     "reached: round 1 with the teacher driving a share of the decisions (beta, annealed), round 2 from round 1's best "

@@ -104,7 +104,7 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
 
 
 # the best shipped policy per preset (docs/results.md): the learned one where one is trained for it
-PRESET_DEFAULTS = {"paper": "rainbow", "paper3": "rainbow3-e2e", "large16": "pibt", "large64": "pibt"}
+PRESET_DEFAULTS = {"paper": "rainbow", "paper3": "rainbow3-e2e", "large16": "rainbow-fleet", "large64": "pibt"}
 PLANNER = "pibt"  # plays any world its memory budget admits
 
 

@@ -139,6 +139,6 @@ def test_planners_refuse_past_their_memory_budget_with_a_clear_error():
 def test_default_policy_is_the_best_shipped_one_that_fits():
     assert default_policy("paper", preset("paper")) == "rainbow"
     assert default_policy("paper3", preset("paper3")) == "rainbow3-e2e"
-    assert default_policy("large16", preset("large16")) == "pibt"
+    assert default_policy("large16", preset("large16")) == "rainbow-fleet"
     assert default_policy("large64", preset("large64")) == "pibt"
     assert default_policy("paper", preset("paper", height=24)) == "pibt"  # the checkpoint does not fit: the planner

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from worldsim.config import WorldConfig
-from worldsim.engine import Action, World
+from worldsim.engine import Action, World, step_action
 from worldsim.knowledge import blender_guard
 from worldsim.maps import Map
 from worldsim.observation import centralized_layout
@@ -138,23 +138,20 @@ class FleetPolicy(RainbowPolicy):
         prefer = [self._preferences(a, c) for a, c in enumerate(cur)]
         nxt = self._shield(mines, blender).plan_ordered(cur, prefer, resting, list(self._prio), None,
                                                         [False] * len(cur))
-        acts = np.array([_WAIT if v == c else self._move(c, v) for c, v in zip(cur, nxt)])
+        acts = np.array([int(step_action(c, v, w)) for c, v in zip(cur, nxt)])
         self.tracker.last_action[0, :] = acts
         self.decisions += len(cur)
         self.changed += int(np.sum(acts != np.argmax(self._q, axis=1)))
         return list(nxt)
 
-    def _move(self, here: int, there: int) -> int:
-        w = self.cfg.width
-        return {-w: int(Action.UP), w: int(Action.DOWN), -1: int(Action.LEFT), 1: int(Action.RIGHT)}[there - here]
-
     def _shielded_action(self, q: np.ndarray, cur: list[int], carrying: list[bool], i: int) -> int:
         """The plan's step (staying: the best of the network's WAIT / COLLECT / MIX) under the fleet's blender
         synchronisation: the coordinator's rule for every policy, MIX once every material is in the zone."""
-        nxt = self._plan[i]
+        nxt, w = self._plan[i], self.cfg.width
         stay = nxt == cur[i] or nxt in cur
-        a = _WAIT + int(np.argmax(q[_WAIT:])) if stay else self._move(cur[i], nxt)
-        w = self.cfg.width
+        a = _WAIT + int(np.argmax(q[_WAIT:])) if stay else int(step_action(cur[i], nxt, w))
+        if a != _MIX and not all(carrying):  # nothing the guard would change
+            return a
         return blender_guard(a, i, [divmod(c, w) for c in cur], carrying, self._blender, self.cfg.zone_radius)[0]
 
     def _state(self, o: np.ndarray) -> tuple[list[int], list[bool], int]:

@@ -32,6 +32,7 @@ from worldsim.maps import generate
 
 from experiments.evaluate import format_table
 from experiments.paper import PAPER_RL, TABLE6
+from policies.learned.selection import best_logged_row
 
 RESULTS = Path("docs/results")
 PAPER_EXP = "paper_experiment"
@@ -635,7 +636,7 @@ def _fleet_targets(evals: dict[str, dict]) -> list[str]:
             if ident:
                 checks.append((f"episodes identical to a hand-written policy {100 * max(ident):.1f}% < 50%", max(ident) < 0.5))
             lines.append(f"- {p}, {suite}: " + "; ".join(f"{c} **{'met' if ok else 'missed'}**" for c, ok in checks))
-    return lines + [""]
+    return lines
 
 
 def _fleet_bench_targets(bench: Path = Path("benchmarks/results")) -> list[str]:
@@ -647,9 +648,9 @@ def _fleet_bench_targets(bench: Path = Path("benchmarks/results")) -> list[str]:
         dec, rnd = b["decision"]["rainbow-fleet"]["p50_us"], b["fleet_large64_round"]
         lines.append(f"- latency, NumPy in process ({b['machine']['cpu']}; `benchmarks/bench_policies.py --fleet-only`): "
                      f"`paper` p50 {dec:.1f} us per decision <= 150 us **{'met' if dec <= 150 else 'missed'}**; `large64` "
-                     f"one round of 64 decisions p50 {rnd.get('round_p50_ms', float('nan')):.2f} ms (shield included; "
+                     f"one round of 64 decisions p50 {rnd['round_p50_ms']:.2f} ms (shield included; "
                      f"the network's batched pass {rnd['p50_ms']:.2f} ms of it) <= 5 ms "
-                     f"**{'met' if rnd.get('round_p50_ms', 1e9) <= 5 else 'missed'}**")
+                     f"**{'met' if rnd['round_p50_ms'] <= 5 else 'missed'}**")
     tr = bench / "training.json"
     if tr.exists():
         b = json.loads(tr.read_text())
@@ -658,7 +659,7 @@ def _fleet_bench_targets(bench: Path = Path("benchmarks/results")) -> list[str]:
                      f"`benchmarks/bench_training.py`): best {best['decisions_per_s']:,.0f} decisions/s at "
                      f"{best['replayed_samples_per_decision']:.2f} replayed per decision, precision "
                      f"{best['precision_resolved']} (auto) >= 5,000 **{'met' if best['decisions_per_s'] >= 5000 else 'missed'}**")
-    return lines + ([""] if lines else [])
+    return lines
 
 
 def _fleet_seeds(d: Path) -> list[str]:
@@ -671,8 +672,7 @@ def _fleet_seeds(d: Path) -> list[str]:
         if not csv_path.exists():
             continue
         sm, log = json.loads(p.read_text())["summary"], _read_csv(csv_path)
-        best = int(np.argmax([min(a, b) * 1e4 - pa - pb for a, b, pa, pb in zip(
-            log["paper_success"], log["paper3_success"], log["paper_path"], log["paper3_path"])]))
+        best = best_logged_row(log)
         rows.append((1 if rnd == "round1" else 2, seed, int(log["decisions"][best]), log["wall_s"][-1], sm))
     if not rows:
         return []
@@ -763,7 +763,7 @@ def fleet(d: Path) -> list[str]:
                              f"{rl['path_length'][0]:.2f} | {rl['path_length'][0] / 2:.2f} | {rl['small_crossings'][0]:.2f} "
                              f"| {rl['near_large'][0]:.2f} | — | — | — |")
             lines.append("")
-    lines += _fleet_targets(evals)[:-1] + _fleet_bench_targets() + [""]
+    lines += _fleet_targets(evals) + _fleet_bench_targets() + [""]
     lines += _fleet_seeds(d)
     lines += _fleet_pogema()
     lines += ["Waiting in the zone (successful `paper` validation episodes, per episode): decisions of a rover that "

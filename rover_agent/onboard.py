@@ -75,6 +75,7 @@ class Onboard:
         """An episode's empty knowledge."""
         self.obs = ObsAssembler(self.cfg)
         self.known = KnownMap(self.cfg)
+        self._unfolded: list[tuple[bytes, Any]] = []  # (vision, pos) taken since `belief` last folded them
         self._shown = NO_DECISION  # the newest decision a `belief` went out with
         self.positions, self.carrying, self.blender = [[0, 0] for _ in range(self.n)], [False] * self.n, [0, 0]
         self.latest = [NO_DECISION] * self.n  # the decision of the newest state taken, per rover
@@ -89,6 +90,9 @@ class Onboard:
             if self.fed == self._shown or self.episode < 0:
                 return None
             self._shown = self.fed
+            for vision, pos in self._unfolded:
+                self.known.fold(vision, pos)
+            self._unfolded.clear()
             return {"rover": self.i, "episode": self.episode, "fed": self.fed, "grid": self.known.cells()}
 
     def presence(self, rover: int, alive: bool) -> None:
@@ -163,7 +167,7 @@ class Onboard:
             return
         self.latest[rover] = did
         self.obs.report(rover, body["vision"], body["pos"], body["mine"], body["blender"], body["carrying"])
-        self.known.fold(body["vision"], body["pos"])
+        self._unfolded.append((body["vision"], body["pos"]))  # folded by `belief`, off the decision path
         self.positions[rover], self.carrying[rover], self.blender = body["pos"], body["carrying"], body["blender"]
 
     def _complete(self, p: Pending | None) -> bool:

@@ -40,6 +40,7 @@ from worldsim.engine import N_ACTIONS
 from policies import checkpoint
 from policies.features.ego import EGO_RADIUS, EgoTracker, ego_size
 from policies.learned.rainbow import RainbowNet, expected_q
+from policies.learned.selection import SELECTION_WORLDS, selection_key
 from policies.learned.train import field_docs, source_commit
 from policies.planners.teacher import Teacher, TeacherCosts
 
@@ -204,7 +205,7 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
     log_file = open(out_dir / "train_log.csv", "w", newline="")
     log = csv.writer(log_file)
     log.writerow(["decisions", "wall_s", "beta", "loss", "rollout_agreement", "updates"]
-                 + [f"{w}_{m}" for w in ("paper", "paper3") for m in ("success", "path", "small", "near_large", "waits")])
+                 + [f"{w}_{m}" for w in SELECTION_WORLDS for m in ("success", "path", "small", "near_large", "waits")])
     bar = tqdm(total=cfg.total_decisions, unit="dec", disable=not progress, smoothing=0.05, dynamic_ncols=True)
     run = Run(cfg, out_dir, kinds, net, optim, torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms),
               np.zeros((cfg.dataset, size), np.float16), np.zeros((cfg.dataset, N_ACTIONS), np.float16), rng, log_file,
@@ -295,11 +296,6 @@ def evaluate(run: Run, preset_name: str, seeds: list[int]) -> dict[str, float]:
             "near_large": mean("near_large"), "waits": mean("waits")}
 
 
-def selection_key(ev: dict[str, dict]) -> tuple:
-    """Best checkpoint: success on both selection suites, then the shorter paths."""
-    return (min(e["success"] for e in ev.values()), -sum(e["path"] for e in ev.values()))
-
-
 def save(run: Run, s: LoopState, name: str, ev: dict) -> None:
     cfg = run.cfg
     checkpoint.save(run.out_dir / name, {
@@ -314,10 +310,10 @@ def evaluate_and_checkpoint(run: Run, s: LoopState) -> None:
     cfg = run.cfg
     s.next_eval += cfg.eval_every
     seeds = list(SELECTION_SEEDS)[: cfg.eval_maps]
-    ev = {name: evaluate(run, name, seeds) for name in ("paper", "paper3")}
+    ev = {name: evaluate(run, name, seeds) for name in SELECTION_WORLDS}
     b = beta(cfg, s.decisions, cfg.beta_end)
     run.log.writerow([s.decisions, round(time.perf_counter() - run.t0, 1), round(b, 3), s.loss, s.agree, s.updates]
-                     + [round(ev[w][m], 4) for w in ("paper", "paper3") for m in ("success", "path", "small", "near_large", "waits")])
+                     + [round(ev[w][m], 4) for w in SELECTION_WORLDS for m in ("success", "path", "small", "near_large", "waits")])
     run.log_file.flush()
     s.history.append({"decisions": s.decisions, **ev})
     key = selection_key(ev)

@@ -1,9 +1,13 @@
 """A real fleet on the large presets: one OS process per rover (64 on large64), the default policy.
 
-Runs `lunarfleet launch --preset P --episodes K --json ...` per preset and prints one JSON object:
-success, wall time per episode, decisions/s, response p50/p99 and peak memory per process kind.
+Runs `lunarfleet launch --preset P --episodes K --json ...` per preset (and per `--modes`) and prints
+one JSON object: success, wall time per episode, decisions/s, response p50/p99, stale decisions and
+peak memory per process kind, with the machine it ran on.
 
     python benchmarks/bench_large_fleet.py --out benchmarks/results/large_fleet.json
+    python benchmarks/bench_large_fleet.py --presets large64 --policy rainbow-fleet --episodes 1 \
+        --modes centralized,decentralized --out benchmarks/results/large_fleet_modes.json
+                                 # one policy deciding centrally, then on board each of 64 rover processes
 """
 from __future__ import annotations
 
@@ -17,11 +21,19 @@ import time
 from pathlib import Path
 
 
-def run(preset: str, episodes: int, seed: int, timeout: float) -> dict:
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.machine import machine  # noqa: E402
+
+
+def run(preset: str, episodes: int, seed: int, timeout: float, mode: str | None = None,
+        policy: str | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         out = Path(tmp) / "run.json"
         cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--episodes", str(episodes),
-               "--seed", str(seed), "--timeout", str(timeout), "--json", str(out)]
+               "--seed", str(seed), "--timeout", str(timeout)]
+        cmd += (["--mode", mode] if mode else []) + (["--policy", policy] if policy else []) + ["--json", str(out)]
         t = time.perf_counter()
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout + 120)
         wall = time.perf_counter() - t
@@ -29,7 +41,8 @@ def run(preset: str, episodes: int, seed: int, timeout: float) -> dict:
             return {"preset": preset, "error": f"launch exited {r.returncode}", "tail": (r.stdout + r.stderr)[-2000:]}
         d = json.loads(out.read_text())
     eps = d["episodes"]
-    return {"preset": preset, "policy": d["policy"], "n_rovers": d["n_rovers"], "episodes": len(eps),
+    return {"preset": preset, "mode": d.get("mode", "centralized"), "policy": d["policy"], "n_rovers": d["n_rovers"],
+            "episodes": len(eps),
             "success_rate": d["success_rate"], "decisions": d["decisions"], "decisions_per_s": d["decisions_per_s"],
             "launch_wall_s": round(wall, 1), "run_wall_s": d["run_wall_s"],
             "episode_wall_s": [round(e["wall_ms"] / 1e3, 1) for e in eps],
@@ -37,7 +50,7 @@ def run(preset: str, episodes: int, seed: int, timeout: float) -> dict:
             "response_us": {k: d["response_us"][k] for k in ("p50", "p90", "p99", "max")},
             "hops_us_p50": {k: v.get("p50") for k, v in d["response_parts_us"].items()} if d.get("response_parts_us") else None,
             "rss_mib": d["processes"]["rss_mib"], "processes": d["n_rovers"] + 3,
-            "protocol": {k: d["protocol"][k] for k in ("safe_stops", "applied", "double_applied")},
+            "protocol": {k: d["protocol"].get(k) for k in ("safe_stops", "applied", "double_applied", "stale_decisions")},
             "command": "lunarfleet launch " + " ".join(cmd[4:-2])}
 
 
@@ -47,9 +60,16 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=2, help="episodes per preset (maps SEED, SEED+1, ...)")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--timeout", type=float, default=1800.0, help="per launch, seconds")
+    p.add_argument("--modes", help="comma-separated launch --mode values, each run per preset (default: launch's)")
+    p.add_argument("--policy", help="launch --policy (default: each preset's)")
     p.add_argument("--out", type=Path, help="also write the JSON here")
     a = p.parse_args()
-    res = {"cpus": os.cpu_count(), "runs": [run(x, a.episodes, a.seed, a.timeout) for x in a.presets.split(",")]}
+    modes = a.modes.split(",") if a.modes else [None]
+    before = os.getloadavg()
+    runs = [run(x, a.episodes, a.seed, a.timeout, m, a.policy) for x in a.presets.split(",") for m in modes]
+    res = {"command": "python benchmarks/bench_large_fleet.py " + " ".join(sys.argv[1:]),
+           "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in before],
+                                    "loadavg_1_5_15_after": [round(x, 2) for x in os.getloadavg()]}, "cpus": os.cpu_count(), "runs": runs}
     text = json.dumps(res, indent=1)
     print(text)
     if a.out:

@@ -161,3 +161,20 @@ def test_joint_step_plays_pogemas_simultaneous_moves_without_a_conflict():
         cur = nxt
     assert sum(c == g for c, g in zip(cur, goal)) >= 6
     assert policy.episode_stats()["shield_decisions"] == 64 * 8
+
+
+def test_a_decision_taken_on_stale_positions_is_replanned_at_the_next_turn():
+    """On board, a rover that decided before every share came in (a stale decision) planned the round from
+    a wrong position of another rover; at that rover's turn its true position replans the round, a legal move."""
+    policy = FleetPolicy(SHIPPED_DIR / "rainbow_fleet.npz")
+    cfg = preset("large16")
+    world = World(cfg, generate(cfg, 7004))
+    policy.reset(cfg, None, 7004)
+    stale = world.observe().copy()
+    pos = {name: sl for name, sl, _ in centralized_layout(cfg)}["rover_pos"]
+    stale[pos.start + 2:pos.start + 4] = 0.0  # rover 1 where a rover that has no share of it puts it: cell (0, 0)
+    world.step(policy.act(stale))
+    a = policy.act(world.observe())  # rover 1's turn, from where it really is
+    assert 0 <= a < 7
+    world.step(a)
+    assert world.metrics.crashes == 0

@@ -106,7 +106,9 @@ class FleetPolicy(RainbowPolicy):
             return super().act(obs)
         o = obs.reshape(-1).astype(np.float32, copy=False)
         cur, carrying, i = self._state(o)
-        if self._used[i] or self._plan is None:
+        # a new round; or this rover is not where the round's plan started it: on board, a decision taken
+        # on what had come in (a stale one) planned from positions the shares since have corrected
+        if self._used[i] or self._plan is None or cur[i] != self._plan_from[i]:
             x = self.tracker.features_all(o)
             self._q = self.q_values(x)
             self._replan(o, x, cur, carrying, i)
@@ -183,7 +185,7 @@ class FleetPolicy(RainbowPolicy):
         self._held = set(cur)
         prefer = [self._preferences(a, cur[a]) for a in range(n)]
         inward = [carrying[a] and not resting[a] for a in range(n)]
-        self._plan = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward)
+        self._plan, self._plan_from = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward), list(cur)
         self._used = [False] * n
 
     def _rover_free_values(self, x: np.ndarray, cur: list[int], resting: list[bool]) -> np.ndarray:

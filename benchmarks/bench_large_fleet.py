@@ -6,8 +6,13 @@ peak memory per process kind, with the machine it ran on.
 
     python benchmarks/bench_large_fleet.py --out benchmarks/results/large_fleet.json
     python benchmarks/bench_large_fleet.py --presets large64 --policy rainbow-fleet --episodes 1 \
-        --modes centralized,decentralized --out benchmarks/results/large_fleet_modes.json
+        --modes centralized,decentralized --max-decisions 3000 --out benchmarks/results/large_fleet_modes.json
                                  # one policy deciding centrally, then on board each of 64 rover processes
+                                 # (on board every rover feeds its policy every decision: ~10 decisions/s here)
+    python benchmarks/bench_large_fleet.py --presets large64 --episodes 1 --loss 0.1 \
+        --out benchmarks/results/large_fleet_loss.json          # 64 rover processes, 10% loss on every link
+    python benchmarks/bench_large_fleet.py --presets large64 --episodes 1 --loss 0.1 --max-decisions 3000 \
+        --rto-min-ms 50,5 --out benchmarks/results/large_fleet_loss_floor.json   # the re-send timeout's floor
 """
 from __future__ import annotations
 
@@ -28,12 +33,13 @@ from benchmarks.machine import machine  # noqa: E402
 
 
 def run(preset: str, episodes: int, seed: int, timeout: float, mode: str | None = None,
-        policy: str | None = None) -> dict:
+        policy: str | None = None, max_decisions: int | None = None, extra: list[str] = ()) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
         out = Path(tmp) / "run.json"
         cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", preset, "--episodes", str(episodes),
                "--seed", str(seed), "--timeout", str(timeout)]
-        cmd += (["--mode", mode] if mode else []) + (["--policy", policy] if policy else []) + ["--json", str(out)]
+        cmd += (["--mode", mode] if mode else []) + (["--policy", policy] if policy else [])
+        cmd += (["--max-decisions", str(max_decisions)] if max_decisions else []) + list(extra) + ["--json", str(out)]
         t = time.perf_counter()
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout + 120)
         wall = time.perf_counter() - t
@@ -51,6 +57,7 @@ def run(preset: str, episodes: int, seed: int, timeout: float, mode: str | None 
             "hops_us_p50": {k: v.get("p50") for k, v in d["response_parts_us"].items()} if d.get("response_parts_us") else None,
             "rss_mib": d["processes"]["rss_mib"], "processes": d["n_rovers"] + 3,
             "protocol": {k: d["protocol"].get(k) for k in ("safe_stops", "applied", "double_applied", "stale_decisions")},
+            "resends": d["protocol"]["retransmits"], "impaired": d["protocol"]["impaired"],
             "command": "lunarfleet launch " + " ".join(cmd[4:-2])}
 
 
@@ -62,11 +69,18 @@ def main() -> int:
     p.add_argument("--timeout", type=float, default=1800.0, help="per launch, seconds")
     p.add_argument("--modes", help="comma-separated launch --mode values, each run per preset (default: launch's)")
     p.add_argument("--policy", help="launch --policy (default: each preset's)")
+    p.add_argument("--max-decisions", type=int, help="launch --max-decisions: cap each episode (default: the preset's)")
+    p.add_argument("--loss", help="launch --loss: every link drops this share of its messages")
+    p.add_argument("--rto-min-ms", help="launch --rto-min-ms: the re-send timeout's floor, comma-separated values "
+                                        "each run (default: launch's)")
     p.add_argument("--out", type=Path, help="also write the JSON here")
     a = p.parse_args()
     modes = a.modes.split(",") if a.modes else [None]
     before = os.getloadavg()
-    runs = [run(x, a.episodes, a.seed, a.timeout, m, a.policy) for x in a.presets.split(",") for m in modes]
+    loss = ["--loss", a.loss] if a.loss else []
+    floors = [["--rto-min-ms", f] for f in a.rto_min_ms.split(",")] if a.rto_min_ms else [[]]
+    runs = [run(x, a.episodes, a.seed, a.timeout, m, a.policy, a.max_decisions, loss + floor)
+            for x in a.presets.split(",") for m in modes for floor in floors]
     res = {"command": "python benchmarks/bench_large_fleet.py " + " ".join(sys.argv[1:]),
            "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in before],
                                     "loadavg_1_5_15_after": [round(x, 2) for x in os.getloadavg()]}, "cpus": os.cpu_count(), "runs": runs}

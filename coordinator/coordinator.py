@@ -32,7 +32,7 @@ import zenoh
 from coordinator import served_policy
 from policies.base import Policy, PolicyError, action_values, checked_act, checked_reset, warm_up
 from policies.registry import known_policies, load_policy
-from radio import wire
+from radio import timeline, wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
 from radio.lifecycle import POLICY_FAILED, Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
@@ -112,7 +112,7 @@ class Coordinator:
         self.down: dict[str, float] = {}  # role -> when its liveliness went
         self.pending_rover: int | None = None  # the rover whose command is outstanding
         self.decision: DecisionState | None = None
-        self.echo = Echo()
+        self.echo = Echo(node.echo_gap_s)
         self.guard_overrides = 0
         threading.Thread(target=self._rejoin_watch, name="rejoin", daemon=True).start()
 
@@ -243,10 +243,10 @@ class Coordinator:
         self.decision = DecisionState(cfg, episode, did0, did)
         while not self.decision.finished:
             sample = receive(self.obs_sub, self.node.spin_s)
-            self.on_obs(str(sample.key_expr), sample.payload.to_bytes())
+            self.on_obs(str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
         self.pending_rover = None
 
-    def on_obs(self, key: str, data: bytes) -> str:
+    def on_obs(self, key: str, data: bytes, t_in: int | None = None) -> str:
         """One rover report: merged into the pending decision's state; when the decision is
         ready, decide and command (re-sent until the next decision's reports show it applied).
 
@@ -298,6 +298,7 @@ class Coordinator:
         if b["turn"] != turn:
             counters.drop(key, "wrong_turn", f"decision {st.did}: report says rover {b['turn']}'s turn, cycling {turn}")
             return "wrong_turn"
+        timeline.mark("obs_in", st.did, t_in)  # the report that completed the decision
         self._decide(st, turn)
         return "decided"
 
@@ -305,7 +306,9 @@ class Coordinator:
         t_all = time.perf_counter_ns()
         obs = st.obs.build(turn)
         t0 = time.perf_counter_ns()
+        timeline.mark("policy_start", st.did, t0)
         action = checked_act(self.policy, obs, self.policy_timeout_s)
+        timeline.mark("policy_end", st.did)
         policy_us = (time.perf_counter_ns() - t0) // 1000
         guarded = False
         if self.blender_sync:
@@ -317,6 +320,7 @@ class Coordinator:
         data = wire.encode("cmd", st.did, body, ROLE)
         self.echo.due(st.did)  # the first send counts as the echo of the reports that made it
         self._send_cmd(turn, data)
+        timeline.mark("cmd_put", st.did)
         self.pending_rover = turn
         self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
         self.resender.hold(rover_role(turn) in self.down or "world" in self.down)  # re-sent when they are back

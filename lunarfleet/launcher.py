@@ -47,7 +47,7 @@ from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
 from radio.lifecycle import POLICY_FAILED, RECORDING_FAILED, add_subcommand
-from radio.run_flags import DECENTRALIZED, add_launcher_args, run_argv, run_values
+from radio.run_flags import DECENTRALIZED, RTO_MIN_MS, add_launcher_args, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
@@ -225,8 +225,9 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     Their run flags are spelled from radio.run_flags' one declaration."""
     py = [sys.executable, "-m"]
     endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
+    rto_min_ms = args.rto_min_ms or (min(RTO_MIN_MS, args.rto_ms) if args.rto_ms else None)
     values = run_values(args, rovers=n_rovers, start_timeout=args.start_timeout or 30.0 + n_rovers / 2,
-                        expect_recorder=bool(args.record), rto_min_ms=min(50.0, args.rto_ms) if args.rto_ms else None)
+                        expect_recorder=bool(args.record), rto_min_ms=rto_min_ms)
     session = ["--prefix", prefix] + args.child_arg
     common = session + (["--impair", impairment.to_json()] if impairment.active else []) \
         + (["--copies", str(args.copies)] if args.copies > 1 else []) \

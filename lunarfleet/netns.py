@@ -37,7 +37,7 @@ from radio.cli_types import non_negative_int, non_negative_ms, non_negative_s, p
 from radio.kernel_links import (DelaySpec, Impairment, Member, NotPermitted, Topology, cleanup_leftovers, in_ns, probe,
                                 run_delay_daemon, sh)
 from radio.lifecycle import add_subcommand, die_with_parent, main_of
-from radio.run_flags import run_argv, run_values
+from radio.run_flags import RTO_MIN_MS, run_argv, run_values
 
 WORLD_PORT = 7447
 EXIT_NOT_PERMITTED = 3
@@ -183,7 +183,7 @@ def build_fleet(opt: RunOptions, topo: Topology, n: int, world_ep: str, net_cfg:
     logs = summary_path.parent
     values = run_values(opt, rovers=n if opt.rovers else None, start_timeout=30.0 + n / 2)
     rto = {} if opt.retransmit_ms is None else {"rto_ms": opt.retransmit_ms,
-                                                 "rto_min_ms": min(50.0, opt.retransmit_ms)}  # the world's only
+                                                 "rto_min_ms": min(RTO_MIN_MS, opt.retransmit_ms)}  # the world's only
     session = ["--prefix", f"lunar/netns{topo.id}"]
     py = [sys.executable, "-m"]
 

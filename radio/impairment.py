@@ -225,6 +225,10 @@ class ImpairmentConfig:
         cfg.spec(link)
         return cfg
 
+    def duplicates(self) -> bool:
+        """Whether any link of the run may deliver a message twice."""
+        return self.default.duplicate > 0 or any(d.get("duplicate", 0) > 0 for d in self.links.values())
+
     def to_json(self) -> str:
         return json.dumps({"seed": self.seed, "default": asdict(self.default), "links": self.links})
 

@@ -13,10 +13,12 @@ the median ignores them while they are fewer than half. Each timeout backs off 1
 2x: a radio link loses messages at random, not from congestion.
 
 A receiver answers a repeated request again (a re-sent vision with a report, a re-sent
-command with its act) because its first answer may have been lost — but at most once per
-`ECHO_GAP_S`: copies of one message (`--copies`, duplicating links) arrive within a few ms
-of each other, re-sends at least `min_s` apart, and answering every copy would multiply
-the traffic at each hop.
+command with its act) because its first answer may have been lost. In a run that sends copies
+of a message (`--copies`, duplicating links) it answers at most once per `ECHO_GAP_S`: copies
+arrive within a few ms of each other, and answering every copy would multiply the traffic at
+each hop. Without copies every repeat is a re-send and is answered: a gap there would leave a
+re-send inside it unanswered, and its loss unrepaired, until the sender's timer (5 ms at the
+least) had backed off past the gap.
 """
 from __future__ import annotations
 
@@ -31,19 +33,21 @@ from typing import Any
 from .wire import Counters
 
 log = logging.getLogger("lunarfleet.reliability")
-ECHO_GAP_S = 0.02  # below the smallest re-send timeout (50 ms by default)
+ECHO_GAP_S = 0.02  # copies of one message arrive closer together than this
 
 
 class Echo:
-    """Answers a repeated request at most once per ECHO_GAP_S (per request tag)."""
+    """Answers a repeated request at most once per `gap_s` (per request tag): ECHO_GAP_S where the
+    run sends copies (`Node.echo_gap_s`), 0 where every repeat is a re-send."""
 
-    def __init__(self) -> None:
+    def __init__(self, gap_s: float = ECHO_GAP_S) -> None:
+        self.gap_s = gap_s
         self._tag: Any = None
         self._at = 0.0
 
     def due(self, tag: Any) -> bool:
         now = time.monotonic()
-        if tag == self._tag and now - self._at < ECHO_GAP_S:
+        if tag == self._tag and now - self._at < self.gap_s:
             return False
         self._tag, self._at = tag, now
         return True

@@ -41,6 +41,11 @@ class RunFlag:
         return self.flag.removeprefix("--").replace("-", "_")
 
 
+# the floor of the adaptive re-send timeout: low enough that a loss costs about the link's own round trip
+# (1.5x its median), not a fixed 50 ms (`large64` under 10% loss: benchmarks/results/large_fleet_loss.json)
+RTO_MIN_MS = 5.0
+
+
 RUN_FLAGS: tuple[RunFlag, ...] = (
     RunFlag("--preset", FLEET, {"default": "paper", "help": "the world (worldsim/config.py)"}),
     RunFlag("--rovers", FLEET, {"type": positive_int, "help": "number of rovers (default: the preset's)"}),
@@ -53,8 +58,10 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
                                     "help": "first timeout before re-sending {resent}"},
             launcher={"default": None, "help": "first retransmission timeout of the world and the coordinator "
                                                "(default 200; then adaptive, RFC 6298)"}),
-    RunFlag("--rto-min-ms", RESENDERS, {"type": positive_ms, "default": 50.0,
-                                        "help": "the adaptive timeout never goes below this"}, launcher=None),
+    RunFlag("--rto-min-ms", RESENDERS, {"type": positive_ms, "default": RTO_MIN_MS,
+                                        "help": "the adaptive timeout never goes below this"},
+            launcher={"default": None, "help": f"the floor of the world's and the coordinator's adaptive re-send "
+                                               f"timeout (default {RTO_MIN_MS:g}, or --rto-ms if lower)"}),
     RunFlag("--rto-max-ms", RESENDERS, {"type": positive_ms, "default": 1000.0,
                                         "help": "nor above this (each timeout backs off 1.5x up to it)"}, launcher=None),
     # the processes' -m/--mode is Zenoh's session mode (SPEC §6): the fleet's mode is --fleet-mode there

@@ -22,6 +22,7 @@ import zenoh
 
 from .cli_types import non_negative_us, positive_int
 from .impairment import NO_IMPAIRMENT, DelayLine, ImpairedPublisher, ImpairmentConfig, ImpairmentError, LinkChannel
+from .reliability import ECHO_GAP_S
 from .wire import ZENOH_ENCODING, Counters, Keys, default_prefix
 
 CONFIG_DIR = Path(__file__).with_name("zenoh_configs")
@@ -251,6 +252,8 @@ class Node:
         self.session = open_session(self.conf, role)
         self.counters = Counters(role)
         self.impairment = impairment_of(args)
+        # how often a repeated request is answered again: copies of one message exist only where the run makes them
+        self.echo_gap_s = ECHO_GAP_S if self.copies > 1 or self.impairment.duplicates() else 0.0
         self._delay_line: DelayLine | None = None
         self.presence = Presence(self.session, self.keys, on_presence)
         self._token: zenoh.LivelinessToken | None = None

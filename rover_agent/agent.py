@@ -41,7 +41,7 @@ import zenoh
 
 from policies.base import on_board_refusal, warm_up
 from policies.registry import load_policy
-from radio import wire
+from radio import timeline, wire
 from radio.cli_types import non_negative_int, positive_s
 from radio.lifecycle import POLICY_FAILED, Shutdown, add_subcommand, main_of, request_shutdown, run_process
 from radio.reliability import Echo, Resender
@@ -73,7 +73,7 @@ class RoverAgent:
         self.decision = wire.NO_DECISION  # the newest decision whose state this rover has seen
         self.forwarded = wire.NO_DECISION  # the newest decision whose command was forwarded
         self.acts: OrderedDict[int, bytes] = OrderedDict()  # the acts of the commands forwarded last, by decision
-        self._echo_obs, self._echo_act = Echo(), Echo()
+        self._echo_obs, self._echo_act = Echo(node.echo_gap_s), Echo(node.echo_gap_s)
         self._lock = threading.Lock()
         self.awaiting: int | None = None  # a decision of this rover's turn, no command yet
         self.awaiting_since = 0.0
@@ -129,7 +129,7 @@ class RoverAgent:
                 sample = receive(self.share_sub, self.node.spin_s)
             except zenoh.ZError:  # the session closed under it: the process is ending
                 return
-            self.on_share(str(sample.key_expr), sample.payload.to_bytes())
+            self.on_share(str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter_ns())
 
     def _on_start(self, sample: zenoh.Sample) -> None:
         msg = wire.receive_from(str(sample.key_expr), sample.payload.to_bytes(), "start", "world", self.counters,
@@ -137,7 +137,7 @@ class RoverAgent:
         if not isinstance(msg, str):
             self.onboard.start(msg.body["episode"], msg.body["seed"], msg.body["did0"])
 
-    def on_share(self, key: str, data: bytes) -> str:
+    def on_share(self, key: str, data: bytes, t_in: int | None = None) -> str:
         """Another rover's share: checked (its key, body and sender name one rover, not this one;
         its decision inside the window) and handed to the policy on board."""
         msg = wire.receive_from_rover(key, data, "share", self.keys, self.limits, self.counters)
@@ -150,6 +150,7 @@ class RoverAgent:
         if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
             self.counters.drop(key, "out_of_window", f"share for decision {msg.did}, {self.decision} is known")
             return "out_of_window"
+        timeline.mark("share_in", msg.did, t_in)
         return self.onboard.on_state(j, msg.did, msg.ts, msg.body)
 
     def send_act(self, did: int, action: int, policy_us: int, onboard_us: int, guarded: bool, report_ns: int,
@@ -164,6 +165,7 @@ class RoverAgent:
         self._echo_act.due(did)
         self.act_pub.put(act)
         self.counters.sent[self.act_key] += 1
+        timeline.mark("act_put", did)
 
     def on_board_failure(self, line: str) -> None:
         """The policy on board failed: one line, and this rover stops with POLICY_FAILED (the run with it)."""
@@ -240,6 +242,7 @@ class RoverAgent:
         if msg.body["rover"] != self.i:
             self.counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}")
             return "rover_mismatch"
+        timeline.mark(f"{leaf}_in", msg.did, t0)
         return self.on_vision(key, msg) if leaf == "vision" else self.on_cmd(key, msg, t0, t_ns)
 
     def on_vision(self, key: str, msg: wire.Msg) -> str:
@@ -265,6 +268,7 @@ class RoverAgent:
         if self._echo_obs.due(msg.did):
             self.obs_pub.put(data)
             counters.sent[self.obs_key] += 1
+            timeline.mark("obs_put", msg.did)
         with self._lock:
             if b["done"] == DONE_RUNNING and b["turn"] == self.i and msg.did > self.forwarded:
                 if self.awaiting != msg.did:
@@ -283,6 +287,7 @@ class RoverAgent:
             data = wire.encode("share", msg.did, msg.body, self.node.role)
             self.share_pub.put(data)
             self.counters.sent[self.share_key] += 1
+            timeline.mark("share_put", msg.did)
             self.last_share = data
         if msg.did in self.acts:
             if self._echo_act.due(msg.did):
@@ -322,6 +327,7 @@ class RoverAgent:
         self._echo_act.due(msg.did)
         self.act_pub.put(act)
         counters.sent[self.act_key] += 1
+        timeline.mark("act_put", msg.did)
         self.resender.answered(msg.did)
         with self._lock:
             if self.awaiting is not None and self.awaiting <= msg.did:

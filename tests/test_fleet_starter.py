@@ -18,7 +18,7 @@ from lunarfleet.fleet import Child, Fleet, FleetError
 from radio import run_flags
 from radio.impairment import ImpairmentConfig
 from radio.kernel_links import Topology
-from radio.run_flags import FLEET, RunFlag, run_argv
+from radio.run_flags import FLEET, RTO_MIN_MS, RunFlag, run_argv
 from rover_agent import agent
 from worldsim import server
 
@@ -68,11 +68,11 @@ def test_children_parse_what_the_launchers_decided(tmp_path):
         got = _parse(c.role, c.argv[3:])
         assert (got.preset, got.rovers, got.start_timeout, got.expect_recorder) == ("paper", 3, 31.5, True), c.role
         if c.role in ("world", "coordinator"):
-            assert (got.rto_ms, got.rto_min_ms, got.rto_max_ms) == (80.0, 50.0, 1000.0), c.role
+            assert (got.rto_ms, got.rto_min_ms, got.rto_max_ms) == (80.0, RTO_MIN_MS, 1000.0), c.role
     opt = netns.RunOptions(retransmit_ms=30.0)
     children = netns.build_fleet(opt, Topology(2, run_id="0x000"), 2, "tcp/10.0.0.1:7447", [], tmp_path / "s.json").children
     world, coord = children[0], children[-1]
-    assert (_after(world.argv, "--rto-ms"), _after(world.argv, "--rto-min-ms")) == ("30.0", "30.0")
+    assert (_after(world.argv, "--rto-ms"), _after(world.argv, "--rto-min-ms")) == ("30.0", str(RTO_MIN_MS))
     assert "--rto-ms" not in coord.argv  # netns --retransmit is the world's timeout only
     assert run_argv("rover", {"rto_ms": 30.0, "preset": "paper", "expect_recorder": False}) == ["--preset", "paper"]
 

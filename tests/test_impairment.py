@@ -10,7 +10,7 @@ from lunarfleet.launcher import configure_parser, impairment_from_args
 from radio import wire
 from radio.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
                                  parse_link_override)
-from radio.reliability import RtoEstimator
+from radio.reliability import ECHO_GAP_S, Echo, RtoEstimator
 
 N = 20000
 
@@ -158,3 +158,14 @@ def test_launch_refuses_a_bad_impairment_at_start():
     assert r.returncode == 2 and "loss=1.5 is not a probability" in r.stderr
     r = run_cli("launch", "--link", "rover->moon:loss=0.1", timeout=60)
     assert r.returncode == 2 and "expected LINK:KEY=VALUE" in r.stderr
+
+
+def test_a_repeat_is_answered_each_time_unless_the_run_sends_copies():
+    """Without copies every repeated request is a re-send, answered again however soon it comes (its first
+    answer may be the lost message); where the run sends copies, once per ECHO_GAP_S."""
+    assert ImpairmentConfig.parse({"duplicate": 0.1}).duplicates()
+    assert ImpairmentConfig.parse(links={"world->rover/1": {"duplicate": 0.2}}).duplicates()
+    assert not ImpairmentConfig.parse({"loss": 0.1}).duplicates()
+    re_sends, copies = Echo(0.0), Echo(ECHO_GAP_S)
+    assert [re_sends.due(7) for _ in range(3)] == [True, True, True]
+    assert [copies.due(7) for _ in range(3)] == [True, False, False] and copies.due(8)

@@ -14,6 +14,7 @@ import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 
+from . import timeline
 from .cli_types import HelpFormatter, OneLineParser
 from .session import SessionError
 
@@ -105,6 +106,7 @@ def run_process(role: str, verbose: int, work: Callable[[ExitStack], int | None]
     or an unusable session: one `error:` line on stderr, exit 2. A Shutdown (a signal, or the
     run's `exit`) is the normal end of most processes (exit 0); `on_shutdown` says otherwise."""
     setup_logging(verbose)
+    timeline.start(role)
     install_shutdown_handlers()
     with ExitStack() as closing:
         try:

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from policies.base import Policy, PolicyError, checked_act, checked_observe, checked_reset
+from radio import timeline
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
 from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard
@@ -207,7 +208,9 @@ class Onboard:
                 checked_observe(self.policy, obs, self.policy_timeout_s)
                 continue
             t_policy = time.perf_counter_ns()
+            timeline.mark("policy_start", d, t_policy)
             action = checked_act(self.policy, obs, self.policy_timeout_s)
+            timeline.mark("policy_end", d)
             if d == self.turn:
                 policy_us = (time.perf_counter_ns() - t_policy) // 1000
                 age = 0 if first_forced is None else d - first_forced + 1

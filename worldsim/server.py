@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from radio import wire
+from radio import timeline, wire
 from radio.cli_types import positive_int
 from radio.journal import Journal, Record, open_journal
 from radio.lifecycle import add_subcommand, main_of, run_process
@@ -202,14 +202,20 @@ class WorldServer:
         """Every put of the world: numbered (the attachment), counted, and kept for the recorder
         until it acknowledges it, so that a recorder that dies loses nothing (`_on_ack`); with
         `journal`, journaled with its number first (what a restart rebuilds from)."""
+        self._send(pub, key, data, self._number(key, data, journal))
+
+    def _number(self, key: str, data: bytes, journal: bool) -> int:
+        """A message's sequence number, taken (journaled, kept for the recorder) before it is put."""
         with self._seq_lock:
             self.seq += 1
-            seq = self.seq
             if journal and self.journal is not None:
-                self.journal.append(seq, data)
+                self.journal.append(self.seq, data)
             if self.retain:
-                self._unacked[seq] = (key, data, time.monotonic())
-            pub.put(data, attachment=wire.seq_attachment(seq))
+                self._unacked[self.seq] = (key, data, time.monotonic())
+            return self.seq
+
+    def _send(self, pub: Any, key: str, data: bytes, seq: int) -> None:
+        pub.put(data, attachment=wire.seq_attachment(seq))
         self.counters.sent[key] += 1
 
     def _put(self, name: str, key: str, kind: str, did: int, body: dict[str, Any], journal: bool = False) -> bytes:
@@ -466,6 +472,7 @@ class WorldServer:
     def on_act(self, key: str, data: bytes) -> str:
         """One act message of the running episode: applied once if it is the pending decision's,
         from the rover whose turn it is; otherwise counted and dropped. Returns what happened."""
+        t_in = time.perf_counter_ns()
         counters, world, did, did0 = self.counters, self._world, self._did, self._episode[2]
         msg = wire.receive_from_rover(key, data, "act", self.keys, self.limits, counters)
         if isinstance(msg, str):
@@ -488,6 +495,7 @@ class WorldServer:
         if i != world.turn:
             counters.drop(key, "not_your_turn", f"decision {did} is rover {world.turn}'s")
             return "not_your_turn"
+        timeline.mark("act_in", did, t_in)
         response_us = (time.perf_counter_ns() - self._t_pub) // 1000
         # the four hops (world -> rover -> coordinator -> rover -> world), from the senders' clocks
         hops = {"vision_us": max(0, b["report_ns"] - self._t_pub_ns) // 1000, "report_us": b["report_us"],
@@ -500,19 +508,24 @@ class WorldServer:
             self._actions.append(b["action"])
             done = done_code(world)
             self._did = did + 1
-            # the event first, journaled: nothing shows the decision applied before the journal holds it
-            self._put("event", self.keys.event, "event", did,
+            timeline.mark("applied", did)
+            # the event journaled first: nothing shows the decision applied before the journal holds it; put
+            # after the visions, the next decision's critical path (the coordinator and the recorder read it)
+            event = wire.encode("event", did,
                       {"episode": self._episode[0], "t": int(world.t) - 1, "rover": i, "action": b["action"],
                        "event": int(res.event), "entered": bool(res.entered_zone), "reward": float(res.reward),
                        "positions": world.positions.tolist(), "carrying": world.carrying.tolist(),
                        "arrived": world.arrived.tolist(), "turn": int(world.turn),
                        "terminated": bool(world.terminated), "truncated": bool(world.truncated),
                        "response_us": response_us, "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                       "rover_us": b["rover_us"]}, journal=True)
+                       "rover_us": b["rover_us"]}, ROLE)
+            event_seq = self._number(self.keys.event, event, journal=True)
             to, turn = changed_rovers(world, i, old), int(world.turn)
             # on board, the rover whose turn it is learns it from its vision (no one waits for its share)
             also = (turn,) if self.on_board and done == DONE_RUNNING and turn not in to else ()
             self._t_pub = self._publish_visions(world, to, did + 1, done, also)
+            timeline.mark("visions_put", did + 1)
+            self._send(self.pubs["event"], self.keys.event, event, event_seq)
         for name in ("policy_us", "coord_us", "rover_us"):
             self._parts[name].append(b[name])
         for name, us in hops.items():

@@ -1,14 +1,15 @@
 """Where a decision's time goes: one `lunarfleet launch` per mode with LUNARFLEET_TIMELINE set
 (radio/timeline.py: every process marks the phase boundaries of the decision path on the host's
 one monotonic clock), the marks joined by decision id, and each decision from the world taking
-one act to taking the next split into its in-process phases and its hops (put -> taken from Zenoh
-by the next process). Medians per phase, in us, beside a bare relay of the same hops (benchmarks/relay.py).
+one act to taking the next split into its in-process phases and its hops (from the sender's put
+call, the put's own cost included, to the next process taking the message from Zenoh: a put can
+hand a message over before it returns, so its end bounds nothing). Medians per phase, in us, beside a bare relay of the same hops (benchmarks/relay.py).
 
-Centralized (4 hops): world applies and puts the visions | vision hop | the reporting rover
-decodes and puts its report | report hop | the coordinator assembles, runs the policy, puts the
-command | command hop | the rover forwards the act | act hop.
-Decentralized (3 hops): world | vision hop to the rover that moved | it shares | share hop |
-the rover on turn assembles, runs the policy, puts its act | act hop. (The rover on turn takes
+Centralized (4 hops): world applies and encodes the visions | vision hop | the reporting rover
+decodes and encodes its report | report hop | the coordinator assembles, runs the policy, encodes
+the command | command hop | the rover encodes the act | act hop.
+Decentralized (3 hops): world | vision hop to the rover that moved | it encodes its share | share
+hop | the rover on turn assembles, runs the policy, encodes its act | act hop. (The rover on turn takes
 its own vision off the critical path, while the mover's share is on its way.)
 
     python benchmarks/timeline.py --out benchmarks/results/timeline.json   # paper, rainbow-e2e, both modes
@@ -39,25 +40,25 @@ POLICIES = {"randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy"}
 PHASES = {
     "centralized": [
         ("world: decode, apply", ("world", "act_in", -1), ("world", "applied", -1)),
-        ("world: journal, put visions", ("world", "applied", -1), ("world", "visions_put", 0)),
+        ("world: journal the event, encode visions", ("world", "applied", -1), ("world", "visions_put", 0)),
         ("hop: vision", ("world", "visions_put", 0), ("reporter", "vision_in", 0)),
-        ("rover: decode, put report", ("reporter", "vision_in", 0), ("reporter", "obs_put", 0)),
+        ("rover: decode, encode report", ("reporter", "vision_in", 0), ("reporter", "obs_put", 0)),
         ("hop: report", ("reporter", "obs_put", 0), ("coordinator", "obs_in", 0)),
         ("coordinator: decode, assemble", ("coordinator", "obs_in", 0), ("coordinator", "policy_start", 0)),
         ("coordinator: policy", ("coordinator", "policy_start", 0), ("coordinator", "policy_end", 0)),
-        ("coordinator: guard, put command", ("coordinator", "policy_end", 0), ("coordinator", "cmd_put", 0)),
+        ("coordinator: guard, encode command", ("coordinator", "policy_end", 0), ("coordinator", "cmd_put", 0)),
         ("hop: command", ("coordinator", "cmd_put", 0), ("turn", "cmd_in", 0)),
-        ("rover: decode, put act", ("turn", "cmd_in", 0), ("turn", "act_put", 0)),
+        ("rover: decode, encode act", ("turn", "cmd_in", 0), ("turn", "act_put", 0)),
         ("hop: act", ("turn", "act_put", 0), ("world", "act_in", 0))],
     "decentralized": [
         ("world: decode, apply", ("world", "act_in", -1), ("world", "applied", -1)),
-        ("world: journal, put visions", ("world", "applied", -1), ("world", "visions_put", 0)),
+        ("world: journal the event, encode visions", ("world", "applied", -1), ("world", "visions_put", 0)),
         ("hop: vision", ("world", "visions_put", 0), ("mover", "vision_in", 0)),
-        ("mover: decode, put share", ("mover", "vision_in", 0), ("mover", "share_put", 0)),
+        ("mover: decode, encode share", ("mover", "vision_in", 0), ("mover", "share_put", 0)),
         ("hop: share", ("mover", "share_put", 0), ("turn", "share_in", 0)),
         ("turn rover: assemble", ("turn", "share_in", 0), ("turn", "policy_start", 0)),
         ("turn rover: policy", ("turn", "policy_start", 0), ("turn", "policy_end", 0)),
-        ("turn rover: guard, put act", ("turn", "policy_end", 0), ("turn", "act_put", 0)),
+        ("turn rover: guard, encode act", ("turn", "policy_end", 0), ("turn", "act_put", 0)),
         ("hop: act", ("turn", "act_put", 0), ("world", "act_in", 0))]}
 
 

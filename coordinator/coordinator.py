@@ -319,8 +319,8 @@ class Coordinator:
                 "report_ns": st.report[0], "report_us": st.report[1]}
         data = wire.encode("cmd", st.did, body, ROLE)
         self.echo.due(st.did)  # the first send counts as the echo of the reports that made it
-        self._send_cmd(turn, data)
         timeline.mark("cmd_put", st.did)
+        self._send_cmd(turn, data)
         self.pending_rover = turn
         self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
         self.resender.hold(rover_role(turn) in self.down or "world" in self.down)  # re-sent when they are back

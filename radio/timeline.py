@@ -1,5 +1,5 @@
 """Where a decision's time goes inside the processes: monotonic timestamps at the phase
-boundaries of the decision path (a message taken from Zenoh, decoded, decided, put), one file
+boundaries of the decision path (a message taken from Zenoh, decided, about to be put), one file
 per process, written at exit only when LUNARFLEET_TIMELINE names a directory. The clock is
 CLOCK_MONOTONIC, one for every process of the host, so `benchmarks/timeline.py` can join the
 files by decision id and split each decision into its hops and its in-process phases. Off, a

@@ -163,9 +163,9 @@ class RoverAgent:
             self.acts.popitem(last=False)
         self.forwarded = max(self.forwarded, did)
         self._echo_act.due(did)
+        timeline.mark("act_put", did)
         self.act_pub.put(act)
         self.counters.sent[self.act_key] += 1
-        timeline.mark("act_put", did)
 
     def on_board_failure(self, line: str) -> None:
         """The policy on board failed: one line, and this rover stops with POLICY_FAILED (the run with it)."""
@@ -266,9 +266,9 @@ class RoverAgent:
             return self._share(msg, outcome)
         data = wire.encode("obs", msg.did, b, self.node.role)
         if self._echo_obs.due(msg.did):
+            timeline.mark("obs_put", msg.did)
             self.obs_pub.put(data)
             counters.sent[self.obs_key] += 1
-            timeline.mark("obs_put", msg.did)
         with self._lock:
             if b["done"] == DONE_RUNNING and b["turn"] == self.i and msg.did > self.forwarded:
                 if self.awaiting != msg.did:
@@ -285,9 +285,9 @@ class RoverAgent:
         the rest to the policy on board."""
         if self.i in msg.body["updated"] and self._echo_obs.due(msg.did):  # else its state is known: unchanged
             data = wire.encode("share", msg.did, msg.body, self.node.role)
+            timeline.mark("share_put", msg.did)
             self.share_pub.put(data)
             self.counters.sent[self.share_key] += 1
-            timeline.mark("share_put", msg.did)
             self.last_share = data
         if msg.did in self.acts:
             if self._echo_act.due(msg.did):
@@ -325,9 +325,9 @@ class RoverAgent:
         while len(self.acts) > 2 * self.window + 2:  # older ones are outside the window: stale anyway
             self.acts.popitem(last=False)
         self._echo_act.due(msg.did)
+        timeline.mark("act_put", msg.did)
         self.act_pub.put(act)
         counters.sent[self.act_key] += 1
-        timeline.mark("act_put", msg.did)
         self.resender.answered(msg.did)
         with self._lock:
             if self.awaiting is not None and self.awaiting <= msg.did:

@@ -276,6 +276,7 @@ class WorldServer:
         publish time (ns)."""
         out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers + list(also)]
         t_pub, self._t_pub_ns = time.perf_counter_ns(), time.time_ns()
+        timeline.mark("visions_put", did, t_pub)
         self._send_visions(out)
         self.resender.arm(did, lambda: self._send_visions(out))  # final visions too: until the next control
         return t_pub
@@ -524,7 +525,6 @@ class WorldServer:
             # on board, the rover whose turn it is learns it from its vision (no one waits for its share)
             also = (turn,) if self.on_board and done == DONE_RUNNING and turn not in to else ()
             self._t_pub = self._publish_visions(world, to, did + 1, done, also)
-            timeline.mark("visions_put", did + 1)
             self._send(self.pubs["event"], self.keys.event, event, event_seq)
         for name in ("policy_us", "coord_us", "rover_us"):
             self._parts[name].append(b[name])

@@ -1,7 +1,9 @@
 """Crashes as an experiment, committed: 50 episodes with a process SIGKILLed about every 2 s
-(every restartable role), once on clean links and once under 20 ms delay, 5 ms jitter and 10% loss;
-each checked against the undisturbed run (the same policy in process, on the same seeds), for
-actions applied twice, and by `replay --verify` over the recorder's files together.
+(every restartable role: the world, the coordinator, the rovers, the recorder and the live view's
+viewer, served to no client), once on clean links and once under 20 ms delay, 5 ms jitter and 10%
+loss; each checked against the undisturbed run (the same policy in process, on the same seeds),
+for actions applied twice, and by `replay --verify` over the recorder's files together. An episode
+that differs names its first differing decision; `--keep DIR` keeps every run's logs there.
 
     python scripts/chaos.py --out docs/results/chaos.json      # ~10 min on 2 cores
 """
@@ -28,11 +30,14 @@ CASES = {"clean": [], "delay-20ms-jitter-5ms-loss-10pct": ["--delay", "20ms", "-
 
 def one(name: str, links: list[str], episodes: int, kill_every: str, policy: str, tmp: Path) -> dict:
     """One chaos run, and what checks it."""
+    from tests.fleet_helpers import free_port
+
     record, summary = tmp / name / "r.mcap", tmp / name / "s.json"
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", policy, "--episodes", str(episodes),
                         "--kill-every", kill_every, "--restart-on-crash", "--record", str(record), "--json", str(summary),
-                        *links], cwd=ROOT, capture_output=True, text=True)
+                        "--live", f"127.0.0.1:{free_port()}", "--logs", str(tmp / name / "logs"), *links],
+                       cwd=ROOT, capture_output=True, text=True)
     if r.returncode != 0:
         return {"case": name, "launch_exit": r.returncode, "error": r.stderr[-2000:]}
     s = json.loads(summary.read_text())
@@ -43,6 +48,8 @@ def one(name: str, links: list[str], episodes: int, kill_every: str, policy: str
     return {"case": name, "links": links, "launch_exit": 0, "wall_s": round(time.monotonic() - t0, 1),
             "episodes": len(s["episodes"]), "success_rate": s["success_rate"],
             "episodes_identical_to_undisturbed": sum(a["actions"] == b["actions"] for a, b in zip(s["episodes"], ref)),
+            "diverged": [diverged(k, a["actions"], b["actions"]) for k, (a, b) in enumerate(zip(s["episodes"], ref))
+                         if a["actions"] != b["actions"]],
             "decisions": s["decisions"], "applied": s["protocol"]["applied"],
             "applied_twice": s["protocol"]["double_applied"], "chaos": s["chaos"],
             "restarts": s["processes"]["restarts"], "recording_files": len(files),
@@ -50,15 +57,25 @@ def one(name: str, links: list[str], episodes: int, kill_every: str, policy: str
             "replay_verify": {"exit": v.returncode, "last_line": v.stdout.strip().splitlines()[-1] if v.stdout else ""}}
 
 
+def diverged(episode: int, got: list[int], undisturbed: list[int]) -> dict:
+    """Where an episode left the undisturbed run: its first differing decision and the two actions there."""
+    k = next((k for k, (a, b) in enumerate(zip(got, undisturbed)) if a != b), min(len(got), len(undisturbed)))
+    return {"episode": episode, "decision": k, "action": got[k] if k < len(got) else None,
+            "undisturbed": undisturbed[k] if k < len(undisturbed) else None}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--kill-every", default="2s")
     p.add_argument("--policy", default="bfs")
+    p.add_argument("--cases", default=",".join(CASES), help="which of: " + ", ".join(CASES))
+    p.add_argument("--keep", type=Path, help="keep every run's logs and recordings under this directory")
     p.add_argument("--out", type=Path)
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        runs = [one(name, links, args.episodes, args.kill_every, args.policy, Path(tmp)) for name, links in CASES.items()]
+        where = args.keep or Path(tmp)
+        runs = [one(name, CASES[name], args.episodes, args.kill_every, args.policy, where) for name in args.cases.split(",")]
     kills: dict[str, int] = {}
     for run in runs:
         for kind, n in run.get("chaos", {}).get("kills_by_kind", {}).items():

@@ -10,17 +10,19 @@ import pytest
 
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
-from tests.fleet_helpers import fresh_run, processes_with, run_cli
+from tests.fleet_helpers import free_port, fresh_run, processes_with, run_cli
 from worldsim.server import run_config
 
 
-def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str) -> dict:
-    """A --kill-every run with --restart-on-crash: every episode the undisturbed run's, nothing applied
-    twice, every kill came back, the recorder's files verify together; returns the chaos summary."""
+def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str, live: bool = False) -> dict:
+    """A --kill-every run with --restart-on-crash (`live`: with a live view's viewer): every episode the
+    undisturbed run's, nothing applied twice, every kill came back, the recorder's files verify together;
+    returns the chaos summary."""
     run, record = fresh_run(), tmp_path / "r.mcap"
     r = run_cli("launch", "--run", run, "--policy", "bfs", "--episodes", str(episodes), "--kill-every", every,
                 *(["--kill-roles", ",".join(roles)] if roles else []), "--restart-on-crash", "--record", str(record),
-                "--json", str(tmp_path / "s.json"), timeout=600)
+                *(["--live", f"127.0.0.1:{free_port()}"] if live else []), "--json", str(tmp_path / "s.json"),
+                timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000 + k for k in range(episodes)])
@@ -40,6 +42,11 @@ def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str) -> dict:
 def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: Path) -> None:
     chaos = chaos_run(tmp_path, 30, "400ms", "coordinator", "rover", "recorder")
     assert chaos["kills_total"] >= 5 and len(chaos["kills_by_kind"]) >= 2, chaos
+
+
+def test_a_killed_viewer_comes_back_on_its_port_and_the_run_goes_on(tmp_path: Path) -> None:
+    chaos = chaos_run(tmp_path, 30, "400ms", "viewer", "rover", live=True)
+    assert chaos["kills_by_kind"].get("viewer", 0) >= 1, chaos
 
 
 @pytest.mark.slow

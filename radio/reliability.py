@@ -55,7 +55,8 @@ class Echo:
 
 class RtoEstimator:
     """Retransmission timeout: 1.5x the median of the recent clean round trips, backed off 1.5x
-    per timeout until the next sample."""
+    per timeout until the next sample. A sample is only kept: the median is taken when the timeout
+    is next read (arming the next request, after its put), not on the answer's critical path."""
 
     WINDOW = 31
 
@@ -65,14 +66,20 @@ class RtoEstimator:
                              f"<= max ({max_s})")
         self.min_s, self.max_s, self.factor = min_s, max_s, backoff
         self.samples: deque[float] = deque(maxlen=self.WINDOW)
-        self.rto = initial_s
+        self._rto, self._fresh = initial_s, True
+
+    @property
+    def rto(self) -> float:
+        if not self._fresh:
+            self._rto, self._fresh = min(self.max_s, max(self.min_s, 1.5 * statistics.median(self.samples))), True
+        return self._rto
 
     def sample(self, rtt: float) -> None:
         self.samples.append(rtt)
-        self.rto = min(self.max_s, max(self.min_s, 1.5 * statistics.median(self.samples)))
+        self._fresh = False
 
     def backoff(self) -> None:
-        self.rto = min(self.max_s, self.rto * self.factor)
+        self._rto = min(self.max_s, self.rto * self.factor)
 
 
 class Resender:

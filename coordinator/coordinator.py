@@ -260,6 +260,9 @@ class Coordinator:
             return msg
         b = msg.body
         i = b["rover"]
+        if b["episode"] < st.episode:  # the world re-sent the last episode's final visions until it heard of this one
+            counters.duplicates["obs"] += 1
+            return "duplicate"
         if b["episode"] != st.episode:
             counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {st.episode}")
             return "wrong_episode"
@@ -273,6 +276,9 @@ class Coordinator:
                 if self.echo.due(msg.did):
                     counters.sent["retransmits:cmd-on-report"] += 1
                     self._send_cmd(st.last_cmd[1], st.last_cmd[2])
+                return "duplicate"
+            if st.did0 <= msg.did < st.did:
+                counters.duplicates["obs"] += 1  # a late echo of a decided decision's re-sent vision
                 return "duplicate"
             # the world sends no vision of a decision before the one pending is applied: a later id lies
             reason = "stale" if msg.did < st.did else "out_of_window"

@@ -40,6 +40,7 @@ import queue
 import sys
 import threading
 import time
+from collections import OrderedDict
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,6 +107,8 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
             if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n]
 
 
+# a late copy of an act (a re-send crossed the decision it repeats) is known as one this many decisions on
+RECENT_ACTS = 64
 OVERLOOKED_S = 1.0  # an unacknowledged world message this much older than the recorder's acks is re-sent
 
 
@@ -196,6 +199,7 @@ class WorldServer:
         self._sync_asked = False
         self._parts: dict[str, list[int]] = {}
         self._actions: list[int] = []
+        self._recent: OrderedDict[int, int] = OrderedDict()  # the last decisions applied (any episode): id -> action
 
     # ---- publishing ----------------------------------------------------------------------
     def _emit(self, pub: Any, key: str, data: bytes, journal: bool = False) -> None:
@@ -483,12 +487,12 @@ class WorldServer:
         if msg.sender != rover_role(i):
             counters.drop(key, "rover_mismatch", f"act for rover {i} sent by {msg.sender!r:.30}")
             return "rover_mismatch"
+        if self._recent.get(msg.did) == b["action"]:
+            counters.duplicates["act"] += 1  # a late copy of an applied decision's act (a re-send crossed it)
+            return "duplicate"
         if world is None or world.done:
             counters.drop(key, "no_episode", "no decision is pending")
             return "no_episode"
-        if msg.did == did - 1 and did > did0:
-            counters.duplicates["act"] += 1  # a re-sent act for the decision just applied
-            return "duplicate"
         if msg.did != did:  # no act can name a decision whose visions were not sent yet: that one lies
             reason = "stale" if msg.did < did else "out_of_window"
             counters.drop(key, reason, f"decision {msg.did}, pending {did}")
@@ -507,6 +511,9 @@ class WorldServer:
             res = world.step(b["action"])
             self.applied += 1
             self._actions.append(b["action"])
+            self._recent[did] = b["action"]
+            while len(self._recent) > RECENT_ACTS:
+                self._recent.popitem(last=False)
             done = done_code(world)
             self._did = did + 1
             timeline.mark("applied", did)

@@ -26,8 +26,11 @@ POLICY_FAILED = 4  # the coordinator: the policy failed at a decision; the run w
 RECORDING_FAILED = 5  # the recorder: it could not write (a full disk); a restart would fail the same way
 
 
-class Shutdown(Exception):
-    """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit')."""
+class Shutdown(BaseException):
+    """Raised in the main thread by SIGINT / SIGTERM (and by a control 'exit'). Not an Exception,
+    as KeyboardInterrupt is not: the handler raises it wherever the main thread is, and an
+    `except Exception` there (a decoder's guard against garbage, a policy's) must not swallow it —
+    the world once took a SIGTERM inside msgpack for a malformed act and never stopped."""
 
 
 class _Signals:

@@ -110,7 +110,12 @@ def test_stopping_the_launcher_leaves_no_process_and_a_valid_mcap(tmp_path, how)
             time.sleep(0.002)
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == (-9 if how.startswith("SIGKILL") else 130), out
-    wait_for(lambda: not processes_with(f"lunar/{run}"), 15, "every child to exit")
+    try:
+        wait_for(lambda: not processes_with(f"lunar/{run}"), 15, "every child to exit")
+    except AssertionError:
+        left = processes_with(f"lunar/{run}")
+        tails = {log.name: log.read_text(errors="replace")[-600:] for log in sorted(logs.glob("*.log"))}
+        raise AssertionError(f"still running: {[c[:120] for _, c in left]}\nlogs: {tails}") from None
     rec = read_recording(mcap)
     assert rec.complete and len(rec.messages) > 50, rec.describe()
     for log in sorted(logs.glob("*.log")):

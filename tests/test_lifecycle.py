@@ -89,3 +89,29 @@ def test_no_signal_cuts_the_cleanup_of_a_process_that_ended_by_itself() -> None:
 
     assert run_process("world", 0, work) == 0
     assert closed == ["sink", "node"]
+
+
+def test_a_signal_inside_a_guard_against_garbage_still_stops_the_process() -> None:
+    """SIGTERM lands wherever the main thread is: inside the wire's decoder, whose `except Exception`
+    turns anything msgpack raises into a counted drop, it must still end the process (the world once
+    took a SIGTERM there for a malformed act, and ran on after its launcher died)."""
+    import os
+
+    from radio import wire
+
+    class Boom:  # msgpack calls its hook mid-decode: the signal's handler runs there
+        def __call__(self, pairs):
+            os.kill(os.getpid(), signal.SIGTERM)
+            return dict(pairs)
+
+    def work(closing: ExitStack) -> None:
+        data = wire.encode("act", 1, {"rover": 0}, "rover/0")
+        msgpack_unpackb = wire.msgpack.unpackb
+        wire.msgpack.unpackb = lambda d, **kw: msgpack_unpackb(d, object_pairs_hook=Boom(), **kw)
+        try:
+            with pytest.raises(Shutdown):
+                wire.decode_header(data)
+        finally:
+            wire.msgpack.unpackb = msgpack_unpackb
+
+    assert run_process("world", 0, work) == 0

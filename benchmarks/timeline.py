@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import machine  # noqa: E402
 from benchmarks.relay import relay  # noqa: E402
+from experiments.sweep import HOPS  # noqa: E402  (one-way hops of a decision, by launch --mode)
 from radio.timeline import ENV  # noqa: E402
 
 POLICIES = {"randomwalk": "benchmarks.bench_fleet:RandomWalkPolicy"}
@@ -140,7 +141,7 @@ def main() -> None:
     runs = []
     for mode in a.modes.split(","):
         one = run(a.preset, a.policy, mode, a.episodes, a.seed)
-        hops = 4 if mode == "centralized" else 3
+        hops = HOPS[mode]
         one["bare_relay"] = {k: v for k, v in relay(hops).items() if k in ("hops", "p50_us", "p90_us")}
         one["bare_relay"]["per_hop_p50_us"] = round(one["bare_relay"]["p50_us"] / hops, 1)
         runs.append(one)

@@ -47,7 +47,7 @@ from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
 from radio.lifecycle import POLICY_FAILED, RECORDING_FAILED, add_subcommand
-from radio.run_flags import DECENTRALIZED, RTO_MIN_MS, add_launcher_args, run_argv, run_values
+from radio.run_flags import DECENTRALIZED, add_launcher_args, launcher_rto_min_ms, run_argv, run_values
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
@@ -225,7 +225,7 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     Their run flags are spelled from radio.run_flags' one declaration."""
     py = [sys.executable, "-m"]
     endpoint = f"{'tls' if args.secure else 'tcp'}/127.0.0.1:{port}"
-    rto_min_ms = args.rto_min_ms or (min(RTO_MIN_MS, args.rto_ms) if args.rto_ms else None)
+    rto_min_ms = launcher_rto_min_ms(args) if args.rto_ms or args.rto_min_ms else None
     values = run_values(args, rovers=n_rovers, start_timeout=args.start_timeout or 30.0 + n_rovers / 2,
                         expect_recorder=bool(args.record), rto_min_ms=rto_min_ms)
     session = ["--prefix", prefix] + args.child_arg
@@ -331,6 +331,7 @@ def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
     cfg = run_config(args.preset, args.rovers, args.max_decisions)
     impairment = impairment_from_args(args)
     spin_seconds(args.spin_us)
+    launcher_rto_min_ms(args)
     parse_kinds(args.kill_roles)
     if args.live:
         try:

@@ -123,6 +123,16 @@ def run_argv(role: str, values: Mapping[str, Any]) -> list[str]:
     return out
 
 
+def launcher_rto_min_ms(args: argparse.Namespace) -> float:
+    """The re-senders' timeout floor that a launcher's --rto-ms / --rto-min-ms give them (it follows an
+    initial timeout set below it); ValueError naming the flags if the timeouts do not fit together."""
+    default = {f.dest: f.options.get("default") for f in RUN_FLAGS}
+    init = args.rto_ms or default["rto_ms"]
+    floor = args.rto_min_ms or min(RTO_MIN_MS, init)
+    rto_of(argparse.Namespace(rto_ms=init, rto_min_ms=floor, rto_max_ms=default["rto_max_ms"]))
+    return floor
+
+
 def rto_of(args: argparse.Namespace) -> tuple[float, float, float]:
     """(initial, min, max) in s; ValueError naming the flags if they do not fit."""
     init, lo, hi = args.rto_ms / 1e3, args.rto_min_ms / 1e3, args.rto_max_ms / 1e3

@@ -234,6 +234,7 @@ def test_a_rover_that_dies_stops_the_run_by_name():
     (("launch", "--spin-us", "2e6"), "--spin-us 2000000.0 is invalid"),
     (("launch", "--port", "99999"), "argument --port: 99999 is invalid: must be <= 65535"),
     (("launch", "--rto-ms", "-3"), "argument --rto-ms: -3 is invalid"),
+    (("launch", "--rto-min-ms", "300", "--rto-ms", "200"), "--rto-min-ms 300.0 <= --rto-ms 200.0"),
     (("launch", "--timeout", "-1"), "argument --timeout: -1 is invalid"),
     (("launch", "--seed", "-5"), "argument --seed: -5 is invalid"),
     (("launch", "--loss", "2"), "argument --loss: 2 is invalid: must be <= 1"),

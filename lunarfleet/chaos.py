@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import random
 import signal
+import subprocess
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -54,6 +55,10 @@ class Chaos:
         victim = self.rng.choice(alive)
         self.victims.add(victim.proc.pid)
         victim.proc.send_signal(signal.SIGKILL)
+        try:  # reaped now, so that the launcher's same look restarts it: the run may end right after
+            victim.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
         self.kills[victim.role] += 1
         return victim
 

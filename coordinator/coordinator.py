@@ -260,15 +260,15 @@ class Coordinator:
             return msg
         b = msg.body
         i = b["rover"]
+        if msg.sender != rover_role(i):
+            counters.drop(key, "wrong_sender", f"report of rover {i} sent by {msg.sender!r:.30}")
+            return "wrong_sender"
         if b["episode"] < st.episode:  # the world re-sent the last episode's final visions until it heard of this one
             counters.duplicates["obs"] += 1
             return "duplicate"
         if b["episode"] != st.episode:
             counters.drop(key, "wrong_episode", f"report of episode {b['episode']}, running {st.episode}")
             return "wrong_episode"
-        if msg.sender != rover_role(i):
-            counters.drop(key, "wrong_sender", f"report of rover {i} sent by {msg.sender!r:.30}")
-            return "wrong_sender"
         self.control_resender.answered(("ready", st.episode))  # the world has begun the episode
         if msg.did != st.did:
             if st.last_cmd is not None and msg.did == st.last_cmd[0]:

@@ -13,7 +13,8 @@ flushed every --flush-ms, so a SIGKILL loses at most that much; SIGINT / SIGTERM
 Nothing of the world is lost to a recorder crash: every world message carries the world's
 sequence number (its Zenoh attachment, stored as the MCAP message's `sequence`); after each
 flush the recorder acknowledges the numbers it has put on disk (`recorder/ack`), and the
-world keeps every message until then. A restarted recorder (`--resume-from` the files of
+world keeps every message until then (`radio.retention`: what the recorder overlooked is re-sent,
+and the run's counters wait until it holds everything). A restarted recorder (`--resume-from` the files of
 its predecessors) acknowledges what those files hold and asks for the rest, which the world
 re-sends as `world/backfill`; it records each under its own key, once (duplicates by
 sequence number are dropped), so the files together hold every world message once.

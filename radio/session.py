@@ -264,12 +264,16 @@ class Node:
         key of the process (and its close); a ring drops the oldest instead."""
         return self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity), **kw)
 
-    def publisher(self, key: str) -> zenoh.Publisher | ImpairedPublisher:
+    def publisher(self, key: str, block: bool = False) -> zenoh.Publisher | ImpairedPublisher:
         """A publisher on key; on an impaired link, one that applies the link's fate to each put.
         Zenoh's default batching: express publishers measured no faster here (benchmarks/results/
-        fleet.json) and let the recorder miss messages under load."""
-        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING))
+        fleet.json) and let the recorder miss messages under load. `block` (a key on no link): a put
+        waits for room in a full queue rather than being dropped, as Zenoh's default does."""
         link = self.keys.link_of(key)
+        if block and link is not None:
+            raise ValueError(f"{key} is on a link: its puts are the link's to lose, not to block")
+        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(ZENOH_ENCODING),
+                                             congestion_control=zenoh.CongestionControl.BLOCK if block else None)
         if link is None:
             return pub
         spec = self.impairment.spec(link)

@@ -92,7 +92,7 @@ ROUTES: dict[str, Route] = {
     "event": Route("world/event", "event", "world", "all"),  # one applied decision and the state after it
     "result": Route("world/result", "result", "world", "all"),  # an episode's metrics, applied actions and response times
     "sync": Route("world/sync", "sync", "world", "coordinator"),  # where the run stands (answer to a (re)started coordinator's `sync`)
-    "backfill": Route("world/backfill", "backfill", "world", "recorder"),  # a message the recorder has not acknowledged, re-sent to a restarted one
+    "backfill": Route("world/backfill", "backfill", "world", "recorder"),  # a world message the recorder has not acknowledged, re-sent to it (restarted, or it missed it)
     "recorder_ack": Route("recorder/ack", "ack", "recorder", "world"),  # the world messages written to disk (by sequence number)
     "control": Route("coord/control", "control", "coordinator", "all"),  # sync / episode / ready (policy reset, go) / finish / exit
     "values": Route("coord/values", "values", "coordinator", "viewer"),  # the policy's value per action behind decision d, off the decision path

@@ -49,13 +49,20 @@ def plain_config(port: int) -> zenoh.Config:
 
 
 class Gate:
-    """Plays the recorder's presence (and its answer to `finish`) so that the fleet starts only when
-    the test says so."""
+    """Plays the recorder's presence (its acknowledgements, its answer to `finish`) so that the fleet
+    starts only when the test says so."""
 
     def __init__(self, session: zenoh.Session, keys: wire.Keys):
         self.session, self.keys = session, keys
         self._sub = session.declare_subscriber(keys.control, self._on_control)
+        self._seqs = session.declare_subscriber(keys.everything, self._on_sample)
         self._token = None
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        seq = wire.seq_of_attachment(sample.attachment)
+        if seq:
+            body = {"seqs": [seq], "resend": False, "high": seq}
+            self.session.put(self.keys.recorder_ack, wire.encode("ack", wire.NO_DECISION, body, "recorder"))
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         try:

@@ -53,6 +53,7 @@ from radio.cli_types import positive_int
 from radio.journal import Journal, Record, open_journal
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
+from radio.retention import Retention
 from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
 from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, Limits, rover_role
@@ -109,7 +110,9 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
 
 # a late copy of an act (a re-send crossed the decision it repeats) is known as one this many decisions on
 RECENT_ACTS = 64
-OVERLOOKED_S = 1.0  # an unacknowledged world message this much older than the recorder's acks is re-sent
+# the run's end waits this long for the recorder to hold every world message (a restart takes ~2 s;
+# the coordinator waits 15 s for the counters); at `exit`, for the counters' own answers
+DRAIN_S, EXIT_DRAIN_S = 8.0, 1.0
 
 
 def done_code(world: World) -> int:
@@ -176,8 +179,7 @@ class WorldServer:
         self._seq_lock = threading.Lock()
         self.seq = 0
         self.retain = "recorder" in expect
-        self._unacked: dict[int, tuple[str, bytes, float]] = {}  # seq -> (key, data, when sent: monotonic s)
-        self.backfill_pub = node.publisher(k.backfill)
+        self.retention = Retention(node.publisher(k.backfill, block=True), self.counters, ROLE)
         self.ack_sub = node.session.declare_subscriber(k.recorder_ack, self._on_ack)
         self._recorder_high: int | None = None  # the recorder's highest sequence number, from its (re)send request
         self._asked = threading.Condition()
@@ -215,7 +217,7 @@ class WorldServer:
             if journal and self.journal is not None:
                 self.journal.append(self.seq, data)
             if self.retain:
-                self._unacked[self.seq] = (key, data, time.monotonic())
+                self.retention.keep(self.seq, key, data)
             return self.seq
 
     def _send(self, pub: Any, key: str, data: bytes, seq: int) -> None:
@@ -231,37 +233,20 @@ class WorldServer:
         self.on_ack(str(sample.key_expr), sample.payload.to_bytes())
 
     def on_ack(self, key: str, data: bytes) -> str:
-        """The recorder has these world messages on disk: forget them. A (re)started recorder
-        asks for everything not acknowledged (`resend`): re-sent to it alone, as backfill."""
+        """The recorder has these world messages on disk: forget them (`radio.retention`: what it
+        asked for or overlooked is re-sent to it alone, as backfill)."""
         msg = wire.receive_from(key, data, "ack", "recorder", self.counters)
         if isinstance(msg, str):
             return msg
-        with self._seq_lock:
-            for seq in msg.body["seqs"]:
-                self._unacked.pop(seq, None)
-            todo = sorted(self._unacked.items()) if msg.body["resend"] else self._overlooked(msg.body["seqs"])
-        self._backfill([(seq, k, d) for seq, (k, d, _) in todo])
-        if todo:
-            log.warning("a (re)started recorder: re-sent %d world messages it had not acknowledged", len(todo))
+        resent = self.retention.acked(msg.body["seqs"], msg.body["resend"])
+        if resent:
+            log.warning("re-sent %d world messages the recorder %s", resent,
+                        "had not acknowledged (it restarted)" if msg.body["resend"] else "overlooked")
         if msg.body["resend"]:
             with self._asked:
                 self._recorder_high = msg.body["high"]
                 self._asked.notify_all()
         return "resend" if msg.body["resend"] else "acked"
-
-    def _backfill(self, todo: list[tuple[int, str, bytes]]) -> None:
-        for seq, k, d in todo:
-            self.backfill_pub.put(wire.encode("backfill", wire.NO_DECISION, {"key": k, "seq": seq, "data": d}, ROLE))
-            self.counters.sent["backfill"] += 1
-
-    def _overlooked(self, acked: list[int]) -> list[tuple[int, tuple[str, bytes, float]]]:
-        """Messages older than everything just acknowledged, and unacknowledged for OVERLOOKED_S: a
-        (re)started recorder whose subscription was not yet routed when they went out never got
-        them, and its one request for the rest came before them. Re-sent as backfill (it deduplicates)."""
-        if not acked:
-            return []
-        oldest, now = min(acked), time.monotonic()
-        return sorted((seq, v) for seq, v in self._unacked.items() if seq < oldest and now - v[2] > OVERLOOKED_S)
 
     def _vision_msg(self, world: World, j: int, did: int, updated: list[int], done: int) -> bytes:
         m = world.map
@@ -427,9 +412,8 @@ class WorldServer:
         lacking = [(r.seq, keys[wire.decode_header(r.data)[0]], r.data) for r in j.world_records if r.seq > high]
         with self._seq_lock:
             self.seq = max(j.max_seq, high)
-            if self.retain:
-                self._unacked.update({seq: (k, d, time.monotonic()) for seq, k, d in lacking})
-        self._backfill(lacking)
+            if self.retain and lacking:
+                self.retention.resend(lacking)
         world = self._rebuild_episode(j) if j.start is not None else None
         with self._lock:
             self._results, self.next_did, self.applied = list(j.results), j.next_did, j.applied
@@ -591,12 +575,15 @@ class WorldServer:
                 self.finished = False
                 self.run_episode(msg.body["episode"], msg.body["seed"])
             elif op == "finish":
+                if not self.finished:  # first asked: the counters are the run's once the recording holds them
+                    self.retention.drain(DRAIN_S)
                 snap = self.counters.snapshot()
                 snap["recv"]["applied"] = self.applied
                 snap["sent"]["seq"] = self.seq
                 self._emit(self.pubs["stats"], self.keys.stats(ROLE), wire.finish_answer(msg, ROLE, snap))
                 self.finished = True
             elif op == "exit" and self.finished:
+                self.retention.drain(EXIT_DRAIN_S)  # the counters' answers
                 return
             elif op == "ready" and msg.body["episode"] < len(self._results):
                 self.counters.duplicates["control"] += 1  # re-sent after the episode had started

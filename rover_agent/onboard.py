@@ -19,7 +19,8 @@ decides: a stale decision, counted (`stale_decisions`) with its age (`stale_age:
 newest decision up to which its information was complete. While a rover whose share it lacks has
 no liveliness (it crashed), it waits on instead (`held_for_down`), as the centralized coordinator
 pauses: restarted, that rover is sent the pending decision's vision again and shares it. A share that comes after its decision
-was fed still updates that rover's state for the decisions to come (`late_shares`).
+was fed still updates that rover's state for the decisions to come (`late_shares`); a copy of one
+already taken (re-shared on a re-sent vision) is a duplicate.
 """
 from __future__ import annotations
 
@@ -149,6 +150,10 @@ class Onboard:
                 and not self.pending):
             self.fed = did - 1  # joined mid-episode (a restart): nothing earlier can be fed any more
             self.counters.recv["joined_mid_episode"] += 1
+        p = self.pending.get(did)
+        if did == self.latest[rover] or (p is not None and rover in p.states):  # re-shared on a re-sent vision
+            self.counters.duplicates["share"] += rover != self.i  # (the agent counted its own vision's copy)
+            return "duplicate"
         if did <= self.fed:
             self._apply(rover, did, body)  # too late for its decision, not for the ones to come
             self.counters.recv["late_shares"] += rover != self.i

@@ -184,7 +184,8 @@ def visions_of(world: World, did: int, rovers: list[int]) -> list[tuple[int, dic
 def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
     """Rover 1 of 2, on the world's messages alone (no processes): it feeds its policy decisions
     0 and 1 in order, acts at its turn (decision 1) once rover 0's share is in; when a share of an
-    earlier decision never comes, it decides after the share wait, counted stale with its age."""
+    earlier decision never comes, it decides after the share wait, counted stale with its age. A copy
+    of a share taken is a duplicate; a share after its decision was fed is late."""
     cfg = preset("paper")
     world = World.from_seed(cfg, SEED)
     acts: list[tuple[int, int]] = []
@@ -203,7 +204,10 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
     assert not acts
     onboard.on_state(0, 1, time.time_ns(), states[0])
     assert acts == [(1, 4)] and policy.fed == [0, 1] and counters.recv["stale_decisions"] == 0
-    world.step(4)  # decision 2, rover 0's: none of its states reaches rover 1
+    assert onboard.on_state(0, 1, time.time_ns(), states[0]) == "duplicate"  # re-shared on a re-sent vision
+    assert counters.duplicates["share"] == 1 and counters.recv["late_shares"] == 0
+    world.step(4)  # decision 2, rover 0's: none of its states reaches rover 1 in time
+    late = dict(visions_of(world, 2, [0]))
     world.step(4)
     states = dict(visions_of(world, 3, [0, 1]))
     onboard.on_state(1, 3, time.time_ns(), states[1])
@@ -212,6 +216,7 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
         time.sleep(0.01)
     assert acts[1:] == [(3, 4)] and policy.fed == [0, 1, 2, 3]
     assert counters.recv["stale_decisions"] == 1 and counters.recv["stale_age:2"] == 1
+    assert onboard.on_state(0, 2, time.time_ns(), late[0]) == "late" and counters.recv["late_shares"] == 1
 
 
 @pytest.mark.parametrize("victim", ["--rover 1 ", "coordinator.coordinator"])

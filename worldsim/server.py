@@ -191,6 +191,7 @@ class WorldServer:
         self._world: World | None = None
         self._episode = (0, 0, 0)  # (episode, seed, did0) of the running episode
         self._did = 0  # the decision awaited
+        self._updated: list[int] = []  # the rovers whose state changed with the decision before it
         self._announce: list[tuple[str, str, bytes]] = []  # the running episode's map and start messages
         self._results: list[bytes] = []  # every finished episode's result message
         self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
@@ -239,9 +240,10 @@ class WorldServer:
         if isinstance(msg, str):
             return msg
         resent = self.retention.acked(msg.body["seqs"], msg.body["resend"])
-        if resent:
-            log.warning("re-sent %d world messages the recorder %s", resent,
-                        "had not acknowledged (it restarted)" if msg.body["resend"] else "overlooked")
+        if resent and msg.body["resend"]:
+            log.warning("re-sent %d world messages the (re)started recorder had not acknowledged", resent)
+        elif resent:  # routine on impaired links: a vision the link lost never reached the recorder either
+            log.info("re-sent %d world messages the recorder overlooked", resent)
         if msg.body["resend"]:
             with self._asked:
                 self._recorder_high = msg.body["high"]
@@ -264,6 +266,7 @@ class WorldServer:
         to `also` (the turn rover on board, whose state did not), re-sent until answered; returns the
         publish time (ns)."""
         out = [(j, self._vision_msg(world, j, did, rovers, done)) for j in rovers + list(also)]
+        self._updated = rovers
         t_pub, self._t_pub_ns = time.perf_counter_ns(), time.time_ns()
         timeline.mark("visions_put", did, t_pub)
         self._send_visions(out)
@@ -282,7 +285,9 @@ class WorldServer:
             world = self._world
             if world is None or world.done or j >= self.cfg.n_rovers:
                 return
-            data = self._vision_msg(world, j, self._did, [j], DONE_RUNNING)
+            # the pending decision's `updated` (and j, which reports): the coordinator must still wait for
+            # the reports of the rovers that changed, not decide on their old states with this one
+            data = self._vision_msg(world, j, self._did, sorted(set(self._updated) | {j}), DONE_RUNNING)
             if self.on_board:  # its policy resets on the episode's start
                 for name, key, announced in self._announce:
                     self._emit(self.pubs[name], key, announced)

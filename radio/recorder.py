@@ -155,7 +155,8 @@ class McapSink:
                 return
             if world and world_seq:
                 if world_seq in self.seen:
-                    self.duplicates += 1  # a copy (--copies) or a re-sent backfill of what is on disk
+                    self.duplicates += 1  # a copy (--copies) or a re-sent backfill of what is on disk:
+                    self._written.append(world_seq)  # acknowledged again (the world re-sends it if an ack was lost)
                     return
                 self.seen.add(world_seq)
                 self.high = max(self.high, world_seq)

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 import zenoh
 
 from radio import wire
-from radio.recorder import read_recording
+from radio.recorder import McapSink, read_recording
 from radio.retention import Retention
 from radio.session import Node, add_zenoh_args
 from tests.fleet_helpers import ROOT, free_port, fresh_run, wait_for
@@ -117,3 +117,18 @@ def received(sub: zenoh.Subscriber, n: int, timeout: float = 10.0) -> list[int]:
             continue
         got.append(wire.decode(s.payload.to_bytes(), "backfill").body["seq"])
     return got
+
+
+def test_a_copy_of_a_message_on_disk_is_acknowledged_again(tmp_path):
+    """The world re-sends what it holds unacknowledged; if the recorder's acknowledgement was lost,
+    the copy must be acknowledged again (not only dropped as a duplicate), or the world would keep
+    it, and re-send it, to the end of the run."""
+    acks: list[list[int]] = []
+    keys = wire.Keys("lunar/acks")
+    sink = McapSink(tmp_path / "a.mcap", keys, {"prefix": keys.prefix}, 16 * 1024, 0.05, on_flushed=acks.append)
+    sink.write(keys.result, result(0), time.time_ns(), 7)
+    wait_for(lambda: [7] in acks, 5, "the first acknowledgement")
+    sink.write(keys.result, result(0), time.time_ns(), 7)
+    wait_for(lambda: acks.count([7]) == 2, 5, "the copy acknowledged again")
+    sink.close()
+    assert sink.duplicates == 1 and [seq for _, seq in read_recording(tmp_path / "a.mcap").world_seqs()] == [7]

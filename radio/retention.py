@@ -59,9 +59,13 @@ class Retention:
                 self._kept.pop(seq, None)
             todo = sorted(self._kept.items()) if resend else self._overlooked(seqs)
             self._cond.notify_all()
-        if todo:
-            self._out.put([(seq, k, d) for seq, (k, d, _) in todo])
+        self._send_later(todo)
         return len(todo)
+
+    def _send_later(self, items: list[tuple[int, tuple[str, bytes, float]]]) -> None:
+        """Kept messages (seq, (key, bytes, when)) to the backfill thread."""
+        if items:
+            self._out.put([(seq, k, d) for seq, (k, d, _) in items])
 
     def _overlooked(self, acked: list[int]) -> list[tuple[int, tuple[str, bytes, float]]]:
         """Kept messages older than everything just acknowledged, and kept for OVERLOOKED_S."""
@@ -79,7 +83,7 @@ class Retention:
                 left = deadline - time.monotonic()
                 if left <= 0 or self._cond.wait_for(lambda: not self._kept, min(DRAIN_RESEND_S, left)):
                     break
-                self._out.put([(seq, k, d) for seq, (k, d, _) in sorted(self._kept.items())])
+                self._send_later(sorted(self._kept.items()))
             missing = len(self._kept)
         if missing:
             log.warning("the recorder still lacks %d world messages after %.1f s", missing, timeout)

@@ -2,14 +2,14 @@
 whose state that decision changed, so that nobody decides on their old states with it."""
 from __future__ import annotations
 
-import argparse
 import time
 
 import zenoh
 
 from radio import wire
-from radio.session import Node, add_zenoh_args
 from tests.fleet_helpers import free_port, fresh_run, wait_for
+from tests.test_retention import node
+from tests.test_trust import plain_config
 from worldsim.engine import World
 from worldsim.server import WorldServer, changed_rovers, run_config
 
@@ -32,28 +32,21 @@ def test_a_rover_that_comes_back_is_told_who_changed():
     """Rover 0 moves; rover 1 comes back while the next decision is pending. Its re-sent vision
     names rover 0 among the changed rovers (it said only rover 1: a coordinator taking that report
     first decided on rover 0's old cell, and a chaos run's episode diverged)."""
-    prefix, port = f"lunar/{fresh_run()}", free_port()
-    p = argparse.ArgumentParser()
-    add_zenoh_args(p)
-    node = Node(p.parse_args(["--prefix", prefix, "-l", f"tcp/127.0.0.1:{port}"]), "world", connect_default=())
-    server = WorldServer(node, CFG, "paper", [], (0.2, 0.05, 1.0))
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
-    other = zenoh.open(conf)
+    port = free_port()
+    server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0))
+    other = zenoh.open(plain_config(port))
     try:
-        sub = other.declare_subscriber(node.keys.vision(1), zenoh.handlers.RingChannel(64))
+        sub = other.declare_subscriber(server.keys.vision(1), zenoh.handlers.RingChannel(64))
         server.go(server.begin_episode(0, SEED))
         a = mover_action()
         body = {"rover": 0, "action": a, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False,
                 "report_ns": 0, "report_us": 0, "cmd_us": 0}
-        assert server.on_act(node.keys.act(0), wire.encode("act", 0, body, "rover/0")) == "applied"
+        assert server.on_act(server.keys.act(0), wire.encode("act", 0, body, "rover/0")) == "applied"
         w = World.from_seed(CFG, SEED)
         old = tuple(w.positions[0].tolist())
         w.step(a)
         changed = set(changed_rovers(w, 0, old))
-        wait_for(lambda: server.counters.sent.get(node.keys.vision(0), 0) >= 2, 5, "the visions of decision 1")
+        wait_for(lambda: server.counters.sent.get(server.keys.vision(0), 0) >= 2, 5, "the visions of decision 1")
         time.sleep(0.2)
         while sub.try_recv() is not None:  # what went out before the comeback
             pass
@@ -67,4 +60,4 @@ def test_a_rover_that_comes_back_is_told_who_changed():
         assert set(msg.body["updated"]) == changed | {1} and 0 in msg.body["updated"]
     finally:
         other.close()
-        node.close()
+        server.node.close()

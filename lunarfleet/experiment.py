@@ -27,7 +27,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -50,9 +49,10 @@ def link_delay_s(point: Point) -> float:
                     loss=point.loss).delay_s
 
 
-def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path,
-              preexec_fn: Callable[[], None] | None = None) -> dict[str, Any]:
-    """One fleet (`lunarfleet launch`) at `point` for maps seed..seed+episodes-1; its summary, or why it failed."""
+def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
+    """One fleet (`lunarfleet launch`) at `point` for maps seed..seed+episodes-1; its summary, or why it failed.
+    The launch dies with the experiment (or the Ray worker) that started it, its fleet with it: an
+    experiment killed mid-run leaves no fleet running."""
     cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", args.policy, "--preset", args.preset,
            "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--impair-seed", str(args.impair_seed),
            "--timeout", str(args.timeout), "--start-timeout", "300",  # fleets start side by side: slow on few cores
@@ -60,7 +60,7 @@ def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, 
     if args.hold_s:
         cmd += ["--hold-s", str(args.hold_s)]
     r = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                       preexec_fn=preexec_fn)
+                       preexec_fn=die_with_parent)
     if r.returncode != 0 or not out.exists():
         return {"error": f"launch exited {r.returncode}: {(r.stdout + r.stderr)[-2000:]}", "seed": seed,
                 "episodes": episodes}
@@ -71,7 +71,7 @@ def run_shard_on_node(args: argparse.Namespace, point: Point, seed: int, episode
     """One Ray task: the fleet on the node it landed on, its summary back; the fleet dies with the
     task's worker (a node that dies leaves no fleet behind to compete with the retry)."""
     with tempfile.TemporaryDirectory(prefix="lunarfleet-shard-") as tmp:
-        return run_shard(args, point, seed, episodes, Path(tmp) / "summary.json", preexec_fn=die_with_parent)
+        return run_shard(args, point, seed, episodes, Path(tmp) / "summary.json")
 
 
 def fleet_processes(args: argparse.Namespace) -> int:

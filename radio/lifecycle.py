@@ -64,14 +64,41 @@ def begin_cleanup() -> None:
     _Signals.down = True
 
 
-def die_with_parent() -> None:
-    """preexec_fn of every process a launcher starts: SIGTERM to it when the launcher dies, however
-    (SIGKILL included), so no fleet process outlives its run. Without prctl (not Linux) the
-    launchers' own signal handlers are what stops their children."""
+def _libc_prctl() -> Callable[..., int] | None:
     try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # not Linux
+        return None
+
+
+_PRCTL = _libc_prctl()  # looked up here, not in a forked child: the loader's lock may be held by another thread
+
+
+class _Forker:
+    """The pid of the process about to fork, taken just before it forks (os.register_at_fork)."""
+
+    pid = os.getpid()
+
+
+def _note_forker() -> None:
+    _Forker.pid = os.getpid()
+
+
+os.register_at_fork(before=_note_forker)
+
+
+def die_with_parent() -> None:
+    """preexec_fn of every process a console command starts: SIGTERM to it when its starter dies,
+    however (SIGKILL included), so no process outlives the command that started it. A starter that
+    died before the request was made (between fork and prctl) is no longer the parent: the child
+    leaves at once. The signal comes when the starting *thread* ends, so start children from a
+    thread that lives as long as they do (the main thread, or one that waits for them). Without
+    prctl (not Linux) the starters' own signal handlers are what stops their children."""
+    if _PRCTL is None:
+        return
+    _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != _Forker.pid:
+        os._exit(128 + signal.SIGTERM)
 
 
 def request_shutdown() -> None:

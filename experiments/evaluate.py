@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
+import re
 import resource
 import statistics
 import sys
@@ -23,17 +25,28 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World, replay_steps
 from worldsim.maps import generate
 
-from policies.base import Policy, PolicyError, checked_act, checked_reset
+from policies.base import POLICY_TIMEOUT_S, Policy, PolicyError, checked_act, checked_reset, warm_up
 from experiments.cluster import ClusterError
 from experiments.paper import TABLE6
 from policies.registry import PLANNER, check_fits, conform, default_policy, defaults_text, known_policies, load_policy
 
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
+_DURATION = re.compile(r"\s*((?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(us|ms|s|min)?\s*", re.IGNORECASE | re.ASCII)
+_SECONDS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
 
 
-def run_episode(policy: Policy, cfg, seed: int) -> dict:
+def run_episode(policy: Policy, cfg, seed: int, timeout_s: float | None = None) -> dict:
+    """One map played to its end; a failure of the policy (a decision slower than `timeout_s`
+    included) as a PolicyError naming the map seed and the decision."""
     world = World(cfg, generate(cfg, seed))
+    try:
+        return _played(policy, cfg, world, seed, timeout_s)
+    except PolicyError as e:
+        raise PolicyError(f"map seed {seed}, decision {world.t}: {e}") from None
+
+
+def _played(policy: Policy, cfg, world: World, seed: int, timeout_s: float | None) -> dict:
     t0 = time.perf_counter()
     checked_reset(policy, cfg, world.map if policy.needs_full_map else None, seed)
     calc = time.perf_counter() - t0
@@ -43,10 +56,7 @@ def run_episode(policy: Policy, cfg, seed: int) -> dict:
     while not world.done:
         obs = world.observe()
         t = time.perf_counter()
-        try:
-            a = checked_act(policy, obs)
-        except PolicyError as e:
-            raise PolicyError(f"map seed {seed}, decision {world.t}: {e}") from None
+        a = checked_act(policy, obs, timeout_s)
         dt = time.perf_counter() - t
         act_times.append(dt)
         calc += dt
@@ -103,20 +113,27 @@ def table6_summary(rows: list[dict]) -> dict:
     return out
 
 
-def play(policy: Policy, cfg, seeds, progress: bool = False, desc: str = "") -> list[dict]:
-    run_episode(policy, cfg, int(SELECTION_SEEDS[0]))  # warm-up: compiled kernels, caches (not counted)
-    return [run_episode(policy, cfg, int(s)) for s in tqdm(list(seeds), desc=desc, disable=not progress)]
+def play(policy: Policy, cfg, seeds, progress: bool = False, desc: str = "",
+         timeout_s: float | None = None) -> list[dict]:
+    """The maps in order, after one untimed throwaway decision on the first (compiled kernels,
+    caches), as the fleet's coordinator warms up: a failure there names that map, one the user chose."""
+    seeds = [int(s) for s in seeds]
+    try:
+        warm_up(policy, cfg, seeds[0])
+    except PolicyError as e:
+        raise PolicyError(f"map seed {seeds[0]}, decision 0: {e}") from None
+    return [run_episode(policy, cfg, s, timeout_s) for s in tqdm(seeds, desc=desc, disable=not progress)]
 
 
-def play_block(policy_name: str, preset_name: str, seeds: list[int]) -> dict:
+def play_block(policy_name: str, preset_name: str, seeds: list[int], timeout_s: float | None) -> dict:
     """One Ray task of `eval --ray`: a block of maps, played as a local eval plays them."""
     cfg = preset(preset_name)
-    rows = play(load_policy(policy_name), cfg, seeds)
+    rows = play(load_policy(policy_name), cfg, seeds, timeout_s=timeout_s)
     return {"rows": rows, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: int,
-                progress: bool) -> tuple[list[dict], dict]:
+def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: int, progress: bool,
+                timeout_s: float | None) -> tuple[list[dict], dict]:
     """The maps in blocks of `block`, one Ray task (1 CPU) each; the rows in seed order, and where they ran."""
     from experiments.cluster import Shard, connect, fit_cpus, run_shards
 
@@ -125,7 +142,7 @@ def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: 
     try:
         connect_s = time.perf_counter() - t0
         seeds = [int(s) for s in seeds]
-        jobs = [Shard(seeds[i], (policy_name, preset_name, seeds[i:i + block]), len(seeds[i:i + block]))
+        jobs = [Shard(seeds[i], (policy_name, preset_name, seeds[i:i + block], timeout_s), len(seeds[i:i + block]))
                 for i in range(0, len(seeds), block)]
         outcomes, report = run_shards(ray, play_block, jobs, fit_cpus(ray, 1.0)[0], progress=progress,
                                       desc=f"eval {policy_name}", unit="map")
@@ -140,9 +157,10 @@ def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: 
 
 
 def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = (),
-             ray: str | None = None, ray_block: int = 20) -> dict:
+             ray: str | None = None, ray_block: int = 20, policy_timeout_s: float | None = POLICY_TIMEOUT_S) -> dict:
     """The evaluation of a policy (its name, or the object itself); with `ray` (an address, "" for
-    Ray's default) the maps run as Ray tasks, which load the policy by its name."""
+    Ray's default) the maps run as Ray tasks, which load the policy by its name. A decision slower
+    than `policy_timeout_s` (None: no limit) ends it with a PolicyError naming the map and the decision."""
     cfg = preset(preset_name)
     if isinstance(policy_name, str):
         policy = load_policy(policy_name)
@@ -153,9 +171,9 @@ def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool 
             raise ValueError("--ray plays a policy by its name: give a name, module:Class or file.py:Class")
     check_fits(policy, policy_name, cfg)
     if ray is None:
-        rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}"), None
+        rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}", policy_timeout_s), None
     else:
-        rows, cluster = play_on_ray(policy_name, preset_name, seeds, ray, ray_block, progress)
+        rows, cluster = play_on_ray(policy_name, preset_name, seeds, ray, ray_block, progress, policy_timeout_s)
     summary = table6_summary(rows)
     summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
     if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
@@ -203,20 +221,66 @@ def parse_seeds(text: str) -> range:
     return range(a, b)
 
 
+def parse_timeout(text: str) -> float:
+    """Seconds from a duration in launch's syntax ('10' or '10s', '500ms', '300us', '1min'): radio's
+    parser is out of this layer's reach (tests/test_layout.py), and tests/test_console.py holds every
+    time flag to the one syntax."""
+    m = _DURATION.fullmatch(text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a duration: use e.g. 500ms or 10s")
+    value = float(m[1]) * _SECONDS[(m[2] or "s").lower()]
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a duration > 0")
+    return value
+
+
+def seeds_of(args: argparse.Namespace) -> range:
+    """The maps: --seeds A:B; --episodes N from --seed S, as launch plays them (episode k on map seed
+    S + k; launch's defaults, 1 episode from 1000); else the suite. Two of these at once: ValueError."""
+    picks = [f"--suite {args.suite}"] if args.suite else []
+    if args.seeds is not None:
+        picks.append(f"--seeds {args.seeds.start}:{args.seeds.stop}")
+    by_count = args.episodes is not None or args.seed is not None
+    if by_count:
+        picks.append(" ".join(f"{flag} {v}" for flag, v in (("--episodes", args.episodes), ("--seed", args.seed))
+                              if v is not None))
+    if len(picks) > 1:
+        raise ValueError(f"{' and '.join(picks)} each choose the maps: give one of --suite, --seeds A:B, "
+                         "--episodes N [--seed S]")
+    if args.seeds is not None:
+        return args.seeds
+    if not by_count:
+        return SUITES[args.suite or "validation"]
+    n = 1 if args.episodes is None else args.episodes
+    start = VALIDATION_SEEDS.start if args.seed is None else args.seed
+    if n < 1 or start < 0:
+        raise ValueError(f"--episodes {n} --seed {start}: need N >= 1 and S >= 0")
+    return range(start, start + n)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a policy on a map suite and print a Table-6-style summary",
                        description=__doc__)
     p.add_argument("--policy", help=f"a name ({', '.join(known_policies())}) or a checkpoint path (default: the "
                                     f"preset's best shipped policy, {defaults_text()}, else {PLANNER})")
-    p.add_argument("--suite", choices=sorted(SUITES), default="validation",
-                   help="the map seeds: validation (1000-1199, for reporting) or selection (2000-2199, for tuning)")
+    p.add_argument("--suite", choices=sorted(SUITES),
+                   help="the map seeds: validation (1000-1199, for reporting; the default) or selection (2000-2199, "
+                        "for tuning)")
     p.add_argument("--seeds", type=parse_seeds, help="map seeds A:B instead of the suite")
+    p.add_argument("--episodes", type=int, metavar="N",
+                   help="N maps instead of the suite, the ones `launch --episodes N --seed S` plays: map seeds S..S+N-1")
+    p.add_argument("--seed", type=int, metavar="S", help="the first map seed of --episodes (default 1000, as launch)")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--json", type=Path, help="write the summary and one row per episode here")
     p.add_argument("--agree-with", default="", metavar="P1,P2",
                    help="hand-written policies to compare with, decision by decision, on the evaluated policy's own "
                         "trajectories (e.g. belief-greedy,window-planner,apf-descent)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--policy-timeout", type=parse_timeout, default=POLICY_TIMEOUT_S, metavar="DURATION",
+                   help="a decision that takes the policy longer than this ends the run with one line naming the "
+                        f"policy, the map seed and the decision (default {POLICY_TIMEOUT_S:g}s, as launch: 6x the "
+                        "slowest shipped policy's worst decision, a belief-pibt round on large64, 1.6 s; a reset is "
+                        "not timed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (there is one on a terminal only)")
     p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
                    help="play the maps as Ray tasks, in blocks of --ray-block (bare: RAY_ADDRESS, else the cluster "
                         "`ray start` began on this machine, else a local one); needs the ray extra (docs/cluster.md)")
@@ -225,8 +289,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    seeds = args.seeds if args.seeds is not None else SUITES[args.suite]
     try:
+        seeds = seeds_of(args)
         others = [x for x in args.agree_with.split(",") if x]
         unknown = [x for x in others if x not in known_policies()]
         if unknown:
@@ -235,12 +299,13 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--ray-block {args.ray_block}: must be >= 1")
         if args.policy is None:
             args.policy = default_policy(args.preset, preset(args.preset))
-        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress, agree_with=others,
-                       ray=args.ray, ray_block=args.ray_block)
+        # a bar on a terminal only: piped output gets no carriage returns (as launch draws its own)
+        res = evaluate(args.policy, args.preset, seeds, progress=not args.no_progress and sys.stderr.isatty(),
+                       agree_with=others, ray=args.ray, ray_block=args.ray_block, policy_timeout_s=args.policy_timeout)
     except (ValueError, FileNotFoundError, ClusterError) as e:
         print(f"lunarfleet eval: {e}", file=sys.stderr)
         return 2
-    res["suite"] = None if args.seeds is not None else args.suite
+    res["suite"] = next((name for name, suite in SUITES.items() if suite == seeds), None)
     print(format_table([res], with_paper=args.preset == "paper"))
     if "ray" in res:
         print(res["ray"]["summary"])

@@ -18,6 +18,11 @@ from worldsim.maps import Map
 
 
 MEMORY_BUDGET = 1 << 30  # bytes a planner may hold; over it: PlannerBudgetError, never the machine's memory
+# seconds one decision may take by default (`eval`, and `launch` through radio/run_flags.py, which spells the
+# same number: the radio imports no policy): 6x the slowest shipped decision measured, a belief-pibt round plan
+# on large64 (1.6 s, docs/results/large/eval_belief-pibt_large64.json), on a 2-core VM whose speed varies 2x;
+# a reset is not timed (A* plans a large64 map there, 13 s)
+POLICY_TIMEOUT_S = 10.0
 
 
 class PolicyError(RuntimeError):
@@ -53,11 +58,12 @@ def checked_reset(policy: Policy, cfg: WorldConfig, world_map: Map | None, seed:
 
 def warm_up(policy: Policy, cfg: WorldConfig, seed: int) -> None:
     """One throwaway decision before the run, so that JIT compilation and cache loading
-    (0.5 s for the shipped Rainbow's numba kernels) are not counted as response time; each
-    episode resets the policy anyway. The coordinator and every on-board rover do it."""
+    (0.5 s for the shipped Rainbow's numba kernels) are not counted as response time, nor held to
+    the policy timeout; each episode resets the policy anyway. The coordinator, every on-board rover
+    and `eval` do it; a failure is a PolicyError, as at any decision."""
     world = World.from_seed(cfg, seed)
-    policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
-    policy.act(world.observe())
+    checked_reset(policy, cfg, world.map if policy.needs_full_map else None, seed)
+    checked_act(policy, world.observe())
 
 
 def on_board_refusal(policy: Policy, spec: str) -> str:

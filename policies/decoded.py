@@ -87,7 +87,7 @@ class DecodedPolicy:
     Subclasses implement `decide(view) -> int` and may override `start` (called at each
     episode's reset). The fleet, `eval` and the experiments see an ordinary `Policy`."""
 
-    name = "decoded"
+    name: str  # unset here: the loader names a subclass that sets none by its --policy string, in every message
     needs_full_map = False
     wants_belief = False
 

@@ -79,8 +79,11 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
     RunFlag("--no-blender-sync", frozenset({COORDINATOR, ROVER}), {
         "action": "store_true", "help": "send the policy's actions unchanged (no blender guard)"}),
     RunFlag("--policy-timeout", frozenset({COORDINATOR, ROVER}), {
-        "type": positive_s, "help": "a decision that takes the policy longer than this stops the run safely, with one "
-                                    "line naming the policy and the decision (default: none)"}),
+        # the default is policies.base.POLICY_TIMEOUT_S (eval's too), spelled here: the radio imports no policy
+        "type": positive_s, "default": 10.0,
+        "help": "a decision that takes the policy longer than this stops the run safely, with one line naming the "
+                "policy and the decision (default 10s: 6x the slowest shipped policy's worst decision, a belief-pibt "
+                "round on large64, 1.6 s; a reset is not timed)"}),
 )
 
 

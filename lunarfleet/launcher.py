@@ -30,6 +30,7 @@ import shutil
 import signal
 import sys
 import tempfile
+import textwrap
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -47,7 +48,8 @@ from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
                               positive_s, probability)
 from radio.lifecycle import POLICY_FAILED, RECORDING_FAILED, add_subcommand
-from radio.run_flags import DECENTRALIZED, add_launcher_args, launcher_rto_min_ms, run_argv, run_values
+from radio.run_flags import (DECENTRALIZED, FAULTS, HOSTS, LAUNCH_GROUPS, OUTPUT, POLICY, TUNING, WHAT_TO_RUN,
+                             add_launcher_args, launcher_rto_min_ms, run_argv, run_values)
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
@@ -56,12 +58,14 @@ from worldsim.server import run_config
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 
 
-def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, impaired: bool = False) -> dict[str, Any]:
+def check_recording(paths: list[Path], world_sent: dict[str, int] | None, prefix: str,
+                    impaired: bool = False) -> dict[str, Any]:
     """Did the recorder (and its restarts: the files together) keep every message the world sent,
     once? Counted per key expression by the world's sequence numbers. On impaired links the
     recorder, like any receiver, gets what the link delivered, so only the world's unimpaired
     keys (events, starts, maps, results) are checked then. The last file must be finalised,
-    every file's CRCs must hold."""
+    every file's CRCs must hold. Without the world's counts (None: a run its policy stopped) what
+    is missing is not known: `world_messages_missing` is None, the rest is checked."""
     from radio.recorder import read_recording
 
     recs, keys = [read_recording(p) for p in paths], Keys(prefix)
@@ -72,8 +76,9 @@ def check_recording(paths: list[Path], world_sent: dict[str, int], prefix: str, 
     counts: dict[str, int] = {}
     for t, _ in seen:
         counts[t] = counts.get(t, 0) + 1
-    missing = {k: n - counts.get(k, 0) for k, n in world_sent.items()
-               if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
+    missing = None if world_sent is None else {
+        k: n - counts.get(k, 0) for k, n in world_sent.items()
+        if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
     twice = sum(n - 1 for n in seen.values())
     damaged = [r.describe() for r in recs if r.bad_chunks or r.crc_errors or r.orphans]
     last = recs[-1]
@@ -128,54 +133,37 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    add_launcher_args(p, PRESETS)  # the fleet-wide flags (radio/run_flags.py), passed on to the children
-    p.add_argument("--policy", help="a policy name, checkpoint path, module:Class, file.py:Class or zenoh:KEY "
-                                    "(docs/policies.md; default: the preset's best shipped policy, "
-                                    f"{defaults_text()}, or {PLANNER} where that does not fit the world; "
-                                    f"known: {', '.join(known_policies())})")
-    p.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
-    p.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
-    p.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
-    p.add_argument("--no-progress", action="store_true",
-                   help="no progress bar (there is one for several episodes, on a terminal)")
-    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
-    p.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
-    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the run to the Foxglove app over WebSocket while it runs "
-                                                        "(a viewer process of its own; docs/live.md)")
-    p.add_argument("--live-wait", action="store_true",
-                   help="with --live: start the run only once a Foxglove client has opened the live view")
-    p.add_argument("--topology", choices=("peer", "router"), default="peer",
-                   help="peer: direct peer links on loopback (default); router: every process a client of a router")
-    p.add_argument("--secure", type=Path, metavar="CERTS_DIR",
-                   help="mutual TLS on every link and the ACL generated for this fleet (radio/acl.py: each "
-                        "certificate speaks only for its role, a rover's only for its rover); CERTS_DIR from "
-                        "`lunarfleet certs CERTS_DIR --rovers N` (docs/security.md)")
-    p.add_argument("--port", type=port, help="loopback port of the world server (or router); default: a free one")
-    p.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
-    p.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, "
-                                             "removed after a clean run)")
-    p.add_argument("--timeout", type=positive_s, default=3600.0, help="abort the run after this many seconds")
-    p.add_argument("--grace-s", type=non_negative_s, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
-    p.add_argument("--child-arg", action="append", default=[], metavar="ARG",
-                   help="extra argument for every child (e.g. --child-arg=-v)")
-    p.add_argument("--restart-on-crash", action="store_true",
-                   help="start a child that dies (any signal or error) again; it resynchronises from the world")
-    p.add_argument("--kill-every", type=positive_s, metavar="DURATION",
-                   help="chaos: SIGKILL one random fleet process of --kill-roles about this often (uniformly 0.5x to "
-                        "1.5x apart, seeded by --seed); with --restart-on-crash each comes back, and the summary counts "
-                        "kills and restarts per role")
-    p.add_argument("--kill-roles", default=",".join(CHAOS_KINDS), metavar="ROLES",
-                   help=f"the roles --kill-every may kill, comma-separated, of {', '.join(CHAOS_KINDS)} (rover: any "
-                        "rover; the world comes back from its journal)")
-    p.add_argument("--no-journal", action="store_true",
-                   help="the world keeps no journal of the decisions it applied (what it costs: benchmarks/bench_fleet.py); "
-                        "it then cannot be restarted, and its crash ends the run")
-    p.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
-                   help="seconds the coordinator waits for a vanished rover before stopping the run")
-    p.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
-    g = p.add_argument_group("link impairment", "applied to every decision link (" + ", ".join(LINKS) + ") unless "
-                             "--link narrows it; durations take us/ms/s/min (bare numbers are ms)")
+    """launch's flags in the groups of LAUNCH_GROUPS, the common first; the fleet-wide ones are declared in
+    radio/run_flags.py (each entry names its group) and passed on to the children."""
+    groups = {title: p.add_argument_group(title, GROUP_HELP.get(title)) for title in LAUNCH_GROUPS}
+    groups[POLICY].add_argument(  # leads its group, the flag a new user changes first; the table's policy flags follow
+        "--policy", help="a policy name, checkpoint path, module:Class, file.py:Class or zenoh:KEY "
+                         "(docs/policies.md; default: the preset's best shipped policy, "
+                         f"{defaults_text()}, or {PLANNER} where that does not fit the world; "
+                         f"known: {', '.join(known_policies())})")
+    add_launcher_args(groups, PRESETS)
+    add_run_options(groups[WHAT_TO_RUN])
+    add_fault_options(groups[FAULTS])
+    add_output_options(groups[OUTPUT])
+    add_host_options(groups[HOSTS])
+    add_tuning_options(groups[TUNING])
+    p.set_defaults(func=run)
+
+
+# wrapped here: launch's help shows descriptions as written (the module's docstring)
+GROUP_HELP = {FAULTS: textwrap.fill("link impairment on every decision link (" + ", ".join(LINKS) + ") unless --link "
+                                    "narrows it (durations take us/ms/s/min, bare numbers are ms), and processes "
+                                    "killed on purpose", 76)}
+
+
+def add_run_options(g: argparse._ArgumentGroup) -> None:
+    g.add_argument("--episodes", type=positive_int, default=1, help="episodes to run, one map each")
+    g.add_argument("--seed", type=non_negative_int, default=1000, help="episode k runs map seed SEED + k")
+    g.add_argument("--max-decisions", type=positive_int, help="episode decision cap (default: the preset's)")
+    g.add_argument("--timeout", type=positive_s, default=3600.0, help="abort the run after this many seconds")
+
+
+def add_fault_options(g: argparse._ArgumentGroup) -> None:
     g.add_argument("--delay", help="fixed one-way delay per message, e.g. 20ms")
     g.add_argument("--jitter", help="jitter around the delay, e.g. 5ms")
     g.add_argument("--jitter-dist", choices=JITTER_DISTS,
@@ -190,14 +178,59 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "(repeatable)")
     g.add_argument("--impair", type=Path, metavar="FILE", help="impairment config (JSON5: seed, default, links); "
                                                                 "the flags above override its default")
+    g.add_argument("--impair-seed", type=non_negative_int, help="seed of the links' random fates (default: the file's, or 0)")
     g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
-    g.add_argument("--impair-seed", type=non_negative_int, help="seed of the links' random fates (default: the file's, or 0)")
-    p.add_argument("--spin-us", type=non_negative_us, default=0.0, metavar="US",
+    g.add_argument("--kill-every", type=positive_s, metavar="DURATION",
+                   help="chaos: SIGKILL one random fleet process of --kill-roles about this often (uniformly 0.5x to "
+                        "1.5x apart, seeded by --seed); with --restart-on-crash each comes back, and the summary counts "
+                        "kills and restarts per role")
+    g.add_argument("--kill-roles", default=",".join(CHAOS_KINDS), metavar="ROLES",
+                   help=f"the roles --kill-every may kill, comma-separated, of {', '.join(CHAOS_KINDS)} (rover: any "
+                        "rover; the world comes back from its journal)")
+    g.add_argument("--restart-on-crash", action="store_true",
+                   help="start a child that dies (any signal or error) again; it resynchronises from the world")
+    g.add_argument("--no-journal", action="store_true",
+                   help="the world keeps no journal of the decisions it applied (what it costs: benchmarks/bench_fleet.py); "
+                        "it then cannot be restarted, and its crash ends the run")
+
+
+def add_output_options(g: argparse._ArgumentGroup) -> None:
+    g.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every message to this MCAP file")
+    g.add_argument("--json", type=Path, metavar="FILE", help="write the run summary as JSON")
+    g.add_argument("--png", type=Path, metavar="FILE", help="draw each episode's paths (episode 0 here)")
+    g.add_argument("--live", metavar="[HOST:]PORT", help="serve the run to the Foxglove app over WebSocket while it runs "
+                                                        "(a viewer process of its own; docs/live.md)")
+    g.add_argument("--live-wait", action="store_true",
+                   help="with --live: start the run only once a Foxglove client has opened the live view")
+    g.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (there is one for several episodes, on a terminal)")
+    g.add_argument("--logs", type=Path, help="directory for the children's logs (default: a temporary one, removed "
+                                             "after a successful run, kept after a failed one and named in its error)")
+
+
+def add_host_options(g: argparse._ArgumentGroup) -> None:
+    g.add_argument("--topology", choices=("peer", "router"), default="peer",
+                   help="peer: direct peer links on loopback (default); router: every process a client of a router")
+    g.add_argument("--secure", type=Path, metavar="CERTS_DIR",
+                   help="mutual TLS on every link and the ACL generated for this fleet (radio/acl.py: each "
+                        "certificate speaks only for its role, a rover's only for its rover); CERTS_DIR from "
+                        "`lunarfleet certs CERTS_DIR --rovers N` (docs/security.md)")
+    g.add_argument("--port", type=port, help="loopback port of the world server (or router); default: a free one")
+    g.add_argument("--run", help="run name, i.e. key prefix lunar/<run> (default: a fresh one)")
+
+
+def add_tuning_options(g: argparse._ArgumentGroup) -> None:
+    g.add_argument("--rejoin-timeout", type=positive_s, default=60.0,
+                   help="seconds the coordinator waits for a vanished rover before stopping the run")
+    g.add_argument("--hold-s", type=positive_s, help="rovers' safe-stop timeout (default: the rover's, 0.5 s)")
+    g.add_argument("--spin-us", type=non_negative_us, default=0.0, metavar="US",
                    help="every process polls its next decision-loop message for up to US microseconds before sleeping: "
                         "lower response time for CPU (2-core VM: response p50 -25%% at 1000, benchmarks/bench_fleet.py; "
                         "default 0)")
-    p.set_defaults(func=run)
+    g.add_argument("--grace-s", type=non_negative_s, default=5.0, help="seconds between SIGTERM and SIGKILL when stopping")
+    g.add_argument("--child-arg", action="append", default=[], metavar="ARG",
+                   help="extra argument for every child (e.g. --child-arg=-v)")
 
 
 def impairment_from_args(args: argparse.Namespace) -> ImpairmentConfig:
@@ -378,7 +411,7 @@ class Launch:
         run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
         prefix = f"lunar/{run_name}"
         port = args.port or free_port()
-        logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name}-"))
+        logs = args.logs or Path(tempfile.mkdtemp(prefix=f"lunarfleet-{run_name.replace('/', '-')}-"))
         logs.mkdir(parents=True, exist_ok=True)
         summary_path = logs / "summary.json"
         summary_path.unlink(missing_ok=True)  # its existence is the run's end
@@ -515,10 +548,10 @@ class Launch:
                 self.start()
                 self.watch(bar)
             except Interrupted as s:
-                print(f"\n{s}: stopping the fleet", file=sys.stderr, flush=True)
+                print(f"\n{s}: stopping the fleet; logs kept in {self.logs}", file=sys.stderr, flush=True)
                 return 130
             except (FleetError, OSError) as e:  # OSError: a child that cannot be started
-                print(f"error: {e}", file=sys.stderr, flush=True)
+                self.tell_errors([str(e)])
                 return 2
             finally:
                 bar.close()
@@ -527,7 +560,8 @@ class Launch:
 
     def summarise(self, wall: float) -> int:
         """The coordinator's summary with what launch saw (memory, exits, restarts, the recording's
-        check); printed, written with --json; 1 if the run cannot be trusted, 3 if its policy failed."""
+        check); printed after the errors, written with --json; 0 (the log folder removed), 1 if the run
+        cannot be trusted, 3 if its policy failed."""
         args, everyone = self.args, self.fleet.children
         summary = json.loads(self.summary_path.read_text())
         summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
@@ -547,7 +581,7 @@ class Launch:
         if args.record:  # the files together (a restarted recorder's first)
             # a recorder killed before it opened its file left none: what it would have held is in its successor's
             written = [path for path in self.recordings if path.exists()]
-            summary["recording"] = check_recording(written, summary["stats"].get("world", {}).get("sent", {}),
+            summary["recording"] = check_recording(written, summary["stats"].get("world", {}).get("sent"),
                                                    self.prefix, impaired=self.impairment.active)
         # a policy that failed stopped the run mid-episode: the world's counters were not taken
         summary["problems"] = [summary["failure"]] if summary.get("failure") else run_problems(summary)
@@ -556,17 +590,32 @@ class Launch:
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(summary, indent=1))
+        if not summary["problems"]:  # before any printing, which a closed pipe can break off
+            self.remove_logs()
+        self.tell_errors(summary["problems"])  # first: what went wrong is what a failed run's reader looks for
         print_summary(summary)
-        for line in summary["problems"]:
-            print(f"error: {line}", file=sys.stderr, flush=True)
         return (3 if summary.get("failure") else 1) if summary["problems"] else 0
+
+    def tell_errors(self, errors: list[str]) -> None:
+        """Each error one `error:` line (a message's further lines, a child's last words, after it), the
+        first naming the log folder, which a failed run keeps to be read."""
+        for k, text in enumerate(errors):
+            first, more, rest = text.partition("\n")
+            print(f"error: {first.removesuffix(':')}" + (f"; logs kept in {self.logs}" if k == 0 else "") + more + rest,
+                  file=sys.stderr, flush=True)
+
+    def remove_logs(self) -> None:
+        """A successful run's log folder, when launch made it (a folder given with --logs is the user's);
+        a failed run's is kept, and named in its error."""
+        if self.args.logs is None:
+            shutil.rmtree(self.logs, ignore_errors=True)
 
 
 def run(args: argparse.Namespace) -> int:
     try:  # every bad input is refused here, before any process starts
         cfg, impairment = validate(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except ValueError as e:  # in argparse's words for this subcommand: one prefix for every bad input
+        print(f"lunarfleet launch: error: {e}", file=sys.stderr)
         return 2
     launch = Launch.prepare(args, cfg, impairment)
     t0 = time.perf_counter()
@@ -577,10 +626,7 @@ def run(args: argparse.Namespace) -> int:
             from radio.recorder import read_recording
             print(read_recording(args.record).describe(), flush=True)
         return rc
-    rc = launch.summarise(wall)
-    if args.logs is None and rc == 0:
-        shutil.rmtree(launch.logs, ignore_errors=True)  # kept (and named) when something went wrong
-    return rc
+    return launch.summarise(wall)
 
 
 def exit_text(rc: int | None) -> str:
@@ -617,46 +663,73 @@ def link_text(link: dict[str, Any]) -> str:
 
 
 def print_summary(s: dict[str, Any]) -> None:
-    """The run as aligned text for people (`--json` writes the same figures for scripts)."""
+    """The run as aligned text for people (`--json` writes the same figures for scripts): only what was
+    measured, so a row whose figures never came is left out rather than shown as zeros."""
+    rows = played_rows(s) + counted_rows(s) + launch_rows(s)
+    width = max(len(k) for k, _ in rows)
+    print("\n".join([headline(s)] + [f"  {k:<{width}}  {v}" for k, v in rows]), flush=True)
+
+
+def headline(s: dict[str, Any]) -> str:
+    """Who played what, and the episodes finished (a run its policy stopped finished fewer than asked)."""
+    n = len(s["episodes"])
+    played = (f"{plural(n, 'episode')}{' finished' if s.get('failure') else ''}, success {s['success_rate']:.0%}"
+              if n else "no episode finished")
+    return (f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}"
+            + (" on board (decentralized)" if s.get("mode") == DECENTRALIZED else "") + f": {played}")
+
+
+def played_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The finished episodes, their decisions and response times (none to show: no rows)."""
     r, parts = s["response_us"], s["response_parts_us"]
-    rows: list[tuple[str, str]] = []
-    lines = [f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}"
-             + (" on board (decentralized)" if s.get("mode") == DECENTRALIZED else "") + ": "
-             f"{plural(len(s['episodes']), 'episode')}, success {s['success_rate']:.0%}"]
+    rows = []
     for ep in s["episodes"]:
         m = ep["metrics"]
         rows.append((f"episode {ep['episode']}", f"seed {ep['seed']}: {'success' if m['success'] else 'failure'} in "
                      f"{m['decisions']} decisions; path {m['path_length']}, small {m['small_crossings']}, "
                      f"near-large {m['near_large']}, crashes {m['crashes']}"))
-    rows.append(("decisions", f"{s['decisions']} at {s['decisions_per_s']:.0f}/s"))
+    if s["episodes"]:
+        rows.append(("decisions", f"{s['decisions']} at {s['decisions_per_s']:.0f}/s"))
     if r.get("n"):
         rows.append(("response", f"p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "
                                  f"(policy p50 {parts['policy']['p50']:.0f}, transport p50 {parts['transport']['p50']:.0f})"))
         if parts.get("hop_vision", {}).get("n"):
             rows.append(("one-way hops", "p50 " + ", ".join(f"{h} {parts['hop_' + h]['p50']:.0f} us"
                                                             for h in ("vision", "report", "cmd", "act"))))
-    drops = {f"{role} {reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
-    rows.append(("dropped", f"{counts(drops)}; blender guard overrides {s['guard_overrides']}"))
+    return rows
+
+
+def counted_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """What the processes counted: drops, re-sends, safe stops, the world's applied actions. The coordinator
+    asks for the counts after the last episode, so a run its policy stopped has none, and no rows."""
+    if not s.get("stats"):
+        return []
     pr = s["protocol"]
-    rows.append(("protocol", f"re-sent {counts(pr['retransmits']).replace('none', 'nothing')}; duplicates "
-                             f"{counts(pr['duplicates'])}; stale dropped {pr['stale_dropped']}; safe stops "
-                             f"{pr['safe_stops']}; forged {counts(pr.get('forged') or {})}"))
+    drops = {f"{role} {reason}": n for role, d in s["dropped"].items() for reason, n in d.items()}
+    rows = [("dropped", f"{counts(drops)}; blender guard overrides {s['guard_overrides']}"),
+            ("protocol", f"re-sent {counts(pr['retransmits']).replace('none', 'nothing')}; duplicates "
+                         f"{counts(pr['duplicates'])}; stale dropped {pr['stale_dropped']}; safe stops "
+                         f"{pr['safe_stops']}; forged {counts(pr.get('forged') or {})}")]
     if s.get("mode") == DECENTRALIZED:
         ages = ", ".join(f"{n} of age {age}" for age, n in sorted(pr["stale_age"].items(), key=lambda kv: int(kv[0])))
         rows.append(("on board", f"{pr['decided_on_board']} decisions by the rovers; stale {pr['stale_decisions']}"
                                  + (f" ({ages})" if ages else "") + f"; late shares {pr['late_shares']}"))
-    if pr["applied"] is None:
-        rows.append(("applied", "not counted: the world's counters never came"))
-    else:
+    if pr["applied"] is not None:  # without the world's counts: an error line says so
         rows.append(("applied", f"{pr['applied']} actions for {s['decisions']} decisions "
                                 f"({'none twice' if pr['double_applied'] == 0 else 'MISMATCH'})"))
+    return rows
+
+
+def launch_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The links' settings and fates, the processes' losses, restarts and memory, the recording, the drawings."""
+    pr, counted, rows = s["protocol"], bool(s.get("stats")), []
     if s["impairment"]["default"]["delay_ms"] or pr["impaired"]:
         fates = {k: v for k, v in pr["impaired"].items() if not k.endswith(":ok")}
-        rows.append(("impairment", f"{link_text(s['impairment']['default'])}: "
-                                   f"{counts(fates) if fates else 'no message lost'}"))
+        rows.append(("impairment", link_text(s["impairment"]["default"])
+                     + (f": {counts(fates) if fates else 'no message lost'}" if counted else "")))
     if pr["lost"] or s["processes"]["restarts"]:
-        rows.append(("processes", f"lost {counts(pr['lost'])}, rejoined {counts(pr['rejoined'])}, "
-                                  f"restarted {counts(s['processes']['restarts'])}"))
+        rows.append(("processes", (f"lost {counts(pr['lost'])}, rejoined {counts(pr['rejoined'])}, " if counted else "")
+                     + f"restarted {counts(s['processes']['restarts'])}"))
     if "chaos" in s:
         ch = s["chaos"]
         rows.append(("chaos", f"{plural(ch['kills_total'], 'kill')} (about one every {ch['kill_every_s']:g} s): "
@@ -664,14 +737,20 @@ def print_summary(s: dict[str, Any]) -> None:
     rss = s["processes"]["rss_mib"]
     rows.append(("memory", "peak RSS " + ", ".join(f"{k.replace('_', ' ')} {v} MiB" for k, v in rss.items())))
     if "recording" in s:
-        rec = s["recording"]
-        rows.append(("recording", f"{rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
-                                  f"{rec['messages']} messages in {plural(len(rec['parts']), 'file')}; "
-                                  + ("every world message recorded once" if rec["ok"]
-                                     else f"MISSING world messages: {rec['world_messages_missing']}"
-                                     if rec["world_messages_missing"] else "NOT WHOLE")))
+        rows.append(("recording", recording_text(s["recording"])))
     if s.get("png"):
         rows.append(("paths drawn", ", ".join(s["png"])))
-    width = max(len(k) for k, _ in rows)
-    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
-    print("\n".join(lines), flush=True)
+    return rows
+
+
+def recording_text(rec: dict[str, Any]) -> str:
+    """The recording's check in a row: against the world's counts, where they came."""
+    if not rec["ok"]:
+        verdict = (f"MISSING world messages: {rec['world_messages_missing']}" if rec["world_messages_missing"]
+                   else "NOT WHOLE")
+    elif rec["world_messages_missing"] is None:
+        verdict = "none recorded twice; not checked for missing ones (the world's counts never came)"
+    else:
+        verdict = "every world message recorded once"
+    return (f"{rec['path']}: {'complete' if rec['complete'] else 'INCOMPLETE'}, "
+            f"{rec['messages']} messages in {plural(len(rec['parts']), 'file')}; {verdict}")

@@ -48,6 +48,15 @@ class SubcommandParser(OneLineParser):
     def __init__(self, *args, formatter_class: type[argparse.HelpFormatter] = HelpFormatter, **kwargs):
         super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
+    def parse_known_args(self, args=None, namespace=None):
+        """A subcommand reads the rest of the command line, so what it does not know is refused in its
+        own name (`lunarfleet launch: error: unrecognized arguments: ...`): argparse would leave the
+        leftovers to the top parser, whose error names `lunarfleet` alone, one prefix among several."""
+        namespace, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
+
 
 def _number(parse: Callable[[str], float], lo: float | None, hi: float | None, lo_open: bool,
             what: str) -> Callable[[str], float]:

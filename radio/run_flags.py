@@ -21,6 +21,11 @@ RESENT = {WORLD: "visions", COORDINATOR: "a command"}  # what each re-sender re-
 CENTRALIZED, DECENTRALIZED = "centralized", "decentralized"
 FLEET_MODES = (CENTRALIZED, DECENTRALIZED)
 
+# the groups of `lunarfleet launch --help`, in the order it shows them (what a first run needs first); each run
+# flag launch offers names its group here, beside its other launch options
+WHAT_TO_RUN, POLICY, FAULTS, OUTPUT, HOSTS, TUNING = LAUNCH_GROUPS = (
+    "what to run", "the policy", "faults", "recording and viewing", "many hosts and security", "protocol tuning")
+
 
 @dataclass(frozen=True)
 class RunFlag:
@@ -35,6 +40,8 @@ class RunFlag:
     launcher: Mapping[str, Any] | None = field(default_factory=dict)
     # the launcher's own spelling of the flag, where the processes' is taken by Zenoh's (-m/--mode)
     launcher_flag: str | None = None
+    # where `lunarfleet launch --help` shows it (LAUNCH_GROUPS): protocol tuning unless the entry names another
+    group: str = TUNING
 
     @property
     def dest(self) -> str:
@@ -47,8 +54,9 @@ RTO_MIN_MS = 5.0
 
 
 RUN_FLAGS: tuple[RunFlag, ...] = (
-    RunFlag("--preset", FLEET, {"default": "paper", "help": "the world (worldsim/config.py)"}),
-    RunFlag("--rovers", FLEET, {"type": positive_int, "help": "number of rovers (default: the preset's)"}),
+    RunFlag("--preset", FLEET, {"default": "paper", "help": "the world (worldsim/config.py)"}, group=WHAT_TO_RUN),
+    RunFlag("--rovers", FLEET, {"type": positive_int, "help": "number of rovers (default: the preset's)"},
+            group=WHAT_TO_RUN),
     RunFlag("--expect-recorder", FLEET, {"action": "store_true",
                                          "help": "wait for the recorder before sending anything"}, launcher=None),
     RunFlag("--start-timeout", FLEET, {"type": positive_s, "default": 30.0,
@@ -70,15 +78,16 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
                                             "rover on its own vision and the other rovers' shares (decentralized)"},
             launcher={"default": None, "help": "centralized (default, the paper's): the coordinator runs the policy; "
                                                "decentralized: each rover runs it on its own vision and the other "
-                                               "rovers' shares (docs/fleet.md)"}, launcher_flag="--mode"),
+                                               "rovers' shares (docs/fleet.md)"}, launcher_flag="--mode",
+            group=WHAT_TO_RUN),
     RunFlag("--share-wait", frozenset({ROVER}), {
         "type": positive_s, "default": 0.1,
         "help": "decentralized mode: at its turn a rover waits this long for the other rovers' shares of the earlier "
                 "decisions, then decides on what it has (a stale decision, counted with its age; default 100ms)"},
             launcher={"default": None}),
     RunFlag("--no-blender-sync", frozenset({COORDINATOR, ROVER}), {
-        "action": "store_true", "help": "send the policy's actions unchanged (no blender guard)"}),
-    RunFlag("--policy-timeout", frozenset({COORDINATOR, ROVER}), {
+        "action": "store_true", "help": "send the policy's actions unchanged (no blender guard)"}, group=POLICY),
+    RunFlag("--policy-timeout", frozenset({COORDINATOR, ROVER}), group=POLICY, options={
         # the default is policies.base.POLICY_TIMEOUT_S (eval's too), spelled here: the radio imports no policy
         "type": positive_s, "default": 10.0,
         "help": "a decision that takes the policy longer than this stops the run safely, with one line naming the "
@@ -97,8 +106,9 @@ def add_run_args(p: argparse.ArgumentParser, role: str, presets: Collection[str]
             p.add_argument(f.flag, **options)
 
 
-def add_launcher_args(p: argparse.ArgumentParser, presets: Collection[str]) -> None:
-    """The run flags a launcher offers, to pass on to its children (`run_argv`)."""
+def add_launcher_args(groups: Mapping[str, argparse._ArgumentGroup], presets: Collection[str]) -> None:
+    """The run flags a launcher offers, to pass on to its children (`run_argv`), each into its help
+    group of `groups` (by LAUNCH_GROUPS' titles)."""
     for f in RUN_FLAGS:
         if f.launcher is not None:
             options = dict(f.options) | dict(f.launcher)
@@ -106,7 +116,7 @@ def add_launcher_args(p: argparse.ArgumentParser, presets: Collection[str]) -> N
             if f.flag == "--preset":
                 options["choices"] = sorted(presets)
             names = (f.launcher_flag, f.flag) if f.launcher_flag else (f.flag,)
-            p.add_argument(*names, dest=f.dest, **options)
+            groups[f.group].add_argument(*names, dest=f.dest, **options)
 
 
 def run_values(source: object, **decided: Any) -> dict[str, Any]:

@@ -71,7 +71,7 @@ def test_a_full_map_policy_is_refused_in_one_line(policy):
     r = run_cli("launch", "--mode", "decentralized", "--policy", policy, timeout=60)
     assert r.returncode == 2
     lines = (r.stdout + r.stderr).strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and "full map" in lines[0], lines
+    assert len(lines) == 1 and lines[0].startswith("lunarfleet launch: error:") and "full map" in lines[0], lines
 
 
 def test_experiment_sweeps_the_mode_side_by_side(tmp_path):

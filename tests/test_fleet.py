@@ -191,7 +191,8 @@ def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
     assert s["success_rate"] == 1.0 and sent[0] > 100
     ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
-    assert s["protocol"]["double_applied"] == 0 and s["problems"] == [out.split("error: ", 1)[1].strip()]
+    said = next(ln for ln in out.splitlines() if ln.startswith("error: "))  # the problem; where the logs are kept
+    assert s["protocol"]["double_applied"] == 0 and s["problems"] == [said.removeprefix("error: ").split("; logs kept in ")[0]]
     dropped = s["dropped"]
     for role in ("world", "coordinator", "rover/0", "rover/1"):
         assert sum(dropped.get(role, {}).values()) > 0, (role, dropped)

@@ -140,7 +140,7 @@ def test_bad_live_address_is_refused_before_any_process_starts(address):
     run = f"b{uuid.uuid4().hex[:10]}"
     r = run_cli("launch", "--run", run, "--live", address, timeout=60)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
-    assert r.stderr.startswith("error: --live") and "[HOST:]PORT" in r.stderr
+    assert r.stderr.startswith("lunarfleet launch: error: --live") and "[HOST:]PORT" in r.stderr
     assert "launching" not in r.stdout and not processes_with(f"lunar/{run}")
 
 

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import venv
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -24,20 +25,34 @@ print(json.dumps({"success": bool(m["success"]), "torch": "torch" in sys.modules
 """
 
 
-def test_fleet_runs_the_shipped_policy_without_torch(tmp_path):
+@pytest.fixture
+def bare_env(tmp_path) -> Iterator[Path]:
+    """A fresh venv with the package installed from a copy of this tree, no extras. Both are removed when
+    the test ends, passed or failed: the venv is some 600 MB, and a failure's message already carries the
+    stderr that explains it."""
     src, env_dir = tmp_path / "src", tmp_path / "venv"
-    shutil.copytree(ROOT, src, ignore=SKIP)  # a copy: the build never writes into this checkout
-    venv.create(env_dir, with_pip=True)
-    py = env_dir / "bin" / "python"
-    inst = subprocess.run([str(py), "-m", "pip", "install", "-q", str(src)], capture_output=True, text=True, timeout=600)
-    if inst.returncode != 0:
-        pytest.skip(f"cannot install the package's dependencies here: {inst.stderr.strip().splitlines()[-1:]}")
+    try:
+        shutil.copytree(ROOT, src, ignore=SKIP)  # a copy: the build never writes into this checkout
+        venv.create(env_dir, with_pip=True)
+        inst = subprocess.run([str(env_dir / "bin" / "python"), "-m", "pip", "install", "-q", str(src)],
+                              capture_output=True, text=True, timeout=600)
+        shutil.rmtree(src)  # installed, not linked: the venv no longer needs it
+        if inst.returncode != 0:
+            pytest.skip(f"cannot install the package's dependencies here: {inst.stderr.strip().splitlines()[-1:]}")
+        yield env_dir
+    finally:
+        for built in (src, env_dir):
+            shutil.rmtree(built, ignore_errors=True)
+
+
+def test_fleet_runs_the_shipped_policy_without_torch(bare_env, tmp_path):
+    py = bare_env / "bin" / "python"
     probe = subprocess.run([str(py), "-c", "import importlib.util as u; print(u.find_spec('torch') is None)"],
                            capture_output=True, text=True, timeout=60)
     assert probe.stdout.strip() == "True", "installing without extras brought torch"
 
     out = tmp_path / "demo.json"
-    run = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "launch", "--preset", "paper", "--policy", "rainbow",
+    run = subprocess.run([str(bare_env / "bin" / "lunarfleet"), "launch", "--preset", "paper", "--policy", "rainbow",
                           "--episodes", "1", "--json", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert run.returncode == 0, run.stderr[-2000:]
     summary = json.loads(out.read_text())
@@ -48,10 +63,10 @@ def test_fleet_runs_the_shipped_policy_without_torch(tmp_path):
     got = json.loads(inproc.stdout.strip().splitlines()[-1])
     assert got["success"] and not got["torch"], got
 
-    noray = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "eval", "--policy", "bfs", "--seeds", "1000:1001",
+    noray = subprocess.run([str(bare_env / "bin" / "lunarfleet"), "eval", "--policy", "bfs", "--seeds", "1000:1001",
                             "--no-progress", "--ray"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert noray.returncode == 2 and "lunarfleet[ray]" in noray.stderr and "Traceback" not in noray.stderr, noray.stderr
 
-    train = subprocess.run([str(env_dir / "bin" / "lunarfleet"), "train", "--seed", "1"], capture_output=True, text=True,
+    train = subprocess.run([str(bare_env / "bin" / "lunarfleet"), "train", "--seed", "1"], capture_output=True, text=True,
                            timeout=120, cwd=tmp_path)
     assert train.returncode == 2 and "lunarfleet[train]" in train.stderr and "Traceback" not in train.stderr

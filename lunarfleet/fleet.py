@@ -73,12 +73,14 @@ class Child:
     rss_peak: float = 0.0
     rc: int | None = None
     restarts: int = 0
+    log_from: int = 0  # where this start's lines begin in the log
 
     def start(self, env: dict[str, str]) -> None:
         """Start it; a first start begins the log afresh (a READY left there by an earlier run in
         the same folder must not count), a restart appends to it (the crash stays readable)."""
         self.rc = None
         with open(self.log, "ab" if self.restarts else "wb") as out:
+            self.log_from = out.tell()
             self.proc = subprocess.Popen(self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                          env=env, cwd=self.cwd, preexec_fn=die_with_parent)
 
@@ -98,15 +100,27 @@ class Child:
         except OSError:
             return ""
 
+    def since_start(self) -> str:
+        """What this start has written (a restart's READY is not its predecessor's)."""
+        try:
+            with open(self.log, "rb") as f:
+                f.seek(self.log_from)
+                return f.read().decode(errors="replace")
+        except OSError:
+            return ""
+
+    def ready(self, marker: str = "READY") -> bool:
+        """Whether this start has printed `READY <role>` (or a line starting with `marker`)."""
+        return (f"READY {self.role}" if marker == "READY" else marker) in self.since_start()
+
     def tail(self, n: int = 15) -> str:
         return "\n".join(self.text().splitlines()[-n:])
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S, marker: str = "READY") -> None:
         """Until it prints `READY <role>` (or a line starting with `marker`); FleetError if it exits or takes longer."""
         deadline = time.monotonic() + timeout
-        expect = f"READY {self.role}" if marker == "READY" else marker
         while time.monotonic() < deadline:
-            if expect in self.text():
+            if self.ready(marker):
                 return
             if self.poll() is not None:
                 raise FleetError(f"{self.role} exited with {self.rc} at start:\n{self.tail()}")

@@ -39,7 +39,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from lunarfleet.chaos import KINDS as CHAOS_KINDS, Chaos, parse_kinds
+from lunarfleet.chaos import KINDS as CHAOS_KINDS, Chaos, parse_kinds, progress_mark
 from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 from policies.base import on_board_refusal
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
@@ -468,7 +468,7 @@ class Launch:
                     raise FleetError(f"coordinator exited with {coordinator.rc} after the run:\n{coordinator.tail()}")
                 break
             if self.chaos and self.chaos_may_strike():
-                self.chaos.tick(everyone, time.monotonic())
+                self.chaos.tick(everyone, time.monotonic(), progress_mark(journal_path(self.logs), self.where()))
             for c in [c for c in everyone if c.poll() is not None and not over]:
                 if c.role == "recorder" and c.rc == RECORDING_FAILED:
                     raise FleetError(self.recording_stopped(c))
@@ -482,6 +482,8 @@ class Launch:
             if time.monotonic() > deadline:
                 raise FleetError(f"run not done after --timeout {args.timeout:.0f} s")
             time.sleep(0.05)
+        if self.chaos and self.chaos.deferred_text():
+            print(self.chaos.deferred_text(), file=sys.stderr, flush=True)
         if self.policy_failed():  # the world is mid-episode and waits for no exit: stop the fleet now
             return
         if not self.fleet.wait([c for c in everyone if c.role != "router"], args.grace_s + 2.0):

@@ -1,8 +1,10 @@
 """Crashes as an experiment: `launch --kill-every` SIGKILLs random fleet processes while the run
 goes on; with --restart-on-crash every episode is the undisturbed run's, nothing is applied twice
-and the recorder's files verify together; without it, the first kill ends the run in one line."""
+and the recorder's files verify together, and a period shorter than a restart defers kills instead
+of stopping the fleet; without it, the first kill ends the run in one line."""
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 
@@ -25,6 +27,7 @@ def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str, live: bool
                 timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
+    assert ("kills deferred until the fleet had recovered" in r.stderr) == bool(s["chaos"]["deferred_for_recovery"])
     ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000 + k for k in range(episodes)])
     assert [e["actions"] for e in s["episodes"]] == [e["actions"] for e in ref]
     assert s["protocol"]["double_applied"] == 0 and s["protocol"]["applied"] == s["decisions"]
@@ -47,6 +50,15 @@ def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: 
 def test_a_killed_viewer_comes_back_on_its_port_and_the_run_goes_on(tmp_path: Path) -> None:
     chaos = chaos_run(tmp_path, 30, "400ms", "viewer", "rover", live=True)
     assert chaos["kills_by_kind"].get("viewer", 0) >= 1, chaos
+
+
+def test_a_period_shorter_than_a_restart_defers_kills_until_the_fleet_has_recovered(tmp_path: Path) -> None:
+    """A kill about every 100 ms, less than a process takes to come back: without waiting for the last
+    victim to be back and for a new decision, each comeback would be killed before it did anything and
+    the run would never end; the kills that waited are counted."""
+    chaos = chaos_run(tmp_path, 2, "100ms", "coordinator", "rover")
+    assert chaos["kills_total"] >= 2 and chaos["deferred_for_recovery"] >= 1, chaos
+    assert chaos["recovery_s"]["max"] > 0.15, chaos  # longer than any interval drawn: a kill waited for it
 
 
 @pytest.mark.slow
@@ -75,12 +87,14 @@ def test_kill_roles_are_checked_before_any_process_starts() -> None:
 
 
 def test_experiment_sweeps_kill_every_like_a_link_fault(tmp_path: Path) -> None:
+    """A point with kills beside one without, on the same maps: the kills are counted, and they change
+    no episode (every process comes back, every kill waits for the fleet to recover from the last)."""
     out = tmp_path / "sweep"
     r = run_cli("experiment", "--policy", "bfs", "--episodes", "4", "--delay", "0", "--loss", "0", "--kill-every",
-                "none,300ms", "--parallel", "1", "--shard-episodes", "4", "--no-progress", "--out", str(out), timeout=400)
+                "none,300ms", "--parallel", "1", "--shard-episodes", "4", "--no-progress", "--out", str(out), timeout=280)
     assert r.returncode == 0, r.stdout + r.stderr
-    import csv
     rows = list(csv.DictReader((out / "points.csv").open()))
     assert [row["kill_every"] for row in rows] == ["", "300ms"]
     assert rows[0]["kills"] == "0" and int(rows[1]["kills"]) > 0
-    assert all(row["success_rate"] == "1.0" and row["double_applied"] == "0" for row in rows)
+    assert all(row["episodes"] == "4" and row["success_rate"] == "1.0" and row["double_applied"] == "0" for row in rows)
+    assert rows[0]["path_mean"] == rows[1]["path_mean"] and rows[0]["decisions"] == rows[1]["decisions"], rows

@@ -30,7 +30,8 @@ import numpy as np
 import zenoh
 
 from coordinator import served_policy
-from policies.base import Policy, PolicyError, action_values, checked_act, checked_reset, warm_up
+from policies.base import (Policy, PolicyError, action_values, checked_act, checked_reset, default_policy_timeout,
+                           warm_up)
 from policies.registry import known_policies, load_policy
 from radio import timeline, wire
 from radio.cli_types import non_negative_int, positive_int, positive_s
@@ -545,7 +546,7 @@ def run(args: argparse.Namespace) -> int:
         node = Node(args, ROLE, on_presence=lambda role, up: coord is not None and coord.on_presence(role, up))
         closing.callback(node.close)
         coord = Coordinator(node, cfg.n_rovers, policy, expect, not args.no_blender_sync, rto_of(args),
-                            args.rejoin_timeout, args.policy_timeout)
+                            args.rejoin_timeout, args.policy_timeout or default_policy_timeout(cfg))
         closing.callback(setattr, coord, "finishing", True)  # its presence callback must not stop a run that ended
         node.announce()
         node.presence.wait_for(expect, args.start_timeout, ROLE)

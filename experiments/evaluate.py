@@ -25,7 +25,7 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World, replay_steps
 from worldsim.maps import generate
 
-from policies.base import POLICY_TIMEOUT_S, Policy, PolicyError, checked_act, checked_reset, warm_up
+from policies.base import Policy, PolicyError, checked_act, checked_reset, default_policy_timeout, timeout_text, warm_up
 from experiments.cluster import ClusterError
 from experiments.paper import TABLE6
 from policies.registry import PLANNER, check_fits, conform, default_policy, defaults_text, known_policies, load_policy
@@ -157,11 +157,14 @@ def play_on_ray(policy_name: str, preset_name: str, seeds, address: str, block: 
 
 
 def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool = True, agree_with: list[str] = (),
-             ray: str | None = None, ray_block: int = 20, policy_timeout_s: float | None = POLICY_TIMEOUT_S) -> dict:
+             ray: str | None = None, ray_block: int = 20, policy_timeout_s: float | None = None) -> dict:
     """The evaluation of a policy (its name, or the object itself); with `ray` (an address, "" for
     Ray's default) the maps run as Ray tasks, which load the policy by its name. A decision slower
-    than `policy_timeout_s` (None: no limit) ends it with a PolicyError naming the map and the decision."""
+    than `policy_timeout_s` (None: the world's default, `policies.base.default_policy_timeout`) ends it with a
+    PolicyError naming the map and the decision."""
     cfg = preset(preset_name)
+    if policy_timeout_s is None:
+        policy_timeout_s = default_policy_timeout(cfg)
     if isinstance(policy_name, str):
         policy = load_policy(policy_name)
     else:
@@ -275,11 +278,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--agree-with", default="", metavar="P1,P2",
                    help="hand-written policies to compare with, decision by decision, on the evaluated policy's own "
                         "trajectories (e.g. belief-greedy,window-planner,apf-descent)")
-    p.add_argument("--policy-timeout", type=parse_timeout, default=POLICY_TIMEOUT_S, metavar="DURATION",
+    p.add_argument("--policy-timeout", type=parse_timeout, default=None, metavar="DURATION",
                    help="a decision that takes the policy longer than this ends the run with one line naming the "
-                        f"policy, the map seed and the decision (default {POLICY_TIMEOUT_S:g}s, as launch: 6x the "
-                        "slowest shipped policy's worst decision, a belief-pibt round on large64, 1.6 s; a reset is "
-                        "not timed)")
+                        f"policy, the map seed and the decision (default, as launch: {timeout_text()}; far above "
+                        "the slowest shipped policy's worst decision; a reset is not timed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (there is one on a terminal only)")
     p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
                    help="play the maps as Ray tasks, in blocks of --ray-block (bare: RAY_ADDRESS, else the cluster "

@@ -18,11 +18,24 @@ from worldsim.maps import Map
 
 
 MEMORY_BUDGET = 1 << 30  # bytes a planner may hold; over it: PlannerBudgetError, never the machine's memory
-# seconds one decision may take by default (`eval`, and `launch` through radio/run_flags.py, which spells the
-# same number: the radio imports no policy): 6x the slowest shipped decision measured, a belief-pibt round plan
-# on large64 (1.6 s, docs/results/large/eval_belief-pibt_large64.json), on a 2-core VM whose speed varies 2x;
-# a reset is not timed (A* plans a large64 map there, 13 s)
-POLICY_TIMEOUT_S = 10.0
+# seconds one decision may take by default (`eval`, `launch`'s coordinator and on-board rovers), by the world's size:
+# far above the slowest shipped decision there, measured on a 2-core VM at load 6 (its worst, a JIT or GC pause
+# included): up to 64x64 cells (paper, paper3, large16) rainbow-fleet's first large16 round, 0.78 s; beyond,
+# a belief-pibt round plan on large64, 1.6 s (docs/results/large/eval_belief-pibt_large64.json). A reset is not
+# timed (A* plans a large64 map there, 13 s). So a policy that sleeps 2 s a decision stops at its first on paper.
+POLICY_TIMEOUTS_S = ((64 * 64, 1.5), (None, 10.0))  # (most cells, seconds), the smallest world first
+
+
+def default_policy_timeout(cfg: WorldConfig) -> float:
+    """The default limit of one decision in `cfg`'s world (POLICY_TIMEOUTS_S)."""
+    cells = cfg.height * cfg.width
+    return next(s for most, s in POLICY_TIMEOUTS_S if most is None or cells <= most)
+
+
+def timeout_text() -> str:
+    """POLICY_TIMEOUTS_S for --help: '1.5s up to 4096 cells, 10s beyond'."""
+    (most, small), (_, large) = POLICY_TIMEOUTS_S
+    return f"{small:g}s on worlds of up to {most} cells (paper, paper3, large16), {large:g}s beyond (large64)"
 
 
 class PolicyError(RuntimeError):

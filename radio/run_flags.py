@@ -88,11 +88,11 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
     RunFlag("--no-blender-sync", frozenset({COORDINATOR, ROVER}), {
         "action": "store_true", "help": "send the policy's actions unchanged (no blender guard)"}, group=POLICY),
     RunFlag("--policy-timeout", frozenset({COORDINATOR, ROVER}), group=POLICY, options={
-        # the default is policies.base.POLICY_TIMEOUT_S (eval's too), spelled here: the radio imports no policy
-        "type": positive_s, "default": 10.0,
+        # the default is the world's (policies.base.default_policy_timeout, eval's too): the radio imports no policy
+        "type": positive_s, "default": None,
         "help": "a decision that takes the policy longer than this stops the run safely, with one line naming the "
-                "policy and the decision (default 10s: 6x the slowest shipped policy's worst decision, a belief-pibt "
-                "round on large64, 1.6 s; a reset is not timed)"}),
+                "policy and the decision (default: 1.5s on worlds of up to 64x64 cells: paper, paper3, large16; "
+                "10s beyond: large64; far above the slowest shipped policy's worst decision; a reset is not timed)"}),
 )
 
 

@@ -39,7 +39,7 @@ from contextlib import ExitStack
 
 import zenoh
 
-from policies.base import on_board_refusal, warm_up
+from policies.base import default_policy_timeout, on_board_refusal, warm_up
 from policies.registry import load_policy
 from radio import timeline, wire
 from radio.cli_types import non_negative_int, positive_s
@@ -373,7 +373,7 @@ def run(args: argparse.Namespace) -> int:
             warm_up(policy, cfg, 0)
             agent.decide_on_board(Onboard(args.rover, cfg, policy, node.counters, agent.send_act,
                                           agent.on_board_failure, args.share_wait, not args.no_blender_sync,
-                                          args.policy_timeout))
+                                          args.policy_timeout or default_policy_timeout(cfg)))
         node.announce()
         agent.run(args.start_timeout)
 

@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from experiments.evaluate import register
-from policies.base import POLICY_TIMEOUT_S
+from policies.base import default_policy_timeout
 from radio.run_flags import RUN_FLAGS
+from worldsim.config import preset
 from tests.fleet_helpers import ROOT
 
 USER_POLICIES = """
@@ -26,7 +27,7 @@ from policies.decoded import DecodedPolicy
 
 class Sleepy(DecodedPolicy):
     def decide(self, view):
-        time.sleep(0.5)
+        time.sleep(2.0)
         return 4
 
 
@@ -80,19 +81,19 @@ def test_conflicting_or_bad_map_choices_are_one_line(tmp_path: Path, flags: list
 
 
 def test_a_slow_decision_ends_eval_with_one_line_naming_the_policy_the_map_and_the_decision(user_dir: Path) -> None:
-    """Without the limit this policy (0.5 s a decision) would play its 3 maps for minutes: past the
-    subprocess's timeout, which fails the test."""
-    line = one_error_line(cli("eval", "--policy", "mine:Sleepy", "--seeds", "1000:1003", "--policy-timeout", "200ms",
-                              "--no-progress", cwd=user_dir, timeout=60))
-    assert "map seed 1000, decision 0: mine:Sleepy took" in line and "over the policy timeout of 200 ms" in line, line
+    """No limit given: the world's default stops this policy (2 s a decision), which would otherwise play
+    its 3 maps for minutes, past the subprocess's timeout, which fails the test."""
+    line = one_error_line(cli("eval", "--policy", "mine:Sleepy", "--seeds", "1000:1003", "--no-progress",
+                              cwd=user_dir, timeout=60))
+    assert "map seed 1000, decision 0: mine:Sleepy took" in line and "over the policy timeout of 1500 ms" in line, line
 
 
 def test_a_slow_decision_ends_launch_with_one_line(user_dir: Path) -> None:
-    r = cli("launch", "--policy", "mine:Sleepy", "--episodes", "3", "--policy-timeout", "200ms", cwd=user_dir)
+    r = cli("launch", "--policy", "mine:Sleepy", "--episodes", "3", cwd=user_dir)
     assert r.returncode != 0 and "Traceback" not in r.stdout + r.stderr, r.stderr
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error")]
     assert len(errors) == 1 and "policy mine:Sleepy failed at episode 0, decision 0: mine:Sleepy took" in errors[0] \
-        and "over the policy timeout of 200 ms" in errors[0], r.stderr
+        and "over the policy timeout of 1500 ms" in errors[0], r.stderr
 
 
 def slowest_recorded_decision_s() -> float:
@@ -115,10 +116,12 @@ def test_the_default_timeout_is_set_everywhere_and_far_above_the_slowest_shipped
     register(sub)
     eval_default = sub.choices["eval"].get_default("policy_timeout")
     launch_default = next(f for f in RUN_FLAGS if f.flag == "--policy-timeout").options["default"]
-    assert eval_default == launch_default == POLICY_TIMEOUT_S
+    assert eval_default is None and launch_default is None  # both: the world's, by its size
     worst = slowest_recorded_decision_s()
     assert worst > 1.0  # belief-pibt's worst round on large64 is in there
-    assert POLICY_TIMEOUT_S >= 5 * worst
+    assert default_policy_timeout(preset("large64")) >= 5 * worst
+    small = [default_policy_timeout(preset(p)) for p in ("paper", "paper3", "large16")]
+    assert max(small) < 2.0 <= 2 * min(small)  # a 2 s decision stops there; twice the worst on large16 (0.78 s)
 
 
 def test_a_failure_names_an_unnamed_decoded_policy_by_its_spec_and_a_map_the_user_chose(user_dir: Path) -> None:

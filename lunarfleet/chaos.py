@@ -6,9 +6,10 @@ run can be repeated — and counts what it killed, per role.
 A kill never strikes a fleet that has not recovered from the one before: its victim must be back
 (restarted, running, and READY where its role says so) and the fleet must have moved on (a new
 decision, applied or taken) since it. A period shorter than a restart would otherwise kill each
-comeback before it could do anything, and the run would never end. A kill that falls due sooner
-than half a period (the shortest interval the schedule draws) after the recovery is deferred to
-then, so every kill is followed by some undisturbed play; the summary counts the deferred kills."""
+comeback before it could do anything, and the run would never end. After the recovery the fleet
+plays undisturbed for at least as long as the recovery took, and at least half a period (the
+shortest interval the schedule draws): a kill due sooner is deferred to then, so however slow
+the machine, the fleet is up at least half the time; the summary counts the deferred kills."""
 from __future__ import annotations
 
 import random
@@ -121,8 +122,10 @@ class Chaos:
         return back and self.furthest > d.mark
 
     def resume(self, now: float) -> None:
-        """The fleet has recovered: the next kill as drawn, or half a period from now if that is sooner."""
-        d, soonest = self.down, now + self.period_s * 0.5
+        """The fleet has recovered: the next kill as drawn, unless that leaves the fleet up for less
+        than the recovery took or half a period (then it is deferred to that)."""
+        d = self.down
+        soonest = now + max(self.period_s * 0.5, now - d.at)
         self.recoveries.append(now - d.at)
         self.deferred += d.due < soonest
         self.due, self.down = max(d.due, soonest), None
@@ -136,7 +139,7 @@ class Chaos:
             return ""
         r = self.recoveries
         return (f"chaos: {self.deferred} of {sum(self.kills.values())} kills deferred until the fleet had recovered "
-                f"from the one before (recovery mean {sum(r) / len(r):.2f} s, max {max(r):.2f} s)")
+                f"from the one before and played as long again (recovery mean {sum(r) / len(r):.2f} s, max {max(r):.2f} s)")
 
     def summary(self, children: list[Child]) -> dict:
         """Kills per role and per kind, and the restarts per kind beside them (every kill comes back

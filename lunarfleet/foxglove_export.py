@@ -12,7 +12,7 @@ from pathlib import Path
 import foxglove
 
 from radio.foxglove_channels import FoxgloveView, topic
-from radio.recorder import Recording
+from radio.mcap_reader import Recording
 
 
 def export(rec: Recording, out: Path) -> int:

@@ -66,7 +66,7 @@ def check_recording(paths: list[Path], world_sent: dict[str, int] | None, prefix
     keys (events, starts, maps, results) are checked then. The last file must be finalised,
     every file's CRCs must hold. Without the world's counts (None: a run its policy stopped) what
     is missing is not known: `world_messages_missing` is None, the rest is checked."""
-    from radio.recorder import read_recording
+    from radio.mcap_reader import read_recording
 
     recs, keys = [read_recording(p) for p in paths], Keys(prefix)
     seen: dict[tuple[str, int], int] = {}
@@ -508,7 +508,7 @@ class Launch:
 
     def recording_stopped(self, recorder: Child) -> str:
         """The recorder could not write (a full disk): what it said, and what the file holds."""
-        from radio.recorder import read_recording
+        from radio.mcap_reader import read_recording
         said = next((ln for ln in reversed(recorder.text().splitlines()) if ln.startswith("error:")), "error: ?")
         events = read_recording(self.recordings[-1]).by_kind("event")
         kept = (f"it holds up to decision {events[-1][1].body['t']} of episode {events[-1][1].body['episode']}"
@@ -625,7 +625,7 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if rc:
         if args.record and args.record.exists():  # the one error line is on stderr; what the file holds beside it
-            from radio.recorder import read_recording
+            from radio.mcap_reader import read_recording
             print(read_recording(args.record).describe(), flush=True)
         return rc
     return launch.summarise(wall)

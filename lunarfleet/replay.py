@@ -28,7 +28,7 @@ from mcap.records import Message
 
 from radio.cli_types import non_negative_float, non_negative_s
 from radio.lifecycle import Shutdown, add_subcommand, install_shutdown_handlers
-from radio.recorder import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
+from radio.mcap_reader import END_METADATA, RUN_METADATA, Recording, merge_recordings, read_recording
 from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig

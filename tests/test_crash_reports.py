@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from radio.recorder import read_recording
+from radio.mcap_reader import read_recording
 from tests.fleet_helpers import ROOT, fresh_run, processes_with, run_cli, wait_for
 
 

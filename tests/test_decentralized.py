@@ -15,7 +15,7 @@ from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from radio import wire
 from radio.acl import rover_gets, rover_puts
-from radio.recorder import read_recording
+from radio.mcap_reader import read_recording
 from radio.wire import Counters
 from rover_agent.onboard import Onboard
 from tests.fleet_helpers import load_json, processes_with, run_cli

@@ -12,7 +12,7 @@ from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
-from radio.recorder import read_recording
+from radio.mcap_reader import read_recording
 from worldsim.server import run_config
 
 

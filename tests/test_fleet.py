@@ -21,7 +21,7 @@ from policies.registry import load_policy
 from tests.fleet_helpers import free_port, fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire
 from worldsim.engine import World
-from radio.recorder import read_recording
+from radio.mcap_reader import read_recording
 from worldsim.server import changed_rovers, run_config
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
-from radio.recorder import read_recording
+from radio.mcap_reader import read_recording
 from tests.fleet_helpers import ROOT, free_port
 from worldsim.server import run_config
 

@@ -20,7 +20,7 @@ from policies.registry import load_policy
 from tests.fleet_helpers import free_port, lunarfleet, processes_with, run_cli, wait_for
 from tests.foxglove_client import proto_class
 from radio import wire
-from radio.recorder import END_METADATA, RUN_METADATA, read_recording
+from radio.mcap_reader import END_METADATA, RUN_METADATA, read_recording
 from worldsim.engine import World, replay_steps
 from worldsim.server import run_config
 

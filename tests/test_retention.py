@@ -14,7 +14,8 @@ from contextlib import contextmanager
 import zenoh
 
 from radio import wire
-from radio.recorder import McapSink, read_recording
+from radio.mcap_reader import read_recording
+from radio.mcap_writer import McapSink
 from radio.retention import Retention
 from radio.session import Node, add_zenoh_args
 from tests.fleet_helpers import ROOT, free_port, fresh_run, wait_for

@@ -345,7 +345,7 @@ def test_live_view_of_a_secure_fleet(certs, tmp_path):
     recording under the same ACL holds the coordinator's values (its `coord/values` is allowed)."""
     import uuid
 
-    from radio.recorder import read_recording
+    from radio.mcap_reader import read_recording
     from tests.fleet_helpers import load_json, lunarfleet
     from tests.foxglove_client import Client
 

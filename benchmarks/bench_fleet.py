@@ -64,7 +64,7 @@ from policies.registry import load_policy  # noqa: E402
 from worldsim.config import WorldConfig  # noqa: E402
 from worldsim.engine import World  # noqa: E402
 from worldsim.knowledge import blender_guard  # noqa: E402
-from worldsim.server import run_config  # noqa: E402
+from worldsim.run import run_config  # noqa: E402
 
 
 class PlaybackPolicy:

@@ -69,7 +69,7 @@ def forward(endpoint: str, key_in: str, key_out: str, decode: str = "") -> None:
 def vision_message() -> bytes:
     """A real vision on the wire (530 bytes: the paper world's 9x9 window), for relays that decode."""
     from worldsim.engine import World
-    from worldsim.server import run_config
+    from worldsim.run import run_config
     w = World.from_seed(run_config("paper"), 1000)
     body = {"rover": 0, "episode": 0, "t": 0, "turn": 1, "pos": w.positions[0].tolist(), "carrying": False,
             "mine": w.map.mines[0].tolist(), "blender": w.map.blender.tolist(), "vision": w.vision(0).tobytes(),

@@ -44,7 +44,7 @@ from worldsim.config import PRESETS, WorldConfig
 from worldsim.engine import World
 from worldsim.knowledge import ObsAssembler, blender_guard
 from worldsim.maps import Map
-from worldsim.server import RESPONSE_PARTS, limits_of, run_config, summarize_us
+from worldsim.run import RESPONSE_PARTS, limits_of, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")

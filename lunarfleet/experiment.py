@@ -38,7 +38,7 @@ from radio.impairment import ImpairmentError, LinkSpec, parse_duration
 from radio.lifecycle import add_subcommand, die_with_parent
 from radio.run_flags import DECENTRALIZED, FLEET_MODES
 from worldsim.config import PRESETS, preset
-from worldsim.server import summarize_us
+from worldsim.run import summarize_us
 
 
 def link_delay_s(point: Point) -> float:

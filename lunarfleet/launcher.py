@@ -53,7 +53,7 @@ from radio.run_flags import (DECENTRALIZED, FAULTS, HOSTS, LAUNCH_GROUPS, OUTPUT
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 

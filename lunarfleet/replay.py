@@ -33,7 +33,7 @@ from radio.session import DEFAULT_ENDPOINT, Node, SessionError, add_zenoh_args
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED
 from worldsim.config import WorldConfig
 from worldsim.engine import World, replay_steps
-from worldsim.server import summarize_us
+from worldsim.run import summarize_us
 
 
 def episodes_of(rec: Recording) -> dict[int, dict[str, Any]]:

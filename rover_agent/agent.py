@@ -49,7 +49,7 @@ from radio.run_flags import DECENTRALIZED, ROVER, add_run_args
 from radio.session import Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, Limits, WireError, rover_role
 from worldsim.config import PRESETS
-from worldsim.server import limits_of, run_config
+from worldsim.run import limits_of, run_config
 
 from .onboard import Onboard
 

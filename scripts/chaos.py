@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.machine import machine  # noqa: E402
 from coordinator.coordinator import run_in_process  # noqa: E402
 from policies.registry import load_policy  # noqa: E402
-from worldsim.server import run_config  # noqa: E402
+from worldsim.run import run_config  # noqa: E402
 
 CASES = {"clean": [], "delay-20ms-jitter-5ms-loss-10pct": ["--delay", "20ms", "--jitter", "5ms", "--loss", "0.1"]}
 

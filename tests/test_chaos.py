@@ -13,7 +13,7 @@ import pytest
 from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from tests.fleet_helpers import free_port, fresh_run, processes_with, run_cli
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 
 def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str, live: bool = False) -> dict:

@@ -22,7 +22,8 @@ from tests.fleet_helpers import load_json, processes_with, run_cli
 from tests.test_faults import _kill_mid_run, _recording_is_whole
 from worldsim.config import preset
 from worldsim.engine import World
-from worldsim.server import changed_rovers, run_config
+from worldsim.run import run_config
+from worldsim.server import changed_rovers
 
 SEED = 5000  # unseen: the shipped policies were trained and tuned on seeds below 5000
 POLICIES = ("rainbow-e2e", "belief-greedy", "tests.fleet_helpers:ObsOnlyPolicy")  # the last: a seeded RNG

@@ -13,7 +13,7 @@ from policies.registry import load_policy
 from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio.mcap_reader import read_recording
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 
 

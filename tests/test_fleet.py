@@ -22,7 +22,8 @@ from tests.fleet_helpers import free_port, fresh_run, load_json, lunarfleet, pro
 from radio import wire
 from worldsim.engine import World
 from radio.mcap_reader import read_recording
-from worldsim.server import changed_rovers, run_config
+from worldsim.run import run_config
+from worldsim.server import changed_rovers
 
 
 @pytest.mark.parametrize("preset_name", ["paper", "paper3"])

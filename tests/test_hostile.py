@@ -23,7 +23,8 @@ from rover_agent.agent import configure_parser as rover_parser
 from tests.fleet_helpers import ObsOnlyPolicy, free_port
 from radio import wire
 from worldsim.engine import World
-from worldsim.server import WorldServer, limits_of, run_config
+from worldsim.run import limits_of, run_config
+from worldsim.server import WorldServer
 from radio.session import Node, add_zenoh_args
 
 PREFIX = "lunar/hostile"

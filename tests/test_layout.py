@@ -22,6 +22,7 @@ FORBIDDEN: dict[str, set[str]] = {
     "radio": {"worldsim", "policies"} | UPPER,
     "worldsim": {"radio", "zenoh", "policies"} | UPPER,
     "worldsim.server": {"policies"} | UPPER,
+    "worldsim.run": {"zenoh", "policies"} | UPPER,  # what the fleet's processes share: the wire's limits, no session
     "policies": {"radio", "zenoh"} | UPPER,
     "policies.base": {"radio", "zenoh"} | UPPER | KINDS,
     "policies.checkpoint": {"radio", "zenoh"} | UPPER | KINDS,

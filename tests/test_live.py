@@ -15,7 +15,7 @@ from tests.foxglove_client import Client
 from radio import wire
 from radio.foxglove_channels import FoxgloveView
 from worldsim.engine import Action, Event, World, replay
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 EPISODES = 6
 

@@ -17,7 +17,7 @@ from coordinator.coordinator import run_in_process
 from policies.registry import load_policy
 from radio.mcap_reader import read_recording
 from tests.fleet_helpers import ROOT, free_port
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 WRAPPER = """
 from policies.planners.bfs import GreedyBFSPolicy

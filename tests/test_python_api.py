@@ -11,7 +11,7 @@ from coordinator.coordinator import run_in_process
 from policies.planners.bfs import GreedyBFSPolicy
 from policies.registry import load_policy
 from tests.fleet_helpers import run_cli
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 
 def test_evaluate_returns_the_consoles_document_typed(tmp_path):

@@ -22,7 +22,7 @@ from tests.foxglove_client import proto_class
 from radio import wire
 from radio.mcap_reader import END_METADATA, RUN_METADATA, read_recording
 from worldsim.engine import World, replay_steps
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ from tests.fleet_helpers import free_port, fresh_run, wait_for
 from tests.test_retention import node
 from tests.test_trust import plain_config
 from worldsim.engine import World
-from worldsim.server import WorldServer, changed_rovers, run_config
+from worldsim.run import run_config
+from worldsim.server import WorldServer, changed_rovers
 
 CFG = run_config("paper")
 SEED = 1000

@@ -19,7 +19,8 @@ from radio.mcap_writer import McapSink
 from radio.retention import Retention
 from radio.session import Node, add_zenoh_args
 from tests.fleet_helpers import ROOT, free_port, fresh_run, wait_for
-from worldsim.server import WorldServer, run_config
+from worldsim.run import run_config
+from worldsim.server import WorldServer
 
 
 def node(prefix: str, role: str, port: int) -> Node:

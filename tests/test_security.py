@@ -328,7 +328,7 @@ def test_launch_secure_runs_a_whole_fleet_over_tls_and_acl(certs, topology, tmp_
     from coordinator.coordinator import run_in_process
     from policies.registry import load_policy
     from tests.fleet_helpers import load_json, run_cli
-    from worldsim.server import run_config
+    from worldsim.run import run_config
 
     r = run_cli("launch", "--policy", "bfs", "--episodes", "1", "--secure", str(certs), "--topology", topology,
                 "--record", str(tmp_path / "r.mcap"), "--json", str(tmp_path / "s.json"), timeout=180)

@@ -32,7 +32,7 @@ from radio.acl import write_fleet_configs
 from radio.session import CONFIG_DIR
 from tests.fleet_helpers import ROOT, free_port, load_json, processes_with, wait_for
 from tests.test_security import config, make_certs
-from worldsim.server import run_config
+from worldsim.run import run_config
 
 ACT = {"rover": 0, "action": 1, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False, "report_ns": 0,
        "report_us": 0, "cmd_us": 0}

@@ -56,7 +56,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import machine  # noqa: E402
 from benchmarks.relay import relay  # noqa: E402
-from coordinator.coordinator import run_in_process  # noqa: E402
+from experiments.evaluate import run_episode  # noqa: E402
 from experiments.sweep import HOPS  # noqa: E402  (one-way hops of a decision, by launch --mode)
 from policies.base import warm_up  # noqa: E402
 from policies.planners.bfs import GreedyBFSPolicy  # noqa: E402
@@ -74,7 +74,7 @@ class PlaybackPolicy:
     needs_full_map = True
 
     def reset(self, cfg: WorldConfig, world_map, seed: int) -> None:
-        self.actions = iter(run_in_process(GreedyBFSPolicy(), cfg, [seed])[0]["actions"])
+        self.actions = iter(run_episode(GreedyBFSPolicy(), cfg, seed, blender_sync=True)["actions"])
 
     def act(self, obs: np.ndarray) -> int:
         return next(self.actions)

@@ -41,31 +41,12 @@ from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
 from radio.session import Node, SessionError, add_zenoh_args, receive
 from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.engine import World
 from worldsim.knowledge import ObsAssembler, blender_guard
 from worldsim.maps import Map
 from worldsim.run import RESPONSE_PARTS, limits_of, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
-
-
-def run_in_process(policy: Policy, cfg: WorldConfig, seeds: list[int], blender_sync: bool = True) -> list[dict[str, Any]]:
-    """The same episodes without processes: World + policy (+ blender guard), for comparison."""
-    out = []
-    for seed in seeds:
-        world = World.from_seed(cfg, seed)
-        policy.reset(cfg, world.map if policy.needs_full_map else None, seed)
-        actions = []
-        while not world.done:
-            a = checked_act(policy, world.observe())
-            if blender_sync:
-                a, _ = blender_guard(a, world.turn, world.positions, world.carrying, world.map.blender, cfg.zone_radius)
-            world.step(a)
-            actions.append(a)
-        out.append({"seed": seed, "actions": actions, "metrics": world.metrics.to_dict(),
-                    "trajectory": [p.tolist() for p in world.trajectory]})
-    return out
 
 
 class DecisionState:

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World, replay_steps
+from worldsim.knowledge import blender_guard
 from worldsim.maps import generate
 
 from policies.base import Policy, PolicyError, checked_act, checked_reset, default_policy_timeout, timeout_text, warm_up
@@ -36,17 +37,20 @@ _SECONDS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
 
 
-def run_episode(policy: Policy, cfg, seed: int, timeout_s: float | None = None) -> dict:
-    """One map played to its end; a failure of the policy (a decision slower than `timeout_s`
-    included) as a PolicyError naming the map seed and the decision."""
+def run_episode(policy: Policy, cfg, seed: int, timeout_s: float | None = None, blender_sync: bool = False) -> dict:
+    """One map played to its end in this process: the one in-process episode loop, behind eval's
+    rows and the reference a fleet's episodes are checked against (`blender_sync`: every action
+    through the blender guard, as the coordinator and the rovers apply it in a fleet by default).
+    A failure of the policy (a decision slower than `timeout_s` included) is a PolicyError naming
+    the map seed and the decision."""
     world = World(cfg, generate(cfg, seed))
     try:
-        return _played(policy, cfg, world, seed, timeout_s)
+        return _played(policy, cfg, world, seed, timeout_s, blender_sync)
     except PolicyError as e:
         raise PolicyError(f"map seed {seed}, decision {world.t}: {e}") from None
 
 
-def _played(policy: Policy, cfg, world: World, seed: int, timeout_s: float | None) -> dict:
+def _played(policy: Policy, cfg, world: World, seed: int, timeout_s: float | None, blender_sync: bool) -> dict:
     t0 = time.perf_counter()
     checked_reset(policy, cfg, world.map if policy.needs_full_map else None, seed)
     calc = time.perf_counter() - t0
@@ -62,6 +66,8 @@ def _played(policy: Policy, cfg, world: World, seed: int, timeout_s: float | Non
         calc += dt
         if first_action_s is None:
             first_action_s = calc
+        if blender_sync:
+            a, _ = blender_guard(a, world.turn, world.positions, world.carrying, world.map.blender, cfg.zone_radius)
         actions.append(int(a))
         world.step(a)
     m = {**world.metrics.to_dict(), **(policy.episode_stats() if hasattr(policy, "episode_stats") else {})}

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.machine import machine  # noqa: E402
-from coordinator.coordinator import run_in_process  # noqa: E402
+from experiments.evaluate import run_episode  # noqa: E402
 from policies.registry import load_policy  # noqa: E402
 from worldsim.run import run_config  # noqa: E402
 
@@ -41,7 +41,8 @@ def one(name: str, links: list[str], episodes: int, kill_every: str, policy: str
     if r.returncode != 0:
         return {"case": name, "launch_exit": r.returncode, "error": r.stderr[-2000:]}
     s = json.loads(summary.read_text())
-    ref = run_in_process(load_policy(policy), run_config("paper"), [1000 + k for k in range(episodes)])
+    played, cfg = load_policy(policy), run_config("paper")
+    ref = [run_episode(played, cfg, 1000 + k, blender_sync=True) for k in range(episodes)]
     files = [p["path"] for p in s["recording"]["parts"]]
     v = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "replay", *files, "--verify"], cwd=ROOT,
                        capture_output=True, text=True)

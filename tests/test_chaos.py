@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from tests.fleet_helpers import free_port, fresh_run, processes_with, run_cli
 from worldsim.run import run_config
@@ -28,7 +28,8 @@ def chaos_run(tmp_path: Path, episodes: int, every: str, *roles: str, live: bool
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())
     assert ("kills deferred until the fleet had recovered" in r.stderr) == bool(s["chaos"]["deferred_for_recovery"])
-    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000 + k for k in range(episodes)])
+    policy, cfg = load_policy("bfs"), run_config("paper")
+    ref = [run_episode(policy, cfg, 1000 + k, blender_sync=True) for k in range(episodes)]
     assert [e["actions"] for e in s["episodes"]] == [e["actions"] for e in ref]
     assert s["protocol"]["double_applied"] == 0 and s["protocol"]["applied"] == s["decisions"]
     chaos = s["chaos"]

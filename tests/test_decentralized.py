@@ -11,7 +11,7 @@ import uuid
 
 import pytest
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from radio import wire
 from radio.acl import rover_gets, rover_puts
@@ -45,7 +45,8 @@ def test_both_modes_play_the_same_episodes(tmp_path, policy):
     common = ["--policy", policy, "--episodes", "3", "--seed", str(SEED)]
     central = launch(tmp_path, "central", *common)
     on_board = launch(tmp_path, "on_board", *common, "--mode", "decentralized")
-    ref = run_in_process(load_policy(policy), run_config("paper"), [SEED + k for k in range(3)])
+    played, cfg = load_policy(policy), run_config("paper")
+    ref = [run_episode(played, cfg, SEED + k, blender_sync=True) for k in range(3)]
     assert [e["actions"] for e in on_board["episodes"]] == [e["actions"] for e in central["episodes"]]
     assert [e["actions"] for e in on_board["episodes"]] == [r["actions"] for r in ref]
     assert on_board["mode"] == "decentralized" and central["mode"] == "centralized"
@@ -226,7 +227,8 @@ def test_kill9_on_board_the_run_goes_on_with_the_same_actions(tmp_path, victim):
     learns the fleet from the others' re-shares) or of the coordinator, with --restart-on-crash: a
     memoryless policy plays the undisturbed episodes, nothing applied twice, the recording verifies."""
     s, out = _kill_mid_run(tmp_path, victim, ("--mode", "decentralized", "--policy", "window-planner"))
-    ref = run_in_process(load_policy("window-planner"), run_config("paper"), list(range(1000, 1006)))
+    policy, cfg = load_policy("window-planner"), run_config("paper")
+    ref = [run_episode(policy, cfg, s, blender_sync=True) for s in range(1000, 1006)]
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
     assert sum(s["processes"]["restarts"].values()) == 1 and s["protocol"]["double_applied"] == 0
     _recording_is_whole(s, tmp_path / "r.mcap")
@@ -239,5 +241,5 @@ def test_under_secure_the_fleet_decides_on_board_with_the_same_actions(tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     s = launch(tmp_path, "secure", "--mode", "decentralized", "--policy", "rainbow-e2e", "--episodes", "1",
                "--seed", str(SEED), "--secure", str(certs))
-    ref = run_in_process(load_policy("rainbow-e2e"), run_config("paper"), [SEED])
-    assert s["episodes"][0]["actions"] == ref[0]["actions"] and not s["protocol"]["forged"] and not s["dropped"]
+    ref = run_episode(load_policy("rainbow-e2e"), run_config("paper"), SEED, blender_sync=True)
+    assert s["episodes"][0]["actions"] == ref["actions"] and not s["protocol"]["forged"] and not s["dropped"]

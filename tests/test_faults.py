@@ -8,7 +8,7 @@ import os
 import signal
 import subprocess
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from lunarfleet.replay import episodes_of, verify
 from tests.fleet_helpers import fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
@@ -18,7 +18,8 @@ from worldsim.run import run_config
 
 
 def bfs_actions(seeds: list[int]) -> list[list[int]]:
-    return [r["actions"] for r in run_in_process(load_policy("bfs"), run_config("paper"), seeds)]
+    policy, cfg = load_policy("bfs"), run_config("paper")
+    return [run_episode(policy, cfg, s, blender_sync=True)["actions"] for s in seeds]
 
 
 def test_lossy_duplicating_reordering_links_change_nothing_but_time(tmp_path):

@@ -15,12 +15,12 @@ import zenoh
 
 import numpy as np
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from worldsim.knowledge import ObsAssembler, blender_guard
 from policies.registry import load_policy
 from tests.fleet_helpers import free_port, fresh_run, load_json, lunarfleet, processes_with, run_cli, wait_for
 from radio import wire
-from worldsim.engine import World
+from worldsim.engine import World, replay
 from radio.mcap_reader import read_recording
 from worldsim.run import run_config
 from worldsim.server import changed_rovers
@@ -70,13 +70,14 @@ def test_fleet_equals_in_process(tmp_path, kind):
     r = run_cli(*args)
     assert r.returncode == 0, r.stdout + r.stderr
     fleet = load_json(tmp_path / "s.json")
-    ref = run_in_process(policy, run_config("paper", None, cap), [seed + k for k in range(episodes)])
+    cfg = run_config("paper", None, cap)
+    ref = [run_episode(policy, cfg, seed + k, blender_sync=True) for k in range(episodes)]
     events = [m.body for _, m in read_recording(tmp_path / "r.mcap").by_kind("event")]
     for ep, want in zip(fleet["episodes"], ref):
         assert ep["actions"] == want["actions"]
-        assert ep["metrics"] == want["metrics"]
+        assert ep["metrics"] == {k: want[k] for k in ep["metrics"]}
         states = [e["positions"] for e in events if e["episode"] == ep["episode"]]
-        assert states == want["trajectory"][1:]
+        assert states == [p.tolist() for p in replay(cfg, want["seed"], want["actions"]).trajectory][1:]
     assert fleet["recording"]["ok"] and not fleet["dropped"]
     assert not processes_with(f"lunar/{run}")
 
@@ -190,7 +191,8 @@ def test_garbage_on_every_key_does_not_stop_an_episode(tmp_path):
     assert proc.returncode == 1 and "error: forged messages were received and dropped" in out, out
     s = load_json(tmp_path / "s.json")
     assert s["success_rate"] == 1.0 and sent[0] > 100
-    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002])
+    policy, cfg = load_policy("bfs"), run_config("paper")
+    ref = [run_episode(policy, cfg, s, blender_sync=True) for s in [1000, 1001, 1002]]
     assert [ep["actions"] for ep in s["episodes"]] == [r["actions"] for r in ref]
     said = next(ln for ln in out.splitlines() if ln.startswith("error: "))  # the problem; where the logs are kept
     assert s["protocol"]["double_applied"] == 0 and s["problems"] == [said.removeprefix("error: ").split("; logs kept in ")[0]]
@@ -209,7 +211,7 @@ def test_router_topology_gives_the_same_answer(tmp_path):
     r = run_cli("launch", "--run", run, "--policy", "bfs", "--topology", "router", "--episodes", "1", "--json", str(tmp_path / "s.json"))
     assert r.returncode == 0, r.stdout + r.stderr
     s = load_json(tmp_path / "s.json")
-    assert s["episodes"][0]["actions"] == run_in_process(load_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
+    assert s["episodes"][0]["actions"] == run_episode(load_policy("bfs"), run_config("paper"), 1000, blender_sync=True)["actions"]
     assert "router" in s["processes"]["rss_mib"]
     assert not processes_with(f"lunar/{run}")
 
@@ -269,8 +271,8 @@ def test_spinning_fleet_decides_the_same_and_times_every_hop(tmp_path):
                 "--spin-us", "500", "--json", str(out))
     assert r.returncode == 0, r.stdout + r.stderr
     s = load_json(out)
-    ref = run_in_process(load_policy("bfs"), run_config("paper", None), [1000])
-    assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["spin_us"] == 500
+    ref = run_episode(load_policy("bfs"), run_config("paper", None), 1000, blender_sync=True)
+    assert s["episodes"][0]["actions"] == ref["actions"] and s["spin_us"] == 500
     parts = s["response_parts_us"]
     hops = [parts[f"hop_{h}"]["p50"] for h in ("vision", "report", "cmd", "act")]
     assert all(h > 0 for h in hops) and parts["hop_vision"]["n"] == s["decisions"], parts

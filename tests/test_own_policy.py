@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from radio.mcap_reader import read_recording
 from tests.fleet_helpers import ROOT, free_port
@@ -54,7 +54,7 @@ def test_eval_plays_a_module_from_the_users_folder(user_dir: Path) -> None:
                 cwd=user_dir)
         assert r.returncode == 0, r.stderr
         rows = json.loads((user_dir / "e.json").read_text())["episodes"]
-        ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002, 1003], blender_sync=False)
+        ref = [run_episode(load_policy("bfs"), run_config("paper"), s) for s in [1000, 1001, 1002, 1003]]
         assert [row["actions"] for row in rows] == [e["actions"] for e in ref], spec
 
 
@@ -62,8 +62,8 @@ def test_a_real_fleet_under_delay_plays_a_users_module(user_dir: Path) -> None:
     r = cli("launch", "--policy", "my_policy:Wrapped", "--episodes", "2", "--seed", "1000", "--delay", "20ms",
             "--json", str(user_dir / "s.json"), cwd=user_dir)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert actions_of(user_dir / "s.json") == [e["actions"] for e in run_in_process(load_policy("bfs"), run_config("paper"),
-                                                                                     [1000, 1001])]
+    assert actions_of(user_dir / "s.json") == [run_episode(load_policy("bfs"), run_config("paper"), s, blender_sync=True)
+                                               ["actions"] for s in [1000, 1001]]
 
 
 def test_an_installed_packages_policy_appears_by_name(tmp_path: Path) -> None:
@@ -276,7 +276,7 @@ def test_eval_on_ray_plays_a_users_module(user_dir: Path) -> None:
             "--json", str(user_dir / "e.json"), cwd=user_dir, timeout=300)
     assert r.returncode == 0, r.stderr
     rows = json.loads((user_dir / "e.json").read_text())["episodes"]
-    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001, 1002, 1003], blender_sync=False)
+    ref = [run_episode(load_policy("bfs"), run_config("paper"), s) for s in [1000, 1001, 1002, 1003]]
     assert [row["actions"] for row in rows] == [e["actions"] for e in ref]
 
 

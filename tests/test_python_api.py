@@ -7,7 +7,7 @@ import json
 import pytest
 
 import lunarfleet
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.planners.bfs import GreedyBFSPolicy
 from policies.registry import load_policy
 from tests.fleet_helpers import run_cli
@@ -27,14 +27,14 @@ def test_evaluate_returns_the_consoles_document_typed(tmp_path):
 
 def test_evaluate_takes_a_policy_object():
     r = lunarfleet.evaluate(GreedyBFSPolicy(), seeds=[1000, 1001])
-    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000, 1001], blender_sync=False)
+    ref = [run_episode(load_policy("bfs"), run_config("paper"), s) for s in [1000, 1001]]
     assert [e.actions for e in r.episodes] == [e["actions"] for e in ref]
 
 
 def test_launch_runs_a_real_fleet_and_returns_its_summary():
     r = lunarfleet.launch(policy="bfs", episodes=1, seed=1000, delay="5ms")
     assert isinstance(r, lunarfleet.LaunchResult) and r.failure == "" and r.success == 1.0
-    assert r.episodes[0].actions == run_in_process(load_policy("bfs"), run_config("paper"), [1000])[0]["actions"]
+    assert r.episodes[0].actions == run_episode(load_policy("bfs"), run_config("paper"), 1000, blender_sync=True)["actions"]
     assert r.decisions == len(r.episodes[0].actions) and r.response_us["p50"] > 0
 
 

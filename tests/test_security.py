@@ -325,7 +325,7 @@ def test_cert_script_is_idempotent_and_names_the_roles(certs):
 def test_launch_secure_runs_a_whole_fleet_over_tls_and_acl(certs, topology, tmp_path):
     """`launch --secure`: every process with its own certificate and the shipped ACL; the fleet
     takes the same actions as in process, and the recording is complete."""
-    from coordinator.coordinator import run_in_process
+    from experiments.evaluate import run_episode
     from policies.registry import load_policy
     from tests.fleet_helpers import load_json, run_cli
     from worldsim.run import run_config
@@ -335,8 +335,8 @@ def test_launch_secure_runs_a_whole_fleet_over_tls_and_acl(certs, topology, tmp_
     assert r.returncode == 0, r.stdout + r.stderr
     assert "tls (ACL" in r.stdout
     s = load_json(tmp_path / "s.json")
-    ref = run_in_process(load_policy("bfs"), run_config("paper"), [1000])
-    assert s["episodes"][0]["actions"] == ref[0]["actions"] and s["recording"]["ok"]
+    ref = run_episode(load_policy("bfs"), run_config("paper"), 1000, blender_sync=True)
+    assert s["episodes"][0]["actions"] == ref["actions"] and s["recording"]["ok"]
 
 
 def test_live_view_of_a_secure_fleet(certs, tmp_path):

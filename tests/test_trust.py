@@ -25,7 +25,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from coordinator.coordinator import run_in_process
+from experiments.evaluate import run_episode
 from policies.registry import load_policy
 from radio import wire
 from radio.acl import write_fleet_configs
@@ -104,8 +104,8 @@ def launch(run: str, port: int, *extra: str) -> subprocess.Popen:
 
 
 def bfs_actions(episodes: int) -> list[list[int]]:
-    return [r["actions"] for r in run_in_process(load_policy("bfs"), run_config("paper"),
-                                                 [1000 + k for k in range(episodes)])]
+    policy, cfg = load_policy("bfs"), run_config("paper")
+    return [run_episode(policy, cfg, 1000 + k, blender_sync=True)["actions"] for k in range(episodes)]
 
 
 def run_with_rogue(tmp_path: Path, open_session, lies, episodes: int, *extra: str):

@@ -183,8 +183,9 @@ def add_fault_options(g: argparse._ArgumentGroup) -> None:
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
     g.add_argument("--kill-every", type=positive_s, metavar="DURATION",
                    help="chaos: SIGKILL one random fleet process of --kill-roles about this often (uniformly 0.5x to "
-                        "1.5x apart, seeded by --seed); with --restart-on-crash each comes back, and the summary counts "
-                        "kills and restarts per role")
+                        "1.5x apart, seeded by --seed), never before the last victim is back and the fleet has played "
+                        "on as long as it took to recover (so every run ends: the summary counts the kills so deferred); "
+                        "with --restart-on-crash each comes back, and the summary counts kills and restarts per role")
     g.add_argument("--kill-roles", default=",".join(CHAOS_KINDS), metavar="ROLES",
                    help=f"the roles --kill-every may kill, comma-separated, of {', '.join(CHAOS_KINDS)} (rover: any "
                         "rover; the world comes back from its journal)")
@@ -734,7 +735,10 @@ def launch_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
                      + f"restarted {counts(s['processes']['restarts'])}"))
     if "chaos" in s:
         ch = s["chaos"]
-        rows.append(("chaos", f"{plural(ch['kills_total'], 'kill')} (about one every {ch['kill_every_s']:g} s): "
+        held = ch.get("deferred_for_recovery", 0)
+        pace = (f"asked one every {ch['kill_every_s']:g} s, {held} held back until the fleet had recovered" if held
+                else f"about one every {ch['kill_every_s']:g} s")
+        rows.append(("chaos", f"{plural(ch['kills_total'], 'kill')} ({pace}): "
                               f"{counts(ch['kills_by_kind']) if ch['kills'] else 'none'}"))
     rss = s["processes"]["rss_mib"]
     rows.append(("memory", "peak RSS " + ", ".join(f"{k.replace('_', ' ')} {v} MiB" for k, v in rss.items())))

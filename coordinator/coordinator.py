@@ -242,9 +242,6 @@ class Coordinator:
             return msg
         b = msg.body
         i = b["rover"]
-        if msg.sender != rover_role(i):
-            counters.drop(key, "wrong_sender", f"report of rover {i} sent by {msg.sender!r:.30}")
-            return "wrong_sender"
         if b["episode"] < st.episode:  # the world re-sent the last episode's final visions until it heard of this one
             counters.duplicates["obs"] += 1
             return "duplicate"

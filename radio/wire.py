@@ -533,9 +533,9 @@ def finish_answer(request: Msg, role: str, counters: dict[str, Any]) -> bytes:
 
 
 def receive_from_rover(key: str, data: bytes, kind: str, keys: Keys, limits: Limits, counters: "Counters") -> Msg | str:
-    """The checks every receiver of a rover's message (act, obs) makes first: the key names a
-    rover of the run, the bytes decode as `kind`, the body names that same rover. A failure is
-    counted and its reason returned; otherwise the message, counted as received."""
+    """The checks every receiver of a rover's message (act, obs, share) makes first: the key names a
+    rover of the run, the bytes decode as `kind`, the body and the sender name that same rover. A
+    failure is counted and its reason returned; otherwise the message, counted as received."""
     i = keys.rover_of(key)
     if i is None or (limits.n_rovers is not None and i >= limits.n_rovers):
         counters.drop(key, "unknown_rover", "no such rover in this run")
@@ -549,6 +549,9 @@ def receive_from_rover(key: str, data: bytes, kind: str, keys: Keys, limits: Lim
     if msg.body["rover"] != i:
         counters.drop(key, "rover_mismatch", f"body says rover {msg.body['rover']}, key rover {i}")
         return "rover_mismatch"
+    if msg.sender != rover_role(i):
+        counters.drop(key, "wrong_sender", f"{kind} of rover {i} sent by {msg.sender!r:.30}")
+        return "wrong_sender"
     return msg
 
 

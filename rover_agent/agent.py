@@ -144,7 +144,7 @@ class RoverAgent:
         if isinstance(msg, str):
             return msg
         j = msg.body["rover"]
-        if msg.sender != rover_role(j) or j == self.i:
+        if j == self.i:  # a share in this rover's name that it did not send
             self.counters.drop(key, "wrong_sender", f"share of rover {j} sent by {msg.sender!r:.30}")
             return "wrong_sender"
         if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
@@ -155,11 +155,18 @@ class RoverAgent:
 
     def send_act(self, did: int, action: int, policy_us: int, onboard_us: int, guarded: bool, report_ns: int,
                  report_us: int) -> None:
-        """The act of this rover's own decision (`Onboard`'s SendAct): kept for re-sends, put."""
-        body = {"rover": self.i, "action": action, "policy_us": policy_us, "coord_us": onboard_us, "rover_us": 0,
-                "guard": guarded, "report_ns": report_ns, "report_us": report_us, "cmd_us": 0}
+        """The act of this rover's own decision (`Onboard`'s SendAct): no command crossed, so no rover
+        nor command time."""
+        self._put_act(did, action, policy_us, onboard_us, 0, guarded, report_ns, report_us, 0)
+
+    def _put_act(self, did: int, action: int, policy_us: int, coord_us: int, rover_us: int, guard: bool,
+                 report_ns: int, report_us: int, cmd_us: int) -> None:
+        """The act of decision `did`, kept for re-sends and put: one body whether the rover forwards
+        the coordinator's command or decided on board."""
+        body = {"rover": self.i, "action": action, "policy_us": policy_us, "coord_us": coord_us, "rover_us": rover_us,
+                "guard": guard, "report_ns": report_ns, "report_us": report_us, "cmd_us": cmd_us}
         act = self.acts[did] = wire.encode("act", did, body, self.node.role)
-        while len(self.acts) > 2 * self.window + 2:
+        while len(self.acts) > 2 * self.window + 2:  # older ones are outside the window: stale anyway
             self.acts.popitem(last=False)
         self.forwarded = max(self.forwarded, did)
         self._echo_act.due(did)
@@ -317,17 +324,8 @@ class RoverAgent:
         if msg.did >= self.decision + self.window:
             counters.drop(key, "out_of_window", f"command for decision {msg.did}; decision {self.decision} is known")
             return "out_of_window"
-        self.forwarded = max(self.forwarded, msg.did)
-        body = {"rover": self.i, "action": b["action"], "policy_us": b["policy_us"], "coord_us": b["coord_us"],
-                "rover_us": (time.perf_counter_ns() - t0) // 1000, "guard": b["guard"], "report_ns": b["report_ns"],
-                "report_us": b["report_us"], "cmd_us": max(0, t_ns - msg.ts) // 1000}
-        act = self.acts[msg.did] = wire.encode("act", msg.did, body, self.node.role)
-        while len(self.acts) > 2 * self.window + 2:  # older ones are outside the window: stale anyway
-            self.acts.popitem(last=False)
-        self._echo_act.due(msg.did)
-        timeline.mark("act_put", msg.did)
-        self.act_pub.put(act)
-        counters.sent[self.act_key] += 1
+        self._put_act(msg.did, b["action"], b["policy_us"], b["coord_us"], (time.perf_counter_ns() - t0) // 1000,
+                      b["guard"], b["report_ns"], b["report_us"], max(0, t_ns - msg.ts) // 1000)
         self.resender.answered(msg.did)
         with self._lock:
             if self.awaiting is not None and self.awaiting <= msg.did:

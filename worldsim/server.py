@@ -442,9 +442,6 @@ class WorldServer:
             return msg
         b = msg.body
         i = b["rover"]
-        if msg.sender != rover_role(i):
-            counters.drop(key, "rover_mismatch", f"act for rover {i} sent by {msg.sender!r:.30}")
-            return "rover_mismatch"
         if self._recent.get(msg.did) == b["action"]:
             counters.duplicates["act"] += 1  # a late copy of an applied decision's act (a re-send crossed it)
             return "duplicate"

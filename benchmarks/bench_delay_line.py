@@ -8,13 +8,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from radio.impairment import DelayLine
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the repo root: benchmarks.machine
+
+from benchmarks.machine import print_and_save  # noqa: E402
+from radio.impairment import DelayLine  # noqa: E402
 
 
 def measure(delay_s: float, n: int) -> dict[str, float]:
@@ -37,10 +42,7 @@ def main() -> None:
     args = p.parse_args()
     res = {"results": [measure(d, args.n) for d in (0.001, 0.01, 0.02, 0.04)],
            "load_average": os.getloadavg(), "cpu_count": os.cpu_count()}
-    text = json.dumps(res, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(res, indent=1), args.out)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.machine import machine  # noqa: E402
+from benchmarks.machine import machine, print_and_save  # noqa: E402
 from benchmarks.relay import relay  # noqa: E402
 from experiments.evaluate import run_episode  # noqa: E402
 from experiments.sweep import HOPS  # noqa: E402  (one-way hops of a decision, by launch --mode)
@@ -418,11 +418,7 @@ def main() -> None:
                       "response_p50_us": r.get("response_us", {}).get("p50"),
                       "response_p99_us": r.get("response_us", {}).get("p99"),
                       "decisions_per_s": r.get("decisions_per_s")} for r in results if r["case"].startswith("scale")]}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(out, indent=1), args.out)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.machine import print_and_save  # noqa: E402
 from lunarfleet import netns as netns_cmd  # noqa: E402
 from radio import kernel_links as netns  # noqa: E402
 
@@ -125,11 +126,7 @@ def main() -> int:
                        "zenoh": getattr(zenoh, "__version__", "?"), "probe_notes": info["notes"]},
            "git": git_state(), "wall_s": round(time.time() - t0, 1),
            "command": " ".join([Path(sys.executable).name] + sys.argv), "cases": rows}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(out, indent=1), args.out)
     return 0
 
 

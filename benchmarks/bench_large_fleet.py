@@ -29,7 +29,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.machine import machine  # noqa: E402
+from benchmarks.machine import machine, print_and_save  # noqa: E402
 
 
 def run(preset: str, episodes: int, seed: int, timeout: float, mode: str | None = None,
@@ -84,11 +84,7 @@ def main() -> int:
     res = {"command": "python benchmarks/bench_large_fleet.py " + " ".join(sys.argv[1:]),
            "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in before],
                                     "loadavg_1_5_15_after": [round(x, 2) for x in os.getloadavg()]}, "cpus": os.cpu_count(), "runs": runs}
-    text = json.dumps(res, indent=1)
-    print(text)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
+    print_and_save(json.dumps(res, indent=1), a.out)
     return 0 if all("error" not in r for r in res["runs"]) else 1
 
 

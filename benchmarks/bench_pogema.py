@@ -45,7 +45,7 @@ from tqdm import tqdm  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # benchmarks.machine, and the project when it is not installed
-from benchmarks.machine import machine  # noqa: E402
+from benchmarks.machine import machine, print_and_save  # noqa: E402
 from policies.features.belief import cost_to_go  # noqa: E402
 from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams, uniform_costs  # noqa: E402
 from policies.registry import check_fits, load_policy  # noqa: E402
@@ -293,10 +293,7 @@ def main(argv: list[str] | None = None) -> None:
     warm_up(suite, runners)
     names = list(suite.maps)[:args.maps]
     rows = run_all(suite, names, agents, runners)
-    text = dumps(report(suite, names, agents, rows, skipped, args.lacam_time, time.time() - t0))
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
+    print_and_save(dumps(report(suite, names, agents, rows, skipped, args.lacam_time, time.time() - t0)), args.out)
 
 
 if __name__ == "__main__":

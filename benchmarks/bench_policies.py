@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -29,7 +28,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root: benchmarks.machine
 from policies.registry import load_policy  # noqa: E402
 from worldsim.config import VALIDATION_SEEDS, preset  # noqa: E402
-from benchmarks.machine import machine as machine_info  # noqa: E402
+from benchmarks.machine import machine as machine_info, print_and_save  # noqa: E402
 from worldsim.engine import World  # noqa: E402
 from worldsim.maps import generate  # noqa: E402
 
@@ -147,12 +146,13 @@ def main() -> None:
     args = ap.parse_args()
     seeds = list(VALIDATION_SEEDS)[: args.maps]
     if args.fleet_only:
-        return _write({"machine": {**machine_info(), "threads": 1}, "machine_speed_before": machine_speed(),
-                       "targets": {"fleet_paper_decision_p50_us": 150, "fleet_large64_round_p50_ms": 5},
-                       "decision": {name: decision_latency(name, seeds[:50], args.repeats)
-                                    for name in ("rainbow-fleet", "belief-greedy")},
-                       "fleet_large64_round": fleet_round_latency([1000, 1001], rounds=40),
-                       "machine_speed_after": machine_speed()}, args.out)
+        fleet = {"machine": {**machine_info(), "threads": 1}, "machine_speed_before": machine_speed(),
+                 "targets": {"fleet_paper_decision_p50_us": 150, "fleet_large64_round_p50_ms": 5},
+                 "decision": {name: decision_latency(name, seeds[:50], args.repeats)
+                              for name in ("rainbow-fleet", "belief-greedy")},
+                 "fleet_large64_round": fleet_round_latency([1000, 1001], rounds=40),
+                 "machine_speed_after": machine_speed()}
+        return print_and_save(json.dumps(fleet, indent=2), args.out)
     shipped = ["rainbow", "rainbow-e2e", "rainbow-guided"]
     out = {
         "machine": {**machine_info(), "threads": 1},
@@ -169,15 +169,7 @@ def main() -> None:
         "training": {name: {k: load_policy(name).meta["train"].get(k) for k in ("first_95", "decisions", "wall_s",
                                                                               "command", "seed")} for name in shipped},
     }
-    _write(out, args.out)
-
-
-def _write(out: dict, path: str | None) -> None:
-    text = json.dumps(out, indent=2)
-    print(text)
-    if path:
-        with open(path, "w") as f:
-            f.write(text + "\n")
+    print_and_save(json.dumps(out, indent=2), args.out)
 
 
 if __name__ == "__main__":

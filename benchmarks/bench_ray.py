@@ -18,6 +18,11 @@ import tempfile
 import time
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the repo root: benchmarks.machine
+
+from benchmarks.machine import print_and_save  # noqa: E402
+
 SAME = ("success_rate", "path_mean", "applied", "decisions", "episodes")
 
 
@@ -95,11 +100,7 @@ def main() -> int:
         "ray_nodes": [r["ray"]["nodes"] for r in ray], "ray_retried": [r["ray"]["retried"] for r in ray],
         "same_metrics": all(r["metrics"] == local[0]["metrics"] for r in local + ray),
     }
-    text = json.dumps(res, indent=1)
-    print(text)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
+    print_and_save(json.dumps(res, indent=1), a.out)
     return 0 if res["same_metrics"] else 1
 
 

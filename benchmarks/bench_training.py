@@ -23,8 +23,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.machine import machine
-from policies.learned.rainbow import PAPER_EXPERIMENT, RainbowConfig
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the repo root: benchmarks.machine
+
+from benchmarks.machine import machine, print_and_save  # noqa: E402
+from policies.learned.rainbow import PAPER_EXPERIMENT, RainbowConfig  # noqa: E402
 
 CONFIGS: dict[str, dict] = {
     # the shipped paper-experiment settings (batch 512, the CPU's precision, one torch thread), alone on the machine
@@ -98,11 +101,7 @@ def main() -> int:
            "target": {"decisions_per_s": 5000, "replayed_samples_per_decision": 4},
            "decisions_per_run": args.decisions, "repeats": args.repeats, "notes": args.notes, "configs": results,
            "machine": {**machine(), "loadavg_before": load_before, "loadavg_after": os.getloadavg()}}
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(out, indent=2), args.out)
     return 0
 
 

@@ -19,13 +19,17 @@ import argparse  # noqa: E402
 import datetime  # noqa: E402
 import json  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from benchmarks.machine import machine as host  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the repo root: benchmarks.machine
+
+from benchmarks.machine import machine as host, print_and_save  # noqa: E402
 from worldsim.batch import BatchWorld, MapPool  # noqa: E402
 from worldsim.config import preset  # noqa: E402
 from worldsim.engine import World  # noqa: E402
@@ -127,11 +131,7 @@ def main() -> None:
         "batch_1024_variants": variants,
         "single_env": scalar,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(result, indent=2), args.out)
 
 
 if __name__ == "__main__":

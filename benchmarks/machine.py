@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+from pathlib import Path
 
 
 def cpu_model() -> str:
@@ -25,3 +26,13 @@ def cpu_flags(wanted: tuple[str, ...] = ("avx2", "avx512f", "avx512_bf16", "amx_
 def machine() -> dict:
     return {"cpu": cpu_model(), "cpu_flags": cpu_flags(), "cpus": os.cpu_count(), "platform": platform.platform(),
             "python": platform.python_version()}
+
+
+def print_and_save(text: str, out: str | Path | None) -> None:
+    """A benchmark's (or a run script's) JSON on stdout and, given `--out`, in that file too, its
+    folder made: the one way each of them ends, so a result is never printed one way and saved another."""
+    print(text)
+    if out:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")

@@ -8,14 +8,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 import numba
 import numpy as np
 
-import policies.features.belief as belief
-from policies.planners.belief_greedy import greedy_actions, slot_starts
-from worldsim.config import SELECTION_SEEDS, preset
-from worldsim.engine import World
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the repo root: benchmarks.machine
+
+import policies.features.belief as belief  # noqa: E402
+from benchmarks.machine import print_and_save  # noqa: E402
+from policies.planners.belief_greedy import greedy_actions, slot_starts  # noqa: E402
+from worldsim.config import SELECTION_SEEDS, preset  # noqa: E402
+from worldsim.engine import World  # noqa: E402
 
 GRID = [(1.0, 0.0), (1.5, 0.0), (1.5, 0.5), (2.0, 0.5), (2.0, 1.0), (3.0, 1.0)]
 
@@ -46,10 +52,7 @@ def main() -> None:
     ap.add_argument("--out")
     args = ap.parse_args()
     rows = [run(s, n, SELECTION_SEEDS) for s, n in GRID]
-    text = json.dumps({"suite": "selection 2000-2199", "policy": "belief-greedy", "rows": rows}, indent=1)
-    print(text)
-    if args.out:
-        open(args.out, "w").write(text + "\n")
+    print_and_save(json.dumps({"suite": "selection 2000-2199", "policy": "belief-greedy", "rows": rows}, indent=1), args.out)
 
 
 if __name__ == "__main__":

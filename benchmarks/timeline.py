@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.machine import machine  # noqa: E402
+from benchmarks.machine import machine, print_and_save  # noqa: E402
 from benchmarks.relay import relay  # noqa: E402
 from experiments.sweep import HOPS  # noqa: E402  (one-way hops of a decision, by launch --mode)
 from radio.timeline import ENV  # noqa: E402
@@ -149,10 +149,7 @@ def main() -> None:
            "command": "python benchmarks/timeline.py " + " ".join(sys.argv[1:]),
            "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in before]},
            "preset": a.preset, "policy": a.policy, "episodes": a.episodes, "runs": runs}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if a.out:
-        a.out.write_text(text + "\n")
+    print_and_save(json.dumps(out, indent=1), a.out)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.machine import machine  # noqa: E402
+from benchmarks.machine import machine, print_and_save  # noqa: E402
 from experiments.evaluate import run_episode  # noqa: E402
 from policies.registry import load_policy  # noqa: E402
 from worldsim.run import run_config  # noqa: E402
@@ -83,10 +83,7 @@ def main() -> None:
             kills[kind] = kills.get(kind, 0) + n
     out = {"experiment": "launch --kill-every (docs/faults.md)", "command": " ".join(["python"] + sys.argv),
            "machine": machine(), "runs": runs, "kills_by_kind_total": kills, "kills_total": sum(kills.values())}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    print_and_save(json.dumps(out, indent=1), args.out)
 
 
 if __name__ == "__main__":

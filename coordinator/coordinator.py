@@ -43,7 +43,7 @@ from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import PRESETS, WorldConfig
 from worldsim.knowledge import ObsAssembler, blender_guard
 from worldsim.maps import Map
-from worldsim.run import RESPONSE_PARTS, limits_of, run_config, summarize_us
+from worldsim.run import RESPONSE_PARTS, limits_of, progress_path, run_config, summarize_us
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
@@ -456,12 +456,6 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     add_run_args(p, ROLE, PRESETS)
     add_zenoh_args(p)
     p.set_defaults(func=run)
-
-
-def progress_path(summary: Path) -> Path:
-    """Where the coordinator says how far the run is (beside the run's summary): the launcher's
-    progress bar, and the decision a crash is reported at."""
-    return summary.with_name(summary.name + ".progress")
 
 
 PROGRESS_EVERY_S = 0.1  # off the decision path: a crash is named at most this stale a decision

@@ -1,7 +1,8 @@
 """The sweep behind `lunarfleet experiment`: what communication does to the fleet, point by point.
 
-A grid of link impairments (delay x jitter x loss x burst x copies), chaos (kill-every: a process
-SIGKILLed about that often, restarted) and the fleet's mode (who runs the policy); every point runs
+A grid of link faults (delay x jitter x loss x burst x outage: the axes of the run's fault table, handed
+in by the console), redundancy (copies), chaos (kill-every: a process SIGKILLed about that often,
+restarted) and the fleet's mode (who runs the policy); every point runs
 the same maps, split into shards (first seed, episodes), each one fleet run; a point's row pools its
 shards' summaries (success, path, decisions/s, response percentiles against the physical floor
 of the mode's one-way hops x delay, stale decisions, what the protocol did); the rows become
@@ -19,11 +20,11 @@ import json
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -34,31 +35,79 @@ HOPS = {"centralized": 4, "decentralized": 3}
 
 
 @dataclass(frozen=True)
+class Axis:
+    """A link fault the sweep varies, projected by the console from the run's fault table
+    (radio.impairment.FAULTS; experiments/ imports no radio): the Point field and row column `name`,
+    launch's `flag`, the experiment's default values and help, how one value is read (`parse`, as
+    launch reads it), whether a point's value is several ','-separated ones, each its own flag
+    (`repeat`), and whether the points are ';'-separated (`semicolons`: a value may hold commas)."""
+
+    name: str
+    flag: str
+    default: str
+    help: str
+    parse: Callable[[str], Any] = str
+    repeat: bool = False
+    semicolons: bool = False
+
+    def values(self, text: str) -> list[Any]:
+        """The axis's points from the experiment's list ('none': the flag not given); ValueError naming the flag."""
+        out: list[Any] = []
+        for item in (t.strip() for t in text.split(";" if self.semicolons or ";" in text else ",")):
+            try:
+                out += [None if item == "none" else self.parse(item)] if item else []
+            except (ValueError, argparse.ArgumentTypeError) as e:
+                raise ValueError(f"{self.flag} {item!r}: {e}") from None
+        return out
+
+
+class Setting(NamedTuple):
+    """One axis's value at a point (None: the flag not given), with what its flags need of the axis; the
+    Point's, which travels to Ray's nodes, carries no parser."""
+
+    name: str
+    flag: str
+    repeat: bool
+    value: Any
+
+    @property
+    def given(self) -> list[Any]:
+        """The values launch is given: none, one, or each of a repeatable flag's."""
+        return [] if self.value is None else str(self.value).split(",") if self.repeat else [self.value]
+
+    def flags(self) -> list[str]:
+        return [x for v in self.given for x in (self.flag, _text(v))]
+
+
+def _text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+@dataclass(frozen=True)
 class Point:
-    delay: str
-    jitter: str
-    loss: float
-    burst: str  # "" or "p,r[,h]"
+    faults: tuple[Setting, ...]  # every fault axis's value at this point, in the fault table's order
     copies: int = 1
     kill_every: str = ""  # "" or a duration: chaos, a process SIGKILLed about that often (and restarted)
     mode: str = "centralized"  # who runs the policy: the coordinator, or every rover on board
     delay_s: float = 0.0  # the delay as the links read it
 
+    def given(self) -> dict[str, Any]:
+        """The axes given at this point, by name, as launch's parser leaves them (a list for a repeatable flag)."""
+        return {f.name: f.given if f.repeat else f.value for f in self.faults if f.value is not None}
+
     @property
     def label(self) -> str:
-        b = f" burst {self.burst}" if self.burst else ""
+        faults = "".join(f" {f.name}={_text(f.value)}" for f in self.faults if f.value is not None)
         c = f" x{self.copies}" if self.copies > 1 else ""
         k = f" kill={self.kill_every}" if self.kill_every else ""
-        return f"{self.mode} d={self.delay} j={self.jitter} loss={self.loss:g}{b}{c}{k}"
+        return f"{self.mode}{faults}{c}{k}"
 
     def floor_ms(self) -> float:
         return HOPS[self.mode] * self.delay_s * 1e3
 
     def flags(self) -> list[str]:
-        out = ["--mode", self.mode, "--delay", self.delay, "--jitter", self.jitter, "--loss", str(self.loss),
-               "--copies", str(self.copies)]
-        out += ["--kill-every", self.kill_every, "--restart-on-crash"] if self.kill_every else []
-        return out + (["--burst", self.burst] if self.burst else [])
+        out = ["--mode", self.mode, "--copies", str(self.copies)] + [x for f in self.faults for x in f.flags()]
+        return out + (["--kill-every", self.kill_every, "--restart-on-crash"] if self.kill_every else [])
 
 
 @dataclass(frozen=True)
@@ -70,13 +119,12 @@ class Fleets:
     summarize_us: Callable[[list[int]], dict[str, float]]  # the fleet's percentiles, so a row reads as a run does
 
 
-def grid(args: argparse.Namespace, link_delay_s: Callable[[Point], float]) -> list[Point]:
-    """The sweep's points; `link_delay_s` reads a point's settings as the launcher will (its
+def grid(args: argparse.Namespace, axes: Sequence[Axis], link_delay_s: Callable[[Point], float]) -> list[Point]:
+    """The sweep's points: every combination of the fault axes' values (`args`' attributes by axis name),
+    copies, kill-every and modes; `link_delay_s` reads a point's settings as the launcher will (its
     ValueError names a bad one) and gives its delay, so nothing runs before every point is good."""
     split = lambda text: [t.strip() for t in text.split(";" if ";" in text else ",") if t.strip()]  # noqa: E731
-    delays, jitters = split(args.delay), split(args.jitter)
-    losses = [float(x) for x in split(args.loss)]
-    bursts = [b if b != "none" else "" for b in (args.burst.split(";") if args.burst else ["none"])]
+    faults = [[Setting(a.name, a.flag, a.repeat, v) for v in a.values(getattr(args, a.name))] for a in axes]
     copies = [int(c) for c in split(args.copies)]
     if min(copies) < 1:
         raise ValueError("--copies values must be >= 1")
@@ -85,11 +133,7 @@ def grid(args: argparse.Namespace, link_delay_s: Callable[[Point], float]) -> li
     if set(modes) - set(HOPS):
         raise ValueError(f"--mode {args.mode!r}: choose among {', '.join(HOPS)}")
     # the modes innermost: each grid point's modes side by side in the tables
-    points = [Point(d, j, l, b, c, k, m) for k, c, d, j, l, b, m in
-              itertools.product(kills, copies, delays, jitters, losses, bursts, modes)]
-    for p in points:
-        if p.burst and len(p.burst.split(",")) not in (2, 3):
-            raise ValueError(f"--burst {p.burst!r}: expected 'p,r' or 'p,r,h' per point, ';' between points")
+    points = [Point(tuple(f), c, k, m) for k, c, *f, m in itertools.product(kills, copies, *faults, modes)]
     return [replace(p, delay_s=link_delay_s(p)) for p in points]
 
 
@@ -174,8 +218,8 @@ def combine(point: Point, parts: list[dict[str, Any]],
     floor = point.floor_ms()
     planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
     return {
-        "mode": point.mode, "delay": point.delay, "jitter": point.jitter, "loss": point.loss,
-        "burst": point.burst or None, "copies": point.copies, "kill_every": point.kill_every or None,
+        "mode": point.mode, **{f.name: f.value for f in point.faults}, "copies": point.copies,
+        "kill_every": point.kill_every or None,
         "kills": sum(p.get("chaos", {}).get("kills_total", 0) for p in ok),
         "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
         "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,

@@ -1,6 +1,7 @@
 """`lunarfleet experiment`: what communication does to the fleet, as a sweep.
 
-A grid of link impairments (delay x jitter x loss x burst x copies) and fleet modes (--mode
+A grid of link faults (delay x jitter x loss x burst x outage: radio.impairment.FAULTS' axes),
+redundancy (copies) and fleet modes (--mode
 centralized,decentralized: the coordinator or every rover runs the policy) — every point runs the same
 K maps (seeds SEED..SEED+K-1) with the same policy through the real multi-process
 fleet (`lunarfleet launch`), split over --parallel fleets side by side, each under its
@@ -31,22 +32,29 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from experiments.sweep import HOPS, Fleets, Point, grid, replot, run_local, run_on_ray, shards, text_table, write_outputs
+from experiments.sweep import (HOPS, Axis, Fleets, Point, grid, replot, run_local, run_on_ray, shards, text_table,
+                               write_outputs)
 from policies.registry import default_policy, known_policies
 from radio.cli_types import non_negative_int, positive_float, positive_int, positive_s
-from radio.impairment import ImpairmentError, LinkSpec, parse_duration
+from radio.impairment import FAULTS, ImpairmentError, impairment_from, parse_duration
 from radio.lifecycle import add_subcommand, die_with_parent
 from radio.run_flags import DECENTRALIZED, FLEET_MODES
 from worldsim.config import PRESETS, preset
 from worldsim.run import summarize_us
 
 
+# the experiment's fault axes: the fault table's swept entries, each read as launch reads it
+AXES = tuple(Axis(f.point, f.flag, f.sweep, f.help, f.parse or str, f.repeat, f.commas or f.repeat)
+             for f in FAULTS if f.point)
+
+
 def link_delay_s(point: Point) -> float:
     """The point's settings read as the launcher reads them (ImpairmentError names a bad one); its delay in s."""
     if point.kill_every:
         parse_duration(point.kill_every, "--kill-every")
-    return LinkSpec(delay_s=parse_duration(point.delay, "--delay"), jitter_s=parse_duration(point.jitter, "--jitter"),
-                    loss=point.loss).delay_s
+    given = point.given()
+    return impairment_from(argparse.Namespace(**{f.dest: given[f.point] for f in FAULTS if f.point in given})) \
+        .default.delay_s
 
 
 def run_shard(args: argparse.Namespace, point: Point, seed: int, episodes: int, out: Path) -> dict[str, Any]:
@@ -97,10 +105,10 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="the world (worldsim/config.py)")
     p.add_argument("--episodes", type=positive_int, default=10, help="K episodes per point (the same maps at every point)")
     p.add_argument("--seed", type=non_negative_int, default=1000, help="maps SEED..SEED+K-1 (1000.. is the validation suite)")
-    p.add_argument("--delay", default="0,10ms,20ms", help="comma-separated one-way delays per hop")
-    p.add_argument("--jitter", default="0", help="comma-separated jitters")
-    p.add_argument("--loss", default="0,0.05,0.1", help="comma-separated loss probabilities")
-    p.add_argument("--burst", help="';'-separated Gilbert-Elliott settings p,r[,h] or 'none', e.g. 'none;0.02,0.25'")
+    for a in AXES:
+        p.add_argument(a.flag, dest=a.name, default=a.default, metavar="LIST",
+                       help=("';'-separated" if a.semicolons else "comma-separated") + f" values of launch {a.flag}"
+                            + (" (one point's several ','-separated)" if a.repeat else "") + f", or 'none': {a.help}")
     p.add_argument("--copies", default="1", help="comma-separated protocol redundancy settings (launch --copies)")
     p.add_argument("--kill-every", default="none", metavar="LIST",
                    help="comma-separated chaos settings: 'none' or a duration, e.g. none,2s (launch --kill-every with "
@@ -140,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         print("wrote " + ", ".join(str(f) for f in replot(args.out)))
         return 0
     try:
-        points = grid(args, link_delay_s)
+        points = grid(args, AXES, link_delay_s)
         if args.policy is None:
             args.policy = default_policy(args.preset, preset(args.preset))
         if any(p.mode == DECENTRALIZED for p in points):  # a policy refused on board would fail every shard

@@ -53,7 +53,7 @@ from radio.run_flags import (DECENTRALIZED, FAULTS, HOSTS, LAUNCH_GROUPS, OUTPUT
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.run import run_config
+from worldsim.run import progress_path, run_config
 
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 
@@ -407,8 +407,6 @@ class Launch:
     @classmethod
     def prepare(cls, args: argparse.Namespace, cfg: WorldConfig, impairment: ImpairmentConfig) -> Launch:
         """Name the run, pick its port and log folder, and build its children (none started)."""
-        from coordinator.coordinator import progress_path  # (loaded by check_policy_fits already)
-
         run_name = args.run or f"run{os.getpid()}x{int(time.time() * 1000) % 10**8}"
         prefix = f"lunar/{run_name}"
         port = args.port or free_port()

@@ -252,8 +252,8 @@ def publish(rec: Recording, args: argparse.Namespace) -> int:
 
 
 def serve_live(rec: Recording, args: argparse.Namespace) -> int:
-    """Serve the recording to Foxglove over WebSocket (radio.viewer), paced from the first subscription."""
-    from radio.viewer import serve
+    """Serve the recording to Foxglove over WebSocket (radio.live_server), paced from the first subscription."""
+    from radio.live_server import serve
 
     install_shutdown_handlers()
     # every decision's scene: no fleet shares the CPU here

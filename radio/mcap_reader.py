@@ -28,12 +28,10 @@ RUN_METADATA = "lunarfleet.run"
 END_METADATA = "lunarfleet.recorder"
 log = logging.getLogger("lunarfleet.recorder")
 
-WORLD_KINDS = frozenset({"vision", "start", "map", "event", "result", "sync"})
-
 
 def is_world_key(keys: wire.Keys, key: str) -> bool:
     """Keys the world alone puts on, numbered by its sequence (the MCAP `sequence` of their messages)."""
-    return keys.kind_of(key) in WORLD_KINDS or key == keys.stats("world")
+    return keys.kind_of(key) in wire.WORLD_KINDS or key == keys.stats("world")
 
 
 @dataclass

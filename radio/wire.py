@@ -78,8 +78,9 @@ class Route(NamedTuple):
     to: str
 
 
-# The one table of the run's key expressions: `Keys`, `kind_of`, `link_of` and the ACL
-# (radio.acl) are derived from it, so a new key is one line here.
+# The one table of the run's key expressions: `Keys`, `kind_of`, `link_of`, the ACL (radio.acl), the
+# decision loop's links (HOPS, radio.impairment's LINKS) and the world's numbered kinds (WORLD_KINDS) are
+# derived from it, so a new key is one line here.
 ROUTES: dict[str, Route] = {
     "vision": Route("rover/{i}/vision", "vision", "world", "rover"),  # its local vision and sensed state
     "obs": Route("rover/{i}/obs", "obs", "rover", "coordinator"),  # what rover i reports
@@ -99,8 +100,23 @@ ROUTES: dict[str, Route] = {
     "stats": Route("stats/{role}", "stats", "any", "coordinator"),  # every process: its counters, on finish
     "alive": Route("alive/{role}", "liveliness", "any", "all"),  # liveliness tokens (roles: world, coordinator, recorder, rover/<i>)
 }
-_HOPS = {"vision": "world->rover/{i}", "obs": "rover/{i}->coordinator", "cmd": "coordinator->rover/{i}",
-         "act": "rover/{i}->world", "share": "rover/{i}->rovers"}  # the directed links a rover's messages travel (radio.impairment's names)
+OFF_PATH = "viewer"  # who is sent what is off the decision path (beliefs, values): on no link, never impaired
+
+
+def _hop(route: Route) -> str | None:
+    """The directed link a route on rover i's keys travels, from its sender to its recipient with rover i
+    spelled rover/{i} ('world->rover/{i}'); None for a route on no rover's keys or off the decision path."""
+    if "{i}" not in route.path or route.to == OFF_PATH:
+        return None
+    side = lambda role: "rover/{i}" if role == "rover" else role  # noqa: E731
+    return f"{side(route.sender)}->{side(route.to)}"
+
+
+# the directed links of the decision loop by the kind each carries (radio.impairment's names, and its LINKS)
+HOPS: dict[str, str] = {r.kind: hop for r in ROUTES.values() if (hop := _hop(r)) is not None}
+# the kinds the world alone puts, each numbered by its sequence (the recorder's proof that nothing of the
+# world is lost): every world route but the one to the recorder alone, whose backfill re-sends one of these
+WORLD_KINDS = frozenset(r.kind for r in ROUTES.values() if r.sender == "world" and r.to != "recorder")
 
 
 def default_prefix(run: str) -> str:
@@ -227,7 +243,7 @@ class Keys:
 
 def link_name(kind: str | None, i: int) -> str | None:
     """The directed link rover i's message of `kind` travels (None for a kind that is no hop)."""
-    hop = _HOPS.get(kind or "")
+    hop = HOPS.get(kind or "")
     return None if hop is None else hop.format(i=i)
 
 
@@ -600,7 +616,7 @@ class Counters:
         self.sent: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self.duplicates: Counter[str] = Counter()
-        self.impaired: Counter[str] = Counter()  # '<link kind>:<ok|lost|duplicated|reordered>' of what was sent
+        self.impaired: Counter[str] = Counter()  # '<link kind>:<ok|lost|duplicated|reordered|outage>' of what was sent
         self._lock = threading.Lock()
         self._log = logging.getLogger(f"lunarfleet.{role.replace('/', '')}")
 

@@ -2,14 +2,16 @@
 their statistics, and the settings' errors."""
 from __future__ import annotations
 
+import re
 import statistics
+import time
 
 import pytest
 
 from lunarfleet.launcher import configure_parser, impairment_from_args
 from radio import wire
-from radio.impairment import (ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec, parse_duration,
-                                 parse_link_override)
+from radio.impairment import (DelayLine, ImpairedPublisher, ImpairmentConfig, ImpairmentError, LinkChannel, LinkSpec,
+                              Outage, parse_duration, parse_link_override, parse_outage)
 from radio.reliability import ECHO_GAP_S, Echo, RtoEstimator
 
 N = 20000
@@ -169,3 +171,70 @@ def test_a_repeat_is_answered_each_time_unless_the_run_sends_copies():
     re_sends, copies = Echo(0.0), Echo(ECHO_GAP_S)
     assert [re_sends.due(7) for _ in range(3)] == [True, True, True]
     assert [copies.due(7) for _ in range(3)] == [True, False, False] and copies.due(8)
+
+
+@pytest.mark.parametrize("text, cut, spared", [
+    ("coordinator->rover/0@1s+2s", ["coordinator->rover/0"], ["coordinator->rover/1", "rover/0->coordinator"]),
+    ("world->*@5s+1s", ["world->rover/0", "world->rover/7"], ["rover/0->world", "coordinator->rover/0"]),
+    ("*->rover/1@0+1s", ["world->rover/1", "coordinator->rover/1"], ["world->rover/0", "rover/1->world"]),
+    ("rover->world@0+1s", ["rover/0->world", "rover/3->world"], ["world->rover/0"]),
+    ("rover/1->*@0+1s", ["rover/1->world", "rover/1->rovers", "rover/1->coordinator"], ["rover/10->world"]),
+    ("*@0+1s", ["world->rover/0", "rover/2->rovers"], []),
+])
+def test_an_outage_cuts_the_links_it_names_and_no_other(text, cut, spared):
+    cfg = ImpairmentConfig().with_outage(parse_outage(text))
+    o = cfg.outages[0]
+    assert all(cfg.spec(link).outages == ((o.start_s, o.start_s + o.duration_s),) for link in cut)
+    assert not any(cfg.spec(link).active for link in spared)
+    assert cfg.active and ImpairmentConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_outage_syntax():
+    assert parse_outage(" coordinator->rover/0@1s+2s") == Outage("coordinator->rover/0", 1.0, 2.0)
+    assert parse_outage("world->*@500ms+1.5s") == Outage("world->*", 0.5, 1.5)
+    for bad, words in (("world->*", "expected LINK@START+DURATION"), ("world->*@1s", "expected"),
+                       ("rover->moon@1s+1s", "names no link"), ("coordinator->world@1s+1s", "names no link"),
+                       ("world->rover/x@1s+1s", "names no link"), ("world->*@1s+0s", "DURATION must be > 0"),
+                       ("world->*@-1s+1s", "negative"), ("world->*@1s+ever", "DURATION 'ever' is not a duration")):
+        with pytest.raises(ImpairmentError, match=re.escape(words)):
+            parse_outage(bad)
+
+
+class Sink:
+    def __init__(self) -> None:
+        self.got: list[bytes] = []
+
+    def put(self, data: bytes, attachment: bytes | None = None) -> None:
+        self.got.append(data)
+
+
+def test_an_outage_drops_in_its_window_from_the_first_message_then_the_link_recovers():
+    """The clock starts at the process's first message on an impaired link; what the link is sent in the
+    window is counted as the outage's, and what comes after it goes through."""
+    from collections import Counter
+    from tests.fleet_helpers import wait_for
+
+    line, counts, sink = DelayLine(), Counter(), Sink()
+    cfg = ImpairmentConfig().with_outage(parse_outage("world->rover/1@0+50ms"))
+    pub = ImpairedPublisher(sink, LinkChannel(cfg.spec("world->rover/1"), 0, "world->rover/1"), "world->rover/1",
+                            line, counts)
+    pub.put(b"first")
+    assert sink.got == [] and counts == {"world->rover:outage": 1}
+
+    def delivered() -> bool:
+        pub.put(b"later")
+        return bool(sink.got)
+
+    wait_for(delivered, 10, "the link to recover")
+    assert sink.got == [b"later"] and counts["world->rover:ok"] == 1 and counts["world->rover:outage"] >= 1
+    assert line.since_first(time.monotonic()) >= 0.05  # the process's one clock, from its first message
+
+
+def test_an_impairment_file_takes_outages(tmp_path):
+    f = tmp_path / "imp.json5"
+    f.write_text('{outages: ["world->*@5s+1s"]}')
+    assert ImpairmentConfig.load(f).outages == (Outage("world->*", 5.0, 1.0),)
+    f.write_text('{outages: ["world->moon@5s+1s"]}')
+    with pytest.raises(ImpairmentError, match=re.escape(f"impairment file {f}: outage 'world->moon@5s+1s': 'world->moon' "
+                                                       "names no link")):
+        ImpairmentConfig.load(f)

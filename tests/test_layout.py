@@ -1,7 +1,7 @@
 """The house rules of the layout (SPEC §1, docs/architecture.md): dependencies point one way,
 `worldsim ← policies ← coordinator` and `radio ← worldsim.server, rover_agent, coordinator,
-lunarfleet`. Read from every module's imports (lazy ones inside functions included), so a
-violation fails here before it is a tangle."""
+lunarfleet`, and no module imports a process's module. Read from every module's imports (lazy
+ones inside functions included), so a violation fails here before it is a tangle."""
 from __future__ import annotations
 
 import ast
@@ -129,6 +129,54 @@ def test_old_module_paths_are_gone() -> None:
         assert not (ROOT / old).exists(), old
 
 
+def process_modules() -> set[str]:
+    """The modules that run as a fleet's processes: the subcommands that must start fast
+    (lunarfleet/cli.py: FAST_SUBCOMMANDS) that the launcher spawns with `python -m`. Read from the
+    two files' text, so a new process is held to the rule below as soon as the launcher starts it."""
+    cli = ast.parse((ROOT / "lunarfleet" / "cli.py").read_text())
+    fast = next(ast.literal_eval(n.value) for n in ast.walk(cli) if isinstance(n, ast.Assign)
+                and any(isinstance(t, ast.Name) and t.id == "FAST_SUBCOMMANDS" for t in n.targets))
+    launcher = ast.parse((ROOT / "lunarfleet" / "launcher.py").read_text())
+    spawned = {n.value for n in ast.walk(launcher) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+    return set(fast.values()) & spawned
+
+
+PROCESSES = process_modules()
+
+
+def process_imports(source: str, module: str) -> list[str]:
+    """The process modules (other than itself) that `module` imports."""
+    return sorted(f"{module} imports {name}" for name in imported(source, module)
+                  if any((name == p or name.startswith(p + ".")) and p != module for p in PROCESSES))
+
+
+def test_the_processes_are_found() -> None:
+    assert {"worldsim.server", "coordinator.coordinator", "rover_agent.agent", "radio.recorder",
+            "radio.viewer"} <= PROCESSES, PROCESSES
+
+
+SCRIPTS = [(module_name(p), p) for folder in ("benchmarks", "scripts") for p in sorted((ROOT / folder).glob("*.py"))]
+
+
+@pytest.mark.parametrize("module,path", modules() + SCRIPTS, ids=lambda v: v if isinstance(v, str) else "")
+def test_no_module_imports_a_process(module: str, path: Path) -> None:
+    """A process module is a process, not a library (SPEC §1): what several share (the run's config,
+    the response summaries, the MCAP reader, the live server, the in-process episode) lives in a module
+    of its own. Only the tests drive a process's classes in process."""
+    assert process_imports(path.read_text(), module) == []
+
+
+@pytest.mark.parametrize("module,source,culprit", [
+    ("lunarfleet.replay", "from radio.recorder import read_recording", "radio.recorder"),
+    ("rover_agent.agent", "from worldsim.server import run_config", "worldsim.server"),
+    ("benchmarks.bench_fleet", "def f():\n    from coordinator.coordinator import run_in_process\n",
+     "coordinator.coordinator"),
+    ("lunarfleet.replay", "from radio import viewer", "radio.viewer"),
+])
+def test_the_process_check_catches_an_import(module: str, source: str, culprit: str) -> None:
+    assert f"{module} imports {culprit}" in process_imports(source, module)
+
+
 def spelled_keys(source: str) -> list[str]:
     """String literals in `source` (docstrings aside) that spell a route of the wire's key table
     (a path such as 'world/start' or 'rover/<i>/cmd'): only radio/wire.py may."""
@@ -155,3 +203,58 @@ def test_only_the_wire_spells_a_key_expression(module: str, path: Path) -> None:
                                     'def f(i):\n    return f"lunar/x/rover/{i}/act"\n'])
 def test_the_key_check_catches_a_spelled_key(source: str) -> None:
     assert spelled_keys(source)
+
+
+def test_the_links_and_the_worlds_kinds_are_projections_of_the_routes() -> None:
+    """One table: the decision loop's links are the routes on a rover's keys (sender to recipient, rover i
+    spelled rover/<i>) bar the viewer's; the impairment's link kinds and the link names it takes are
+    theirs; the world's numbered kinds, which the recording is checked by, are the world's routes bar
+    its backfill to the recorder, and the reader of a recording takes them from there."""
+    from radio import impairment, mcap_reader, wire
+
+    hops = {r.kind: "->".join("rover/{i}" if side == "rover" else side for side in (r.sender, r.to))
+            for r in wire.ROUTES.values() if "{i}" in r.path and r.to != "viewer"}
+    assert wire.HOPS == hops
+    assert impairment.LINKS == tuple(h.replace("/{i}", "") for h in hops.values())
+    for link in [*impairment.LINKS, *(h.format(i=3) for h in hops.values())]:
+        assert impairment.ImpairmentConfig.parse(links={link: {"loss": 0.1}}).active, link
+    for off in ("rover/0->viewer", "rover->viewer", "world->coordinator"):
+        with pytest.raises(impairment.ImpairmentError):
+            impairment.ImpairmentConfig.parse(links={off: {"loss": 0.1}})
+    assert wire.WORLD_KINDS == {r.kind for r in wire.ROUTES.values() if r.sender == "world"} - {"backfill"}
+    keys = wire.Keys("lunar/t")
+    for name, route in wire.ROUTES.items():
+        assert mcap_reader.is_world_key(keys, keys.key(name, i=0, role="world")) == \
+            (route.kind in wire.WORLD_KINDS or name == "stats"), name
+
+
+# one good value per swept fault (a new axis adds its own)
+SAMPLE = {"--delay": "5ms", "--jitter": "1ms", "--loss": "0.1", "--burst": "0.02,0.25", "--outage": "world->*@1s+2s"}
+
+
+def test_the_fault_flags_axes_and_points_are_projections_of_the_fault_table() -> None:
+    """launch's fault flags are FAULTS' in its order, in the faults group; the experiment's axes are its swept
+    entries, a sweep Point has one field per axis, and the Point's flags read back through launch's parser
+    make the config the table's parsers make of the same values."""
+    import argparse
+
+    from experiments.sweep import grid
+    from lunarfleet import experiment, launcher
+    from radio.impairment import FAULTS, impairment_from
+    from radio.run_flags import FAULTS as FAULTS_GROUP
+
+    launch = argparse.ArgumentParser()
+    launcher.configure_parser(launch)
+    (group,) = [g for g in launch._action_groups if g.title == FAULTS_GROUP]
+    assert [a.option_strings[0] for a in group._group_actions][:len(FAULTS)] == [f.flag for f in FAULTS]
+    swept = [f for f in FAULTS if f.point]
+    assert [(a.name, a.flag) for a in experiment.AXES] == [(f.point, f.flag) for f in swept]
+    sweep = argparse.ArgumentParser()
+    experiment.configure_parser(sweep)
+    args = sweep.parse_args(["--out", "x", "--mode", "centralized"] + [x for f in swept for x in (f.flag, SAMPLE[f.flag])])
+    (point,) = grid(args, experiment.AXES, experiment.link_delay_s)
+    assert [(s.name, s.flag) for s in point.faults] == [(f.point, f.flag) for f in swept]
+    cfg = launcher.impairment_from_args(launch.parse_args(point.flags()))
+    by_dest = {f.dest: [SAMPLE[f.flag]] if f.repeat else (f.parse or str)(SAMPLE[f.flag]) for f in swept}
+    assert cfg == impairment_from(argparse.Namespace(**by_dest)) and cfg.outages and cfg.default.burst_p == 0.02
+    assert point.delay_s == cfg.default.delay_s == 0.005

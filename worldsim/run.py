@@ -1,13 +1,15 @@
 """What every process of a fleet run shares about the world it plays, apart from any one process:
 the run's world config (a preset with the rover count and the decision cap overridden), the bounds
-its messages are checked against, the parts of a decision's response time the world records, and
-how microsecond samples are summarised. The world server, the coordinator, the rovers, the
-launcher, replay and the benchmarks all read them here, so no process imports another's module.
+its messages are checked against, the parts of a decision's response time the world records, how
+microsecond samples are summarised, and where the coordinator says how far the run is. The world
+server, the coordinator, the rovers, the launcher, replay and the benchmarks all read them here,
+so no process imports another's module.
 
 Of the radio it knows only the wire's `Limits` (no session, no Zenoh).
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -47,3 +49,9 @@ def summarize_us(samples: list[int]) -> dict[str, float]:
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
     return {"n": int(a.size), "p50": round(float(p50), 1), "p90": round(float(p90), 1), "p99": round(float(p99), 1),
             "max": float(a.max()), "mean": round(float(a.mean()), 1)}
+
+
+def progress_path(summary: Path) -> Path:
+    """Where the coordinator says how far the run is (beside the run's summary): the launcher's
+    progress bar, and the decision a crash is reported at."""
+    return summary.with_name(summary.name + ".progress")

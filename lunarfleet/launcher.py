@@ -7,10 +7,10 @@ per-episode metrics, response-time percentiles and parts, decisions/s, drops by
 reason, memory per process, the recording check); shuts everything down.
 
 Link impairment (--delay, --jitter, --loss, --burst, --duplicate, --reorder, per-link
---link overrides, or --impair FILE) is applied by each sender's publishers, seeded by
---impair-seed; the summary counts what the links and the protocol did (re-sends,
-duplicates, stale drops, safe stops, the world's applied actions against the decisions).
-With --restart-on-crash a child that dies (kill -9 included) is started again and
+--link overrides, a link's timed --outage, or --impair FILE: radio.impairment.FAULTS) is applied
+by each sender's publishers, seeded by --impair-seed; the summary counts what the links and the
+protocol did (re-sends, duplicates, stale drops, safe stops, the world's applied actions against
+the decisions). With --restart-on-crash a child that dies (kill -9 included) is started again and
 resynchronises from the world; a restarted recorder writes FILE.restartK.mcap.
 
 Ctrl-C / SIGTERM stop every child (SIGTERM, then SIGKILL after --grace-s) and the
@@ -43,10 +43,10 @@ from lunarfleet.chaos import KINDS as CHAOS_KINDS, Chaos, parse_kinds, progress_
 from lunarfleet.fleet import Child, Fleet, FleetError, Interrupted, free_port, interrupted_by_signals
 from policies.base import on_board_refusal
 from policies.registry import PLANNER, check_fits, default_policy, defaults_text, known_policies, load_policy
-from radio.impairment import FLAGS, JITTER_DISTS, LINKS, ImpairmentConfig, parse_link_override
+from radio.impairment import ImpairmentConfig, add_fault_args, faults_text, impairment_from
 from radio.acl import write_fleet_configs
 from radio.cli_types import (non_negative_int, non_negative_s, non_negative_us, parse_address, port, positive_int,
-                              positive_s, probability)
+                              positive_s)
 from radio.lifecycle import POLICY_FAILED, RECORDING_FAILED, add_subcommand
 from radio.run_flags import (DECENTRALIZED, FAULTS, HOSTS, LAUNCH_GROUPS, OUTPUT, POLICY, TUNING, WHAT_TO_RUN,
                              add_launcher_args, launcher_rto_min_ms, run_argv, run_values)
@@ -151,9 +151,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 # wrapped here: launch's help shows descriptions as written (the module's docstring)
-GROUP_HELP = {FAULTS: textwrap.fill("link impairment on every decision link (" + ", ".join(LINKS) + ") unless --link "
-                                    "narrows it (durations take us/ms/s/min, bare numbers are ms), and processes "
-                                    "killed on purpose", 76)}
+GROUP_HELP = {FAULTS: textwrap.fill(faults_text() + " (durations take us/ms/s/min, bare numbers are ms), and "
+                                    "processes killed on purpose", 76)}
 
 
 def add_run_options(g: argparse._ArgumentGroup) -> None:
@@ -164,21 +163,7 @@ def add_run_options(g: argparse._ArgumentGroup) -> None:
 
 
 def add_fault_options(g: argparse._ArgumentGroup) -> None:
-    g.add_argument("--delay", help="fixed one-way delay per message, e.g. 20ms")
-    g.add_argument("--jitter", help="jitter around the delay, e.g. 5ms")
-    g.add_argument("--jitter-dist", choices=JITTER_DISTS,
-                   help="uniform: delay +- jitter; normal: N(delay, jitter), cut at 0")
-    g.add_argument("--loss", type=probability, help="independent loss probability per message")
-    g.add_argument("--burst", metavar="P,R[,H]", help="Gilbert-Elliott bursty loss: good->bad P, bad->good R, "
-                                                      "loss in the bad state H (default 1)")
-    g.add_argument("--duplicate", type=probability, help="probability a message is delivered twice")
-    g.add_argument("--reorder", type=probability, help="probability a message is held back and overtaken")
-    g.add_argument("--link", action="append", default=[], metavar="LINK:K=V,...",
-                   help="per-link override, e.g. 'rover->world:loss=0.2' or 'coordinator->rover/1:delay=50ms' "
-                        "(repeatable)")
-    g.add_argument("--impair", type=Path, metavar="FILE", help="impairment config (JSON5: seed, default, links); "
-                                                                "the flags above override its default")
-    g.add_argument("--impair-seed", type=non_negative_int, help="seed of the links' random fates (default: the file's, or 0)")
+    add_fault_args(g)  # the link faults, declared once (radio.impairment.FAULTS)
     g.add_argument("--copies", type=positive_int, default=1, metavar="N",
                    help="protocol redundancy: every decision-loop message sent N times (default 1)")
     g.add_argument("--kill-every", type=positive_s, metavar="DURATION",
@@ -235,17 +220,9 @@ def add_tuning_options(g: argparse._ArgumentGroup) -> None:
 
 
 def impairment_from_args(args: argparse.Namespace) -> ImpairmentConfig:
-    """The run's impairment: --impair FILE, its default replaced by the flags given, then the
-    --link overrides; ImpairmentError names a bad setting."""
-    cfg = ImpairmentConfig.load(args.impair) if args.impair else ImpairmentConfig()
-    flags = {"delay": args.delay, "jitter": args.jitter, "dist": args.jitter_dist, "loss": args.loss,
-             "burst": args.burst, "duplicate": args.duplicate, "reorder": args.reorder}
-    cfg = cfg.with_default({k: v for k, v in flags.items() if v is not None}, where=FLAGS)
-    for text in args.link:
-        cfg = cfg.with_link(*parse_link_override(text))
-    if args.impair_seed is not None:
-        cfg = ImpairmentConfig(cfg.default, cfg.links, args.impair_seed)
-    return cfg
+    """The run's impairment from its fault flags (radio.impairment.FAULTS: --impair FILE, changed by the
+    flags after it); ImpairmentError names a bad setting."""
+    return impairment_from(args)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -25,6 +25,7 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, VALIDATION_SEEDS, preset
 from worldsim.engine import World, replay_steps
 from worldsim.knowledge import blender_guard
 from worldsim.maps import generate
+from worldsim.metrics import Metric, pool_over, shown_in
 
 from policies.base import Policy, PolicyError, checked_act, checked_reset, default_policy_timeout, timeout_text, warm_up
 from experiments.cluster import ClusterError
@@ -34,7 +35,6 @@ from policies.registry import PLANNER, check_fits, conform, default_policy, defa
 SUITES = {"validation": VALIDATION_SEEDS, "selection": SELECTION_SEEDS}
 _DURATION = re.compile(r"\s*((?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(us|ms|s|min)?\s*", re.IGNORECASE | re.ASCII)
 _SECONDS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
-PATH_ROWS = ("path_length", "small_crossings", "near_large", "calculating_ms", "responding_ms")
 
 
 def run_episode(policy: Policy, cfg, seed: int, timeout_s: float | None = None, blender_sync: bool = False) -> dict:
@@ -101,21 +101,14 @@ def agreement(rows: list[dict], cfg, others: list[str]) -> dict[str, dict]:
     return out
 
 
-def table6_summary(rows: list[dict]) -> dict:
-    """Success over every episode; Table 6's path rows, mean (std), over the successful ones."""
-    ok = [r for r in rows if r["success"]]
-    out = {"episodes": len(rows), "success": len(ok) / len(rows) if rows else 0.0,
-           "mean_return": float(np.mean([r["total_reward"] for r in rows])) if rows else float("nan"),
-           # Table 4 alone: potential-based shaping telescopes to -Phi(start) on a success, the same for every
-           # policy on a map, so this is the return a potential-shaped learner is ranked by
-           "mean_task_return": float(np.mean([r["task_reward"] for r in rows])) if rows else float("nan")}
+def table6_summary(rows: list[dict], n_rovers: int) -> dict:
+    """Every pooled metric of worldsim.metrics.METRICS (success over every episode, Table 6's path rows
+    mean (std) over the successful ones), and what a policy's own stall breaker did."""
+    out = {"episodes": len(rows), **pool_over(rows, n_rovers)}
     if rows and "stall_fires" in rows[0]:
         decisions = sum(len(r["actions"]) for r in rows)
         out["stall_breaker"] = {"fires": sum(r["stall_fires"] for r in rows),
                                 "changed_action": sum(r["stall_changed"] for r in rows), "decisions": decisions}
-    for k in PATH_ROWS + ("crashes", "blocked", "waits", "arrival_spread", "decisions"):
-        vals = [r[k] for r in ok]
-        out[k] = (float(np.mean(vals)), float(np.std(vals))) if vals else (float("nan"), float("nan"))
     return out
 
 
@@ -183,8 +176,7 @@ def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool 
         rows, cluster = play(policy, cfg, seeds, progress, f"eval {policy_name}", policy_timeout_s), None
     else:
         rows, cluster = play_on_ray(policy_name, preset_name, seeds, ray, ray_block, progress, policy_timeout_s)
-    summary = table6_summary(rows)
-    summary["path_per_rover"] = tuple(v / cfg.n_rovers for v in summary["path_length"])
+    summary = table6_summary(rows, cfg.n_rovers)
     if rows and "round_ms_max" in rows[0]:  # a planner's work per decision round, over every episode
         summary["round_ms_p50"] = float(np.median([r["round_ms_p50"] for r in rows]))
         summary["round_ms_p99"] = float(np.median([r["round_ms_p99"] for r in rows]))
@@ -200,23 +192,23 @@ def evaluate(policy_name: str | Policy, preset_name: str, seeds, progress: bool 
     return out
 
 
+def _table6_cell(m: Metric, v) -> str:
+    if v is None:
+        return "—"
+    if m.pooled == "share":
+        return f"{100 * v:.1f}%"
+    return f"{v[0]:.2f} ({v[1]:.2f})" if m.pooled == "mean_std" else f"{v:.1f}"
+
+
 def format_table(results: list[dict], with_paper: bool = True) -> str:
+    """One row per metric the table "table6" shows, one column per evaluation and, with `with_paper`, per
+    Table 6 column; a row the paper has no figure for only where an evaluation has it (older JSONs may not)."""
     cols = [r["policy"] for r in results] + (list(TABLE6) if with_paper else [])
     lines = ["| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-
-    def cell(v):
-        if v is None:
-            return "—"
-        if isinstance(v, (tuple, list)):
-            return f"{v[0]:.2f} ({v[1]:.2f})"
-        return f"{100 * v:.1f}%"
-
-    for k in ("success",) + PATH_ROWS:
-        vals = [r["summary"][k] for r in results] + ([TABLE6[p][k] for p in TABLE6] if with_paper else [])
-        lines.append(f"| {k} | " + " | ".join(cell(v) for v in vals) + " |")
-    returns = [r["summary"].get("mean_return") for r in results] + ([None] * len(TABLE6) if with_paper else [])
-    if any(v is not None for v in returns):  # the reward of the evaluated world (its shaping included), all episodes
-        lines.append("| mean_return | " + " | ".join("—" if v is None else f"{v:.1f}" for v in returns) + " |")
+    for m in shown_in("table6"):
+        vals = [r["summary"].get(m.key) for r in results] + ([TABLE6[p].get(m.name) for p in TABLE6] if with_paper else [])
+        if m.paper or any(v is not None for v in vals):
+            lines.append(f"| {m.key} | " + " | ".join(_table6_cell(m, v) for v in vals) + " |")
     return "\n".join(lines)
 
 

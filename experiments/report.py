@@ -22,6 +22,7 @@ import argparse
 import csv
 import json
 import warnings
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ import numpy as np
 from worldsim.config import preset
 from worldsim.engine import World, replay, replay_steps
 from worldsim.maps import generate
+from worldsim.metrics import METRICS, PAPER_ROVERS, Metric, paper_rows, per_rover, shown_in
 
 from experiments.evaluate import format_table
 from experiments.paper import PAPER_RL, TABLE6
@@ -41,13 +43,48 @@ PAPER_EXP = "paper_experiment"
 SHAPINGS = {"paper": "--shaping paper", "none": "--shaping none", "potential": "--shaping potential",
             "paper-noisy": "--shaping paper --exploration noisy --noisy-sigma0 0.5"}
 HANDWRITTEN = ("apf-descent", "window-planner", "belief-greedy")
-PAPER_ROWS = ("path_length", "small_crossings", "near_large")  # the Table 6 path rows the report's tables show
+PAPER_ROWS = paper_rows()  # the Table 6 path rows the targets compare with
 
 
-def _paper_rl_cells() -> str:
-    """The paper's RL in a report table's success and path columns."""
-    rl = TABLE6[PAPER_RL]
-    return f"{100 * rl['success']:.1f}% | " + " | ".join(f"{rl[k][0]:.2f}" for k in PAPER_ROWS)
+@dataclass(frozen=True)
+class Style:
+    """How one of the report's tables writes its metrics (those whose METRICS row shows them in `table`)."""
+
+    table: str
+    digits: int = 2  # of a mean
+    with_std: bool = False  # a mean (std), not the mean alone
+    counts: bool = False  # a share with the number of episodes it is of
+    labels: dict[str, str] = field(default_factory=dict)  # headers other than the metrics' own labels
+    rule: str = "---|"  # the divider under the header, per column
+
+    def header(self, before: list[str], after: list[str]) -> list[str]:
+        """The table's header and divider lines: its own columns around the metrics'."""
+        cols = before + [self.labels.get(m.name, m.label) for m in shown_in(self.table)] + after
+        return ["| " + " | ".join(cols) + " |", "|" + self.rule * len(cols)]
+
+    def cells(self, summary: dict | None) -> str:
+        """An eval summary (or the paper's) in the table's metric columns: "—" for what it lacks."""
+        return " | ".join(self._cell(m, summary) for m in shown_in(self.table))
+
+    def _cell(self, m: Metric, summary: dict | None) -> str:
+        v = None if summary is None else summary.get(m.key)
+        if v is None:
+            return "—"
+        if m.pooled == "share":
+            return f"{100 * v:.1f}%" + (f" ({summary['episodes']})" if self.counts and "episodes" in summary else "")
+        if not isinstance(v, (tuple, list)):
+            return f"{v:.1f}"
+        if v[0] != v[0]:  # no successful episode to take a mean over
+            return "—"
+        return f"{v[0]:.{self.digits}f} ({v[1]:.{self.digits}f})" if self.with_std else f"{v[0]:.{self.digits}f}"
+
+
+PAPER_EXP_STYLE = Style("paper_experiment", labels={"success": "validation success"})
+E2E_STYLE = Style("end_to_end")
+FLEET_STYLE = Style("fleet", counts=True, labels={"success": "success (maps)"})
+FLEET_SEEDS_STYLE = Style("fleet_seeds")
+LARGE_STYLE = Style("large", digits=1, with_std=True, counts=True, rule=" --- |")
+PAPER_RL_SUMMARY = TABLE6[PAPER_RL] | per_rover(TABLE6[PAPER_RL], PAPER_ROVERS)  # the paper's RL as a summary
 
 
 def _load_evals(d: Path) -> list[dict]:
@@ -109,9 +146,9 @@ def histograms(evals: list[dict], out: Path) -> str | None:
         pick = evals[:2]
     if not pick:
         return None
-    panels = [("path_length", "path length (Fig. 16)"), ("small_crossings", "small-obstacle crossings (Fig. 18)"),
-              ("near_large", "near large obstacles (Fig. 19)"), ("calculating_ms", "calculating duration, ms (Fig. 20)")]
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
+    panels = [(m.name, f"{m.title} ({m.figure})") for m in METRICS if m.figure]
+    rows = -(-len(panels) // 2)
+    fig, axes = plt.subplots(rows, 2, figsize=(11, 3.75 * rows), squeeze=False)
     for ax, (key, title) in zip(axes.flat, panels):
         data = [[r[key] for r in e["episodes"] if r["success"]] for e in pick]
         lo, hi = min(min(x) for x in data if x), max(max(x) for x in data if x)
@@ -245,8 +282,8 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
     if not runs:
         return []
     by = {e["policy"]: e for e in evals}
-    head = ("| policy | learned? | selection success (at decisions) | validation success | path | small | near-large "
-            "| mean return | agreement: " + " / ".join(HANDWRITTEN) + " |")
+    head = PAPER_EXP_STYLE.header(["policy", "learned?", "selection success (at decisions)"],
+                                  ["agreement: " + " / ".join(HANDWRITTEN)])
     # column "selection success": the run's highest, at the first evaluation that reached it
     lines = ["## The paper's experiment at its budget", "",
              "Eq. 12 observation, the paper's own APF shaping (K_t, D_t in `worldsim/apf.py`: `APF_PAPER`), "
@@ -256,15 +293,8 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
              "its validation decisions on which each hand-written policy picks the same action in the same state. "
              "Mean return is over all 200 episodes in the evaluation world's reward (task rewards plus `paper` "
              "shaping), the same for every row.",
-             "", head, "|---" * 9 + "|"]
-
-    def fmt(e: dict | None) -> list[str]:
-        if e is None:
-            return ["—"] * 5
-        sm = e["summary"]
-        cell = lambda v: "—" if v[0] != v[0] else f"{v[0]:.2f}"
-        return [f"{100 * sm['success']:.1f}%", cell(sm["path_length"]), cell(sm["small_crossings"]),
-                cell(sm["near_large"]), f"{sm.get('mean_return', float('nan')):.1f}"]
+             ""] + head
+    fmt = lambda e: PAPER_EXP_STYLE.cells(e and e["summary"])  # noqa: E731
 
     for shaping in (s for s in SHAPINGS if s in runs):
         for seed, r in sorted(runs[shaping].items()):
@@ -273,10 +303,10 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
             agree = " / ".join(f"{100 * e['agreement'][h]['rate']:.1f}%" if e and h in e.get("agreement", {}) else "—"
                                for h in HANDWRITTEN)
             lines.append(f"| Rainbow, `{SHAPINGS[shaping]}`, seed {seed} | end to end | {100 * log['eval_success'][b]:.1f}% "
-                         f"({int(log['decisions'][b]):,}) | " + " | ".join(fmt(e)) + f" | {agree} |")
+                         f"({int(log['decisions'][b]):,}) | " + fmt(e) + f" | {agree} |")
     for h in HANDWRITTEN:
-        lines.append(f"| `{h}` | hand-written | — | " + " | ".join(fmt(by.get(h))) + " | — |")
-    lines += [f"| paper's RL (Table 6) | — | — | {_paper_rl_cells()} | — | — |", "",
+        lines.append(f"| `{h}` | hand-written | — | " + fmt(by.get(h)) + " | — |")
+    lines += [f"| paper's RL (Table 6) | — | — | {PAPER_EXP_STYLE.cells(PAPER_RL_SUMMARY)} | — |", "",
               "Where the failed validation episodes stood (replayed; share of rovers): took its material / reached "
               "the zone with it / looped on at most 2 cells over the last 100 decisions; and, for the network, how much "
               "it prefers its chosen move (median gap to the next-best move) against the size of its values.", ""]
@@ -369,26 +399,23 @@ E2E_TERMS = ("Task return is Table 4 alone, over all episodes: the `potential` s
 
 def _e2e_tables(evals: dict[str, dict]) -> list[str]:
     """One table per suite: the learned policies, the hand-written baselines, the paper's RL on `paper`."""
-    head = "| suite | policy | success | path | small | near-large | task return | agreement: " + " / ".join(E2E_BASELINES) + " |"
+    head = E2E_STYLE.header(["suite", "policy"], ["agreement: " + " / ".join(E2E_BASELINES)])
     lines = []
     for suite, (preset_name, title) in E2E_SUITES.items():
         learned = ("rainbow3-e2e", "rainbow-e2e") if suite == "paper3" else ("rainbow-e2e",)
         rows = [(name, evals.get(f"{name}_{suite}")) for name in learned + E2E_BASELINES]
         if all(e is None for _, e in rows[:len(learned)]):
             continue
-        lines += [f"**{title}**", "", head, "|---" * 8 + "|"]
+        lines += [f"**{title}**", ""] + head
         for name, e in rows:
             if e is None:
                 continue
-            sm = e["summary"]
-            cell = lambda k: "—" if sm[k][0] != sm[k][0] else f"{sm[k][0]:.2f}"
             ag = e.get("agreement", {})
             agree = " / ".join(f"{100 * ag[h]['rate']:.1f}% ({ag[h]['episodes_identical']}/{ag[h]['episodes']})"
                                if h in ag else "—" for h in E2E_BASELINES)
-            lines.append(f"| {suite} | `{name}` | {100 * sm['success']:.1f}% | {cell('path_length')} | "
-                         f"{cell('small_crossings')} | {cell('near_large')} | {sm['mean_task_return']:.1f} | {agree} |")
+            lines.append(f"| {suite} | `{name}` | {E2E_STYLE.cells(e['summary'])} | {agree} |")
         if preset_name == "paper":
-            lines.append(f"| {suite} | paper's RL (Table 6, validation) | {_paper_rl_cells()} | — | — |")
+            lines.append(f"| {suite} | paper's RL (Table 6, validation) | {E2E_STYLE.cells(PAPER_RL_SUMMARY)} | — |")
         lines.append("")
     return lines
 
@@ -487,17 +514,13 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
              "and the last arrival in the zone; plan ms is one decision round's plan (all N rovers): the median over "
              "episodes of each episode's median and 99th percentile, and the worst round seen; memory is the eval process's peak RSS "
              "(interpreter and numba included).", "",
-             "| preset | policy | sees | success | decisions | path/rover | small | near-large | spread | crashes "
-             "| plan ms p50 / p99 / max | peak RSS MiB |", "|" + " --- |" * 12]
-    cell = lambda v: f"{v[0]:.1f} ({v[1]:.1f})"
+             *LARGE_STYLE.header(["preset", "policy", "sees"], ["plan ms p50 / p99 / max", "peak RSS MiB"])]
     for e in sorted(evals, key=lambda e: (e["preset"], e["policy"] != "pibt", e["policy"])):
         s = e["summary"]
         p99 = f"{s['round_ms_p99']:.1f}" if "round_ms_p99" in s else "—"
         plan = f"{s['round_ms_p50']:.2f} / {p99} / {s['round_ms_max']:.1f}" if "round_ms_p50" in s else "—"
-        lines.append(f"| {e['preset']} | `{e['policy']}` | {SEES.get(e['policy'], '')} | {100 * s['success']:.1f}% "
-                     f"({s['episodes']}) | {cell(s['decisions'])} | {cell(s['path_per_rover'])} "
-                     f"| {cell(s['small_crossings'])} | {cell(s['near_large'])} | {cell(s['arrival_spread'])} "
-                     f"| {cell(s['crashes'])} | {plan} | {s['peak_rss_mib']:.0f} |")
+        lines.append(f"| {e['preset']} | `{e['policy']}` | {SEES.get(e['policy'], '')} | {LARGE_STYLE.cells(s)} "
+                     f"| {plan} | {s['peak_rss_mib']:.0f} |")
     lines += ["", "Targets (the planner `pibt`: a fleet of 16 or 64 rovers must still finish nearly every "
               "map):", ""]
     for preset_name, target in LARGE_TARGETS.items():
@@ -592,14 +615,10 @@ def _shield_share(e: dict) -> str:
 
 
 def _fleet_row(name: str, e: dict) -> str:
-    sm, cfg = e["summary"], preset(e["preset"])
-    cell = lambda k, scale=1.0: "—" if sm[k][0] != sm[k][0] else f"{sm[k][0] / scale:.2f}"
     ag = e.get("agreement", {})
     agree = " / ".join(f"{100 * ag[h]['rate']:.1f}% ({ag[h]['episodes_identical']}/{ag[h]['episodes']})" if h in ag
                        else "—" for h in FLEET_AGREE)
-    return (f"| `{name}` | {100 * sm['success']:.1f}% ({sm['episodes']}) | {cell('path_length')} | "
-            f"{cell('path_length', cfg.n_rovers)} | {cell('small_crossings')} | {cell('near_large')} | "
-            f"{sm['mean_task_return']:.1f} | {agree} | {_shield_share(e)} |")
+    return f"| `{name}` | {FLEET_STYLE.cells(e['summary'])} | {agree} | {_shield_share(e)} |"
 
 
 def _path_per_rover(e: dict, on: dict) -> float:
@@ -676,19 +695,22 @@ def _fleet_seeds(d: Path) -> list[str]:
         rows.append((1 if rnd == "round1" else 2, seed, int(log["decisions"][best]), log["wall_s"][-1], sm))
     if not rows:
         return []
-    keys = ("path_length", "small_crossings", "near_large")
-    mean = lambda v: f"{np.mean(v):.2f} ({np.std(v):.2f})"
     lines = ["Seeds and rounds (`paper` validation; each round's best selection checkpoint; round 2 of the first seed "
-             "ships):", "", "| round | seed | best at (decisions of the round) | round's training wall s | success | "
-             "path | small | near-large |", "|---" * 8 + "|"]
+             "ships):", "", *FLEET_SEEDS_STYLE.header(["round", "seed", "best at (decisions of the round)",
+                                                       "round's training wall s"], [])]
     for rnd in sorted({r[0] for r in rows}):
         mine = sorted((r for r in rows if r[0] == rnd), key=lambda r: r[1])
         for _, seed, at, wall, sm in mine:
-            lines.append(f"| {rnd} | {seed} | {at:,} | {wall:.0f} | {100 * sm['success']:.1f}% | "
-                         + " | ".join(f"{sm[k][0]:.2f}" for k in keys) + " |")
-        lines.append(f"| {rnd} | mean (std) | | | {mean([100 * r[4]['success'] for r in mine])}% | "
-                     + " | ".join(mean([r[4][k][0] for r in mine]) for k in keys) + " |")
+            lines.append(f"| {rnd} | {seed} | {at:,} | {wall:.0f} | {FLEET_SEEDS_STYLE.cells(sm)} |")
+        lines.append(f"| {rnd} | mean (std) | | | " + " | ".join(_over_seeds(m, [r[4] for r in mine])
+                                                            for m in shown_in(FLEET_SEEDS_STYLE.table)) + " |")
     return lines + [""]
+
+
+def _over_seeds(m: Metric, summaries: list[dict]) -> str:
+    """A metric's mean (std) over the seeds' summaries: of the shares in %, of the means."""
+    v = [100 * s[m.key] if m.pooled == "share" else s[m.key][0] for s in summaries]
+    return f"{np.mean(v):.2f} ({np.std(v):.2f})" + ("%" if m.pooled == "share" else "")
 
 
 def _fleet_pogema(path: Path = Path("benchmarks/results/pogema_fleet.json"),
@@ -748,20 +770,16 @@ def fleet(d: Path) -> list[str]:
              "Path and path/rover are means over successful episodes; agreement is the share of its decisions on which "
              "the hand-written policy picks the same action in its state (episodes identical action for action); the "
              "shield share is the share of decisions whose action the shield changed.", ""]
-    head = ("| policy | success (maps) | path | path/rover | small | near-large | task return | agreement: "
-            + " / ".join(FLEET_AGREE) + " | shield share |")
+    head = FLEET_STYLE.header(["policy"], ["agreement: " + " / ".join(FLEET_AGREE), "shield share"])
     for p, baselines in FLEET_PRESETS.items():
         for suite, title in FLEET_SUITES.items():
             rows = [(n, evals.get(f"{n}_{p}_{suite}")) for n in FLEET_LEARNED + baselines]
             rows = [(n, e) for n, e in rows if e is not None]
             if not rows:
                 continue
-            lines += [f"**`{p}`, {title}**", "", head, "|---" * 9 + "|"] + [_fleet_row(n, e) for n, e in rows]
+            lines += [f"**`{p}`, {title}**", ""] + head + [_fleet_row(n, e) for n, e in rows]
             if p == "paper":
-                rl = TABLE6[PAPER_RL]
-                lines.append(f"| paper's RL (Table 6, its validation) | {100 * rl['success']:.1f}% | "
-                             f"{rl['path_length'][0]:.2f} | {rl['path_length'][0] / 2:.2f} | {rl['small_crossings'][0]:.2f} "
-                             f"| {rl['near_large'][0]:.2f} | — | — | — |")
+                lines.append(f"| paper's RL (Table 6, its validation) | {FLEET_STYLE.cells(PAPER_RL_SUMMARY)} | — | — |")
             lines.append("")
     lines += _fleet_targets(evals) + _fleet_bench_targets() + [""]
     lines += _fleet_seeds(d)

@@ -29,6 +29,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from tqdm import tqdm
 
+from worldsim.metrics import METRICS, Metric
+
 # one-way hops per decision, by fleet mode (launch --mode): centralized world->rover->coordinator->rover->world,
 # decentralized world->rover j->rover k (its turn)->world
 HOPS = {"centralized": 4, "decentralized": 3}
@@ -222,8 +224,7 @@ def combine(point: Point, parts: list[dict[str, Any]],
         "kill_every": point.kill_every or None,
         "kills": sum(p.get("chaos", {}).get("kills_total", 0) for p in ok),
         "episodes": len(eps), "episodes_planned": planned, "fleet_errors": [p["error"] for p in parts if "error" in p],
-        "success_rate": sum(ep["metrics"]["success"] for ep in eps) / planned if planned else 0.0,
-        "path_mean": float(np.mean([ep["metrics"]["path_length"] for ep in eps])) if eps else None,
+        **_pooled(eps, planned),
         "decisions": decisions,
         # fleets run side by side: each fleet's own rate, summed, is the point's throughput per fleet x fleets
         "decisions_per_s_per_fleet": float(np.median([p["decisions_per_s"] for p in ok])) if ok else 0.0,
@@ -247,7 +248,40 @@ def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-CSV_FIELDS = ["mode", "delay", "jitter", "loss", "burst", "copies", "kill_every", "kills", "episodes", "episodes_planned", "success_rate", "path_mean",
+SWEPT = tuple(m for m in METRICS if m.sweep)  # the metrics a point's row pools, from worldsim.metrics.METRICS
+
+
+def _pooled(eps: list[dict[str, Any]], planned: int) -> dict[str, Any]:
+    """The swept metrics over a point's episodes: a share of the episodes planned (a failed fleet's
+    count as failures), else a mean over those played (None if none was)."""
+    return {m.sweep: (sum(ep["metrics"][m.name] for ep in eps) / planned if planned else 0.0) if m.pooled == "share"
+            else float(np.mean([ep["metrics"][m.name] for ep in eps])) if eps else None for m in SWEPT}
+
+
+def _text_columns(m: Metric, r: dict[str, Any] | None) -> list[str]:
+    """A swept metric's headers (r None) or cells in the terminal's table: a share beside the episodes it is of."""
+    if r is None:
+        return [m.label, "episodes"] if m.pooled == "share" else [m.label]
+    if m.pooled == "share":
+        return [f"{100 * r[m.sweep]:.1f}%", f"{r['episodes']}/{r['episodes_planned']}"]
+    return [f"{r[m.sweep] or 0:.2f}"]
+
+
+def _md_cell(m: Metric, r: dict[str, Any]) -> str:
+    """A swept metric's cell in points.md: a share with the episodes it is of."""
+    if m.pooled == "share":
+        return f"{100 * r[m.sweep]:.1f}% ({r['episodes']}/{r['episodes_planned']})"
+    return f"{r[m.sweep]:.2f}"
+
+
+def _panel(m: Metric) -> tuple[str, Callable[[dict[str, Any]], float]]:
+    """A swept metric's plot panel: its title and its value per row (a share in %)."""
+    if m.pooled == "share":
+        return f"{m.title} (%)", lambda r: 100 * r[m.sweep]
+    return f"{m.title} (mean)", lambda r: r[m.sweep]
+
+
+CSV_FIELDS = ["mode", "delay", "jitter", "loss", "burst", "copies", "kill_every", "kills", "episodes", "episodes_planned", *(m.sweep for m in SWEPT),
               "decisions", "decisions_per_s_per_fleet", "p50_ms", "p90_ms", "p99_ms", "max_ms", "floor_ms",
               "overhead_p50_ms", "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied",
               "double_applied", "stale_decisions", "late_shares"]
@@ -318,7 +352,7 @@ def _response_boxes(plt, rows: list[dict[str, Any]], path: Path) -> Path:
     return path
 
 
-PANELS = (("success (%)", lambda r: 100 * r["success_rate"]), ("path length (mean)", lambda r: r["path_mean"]),
+PANELS = (*(_panel(m) for m in SWEPT),
           ("decisions/s (per fleet)", lambda r: r["decisions_per_s_per_fleet"]),
           ("response p50 (ms)", lambda r: r["response_ms"].get("p50", np.nan)),
           ("response p99 (ms)", lambda r: r["response_ms"].get("p99", np.nan)),
@@ -336,7 +370,8 @@ def _metric_lines(plt, rows: list[dict[str, Any]], axis: str, path: Path) -> Pat
     series: dict[tuple, list[dict[str, Any]]] = {}
     for r in plain:
         series.setdefault((other(r), r["copies"], r.get("mode", "centralized")), []).append(r)
-    fig, axes = plt.subplots(2, 4, figsize=(20, 7.6))
+    rows_of_panels = -(-(len(PANELS) + 1) // 4)  # and a slot for the legend
+    fig, axes = plt.subplots(rows_of_panels, 4, figsize=(20, 3.8 * rows_of_panels))
     colors = {name: f"C{k}" for k, name in enumerate(dict.fromkeys(other(r) for r in plain))}
     for (name, copies, mode), sel in series.items():
         sel.sort(key=x_of)
@@ -362,11 +397,12 @@ def _metric_lines(plt, rows: list[dict[str, Any]], axis: str, path: Path) -> Pat
 
 def text_table(rows: list[dict[str, Any]]) -> str:
     """The sweep for the terminal: one aligned row per point under a header row."""
-    head = ("delay", "jitter", "loss", "burst", "copies", "mode", "kill every", "kills", "success", "episodes", "path",
+    head = ("delay", "jitter", "loss", "burst", "copies", "mode", "kill every", "kills",
+            *(h for m in SWEPT for h in _text_columns(m, None)),
             "dec/s", "p50 ms", "floor ms", "p99 ms", "re-sent", "safe stops", "stale", "twice")
     body = [(str(r["delay"]), str(r["jitter"]), f"{r['loss']:g}", str(r["burst"] or "-"), str(r["copies"]),
              r.get("mode", "centralized"), str(r.get("kill_every") or "-"), str(r.get("kills", 0)),
-             f"{100 * r['success_rate']:.1f}%", f"{r['episodes']}/{r['episodes_planned']}", f"{r['path_mean'] or 0:.2f}",
+             *(c for m in SWEPT for c in _text_columns(m, r)),
              f"{r['decisions_per_s_per_fleet']:.1f}", f"{r['response_ms'].get('p50', 0):.1f}", f"{r['floor_ms']:.0f}",
              f"{r['response_ms'].get('p99', 0):.1f}", str(r["retransmits"]), str(r["safe_stops"]),
              str(r.get("stale_decisions", 0)), str(r["double_applied"])) for r in rows]
@@ -376,15 +412,16 @@ def text_table(rows: list[dict[str, Any]]) -> str:
 
 def table(rows: list[dict[str, Any]], out: Path) -> Path:
     """points.md: the sweep as a Markdown table, for the docs."""
-    lines = ["| delay | jitter | loss | burst | copies | mode | success | path | decisions/s per fleet | response p50 (ms) "
-             "| p99 | floor | p50 - floor | re-sent | safe stops | stale decisions | applied / decided |",
-             "|" + " --- |" * 17]
+    lines = ["| delay | jitter | loss | burst | copies | mode | " + " | ".join(m.label for m in SWEPT)
+             + " | decisions/s per fleet | response p50 (ms) "
+             "| p99 | floor | p50 - floor | re-sent | safe stops | stale decisions | applied / decided |"]
+    lines.append("|" + " --- |" * (lines[0].count("|") - 1))
     for r in rows:
         rm = r["response_ms"]
         lines.append(f"| {r['delay']} | {r['jitter']} | {r['loss']:g} | {r['burst'] or '-'} | {r['copies']} "
                      f"| {r.get('mode', 'centralized')} "
-                     f"| {100 * r['success_rate']:.1f}% ({r['episodes']}/{r['episodes_planned']}) "
-                     f"| {r['path_mean']:.2f} | {r['decisions_per_s_per_fleet']:.1f} | {rm.get('p50', 0):.1f} "
+                     "| " + " | ".join(_md_cell(m, r) for m in SWEPT) + " "
+                     f"| {r['decisions_per_s_per_fleet']:.1f} | {rm.get('p50', 0):.1f} "
                      f"| {rm.get('p99', 0):.1f} | {r['floor_ms']:.0f} | {r['overhead_p50_ms']:.1f} | {r['retransmits']} "
                      f"| {r['safe_stops']} | {r.get('stale_decisions', 0)} | {r['applied']} / {r['decisions']} |")
     (out / "points.md").write_text("\n".join(lines) + "\n")

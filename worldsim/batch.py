@@ -18,7 +18,7 @@ vectorised over environments instead of looped:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,13 +26,14 @@ from . import apf
 from .config import WorldConfig
 from .engine import N_ACTIONS, Action, Event, InvalidActionError, near_large_field
 from .maps import LARGE, SMALL, Map, generate
-from .metrics import EpisodeMetrics
+from .metrics import FIELDS, EpisodeMetrics
 from .observation import (CH_OWN_MINE, CH_ROVERS, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout,
                           centralized_size, observation_template, scaled_coordinates, window_layers)
 
 N_EVENTS = len(Event)
 _WAIT, _COLLECT, _MIX = int(Action.WAIT), int(Action.COLLECT), int(Action.MIX)  # plain ints: numpy compares faster
-METRIC_FIELDS = tuple(f.name for f in fields(EpisodeMetrics))
+# the fields no event counts, besides success (the step's mix) and decisions (`t`): each one a (B,) array `_<name>`
+_HELD = tuple(m for m in FIELDS if not m.events and m.name not in ("success", "decisions"))
 
 
 def _event_table() -> np.ndarray:
@@ -135,7 +136,7 @@ def _in_window(dr: np.ndarray, dc: np.ndarray, side: int) -> np.ndarray:
 def episode_metrics(finished: dict[str, np.ndarray]) -> list[EpisodeMetrics]:
     """info["metrics"] of `BatchWorld.step` as one EpisodeMetrics per finished episode."""
     k = len(finished["success"])
-    return [EpisodeMetrics(**{name: finished[name][j].item() for name in METRIC_FIELDS}) for j in range(k)]
+    return [EpisodeMetrics(**{m.name: finished[m.name][j].item() for m in FIELDS}) for j in range(k)]
 
 
 class BatchWorld:
@@ -193,11 +194,8 @@ class BatchWorld:
         self._phi = np.zeros(b, dtype=np.float64)  # Phi(s) of the current state (potential mode)
         # metrics of the running episodes
         self._events = np.zeros((b, N_EVENTS), dtype=np.int64)
-        self._near_large = np.zeros(b, dtype=np.int64)
-        self._first_arrival = np.full(b, -1, dtype=np.int64)
-        self._last_arrival = np.full(b, -1, dtype=np.int64)
-        self._task_reward = np.zeros(b, dtype=np.float64)
-        self._total_reward = np.zeros(b, dtype=np.float64)
+        for m in _HELD:
+            setattr(self, f"_{m.name}", np.full(b, m.default, np.float64 if isinstance(m.default, float) else np.int64))
         self._obs = np.zeros((b, self._d), dtype=np.float32)
         self._bind_views()
         # per-env offsets into the flat views, so that every lookup is one 1-D gather
@@ -280,11 +278,10 @@ class BatchWorld:
         self._in_zone[envs] = pool.zone[maps[:, None], cells].sum(axis=1)
         for a in (self.carrying, self.arrived):
             a[envs] = False
-        for a in (self.turn, self.t, self._n_carrying, self._n_arrived, self._events, self._near_large,
-                  self._task_reward, self._total_reward):
+        for a in (self.turn, self.t, self._n_carrying, self._n_arrived, self._events):
             a[envs] = 0
-        self._first_arrival[envs] = -1
-        self._last_arrival[envs] = -1
+        for m in _HELD:
+            getattr(self, f"_{m.name}")[envs] = m.default
         if self.cfg.shaping == "potential":
             self._phi[envs] = self._potential(envs)
         self._write_obs(envs)
@@ -538,14 +535,12 @@ class BatchWorld:
 
     # ---- metrics -----------------------------------------------------------------------
     def _metrics(self, envs: np.ndarray, success: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Every EpisodeMetrics field of `envs`: a field with events sums their counts, as the scalar engine counts."""
         ev = self._events[envs]
-        return {"success": np.zeros(len(envs), bool) if success is None else success[envs].copy(),
-                "decisions": self.t[envs], "path_length": ev[:, Event.MOVED] + ev[:, Event.MOVED_SMALL],
-                "small_crossings": ev[:, Event.MOVED_SMALL], "near_large": self._near_large[envs],
-                "crashes": ev[:, Event.CRASH], "blocked": ev[:, Event.BLOCKED], "waits": ev[:, Event.WAITED],
-                "invalid": ev[:, Event.INVALID], "first_arrival": self._first_arrival[envs],
-                "last_arrival": self._last_arrival[envs], "total_reward": self._total_reward[envs],
-                "task_reward": self._task_reward[envs]}
+        kept = {"success": np.zeros(len(envs), bool) if success is None else success[envs].copy(),
+                "decisions": self.t[envs]}
+        return {m.name: kept[m.name] if m.name in kept else sum(ev[:, Event[e]] for e in m.events) if m.events
+                else getattr(self, f"_{m.name}")[envs] for m in FIELDS}
 
     @property
     def metrics(self) -> dict[str, np.ndarray]:

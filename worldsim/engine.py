@@ -20,7 +20,7 @@ import numpy as np
 from . import apf
 from .config import WorldConfig
 from .maps import LARGE, SMALL, Map, generate
-from .metrics import EpisodeMetrics
+from .metrics import EpisodeMetrics, counted_on
 from .observation import (CH_BLENDER, CH_OFF_MAP, CH_OWN_MINE, CH_ROVERS, CH_TERRAIN, VISION_CHANNELS, centralized_layout,
                           observation_template, padded_static_layers, scaled_coordinates, window_layers)
 
@@ -71,6 +71,9 @@ class Event(IntEnum):
     COLLECTED = 5
     INVALID = 6
     MIXED = 7
+
+
+COUNTED_ON = {e: counted_on(e.name) for e in Event}  # the EpisodeMetrics fields each event adds one to
 
 
 class InvalidActionError(ValueError):
@@ -194,29 +197,23 @@ class World:
             # (the zone is never full for an entering rover: the config demands N_rb >= N)
             if not (0 <= nr < h and 0 <= nc < w) or grid[nr][nc] == LARGE:
                 event, reward = Event.BLOCKED, rw.blocked
-                m.blocked += 1
             elif (nr, nc) in occupied:
                 event, reward = Event.CRASH, rw.crash
-                m.crashes += 1
             else:
                 self.positions[i] = pos[i] = [nr, nc]
                 r, c = nr, nc
-                m.path_length += 1
                 if grid[nr][nc] == SMALL:
                     event, reward = Event.MOVED_SMALL, rw.move_small
-                    m.small_crossings += 1
                 else:
                     event, reward = Event.MOVED, rw.move_free
         elif a == Action.WAIT:
             event, reward = Event.WAITED, rw.wait
-            m.waits += 1
         elif a == Action.COLLECT:
             if not carrying[i] and (r, c) == self._mines[i]:
                 self.carrying[i] = carrying[i] = True
                 event, reward = Event.COLLECTED, rw.collect
             else:
                 event, reward = Event.INVALID, rw.invalid
-                m.invalid += 1
         else:  # MIX
             if self._all_in_zone(pos, carrying):
                 event, reward = Event.MIXED, rw.mix
@@ -224,7 +221,9 @@ class World:
                 m.success = True
             else:
                 event, reward = Event.INVALID, rw.invalid
-                m.invalid += 1
+        counts = m.__dict__  # one dict update per counted field: the step's hot path
+        for name in COUNTED_ON[event]:
+            counts[name] += 1
 
         if self.cfg.task == "reach" and all(tuple(q) == mine for q, mine in zip(pos, self._mines)):
             self.terminated = True

@@ -38,6 +38,11 @@ def _astar() -> Policy:
     return MultiAgentAStar()
 
 
+def _joint() -> Policy:
+    from policies.planners.joint import JointPlanner
+    return JointPlanner()
+
+
 def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     def make() -> Policy:
         from policies.learned.rainbow_policy import STALL_LIMIT, RainbowPolicy
@@ -74,6 +79,8 @@ def _mappo() -> Policy:
 BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
+    # the exact joint optimum of Table 4's return on 2 rovers (full map): the teacher of the learned planner
+    "joint": _joint,
     # many rovers, where A* runs out of memory: PIBT rounds on the full map, and the same planner on what the
     # fleet has seen
     "pibt": _pibt(belief=False),

@@ -42,9 +42,11 @@ from policies.features.ego import EGO_RADIUS, EgoTracker, ego_size
 from policies.learned.rainbow import RainbowNet, expected_q
 from policies.learned.selection import SELECTION_WORLDS, selection_key
 from policies.learned.train import field_docs, source_commit
+from policies.planners.joint import JointCosts, JointTeacher
 from policies.planners.teacher import Teacher, TeacherCosts
 
 LAYOUT = "fleet"
+TEACHERS = ("rules", "joint")
 
 
 def train_world(name: str) -> WorldConfig:
@@ -111,6 +113,13 @@ class FleetConfig:
     """teacher: extra cost of entering a small obstacle"""
     near_cost: float = TeacherCosts.near_cost
     """teacher: extra cost of entering a cell beside a large obstacle"""
+    teacher: str = "rules"
+    """the teacher of 2-rover worlds: rules (the cost-aware rule of policies/planners/teacher.py, as in every
+    other world) or joint (the exact joint optimum of Table 4's return, policies/planners/joint.py)"""
+    joint_move_extra: int = 16
+    """joint teacher: price per move beside Table 4, in ticks of 1/8 (a move that only saves a wait buys path)"""
+    joint_near_extra: int = 4
+    """joint teacher: price per entry of a cell beside a large obstacle, in ticks of 1/8"""
     eval_every: int = 250_000
     """decisions between selection-suite evaluations"""
     eval_maps: int = 200
@@ -124,6 +133,8 @@ class FleetConfig:
             raise ValueError("worlds, envs and maps must have one entry per world")
         for name in self.worlds:
             train_world(name)  # an unknown name fails here, naming the presets
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"--teacher {self.teacher!r}: choose among {', '.join(TEACHERS)}")
         if min(self.envs) < 1 or min(self.maps) < 1 or self.total_decisions < 1 or self.batch_size < 1:
             raise ValueError("envs, maps, total_decisions and batch_size must be >= 1")
 
@@ -142,7 +153,7 @@ class Kind:
 
     name: str
     world: BatchWorld
-    teacher: Teacher
+    teacher: Teacher | JointTeacher
     tracker: EgoTracker
     beta_end: float
 
@@ -185,12 +196,11 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    costs = TeacherCosts(small_cost=cfg.small_cost, near_cost=cfg.near_cost)
     kinds, base = [], cfg.train_seed_base
     for k, (name, n_envs, n_maps) in enumerate(zip(cfg.worlds, cfg.envs, cfg.maps)):
         wcfg = train_world(name)
         pool = MapPool.generate(wcfg, range(base + k * 100_000, base + k * 100_000 + n_maps))
-        kinds.append(Kind(name, BatchWorld(pool, n_envs, seed=cfg.seed + k), Teacher(pool, costs),
+        kinds.append(Kind(name, BatchWorld(pool, n_envs, seed=cfg.seed + k), make_teacher(cfg, pool),
                           EgoTracker(wcfg, n_envs, layout=LAYOUT), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
     size = ego_size(EGO_RADIUS, LAYOUT)
     net = RainbowNet(size, N_ACTIONS, cfg.hidden, cfg.atoms, sigma0=0.0)
@@ -212,6 +222,13 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
               log, bar,
               time.perf_counter(), source_commit())
     return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds})
+
+
+def make_teacher(cfg: FleetConfig, pool: MapPool) -> Teacher | JointTeacher:
+    """The teacher of one kind of world: the joint optimum where asked for and the world has 2 rovers."""
+    if cfg.teacher == "joint" and pool.cfg.n_rovers == 2:
+        return JointTeacher(pool, JointCosts(move_extra=cfg.joint_move_extra, near_extra=cfg.joint_near_extra))
+    return Teacher(pool, TeacherCosts(small_cost=cfg.small_cost, near_cost=cfg.near_cost))
 
 
 def beta(cfg: FleetConfig, decisions: int, end: float) -> float:

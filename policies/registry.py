@@ -38,9 +38,11 @@ def _astar() -> Policy:
     return MultiAgentAStar()
 
 
-def _joint() -> Policy:
-    from policies.planners.joint import JointPlanner
-    return JointPlanner()
+def _joint(priced: bool) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from policies.planners.joint import PRICED, JointCosts, JointPlanner
+        return JointPlanner(PRICED, name="joint-priced") if priced else JointPlanner(JointCosts())
+    return make
 
 
 def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
@@ -80,7 +82,8 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
     # the exact joint optimum of Table 4's return on 2 rovers (full map): the teacher of the learned planner
-    "joint": _joint,
+    "joint": _joint(priced=False),
+    "joint-priced": _joint(priced=True),  # the same with a price per move and near large obstacles: what rainbow-joint learns from
     # many rovers, where A* runs out of memory: PIBT rounds on the full map, and the same planner on what the
     # fleet has seen
     "pibt": _pibt(belief=False),

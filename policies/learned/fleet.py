@@ -42,7 +42,7 @@ from policies.features.ego import EGO_RADIUS, EgoTracker, ego_size
 from policies.learned.rainbow import RainbowNet, expected_q
 from policies.learned.selection import SELECTION_WORLDS, selection_key
 from policies.learned.train import field_docs, source_commit
-from policies.planners.joint import JointCosts, JointTeacher
+from policies.planners.joint import PRICED, JointCosts, JointTeacher
 from policies.planners.teacher import Teacher, TeacherCosts
 
 LAYOUT = "fleet"
@@ -116,10 +116,12 @@ class FleetConfig:
     teacher: str = "rules"
     """the teacher of 2-rover worlds: rules (the cost-aware rule of policies/planners/teacher.py, as in every
     other world) or joint (the exact joint optimum of Table 4's return, policies/planners/joint.py)"""
-    joint_move_extra: int = 16
+    joint_move_extra: int = PRICED.move_extra
     """joint teacher: price per move beside Table 4, in ticks of 1/8 (a move that only saves a wait buys path)"""
-    joint_near_extra: int = 4
+    joint_near_extra: int = PRICED.near_extra
     """joint teacher: price per entry of a cell beside a large obstacle, in ticks of 1/8"""
+    joint_late: int = PRICED.late
+    """joint teacher: price per decision of a rover not yet arrived, in ticks of 1/8 (it goes before it waits)"""
     eval_every: int = 250_000
     """decisions between selection-suite evaluations"""
     eval_maps: int = 200
@@ -227,7 +229,8 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
 def make_teacher(cfg: FleetConfig, pool: MapPool) -> Teacher | JointTeacher:
     """The teacher of one kind of world: the joint optimum where asked for and the world has 2 rovers."""
     if cfg.teacher == "joint" and pool.cfg.n_rovers == 2:
-        return JointTeacher(pool, JointCosts(move_extra=cfg.joint_move_extra, near_extra=cfg.joint_near_extra))
+        return JointTeacher(pool, JointCosts(move_extra=cfg.joint_move_extra, near_extra=cfg.joint_near_extra,
+                                             late=cfg.joint_late))
     return Teacher(pool, TeacherCosts(small_cost=cfg.small_cost, near_cost=cfg.near_cost))
 
 

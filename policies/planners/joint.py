@@ -48,6 +48,7 @@ class JointCosts:
     crash: int = 80  # -10
     move_extra: int = 0  # per move, on top of Table 4
     near_extra: int = 0  # per entry of a cell beside a large obstacle
+    late: int = 0  # per decision of a rover not yet arrived (carrying, in the zone): progress before waiting
 
     def entry(self, grid: np.ndarray) -> np.ndarray:
         """(H, W) int64 ticks of moving onto each cell; -1 where a move cannot go (a large obstacle)."""
@@ -56,12 +57,20 @@ class JointCosts:
         return np.where(grid == LARGE, -1, cost).astype(np.int64)
 
 
+# the prices the learned planner's teacher adds (tuned on the selection suite, seeds 2000-2059: the path of
+# belief-greedy's length, near-large below the paper's RL, Table 4's return still above astar's and belief-greedy's;
+# `late` makes a rover go before it waits, which a student that cannot see when the other arrives must learn:
+# without it the teacher's waits fall anywhere on the way, and a student waits for ever)
+PRICED = JointCosts(move_extra=16, near_extra=4, late=4)
+
+
 @numba.njit(cache=True)
-def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: int) -> np.ndarray:
+def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: int, late: int) -> np.ndarray:
     """Cost-to-go (ticks) of every joint state s = ((turn*4 + carry0 + 2*carry1) * P + p0) * P + p1 by
     Dial's algorithm, backward from the states whose acting rover can MIX. A predecessor of a state whose
     turn is t' is a state whose turn is the other rover j's, which then moved (from a neighbour, paying
-    the entry of its new cell), waited (`wait`) or collected (free, on its mine)."""
+    the entry of its new cell), waited (`wait`) or collected (free, on its mine); each of them pays `late`
+    more where j had not yet arrived (carrying, in the zone)."""
     h, w = entry.shape
     p = h * w
     n = 8 * p * p
@@ -102,14 +111,14 @@ def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: in
         j = 1 - tn  # the rover that acted to reach s
         base = (j * 4 + c) * p * p
         for kind in range(6):
+            here = p0 if j == 0 else p1
             if kind == 0:  # j waited (or tried an invalid action: the same cost)
-                prev, cost = base + p0 * p + p1, wait
+                prev, cost = base + p0 * p + p1, wait + (0 if (c >> j) & 1 and zone.flat[here] else late)
             elif kind == 5:
-                if not (c >> j) & 1 or (p0 if j == 0 else p1) != mines[j]:
+                if not (c >> j) & 1 or here != mines[j]:
                     continue
-                prev, cost = ((j * 4 + (c & ~(1 << j))) * p + p0) * p + p1, 0
+                prev, cost = ((j * 4 + (c & ~(1 << j))) * p + p0) * p + p1, late
             else:
-                here = p0 if j == 0 else p1
                 other = p1 if j == 0 else p0
                 r, col = here // w + _DR[kind - 1], here % w + _DC[kind - 1]
                 if r < 0 or r >= h or col < 0 or col >= w:
@@ -118,7 +127,7 @@ def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: in
                 if entry.flat[q] < 0 or q == other:
                     continue
                 prev = base + (q * p + p1 if j == 0 else p0 * p + q)
-                cost = entry.flat[here]
+                cost = entry.flat[here] + (0 if (c >> j) & 1 and zone.flat[q] else late)
             nd = d + cost
             if nd < dist[prev] and nd <= max_d:
                 dist[prev] = nd
@@ -133,10 +142,10 @@ def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: in
 def _q_values(dist: np.ndarray, entry: np.ndarray, zone: np.ndarray, mines: np.ndarray, turn: np.ndarray,
               carry: np.ndarray, cells: np.ndarray, costs: np.ndarray) -> np.ndarray:
     """(B, 7) ticks of each action for B joint states (turn (B,), carry (B, 2), cells (B, 2) flat):
-    the action's cost plus the cost-to-go of where it leads; `costs` = (wait, blocked, crash)."""
+    the action's cost plus the cost-to-go of where it leads; `costs` = (wait, blocked, crash, late)."""
     h, w = entry.shape
     p = h * w
-    wait, blocked, crash = costs[0], costs[1], costs[2]
+    wait, blocked, crash, late = costs[0], costs[1], costs[2], costs[3]
     out = np.empty((len(turn), 7), dtype=np.float64)
     for e in range(len(turn)):
         i = turn[e]
@@ -144,7 +153,8 @@ def _q_values(dist: np.ndarray, entry: np.ndarray, zone: np.ndarray, mines: np.n
         c = carry[e, 0] + 2 * carry[e, 1]
         pos = cells[e].copy()
         flip = ((o * 4 + c) * p + pos[0]) * p + pos[1]
-        stay = float(dist[flip])
+        lag = 0 if carry[e, i] and zone.flat[pos[i]] else late
+        stay = float(dist[flip]) + lag
         for a in range(4):
             r, col = pos[i] // w + _DR[a], pos[i] % w + _DC[a]
             if r < 0 or r >= h or col < 0 or col >= w or entry[r, col] < 0:
@@ -156,11 +166,11 @@ def _q_values(dist: np.ndarray, entry: np.ndarray, zone: np.ndarray, mines: np.n
                 continue
             moved = pos.copy()
             moved[i] = q
-            out[e, a] = entry[r, col] + float(dist[((o * 4 + c) * p + moved[0]) * p + moved[1]])
+            out[e, a] = entry[r, col] + lag + float(dist[((o * 4 + c) * p + moved[0]) * p + moved[1]])
         out[e, 4] = wait + stay
         if not carry[e, i] and pos[i] == mines[i]:
             c2 = c | (1 << i)
-            out[e, 5] = float(dist[((o * 4 + c2) * p + pos[0]) * p + pos[1]])
+            out[e, 5] = lag + float(dist[((o * 4 + c2) * p + pos[0]) * p + pos[1]])
         else:
             out[e, 5] = wait + stay
         if c == 3 and zone.flat[pos[0]] and zone.flat[pos[1]]:
@@ -181,8 +191,8 @@ class JointSolution:
         self.zone = world_map.zone_mask() & (world_map.grid != LARGE)
         w = world_map.shape[1]
         self.mines = np.array([r * w + c for r, c in world_map.mines.tolist()], dtype=np.int64)
-        self.dist = _solve(self.entry, self.zone, int(self.mines[0]), int(self.mines[1]), costs.wait)
-        self._costs = np.array([costs.wait, costs.blocked, costs.crash], dtype=np.int64)
+        self.dist = _solve(self.entry, self.zone, int(self.mines[0]), int(self.mines[1]), costs.wait, costs.late)
+        self._costs = np.array([costs.wait, costs.blocked, costs.crash, costs.late], dtype=np.int64)
 
     def q_values(self, turn: np.ndarray, carrying: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """(B, 7) ticks to the end of the episode after each action, for B states (positions (B, 2, 2))."""
@@ -205,8 +215,8 @@ class JointPlanner:
     name = "joint"
     needs_full_map = True
 
-    def __init__(self, costs: JointCosts = JointCosts()):
-        self.costs = costs
+    def __init__(self, costs: JointCosts = JointCosts(), name: str = "joint"):
+        self.costs, self.name = costs, name
 
     def check_world(self, cfg: WorldConfig) -> None:
         if cfg.n_rovers != 2:

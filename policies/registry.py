@@ -38,6 +38,13 @@ def _astar() -> Policy:
     return MultiAgentAStar()
 
 
+def _joint(priced: bool) -> Callable[[], Policy]:
+    def make() -> Policy:
+        from policies.planners.joint import PRICED, JointCosts, JointPlanner
+        return JointPlanner(PRICED, name="joint-priced") if priced else JointPlanner(JointCosts())
+    return make
+
+
 def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
     def make() -> Policy:
         from policies.learned.rainbow_policy import STALL_LIMIT, RainbowPolicy
@@ -74,6 +81,9 @@ def _mappo() -> Policy:
 BUILTIN: dict[str, Callable[[], Policy]] = {
     "bfs": _bfs,
     "astar": _astar,
+    # the exact joint optimum of Table 4's return on 2 rovers (full map): the teacher of the learned planner
+    "joint": _joint(priced=False),
+    "joint-priced": _joint(priced=True),  # the same with a price per move and near large obstacles: what rainbow-joint learns from
     # many rovers, where A* runs out of memory: PIBT rounds on the full map, and the same planner on what the
     # fleet has seen
     "pibt": _pibt(belief=False),

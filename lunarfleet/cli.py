@@ -9,9 +9,16 @@ import sys
 from coordinator import served_policy
 from policies.base import PolicyError
 from policies.checkpoint import TRAIN_EXTRA
+from policies.learned.families import FAMILIES
 from radio.cli_types import OneLineParser, SubcommandParser
 from worldsim.config import ConfigError
 from worldsim.maps import MapError
+
+# The training commands need torch (the `train` extra), which takes seconds to import: the command list
+# (`lunarfleet --help`) shows them, with their one-line helps, from the learned families' table alone
+# (policies/learned/families.py), and a training module is imported only to run its command.
+TRAINING_COMMANDS = {c.name: (c.module, c.help) for f in FAMILIES for c in f.commands}  # subcommand -> (module, help)
+TRAINING_MODULES = tuple(dict.fromkeys(module for module, _ in TRAINING_COMMANDS.values()))
 
 # module path -> its subcommand names are declared by the module itself
 SUBCOMMAND_MODULES = [
@@ -26,9 +33,8 @@ SUBCOMMAND_MODULES = [
     "radio.router",
     "lunarfleet.netns",
     "lunarfleet.demo",
-    "policies.learned.train",
+    *TRAINING_MODULES,
     "experiments.evaluate",
-    "policies.learned.mappo",
     "experiments.report",
     "lunarfleet.dem_import",
     "lunarfleet.certs",
@@ -51,18 +57,6 @@ FAST_SUBCOMMANDS = {
     "netns": "lunarfleet.netns",
     "serve-policy": "lunarfleet.serve_policy",
 }
-
-
-# The training commands need torch (the `train` extra), which takes seconds to import: the command list
-# (`lunarfleet --help`) shows them, with their one-line helps, from this table alone, and a training
-# module is imported only to run its command.
-TRAINING_COMMANDS = {  # subcommand -> (its module, its one-line help)
-    "train": ("policies.learned.train", "train Rainbow DQN (+APF shaping) with a progress bar, CSV logs and checkpoints"),
-    "export-policy": ("policies.learned.train", "slim a training checkpoint (weights + how it was trained) for shipping"),
-    "train-mappo": ("policies.learned.mappo", "train the MAPPO baseline (decentralized actors, centralized critic)"),
-    "train-fleet": ("policies.learned.fleet", "train rainbow-fleet (2 to 64 rovers) by DAgger from a full-map teacher"),
-}
-TRAINING_MODULES = {module for module, _ in TRAINING_COMMANDS.values()}
 
 
 def _listed_only(sub: argparse._SubParsersAction, module: str) -> None:

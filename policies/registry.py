@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from policies.base import Policy
+from policies.learned.families import FAMILIES, Family, Shipped, family_of
 
 ENTRY_POINT_GROUP = "lunarfleet.policies"
 
@@ -45,13 +46,6 @@ def _joint(priced: bool) -> Callable[[], Policy]:
     return make
 
 
-def _shipped(name: str, pure: bool = False) -> Callable[[], Policy]:
-    def make() -> Policy:
-        from policies.learned.rainbow_policy import STALL_LIMIT, RainbowPolicy
-        return RainbowPolicy(SHIPPED_DIR / f"{name}.npz", stall_limit=None if pure else STALL_LIMIT)
-    return make
-
-
 def _pibt(belief: bool) -> Callable[[], Policy]:
     def make() -> Policy:
         from policies.planners.pibt import BeliefPibtPolicy, PibtPolicy
@@ -66,16 +60,19 @@ def _memoryless(name: str) -> Callable[[], Policy]:
     return make
 
 
-def _fleet(shield: bool | None = None) -> Callable[[], Policy]:
+def _shipped(family: Family, shipped: Shipped) -> Callable[[], Policy]:
     def make() -> Policy:
-        from policies.learned.fleet_policy import FleetPolicy
-        return FleetPolicy(SHIPPED_DIR / "rainbow_fleet.npz", shield=shield)
+        return family.policy_class()(SHIPPED_DIR / shipped.file, **shipped.options)
     return make
 
 
-def _mappo() -> Policy:
-    from policies.learned.mappo_policy import MappoPolicy
-    return MappoPolicy(SHIPPED_DIR / "mappo_paper.npz")
+_BESIDE_BASELINES = "rainbow-paper"  # the family of the paper's Eq. 12 experiment, listed after the Eq. 12 baselines
+
+
+def _learned(beside_baselines: bool) -> dict[str, Callable[[], Policy]]:
+    """The learned families' shipped checkpoints by name (policies/learned/families.py), in its order."""
+    return {s.name: _shipped(f, s) for f in FAMILIES for s in f.shipped
+            if (f.name == _BESIDE_BASELINES) == beside_baselines}
 
 
 BUILTIN: dict[str, Callable[[], Policy]] = {
@@ -89,27 +86,10 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "pibt": _pibt(belief=False),
     "belief-pibt": _pibt(belief=True),
     "belief-greedy": _belief_greedy,
-    "rainbow": _shipped("rainbow_paper"),  # the default: the guided policy below (the end-to-end one missed its targets)
-    # the guided policy: a network on belief-greedy's route hints, guided by it, with the stall breaker
-    "rainbow-guided": _shipped("rainbow_paper"),
-    "rainbow-pure": _shipped("rainbow_paper", pure=True),  # the same network alone
-    # learned end to end, so that no hand-written policy decides for it: the egocentric belief crop, no planner
-    # features, no stall breaker;
-    # its observation does not depend on N, so the same network plays paper3
-    "rainbow-e2e": _shipped("rainbow_paper_e2e", pure=True),
-    "rainbow3-e2e": _shipped("rainbow_paper3_e2e", pure=True),  # the same recipe trained on paper3
-    "rainbow3": _shipped("rainbow_paper3"),
-    "rainbow3-pure": _shipped("rainbow_paper3", pure=True),
-    "mappo": _mappo,
-    # one network for 2 to 64 rovers on any map (the egocentric crop's fleet layout), learned from a full-map
-    # teacher by DAgger; from 4 rovers a PIBT shield resolves its conflicts (-unshielded: the network alone)
-    "rainbow-fleet": _fleet(),
-    "rainbow-fleet-unshielded": _fleet(shield=False),
+    **_learned(beside_baselines=False),
     "apf-descent": _memoryless("apf-descent"),  # hand-written, memoryless, Eq. 12 information only
     "window-planner": _memoryless("window-planner"),
-    # the paper's own experiment (Eq. 12, paper shaping, epsilon-greedy; docs/results.md): best of 3 seeds
-    "rainbow-paper": _shipped("rainbow_paper_experiment", pure=True),
-    "rainbow-paper-none": _shipped("rainbow_paper_experiment_none", pure=True),  # its no-shaping ablation
+    **_learned(beside_baselines=True),
 }
 
 
@@ -183,15 +163,7 @@ def load_policy(spec: str) -> Policy:
 
 def _checkpoint(p: Path) -> Policy:
     from policies import checkpoint
-    ck = checkpoint.load(p)
-    if ck["rainbow_config"].get("algo", "rainbow") == "mappo":
-        from policies.learned.mappo_policy import MappoPolicy
-        return MappoPolicy(p)
-    if ck["rainbow_config"].get("observation") == "fleet":
-        from policies.learned.fleet_policy import FleetPolicy
-        return FleetPolicy(p)
-    from policies.learned.rainbow_policy import RainbowPolicy
-    return RainbowPolicy(p)
+    return family_of(checkpoint.load(p)["rainbow_config"]).policy_class()(p)
 
 
 def _import_attr(module: str, attr: str) -> Any:

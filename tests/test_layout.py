@@ -258,3 +258,37 @@ def test_the_fault_flags_axes_and_points_are_projections_of_the_fault_table() ->
     by_dest = {f.dest: [SAMPLE[f.flag]] if f.repeat else (f.parse or str)(SAMPLE[f.flag]) for f in swept}
     assert cfg == impairment_from(argparse.Namespace(**by_dest)) and cfg.outages and cfg.default.burst_p == 0.02
     assert point.delay_s == cfg.default.delay_s == 0.005
+
+
+def test_the_learned_lists_are_projections_of_the_families_table() -> None:
+    """One table (policies/learned/families.py): every shipped name plays its row's file with its row's options in
+    its family's class, the file's own config names that family (so the path loads the same class), every .npz in
+    policies/shipped/ is one family's, and the console lists each training command with its help from the table,
+    its module one of the console's and the module the one that registers it."""
+    from lunarfleet import cli
+    from policies import checkpoint, registry
+    from policies.learned.families import FAMILIES, family_of
+
+    rows = [(f, s) for f in FAMILIES for s in f.shipped]
+    names = [s.name for _, s in rows]
+    assert len(set(names)) == len(names) and set(names) <= set(registry.BUILTIN)
+    for f, s in rows:
+        policy, path = registry.load_policy(s.name), registry.SHIPPED_DIR / s.file
+        assert type(policy) is f.policy_class(), s.name
+        assert all(getattr(policy, k) == v for k, v in s.options.items()), s.name
+        assert family_of(checkpoint.load(path)["rainbow_config"]) is f, s.file
+        assert type(registry.load_policy(str(path))) is f.policy_class(), s.file
+    files = sorted(p.name for p in registry.SHIPPED_DIR.glob("*.npz"))
+    assert files == sorted({s.file for _, s in rows})
+    assert all(len({f.name for f, s in rows if s.file == file}) == 1 for file in files)
+    assert sum(f.recognises is None for f in FAMILIES) == 1  # the one that takes every checkpoint no other claims
+
+    commands = [(c, f) for f in FAMILIES for c in f.commands]
+    (sub,) = [a for a in cli.build_parser()._actions if a.dest == "command"]
+    listed = {a.dest: a.help for a in sub._choices_actions}
+    for c, _ in commands:
+        assert listed[c.name] == c.help and c.module in cli.SUBCOMMAND_MODULES, c.name
+        source = (ROOT / Path(*c.module.split("."))).with_suffix(".py").read_text()
+        assert f'add_parser("{c.name}"' in source, f"{c.module} registers no {c.name}"
+    assert [name for name in cli.TRAINING_COMMANDS] == [c.name for c, _ in commands]
+    assert [m for m in cli.SUBCOMMAND_MODULES if m in cli.TRAINING_MODULES] == list(dict.fromkeys(c.module for c, _ in commands))

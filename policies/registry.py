@@ -80,7 +80,8 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     "astar": _astar,
     # the exact joint optimum of Table 4's return on 2 rovers (full map): the teacher of the learned planner
     "joint": _joint(priced=False),
-    "joint-priced": _joint(priced=True),  # the same with a price per move and near large obstacles: what rainbow-joint learns from
+    # the same with prices per move, near large obstacles and before arriving: the DAgger student's teacher
+    "joint-priced": _joint(priced=True),
     # many rovers, where A* runs out of memory: PIBT rounds on the full map, and the same planner on what the
     # fleet has seen
     "pibt": _pibt(belief=False),

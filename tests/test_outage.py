@@ -39,13 +39,14 @@ def outage_dropped(s: dict) -> dict[str, int]:
 
 
 def test_a_commands_outage_centralized_plays_the_undisturbed_episodes(tmp_path):
-    """Rover 0 is sent no command for 1 s: it stops safely (0.5 s without one), the coordinator re-sends,
-    and the run goes on where it was once the link is back."""
-    s = launch_with_outage(tmp_path, "coordinator->rover/0@300ms+1s", "--policy", "bfs")
+    """Rover 0 is sent no command for the run's first second: it stops safely (0.5 s without one), the
+    coordinator re-sends, and the run goes on where it was once the link is back. The window opens at
+    the first decision, so it falls inside the run however fast the machine plays its three episodes."""
+    s = launch_with_outage(tmp_path, "coordinator->rover/0@0s+1s", "--policy", "bfs")
     assert [ep["actions"] for ep in s["episodes"]] == reference("bfs")
     dropped = outage_dropped(s)
     assert list(dropped) == ["coordinator->rover:outage"] and dropped["coordinator->rover:outage"] > 0, dropped
-    assert s["impairment"]["outages"] == [{"link": "coordinator->rover/0", "start_s": 0.3, "duration_s": 1.0}]
+    assert s["impairment"]["outages"] == [{"link": "coordinator->rover/0", "start_s": 0.0, "duration_s": 1.0}]
     pr = s["protocol"]
     assert pr["retransmits"].get("cmd", 0) > 0 and pr["safe_stops"] >= 1, pr
 
@@ -53,7 +54,7 @@ def test_a_commands_outage_centralized_plays_the_undisturbed_episodes(tmp_path):
 def test_a_blackout_of_the_world_decentralized_plays_the_undisturbed_episodes(tmp_path):
     """Every link out of the world cut for 1 s (world->*): no rover is sent a vision, the world re-sends
     them, and the rovers decide on board as if nothing had happened, none on stale shares."""
-    s = launch_with_outage(tmp_path, "world->*@300ms+1s", "--mode", "decentralized", "--policy", "window-planner")
+    s = launch_with_outage(tmp_path, "world->*@0s+1s", "--mode", "decentralized", "--policy", "window-planner")
     assert [ep["actions"] for ep in s["episodes"]] == reference("window-planner")
     dropped = outage_dropped(s)
     assert list(dropped) == ["world->rover:outage"] and dropped["world->rover:outage"] > 0, dropped

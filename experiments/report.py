@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,6 +107,24 @@ def _read_csv(p: Path) -> dict[str, np.ndarray]:
     with open(p) as f:
         rows = list(csv.DictReader(f))
     return {k: np.array([float(r[k]) if r[k] not in ("", "nan") else np.nan for r in rows]) for k in rows[0]} if rows else {}
+
+
+_LINK_TARGET = re.compile(r"(\]\()([^)#\s]+)")  # a markdown link's or image's path, before any #anchor
+
+
+def notes_of(folder: Path, d: Path) -> list[str]:
+    """`folder`'s hand-written notes.md and a blank line ([] if it has none), its relative links rebased
+    from its own folder to the report's (docs/results.md sits beside `d`), so each link resolves from both."""
+    path = folder / "notes.md"
+    if not path.exists():
+        return []
+
+    def rebase(m: re.Match) -> str:
+        target = m[2]
+        if "://" in target or target.startswith(("/", "mailto:")):
+            return m[0]
+        return m[1] + os.path.relpath(folder / target, d.parent)
+    return [_LINK_TARGET.sub(rebase, path.read_text()), ""]
 
 
 def training_curves(d: Path, out: Path) -> str | None:
@@ -325,10 +345,7 @@ def paper_experiment(d: Path, evals: list[dict]) -> list[str]:
                          f"--out runs/paper-{shaping}-s{seed}`, then `lunarfleet eval --policy "
                          f"{d}/{PAPER_EXP}/checkpoints/{shaping}_s{seed}.pt --agree-with {','.join(HANDWRITTEN)} "
                          f"--json {d}/{PAPER_EXP}/eval_{shaping}_s{seed}.json`")
-    notes = d / PAPER_EXP / "notes.md"
-    lines.append("")
-    if notes.exists():
-        lines += [notes.read_text(), ""]
+    lines += [""] + notes_of(d / PAPER_EXP, d)
     name = paper_curves(runs, d)
     if name:
         lines += [f"![The paper's experiment: training curves](results/{name})", ""]
@@ -371,9 +388,7 @@ def end_to_end(d: Path) -> list[str]:
     lines = ["## Learned end to end: `rainbow-e2e`", "", E2E_ABOUT, "", E2E_TERMS, ""]
     lines += _e2e_tables(evals) + _e2e_targets(evals) + _e2e_waiting(evals) + _e2e_training(e2e, runs, runs3)
     lines += ["", "Commands: `scripts/end_to_end.sh` (training, export, every evaluation above).", ""]
-    notes = e2e / "notes.md"
-    if notes.exists():
-        lines += [notes.read_text(), ""]
+    lines += notes_of(e2e, d)
     kinds = {"end-to-end, paper": {seed: {"log": log} for seed, log in runs.items()}}
     if runs3:
         kinds["end-to-end, paper3"] = {seed: {"log": log} for seed, log in runs3.items()}
@@ -553,9 +568,7 @@ def large_presets(d: Path, fleet: Path = Path("benchmarks/results/large_fleet.js
                          f"| {r['decisions_per_s']:.0f} | {r['response_us']['p50']:.0f} / {r['response_us']['p99']:.0f} "
                          f"| {m['world']:.0f} / {m['coordinator']:.0f} / {m['rover_mean']:.0f} / {m['rover_max']:.0f} |")
         lines.append("")
-    notes = d / LARGE / "notes.md"
-    if notes.exists():
-        lines += [notes.read_text(), ""]
+    lines += notes_of(d / LARGE, d)
     return lines
 
 
@@ -792,9 +805,7 @@ def fleet(d: Path) -> list[str]:
             wm = waiting_moves(e)
             lines.append(f"- `{name}`: {wm['moves']:.1f} moves, {wm['waits']:.1f} waits")
     lines += ["", "Commands: `scripts/fleet.sh` (training, export, every evaluation above).", ""]
-    notes = d / FLEET / "notes.md"
-    if notes.exists():
-        lines += [notes.read_text(), ""]
+    lines += notes_of(d / FLEET, d)
     name = _fleet_curves(d)
     if name:
         lines += [f"![rainbow-fleet: training curves](results/{FLEET}/{name})", ""]
@@ -820,9 +831,7 @@ def build(d: Path = RESULTS, md: Path = Path("docs/results.md")) -> str:
     parts += large_presets(d)
     parts += paper_experiment(d, evals)
     parts += agreement_table(evals)
-    notes = d / "notes.md"
-    if notes.exists():
-        parts += [notes.read_text(), ""]
+    parts += notes_of(d, d)
     for title, fn in (("Training curves", lambda: training_curves(d, d)), ("Distributions", lambda: histograms(evals, d)),
                       ("Paths", lambda: path_comparison(evals, d))):
         name = fn()

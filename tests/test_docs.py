@@ -54,11 +54,9 @@ def anchors(path: Path) -> set[str]:
     return found
 
 
-def resolve(doc: Path, target: str, root: Path) -> Path:
-    """Where a link points: from the repository root when it starts with `/` (as GitHub reads it), else
-    from the linking file's folder."""
-    path = unquote(target)
-    return (root / path.lstrip("/")) if path.startswith("/") else (doc.parent / path)
+def resolve(doc: Path, target: str) -> Path:
+    """Where a link points: from the linking file's folder."""
+    return doc.parent / unquote(target)
 
 
 def broken_links(docs: list[Path], root: Path = ROOT) -> list[str]:
@@ -70,9 +68,11 @@ def broken_links(docs: list[Path], root: Path = ROOT) -> list[str]:
                 if EXTERNAL.match(target):
                     continue
                 path_part, _, anchor = target.partition("#")
-                dest = resolve(doc, path_part, root) if path_part else doc
+                dest = resolve(doc, path_part) if path_part else doc
                 where = f"{doc.relative_to(root)}:{number}: {target}"
-                if not dest.exists():
+                if path_part.startswith("/"):  # GitHub reads it from the repository; a clone's viewer, from /
+                    problems.append(f"{where}: starts at / (write it relative to {doc.relative_to(root)})")
+                elif not dest.exists():
                     problems.append(f"{where}: no such file")
                 elif anchor and dest.suffix == ".md":
                     if dest not in cache:
@@ -104,6 +104,21 @@ def test_the_checker_reports_a_missing_file_a_missing_anchor_and_passes_good_lin
         "```", "[in a block](nowhere.md)", "```", "# Top"]))
     problems = broken_links([page], root=tmp_path)
     assert [p.split(": ", 1)[0] + ": " + p.split(": ")[1] for p in problems] == [
-        "README.md:3: docs/missing.md", "README.md:3: docs/missing.png",
+        "README.md:2: /docs/other.md", "README.md:3: docs/missing.md", "README.md:3: docs/missing.png",
         "README.md:4: docs/other.md#many-rovers-large16-64x64", "README.md:4: docs/other.md#what-ran-2",
         "README.md:5: docs/other.md#not-a-heading"], problems
+
+
+def test_the_report_rebases_a_notes_files_links_to_where_it_copies_them(tmp_path):
+    """A notes file links from its own folder; `lunarfleet report` copies it into docs/results.md, one or
+    two folders up, so each link must be rewritten to resolve from there too."""
+    from experiments.report import notes_of
+
+    d = tmp_path / "docs" / "results"
+    (d / "large").mkdir(parents=True)
+    (d / "large" / "notes.md").write_text(
+        "[world](../../world.md#rules) [json](../../../benchmarks/x.json) [web](https://example.com/a.md) [here](#top)")
+    (text, blank) = notes_of(d / "large", d)
+    assert blank == "" and text == ("[world](world.md#rules) [json](../benchmarks/x.json) "
+                                    "[web](https://example.com/a.md) [here](#top)")
+    assert notes_of(d, d) == []

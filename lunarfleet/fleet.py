@@ -94,24 +94,19 @@ class Child:
             self.rc = self.proc.poll()
         return self.rc
 
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def since_start(self) -> str:
-        """What this start has written (a restart's READY is not its predecessor's)."""
+    def text(self, since_start: bool = False) -> str:
+        """The log, every start's (a crash stays readable), or only this start's (a restart's READY is
+        not its predecessor's)."""
         try:
             with open(self.log, "rb") as f:
-                f.seek(self.log_from)
+                f.seek(self.log_from if since_start else 0)
                 return f.read().decode(errors="replace")
         except OSError:
             return ""
 
     def ready(self, marker: str = "READY") -> bool:
         """Whether this start has printed `READY <role>` (or a line starting with `marker`)."""
-        return (f"READY {self.role}" if marker == "READY" else marker) in self.since_start()
+        return (f"READY {self.role}" if marker == "READY" else marker) in self.text(since_start=True)
 
     def tail(self, n: int = 15) -> str:
         return "\n".join(self.text().splitlines()[-n:])

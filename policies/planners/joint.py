@@ -76,10 +76,10 @@ def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: in
     n = 8 * p * p
     dist = np.full(n, 0xFFFF, dtype=np.uint16)
     max_d = 0xFFFE
-    head = np.full(max_d + 1, -1, dtype=np.int64)
+    head = np.full(max_d + 1, -1, dtype=np.int32)
     cap = n * 6 + 16  # a state is pushed at most once per in-edge (wait, 4 moves, collect)
-    nxt = np.empty(cap, dtype=np.int64)
-    item = np.empty(cap, dtype=np.int64)
+    nxt = np.empty(cap, dtype=np.int32)  # int32: half the bucket queue's memory (a 20x20 map's: 61 MB)
+    item = np.empty(cap, dtype=np.int32)
     used = 0
     for t in range(2):
         for a in range(p):
@@ -236,7 +236,7 @@ class JointPlanner:
         carrying = obs[self._carry] > 0.5
         turn = int(np.argmax(obs[self._turn]))
         q = self.solution.q_values(np.array([turn]), carrying[None], pos[None])[0]
-        return int(np.argmin(q)) if np.isfinite(q.min()) else int(Action.WAIT)
+        return int(np.argmin(q)) if q.min() < UNREACHABLE else int(Action.WAIT)  # no mix reachable: wait
 
 
 class JointTeacher:

@@ -41,7 +41,7 @@ from radio.run_flags import DECENTRALIZED, add_run_args, rto_of
 from radio.session import Node, SessionError, add_zenoh_args, receive
 from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.knowledge import ObsAssembler, blender_guard
+from worldsim.knowledge import ObsAssembler, blender_guard, history_states
 from worldsim.maps import Map
 from worldsim.run import RESPONSE_PARTS, limits_of, progress_path, run_config, summarize_us
 
@@ -79,6 +79,8 @@ class Coordinator:
         self.start_sub = node.subscriber(k.start)
         self.result_sub = node.subscriber(k.result)
         self.sync_sub = node.subscriber(k.sync)
+        # declared before `sync` is asked: the world answers a restart taking over an episode with its history
+        self.history_sub = node.subscriber(k.history) if policy is not None else None
         # None: decentralized mode, the policy is on board the rovers
         self.map_sub = node.subscriber(k.map) if policy is not None and policy.needs_full_map else None
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
@@ -190,9 +192,26 @@ class Coordinator:
             self._decide_all(cfg, episode, start.body["did0"], start.body["did0"])
         else:
             checked_reset(self.policy, cfg, world_map, start.body["seed"])
+            self._replay_history(cfg, episode, resume["pending"])
             log.warning("resuming episode %d at decision %d", episode, resume["pending"])
             self._decide_all(cfg, episode, start.body["did0"], resume["pending"])
         return self._episode_summary(self._recv(self.result_sub, "result", episode).body)
+
+    def _replay_history(self, cfg: WorldConfig, episode: int, pending: int) -> None:
+        """A restart taking over a running episode: its policy's memory rebuilt from the world's history
+        (sent with its `sync` answer, `replay_history`); a decision that comes out other than the one applied
+        is counted (`replayed_differently`) and the episode goes on from the world's state."""
+        while True:
+            h = self._recv(self.history_sub, "history", episode, limits_of(cfg)).body
+            if h["for"] == ROLE and h["pending"] == pending:
+                break
+        differ = replay_history(self.policy, cfg, h, self.blender_sync, self.policy_timeout_s)
+        self.counters.recv["replayed_decisions"] += pending - h["did0"]
+        if differ:
+            self.counters.recv["replayed_differently"] += differ
+            log.warning("%d of %d decisions replayed came out differently: %s is not a function of its seed and "
+                        "observations, so its memory is not the one it had", differ, pending - h["did0"],
+                        self.policy.name)
 
     def _drive_on_board(self, episode: int, seed: int, resume: dict[str, Any] | None) -> None:
         """Decentralized mode: say `ready` (the rovers reset their policies on the world's start)
@@ -381,6 +400,26 @@ class Coordinator:
         # role had not answered yet) and counts the re-ask itself: its newer counters replace the older
         stats[role], self._answered[role] = msg.body["counters"], nonce
         return "taken"
+
+
+def replay_history(policy: Policy, cfg: WorldConfig, history: dict[str, Any], blender_sync: bool,
+                   timeout_s: float | None = None) -> int:
+    """Decide again every decision of a `history` before its pending one, on the observation each was
+    based on (the states the world sent for it merged into the ones before, as the coordinator's reports
+    are), so that a policy reset mid-episode has the memory it had; returns how many came out other than
+    the action applied (0 for a policy that is a function of its seed and its observations)."""
+    states, obs, n, did0 = history_states(history, cfg), ObsAssembler(cfg), cfg.n_rovers, history["did0"]
+    positions, carrying, differ = [[0, 0] for _ in range(n)], [False] * n, 0
+    for d in range(did0, history["pending"]):
+        for r, s in states.get(d, []):
+            obs.report(r, s["vision"], s["pos"], s["mine"], s["blender"], s["carrying"])
+            positions[r], carrying[r] = s["pos"], s["carrying"]
+        turn = (d - did0) % n
+        action = checked_act(policy, obs.build(turn), timeout_s)
+        if blender_sync:
+            action = blender_guard(action, turn, positions, carrying, history["blender"], cfg.zone_radius)[0]
+        differ += action != history["actions"][d - did0]
+    return differ
 
 
 def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:

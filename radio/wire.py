@@ -93,6 +93,7 @@ ROUTES: dict[str, Route] = {
     "event": Route("world/event", "event", "world", "all"),  # one applied decision and the state after it
     "result": Route("world/result", "result", "world", "all"),  # an episode's metrics, applied actions and response times
     "sync": Route("world/sync", "sync", "world", "coordinator"),  # where the run stands (answer to a (re)started coordinator's `sync`)
+    "history": Route("world/history", "history", "world", "all"),  # the running episode so far, for a restarted decision maker's policy memory
     "backfill": Route("world/backfill", "backfill", "world", "recorder"),  # a world message the recorder has not acknowledged, re-sent to it (restarted, or it missed it)
     "recorder_ack": Route("recorder/ack", "ack", "recorder", "world"),  # the world messages written to disk (by sequence number)
     "control": Route("coord/control", "control", "coordinator", "all"),  # sync / episode / ready (policy reset, go) / finish / exit
@@ -188,6 +189,7 @@ class Keys:
     event = property(lambda self: self.key("event"))
     result = property(lambda self: self.key("result"))
     sync = property(lambda self: self.key("sync"))
+    history = property(lambda self: self.key("history"))
     backfill = property(lambda self: self.key("backfill"))
     recorder_ack = property(lambda self: self.key("recorder_ack"))
     control = property(lambda self: self.key("control"))
@@ -335,6 +337,15 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "sync": {"episode": F("int", 0, None, doc="the episode running, or the next one"), "seed": _COUNT,
              "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
              "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
+    # what a restarted decision maker (the coordinator, or a rover on board) missed of the running episode: every
+    # state the world sent for its decisions up to the pending one, column by column, replayed through its policy
+    "history": {"for": F("str", doc="the role it rebuilds: coordinator or rover/<i>"), "episode": _COUNT,
+                "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
+                "actions": F("ints", 0, N_ACTIONS, doc="applied at did0 .. pending-1, in order"),
+                "mines": F("cells", size="n_rovers", doc="each rover's own mine"), "blender": F("cell"),
+                "decisions": F("ints", 0, None, doc="per state: the decision it was sent for, did0 .. pending"),
+                "rovers": F("ints", 0, "n_rovers", doc="per state: whose"), "positions": F("cells"),
+                "carrying": F("bools"), "visions": F("bytes", doc="per state: its vision_len bytes, concatenated")},
     "control": {"op": F("str"), "episode": _COUNT, "seed": F("int", 0, None, doc="`episode`: the episode's seed"),
                 "nonce": F("int", 0, None, doc="`finish`: the request's nonce, echoed by every answer")},
     "values": {"episode": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS, doc="the action commanded"),
@@ -466,7 +477,23 @@ def _validator(kind: str, limits: Limits) -> Check:
             raise WireError("out_of_range", f"op={body['op']!r:.30} not in {CONTROL_OPS}")
         if kind == "values" and body["meaning"] not in VALUE_MEANINGS:
             raise WireError("out_of_range", f"meaning={body['meaning']!r:.30} not in {VALUE_MEANINGS}")
+        if kind == "history":
+            _check_history(body, limits)
     return check
+
+
+def _check_history(b: dict[str, Any], limits: Limits) -> None:
+    """A history's columns agree: one entry per state in each, the decisions in order within did0 .. pending,
+    one action per decision before the pending one."""
+    n, decisions = len(b["rovers"]), b["decisions"]
+    if not len(decisions) == len(b["positions"]) == len(b["carrying"]) == n:
+        raise WireError("bad_size", "history: decisions, rovers, positions and carrying differ in length")
+    if limits.vision_len is not None and len(b["visions"]) != n * limits.vision_len:
+        raise WireError("bad_size", f"history: {len(b['visions'])} vision bytes for {n} states")
+    if len(b["actions"]) != b["pending"] - b["did0"]:
+        raise WireError("bad_size", f"history: {len(b['actions'])} actions for decisions {b['did0']} .. {b['pending']}")
+    if any(d < b["did0"] or d > b["pending"] for d in decisions) or decisions != sorted(decisions):
+        raise WireError("out_of_range", "history: decisions out of order or outside did0 .. pending")
 
 
 def validate(kind: str, body: Any, limits: Limits = Limits()) -> None:

@@ -103,6 +103,7 @@ class RoverAgent:
         # measured faster than a Python callback subscriber on the decision path
         self.share_sub = self.node.subscriber(k.all_share, allowed_origin=zenoh.Locality.REMOTE)
         self.start_sub = self.node.session.declare_subscriber(k.start, self._on_start)
+        self.history_sub = self.node.session.declare_subscriber(k.history, self._on_history)
         self.belief_pub = self.node.publisher(k.belief(self.i))
         threading.Thread(target=self._shares, name="shares", daemon=True).start()
         threading.Thread(target=self._beliefs, name="beliefs", daemon=True).start()
@@ -136,6 +137,19 @@ class RoverAgent:
                                 self.limits)
         if not isinstance(msg, str):
             self.onboard.start(msg.body["episode"], msg.body["seed"], msg.body["did0"])
+
+    def _on_history(self, sample: zenoh.Sample) -> None:
+        self.on_history(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_history(self, key: str, data: bytes) -> str:
+        """The world's history of the running episode: this rover's, restarted mid-episode, replayed on board
+        (the world puts it after the episode's start and before the vision, on the same session: in order)."""
+        msg = wire.receive_from(key, data, "history", "world", self.counters, self.limits)
+        if isinstance(msg, str):
+            return msg
+        if msg.body["for"] != self.node.role:
+            return "not_mine"
+        return self.onboard.history(msg.body)
 
     def on_share(self, key: str, data: bytes, t_in: int | None = None) -> str:
         """Another rover's share: checked (its key, body and sender name one rover, not this one;

@@ -34,7 +34,7 @@ from policies.base import Policy, PolicyError, checked_act, checked_observe, che
 from radio import timeline
 from radio.wire import DONE_RUNNING, NO_DECISION, Counters
 from worldsim.config import WorldConfig
-from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard
+from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard, history_states
 
 log = logging.getLogger("lunarfleet.rover")
 # (decision, action, policy_us, onboard_us, guarded, report_ns, report_us): what the agent puts as the act
@@ -145,11 +145,44 @@ class Onboard:
             self.guarded_advance(False)
             return outcome
 
+    def history(self, body: dict[str, Any]) -> str:
+        """The world's history of the running episode, sent to this rover restarted mid-episode (after the
+        episode's start, before its vision of the pending decision): every decision before the pending one
+        fed to the policy as it first was — its memory rebuilt — and the states of the pending decision the
+        other rovers shared while it was down taken as their shares. Returns what happened to it."""
+        with self._cond:
+            if body["episode"] != self.episode or self.fed != self.did0 - 1 or body["did0"] != self.did0:
+                self.counters.duplicates["history"] += 1  # it knows the episode already
+                return "duplicate"
+            states, pending = history_states(body, self.cfg), body["pending"]
+            try:
+                for d in range(self.did0, pending):
+                    for rover, state in states.get(d, []):
+                        self._apply(rover, d, state)
+                    self.fed, obs = d, self.obs.build((d - self.did0) % self.n)
+                    if (d - self.did0) % self.n == self.i:
+                        checked_act(self.policy, obs, self.policy_timeout_s)
+                    else:
+                        checked_observe(self.policy, obs, self.policy_timeout_s)
+            except PolicyError as e:
+                self.fail(f"policy {self.policy.name} failed on board rover {self.i} at episode {self.episode}, "
+                          f"replaying decision {self.fed - self.did0}: {e}")
+                return "failed"
+            for d in sorted(d for d in self.pending if d < pending):  # shares that came before it: late now
+                for rover, (_, _, state) in self.pending.pop(d).states.items():
+                    self._apply(rover, d, state)
+            # its own state of the pending decision comes with the vision the world re-sends it (which says whose
+            # turn it is)
+            shared = [r for r, _ in states.get(pending, [])]
+            for rover, state in states.get(pending, []):
+                if rover != self.i:
+                    self._take(rover, pending, 0, time.time_ns(), {**state, "updated": shared, "done": DONE_RUNNING,
+                                                                   "turn": (pending - self.did0) % self.n})
+            self.counters.recv["replayed_decisions"] += pending - self.did0
+            self.guarded_advance(False)
+            return "replayed"
+
     def _take(self, rover: int, did: int, ts: int, t_recv: int, body: dict[str, Any]) -> str:
-        if (self.fed == self.did0 - 1 and not any(d >= 0 for d in self.latest) and did > self.did0 + self.n
-                and not self.pending):
-            self.fed = did - 1  # joined mid-episode (a restart): nothing earlier can be fed any more
-            self.counters.recv["joined_mid_episode"] += 1
         p = self.pending.get(did)
         if did == self.latest[rover] or (p is not None and rover in p.states):  # re-shared on a re-sent vision
             self.counters.duplicates["share"] += rover != self.i  # (the agent counted its own vision's copy)
@@ -188,6 +221,10 @@ class Onboard:
         (the share wait is over), every decision up to this rover's turn, on what it has."""
         first_forced: int | None = None
         t0 = time.perf_counter_ns()
+        if (force and self.fed == self.did0 - 1 and all(d == NO_DECISION for d in self.latest)
+                and self.pending and min(self.pending) > self.did0 + self.n):
+            self.fed = min(self.pending) - 1  # joined mid-episode without the world's history: nothing earlier is fed
+            self.counters.recv["joined_mid_episode"] += 1
         while True:
             d = self.fed + 1
             p = self.pending.get(d)

@@ -13,7 +13,8 @@ import numpy as np
 
 from .config import WorldConfig
 from .engine import Action
-from .observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout, centralized_size
+from .observation import (CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_CHANNELS, centralized_layout, centralized_size,
+                          vision_side)
 
 UNSEEN = 3  # a KnownMap cell none of the visions showed
 
@@ -85,3 +86,15 @@ class KnownMap:
         r = self.r
         return self.grid[r: r + self.h, r: r + self.w].tobytes()
 
+
+
+def history_states(body: dict, cfg: WorldConfig) -> dict[int, list[tuple[int, dict]]]:
+    """A `history` message's states by decision: {decision: [(rover, its report's fields)]}, each
+    as a vision or a share carries them (vision, pos, mine, blender, carrying), in the order sent."""
+    vision_len = len(VISION_CHANNELS) * vision_side(cfg) ** 2
+    out: dict[int, list[tuple[int, dict]]] = {}
+    for k, (d, r) in enumerate(zip(body["decisions"], body["rovers"])):
+        out.setdefault(d, []).append((r, {"vision": body["visions"][k * vision_len: (k + 1) * vision_len],
+                                          "pos": body["positions"][k], "mine": body["mines"][r],
+                                          "blender": body["blender"], "carrying": body["carrying"][k]}))
+    return out

@@ -77,6 +77,32 @@ def changed_rovers(world: World, i: int, old: tuple[int, int]) -> list[int]:
             if j == i or max(abs(r - old[0]), abs(c - old[1])) <= n or max(abs(r - new[0]), abs(c - new[1])) <= n]
 
 
+def history_body(cfg: WorldConfig, role: str, episode: int, seed: int, did0: int, actions: list[int]) -> dict[str, Any]:
+    """The `history` of an episode whose decisions from did0 applied `actions`, for `role`'s policy
+    restarted mid-episode: its memory (a belief map, visit counts, a seeded RNG) is the whole stream
+    of observations, so the restart replays every decision before the pending one on the states the
+    world sent for it (every rover's first, then those each decision changed: `changed_rovers`), as
+    the policy first saw them. Rebuilt from the seed and the actions (as the journal is replayed),
+    not kept."""
+    past = World.from_seed(cfg, seed)
+    cols: dict[str, list[Any]] = {"decisions": [], "rovers": [], "positions": [], "carrying": []}
+    visions = bytearray()
+
+    def sent(did: int, rovers: list[int]) -> None:
+        for j in rovers:
+            for name, value in zip(cols, (did, j, past.positions[j].tolist(), bool(past.carrying[j]))):
+                cols[name].append(value)
+            visions.extend(past.vision(j).tobytes())
+    sent(did0, list(range(cfg.n_rovers)))
+    for k, action in enumerate(actions):
+        i = int(past.turn)
+        old = tuple(past.positions[i].tolist())
+        past.step(action)
+        sent(did0 + k + 1, changed_rovers(past, i, old))
+    return {"for": role, "episode": episode, "did0": did0, "pending": did0 + len(actions), "actions": list(actions),
+            "mines": past.map.mines.tolist(), "blender": past.map.blender.tolist(), **cols, "visions": bytes(visions)}
+
+
 # a late copy of an act (a re-send crossed the decision it repeats) is known as one this many decisions on
 RECENT_ACTS = 64
 # the run's end waits this long for the recorder to hold every world message (a restart takes ~2 s;
@@ -140,7 +166,7 @@ class WorldServer:
         self.vision_pubs = [node.publisher(k.vision(i)) for i in range(cfg.n_rovers)]
         self.pubs = {name: node.publisher(key) for name, key in
                      (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
-                      ("sync", k.sync), ("stats", k.stats(ROLE)))}
+                      ("sync", k.sync), ("history", k.history), ("stats", k.stats(ROLE)))}
         self.act_sub = node.subscriber(k.all_act)
         self._controls: queue.Queue[tuple[wire.Msg, bytes]] = queue.Queue()
         self.control_sub = node.session.declare_subscriber(k.control, self._on_control)
@@ -257,9 +283,10 @@ class WorldServer:
             # the pending decision's `updated` (and j, which reports): the coordinator must still wait for
             # the reports of the rovers that changed, not decide on their old states with this one
             data = self._vision_msg(world, j, self._did, sorted(set(self._updated) | {j}), DONE_RUNNING)
-            if self.on_board:  # its policy resets on the episode's start
+            if self.on_board:  # its policy resets on the episode's start, and replays the episode so far
                 for name, key, announced in self._announce:
                     self._emit(self.pubs[name], key, announced)
+                self._emit(self.pubs["history"], self.keys.history, self._history_msg(world, role))
         self.counters.sent["resync:rover"] += 1
         log.info("%s is back: re-sent its vision of decision %d", role, self._did)
         self._send_visions([(j, data)])
@@ -293,6 +320,8 @@ class WorldServer:
             if running:
                 for name, key, data in self._announce:
                     self._emit(self.pubs[name], key, data)
+                if not self.on_board:  # its policy replays the episode so far
+                    self._emit(self.pubs["history"], self.keys.history, self._history_msg(world, "coordinator"))
                 n = self.cfg.n_rovers
                 out = [(j, self._vision_msg(world, j, did, list(range(n)), DONE_RUNNING)) for j in range(n)]
             completed = list(range(len(self._results)))
@@ -305,6 +334,14 @@ class WorldServer:
         if running:
             self._send_visions(out)
             self.resender.arm(did, lambda: self._send_visions(out))
+
+    def _history_msg(self, world: World, role: str) -> bytes:
+        """The running episode so far, for `role`'s policy restarted mid-episode (`history_body`); the
+        caller holds _lock."""
+        episode, seed, did0 = self._episode
+        self.counters.sent["resync:history"] += 1
+        return wire.encode("history", wire.NO_DECISION,
+                           history_body(self.cfg, role, episode, seed, did0, self._actions), ROLE)
 
     # ---- an episode ----------------------------------------------------------------------
     def _map_msg(self, episode: int, seed: int, world: World) -> bytes:

@@ -43,7 +43,7 @@ from radio.wire import Limits, Msg, WireError, rover_role
 from worldsim.config import PRESETS, WorldConfig
 from worldsim.knowledge import ObsAssembler, blender_guard, history_states
 from worldsim.maps import Map
-from worldsim.run import RESPONSE_PARTS, limits_of, progress_path, run_config, summarize_us
+from worldsim.run import EpisodeLog, episodes_path, limits_of, progress_path, run_config
 
 ROLE = "coordinator"
 log = logging.getLogger("lunarfleet.coordinator")
@@ -162,17 +162,15 @@ class Coordinator:
         return {"episode": result["episode"], "seed": result["seed"], "map_hash": result["map_hash"], "metrics": m,
                 "wall_ms": result["wall_ms"], "response": result["response"], "actions": result["actions"]}
 
-    def sync(self) -> tuple[dict[str, Any], dict[int, dict[str, Any]]]:
-        """Ask the world where the run stands: (its sync body, the finished episodes' summaries).
-        A fresh run answers episode 0, not running; a restarted coordinator learns what its
+    def sync(self, done: EpisodeLog) -> dict[str, Any]:
+        """Ask the world where the run stands: its sync body, the finished episodes' results into
+        `done`. A fresh run answers episode 0, not running; a restarted coordinator learns what its
         predecessor did."""
         self._control("sync")
         sync = self._recv(self.sync_sub, "sync", None).body
-        done: dict[int, dict[str, Any]] = {}
-        while set(sync["completed"]) - set(done):  # re-sent before the sync answer: already here
-            r = self._recv(self.result_sub, "result", None).body
-            done[r["episode"]] = self._episode_summary(r)
-        return sync, done
+        while len(done) < len(sync["completed"]):  # re-sent before the sync answer: already here
+            done.add(self._episode_summary(self._recv(self.result_sub, "result", None).body))
+        return sync
 
     def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
         """One episode; with `resume` (a sync body), take over the running one from its pending decision."""
@@ -451,33 +449,26 @@ def protocol_counts(stats: dict[str, Any], decisions: int) -> dict[str, Any]:
             "held_for_down": total("recv", "held_for_down").get("", 0)}
 
 
-def run_summary(episodes: list[dict[str, Any]], stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
-    """The run's summary: per-episode metrics, response-time percentiles and parts, throughput, drops."""
-    parts: dict[str, list[int]] = {name: [] for name in RESPONSE_PARTS}
-    for ep in episodes:
-        for name in parts:
-            parts[name] += ep["response"].get(name, [])  # a recording from before the hop split has none
-    transport = [r - c for r, c in zip(parts["response_us"], parts["coord_us"])]
-    decisions = sum(ep["metrics"]["decisions"] for ep in episodes)
-    wall_s = sum(ep["wall_ms"] for ep in episodes) / 1e3
-    succ = [ep for ep in episodes if ep["metrics"]["success"]]
+def run_summary(episodes: EpisodeLog, stats: dict[str, Any], meta: dict[str, Any]) -> dict[str, Any]:
+    """The run's summary, from the streamed episodes' counts and histograms (each episode's own line
+    is in `episodes.path`): response-time percentiles and parts, the response histogram, throughput, drops."""
+    decisions, wall_s, parts = episodes.decisions, episodes.wall_ms / 1e3, episodes.parts
     return {**meta,
-            "episodes": [{k: v for k, v in ep.items() if k != "response"} | {"response_us": ep["response"]["summary"]}
-                         for ep in episodes],
-            "success_rate": len(succ) / len(episodes) if episodes else 0.0,
+            "episodes_done": len(episodes), "episodes_file": str(episodes.path) if episodes.path else None,
+            "success_rate": episodes.successes / len(episodes) if len(episodes) else 0.0,
             "decisions": decisions, "wall_s": round(wall_s, 3),
             "decisions_per_s": round(decisions / wall_s, 1) if wall_s > 0 else 0.0,
-            "response_us": summarize_us(parts["response_us"]),
-            "response_samples_us": parts["response_us"],
-            "response_parts_us": {"policy": summarize_us(parts["policy_us"]),
-                                  "coordinator": summarize_us(parts["coord_us"]),
-                                  "rover": summarize_us(parts["rover_us"]),
-                                  "transport": summarize_us(transport),
+            "response_us": parts["response_us"].summary(),
+            "response_hist_us": parts["response_us"].to_dict(),
+            "response_parts_us": {"policy": parts["policy_us"].summary(),
+                                  "coordinator": parts["coord_us"].summary(),
+                                  "rover": parts["rover_us"].summary(),
+                                  "transport": parts["transport_us"].summary(),
                                   # one-way, each from its sender's send time to its receiver's decode
-                                  "hop_vision": summarize_us(parts["vision_us"]),
-                                  "hop_report": summarize_us(parts["report_us"]),
-                                  "hop_cmd": summarize_us(parts["cmd_us"]),
-                                  "hop_act": summarize_us(parts["act_us"])},
+                                  "hop_vision": parts["vision_us"].summary(),
+                                  "hop_report": parts["report_us"].summary(),
+                                  "hop_cmd": parts["cmd_us"].summary(),
+                                  "hop_act": parts["act_us"].summary()},
             "protocol": protocol_counts(stats, decisions),
             "dropped": {role: c.get("dropped", {}) for role, c in stats.items() if c.get("dropped")},
             "duplicates": {role: c.get("duplicates", {}) for role, c in stats.items() if c.get("duplicates")},
@@ -500,14 +491,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 PROGRESS_EVERY_S = 0.1  # off the decision path: a crash is named at most this stale a decision
 
 
-def write_progress(coord: "Coordinator", path: Path, done: dict[int, Any]) -> None:
+def write_progress(coord: "Coordinator", path: Path, done: EpisodeLog) -> None:
     """{episodes_done, episode, decision} into `path`."""
     st = coord.decision
     write_whole(path, json.dumps({"episodes_done": len(done), "episode": st.episode if st else None,
                                   "decision": st.did - st.did0 if st else None}))
 
 
-def report_progress(coord: "Coordinator", path: Path, done: dict[int, Any]) -> None:
+def report_progress(coord: "Coordinator", path: Path, done: EpisodeLog) -> None:
     """`write_progress` every PROGRESS_EVERY_S, forever (a daemon thread)."""
     while True:
         write_progress(coord, path, done)
@@ -527,13 +518,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_subcommand(sub, "coordinator", "run the coordinator process", __doc__, configure_parser)
 
 
-def play_episodes(coord: "Coordinator", args: argparse.Namespace, sync: dict[str, Any], done: dict[int, Any]) -> str:
+def play_episodes(coord: "Coordinator", args: argparse.Namespace, sync: dict[str, Any], done: EpisodeLog) -> str:
     """Run the episodes still to play into `done`; a policy that fails stops them: its one-line
     reason (the policy, the decision, the error) is returned, '' when every episode ran."""
     for k in range(sync["episode"], args.episodes):
         resume = sync if sync["running"] and k == sync["episode"] else None
         try:
-            done[k] = coord.run_episode(k, args.seed + k, resume)
+            done.add(coord.run_episode(k, args.seed + k, resume))
         except PolicyError as e:
             at = coord.decision.did - coord.decision.did0 if coord.decision is not None else 0
             return f"policy {args.policy} failed at episode {k}, decision {at}: {e}"
@@ -562,7 +553,9 @@ def run(args: argparse.Namespace) -> int:
         node.announce()
         node.presence.wait_for(expect, args.start_timeout, ROLE)
         t0 = time.perf_counter()
-        sync, done = coord.sync()
+        done = EpisodeLog(episodes_path(args.summary) if args.summary else None)
+        closing.callback(done.close)
+        sync = coord.sync(done)
         if sync["completed"] or sync["running"]:
             log.warning("taking over a run in progress: %d episodes done, %s", len(sync["completed"]),
                         f"episode {sync['episode']} at decision {sync['pending']}" if sync["running"] else "none running")
@@ -572,7 +565,6 @@ def run(args: argparse.Namespace) -> int:
         failure = play_episodes(coord, args, sync, done)
         if args.summary:
             write_progress(coord, progress_path(args.summary), done)  # the last word, whatever the thread's timing
-        episodes = [done[k] for k in sorted(done)]
         # it waits only as long as the answers take; after a failed policy the world is mid-episode and answers none
         stats = {} if failure else coord.finish([r for r in expect], timeout=15.0)
         coord.finishing = True
@@ -580,11 +572,11 @@ def run(args: argparse.Namespace) -> int:
         meta = {"prefix": node.keys.prefix, "preset": args.preset, "policy": args.policy, "n_rovers": cfg.n_rovers,
                 "mode": args.fleet_mode, "seed": args.seed, "blender_sync": coord.blender_sync, "guard_overrides": overrides,
                 "took_over": sync, "run_wall_s": round(time.perf_counter() - t0, 3)}
-        summary = run_summary(episodes, stats, meta) | {"failure": failure}
+        summary = run_summary(done, stats, meta) | {"failure": failure}
         if args.summary:  # written whole (rename) before `exit`: the launcher reads its existence as the run's end
             write_whole(args.summary, json.dumps(summary, indent=1))
         r = summary["response_us"]
-        print(f"{len(episodes)} episodes, success {summary['success_rate']:.0%}, {summary['decisions']} decisions, "
+        print(f"{len(done)} episodes, success {summary['success_rate']:.0%}, {summary['decisions']} decisions, "
               f"{summary['decisions_per_s']:.0f} decisions/s, response p50 {r.get('p50')} us p99 {r.get('p99')} us",
               flush=True)
         for _ in range(3):  # re-sent: nothing answers an exit

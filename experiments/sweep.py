@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from tqdm import tqdm
 
+from worldsim.histogram import Histogram
 from worldsim.metrics import METRICS, Metric
 
 # one-way hops per decision, by fleet mode (launch --mode): centralized world->rover->coordinator->rover->world,
@@ -118,7 +119,6 @@ class Fleets:
 
     run: Callable[[Point, int, int, Path], dict[str, Any]]  # (point, first seed, episodes, summary file) here
     on_node: Callable[[Point, int, int], dict[str, Any]]  # the same as a Ray task: picklable, importable on nodes
-    summarize_us: Callable[[list[int]], dict[str, float]]  # the fleet's percentiles, so a row reads as a run does
 
 
 def grid(args: argparse.Namespace, axes: Sequence[Axis], link_delay_s: Callable[[Point], float]) -> list[Point]:
@@ -163,7 +163,7 @@ def run_local(points: list[Point], plan: list[tuple[int, int]], fleets: Fleets, 
                 for f in as_completed(futs):
                     parts.append(f.result())
                     bar.update(futs[f])
-            rows.append(combine(point, parts, fleets.summarize_us))
+            rows.append(combine(point, parts))
             for err in rows[-1]["fleet_errors"]:
                 tqdm.write(f"{point.label}: {err[-600:]}")
     return rows
@@ -203,20 +203,21 @@ def run_on_ray(address: str, points: list[Point], plan: list[tuple[int, int]], f
             if "error" in part:
                 part = {**part, "error": f"on {o.node or '?'}: {part['error']}"}
             parts.append(part)
-        rows.append(combine(point, parts, fleets.summarize_us))
+        rows.append(combine(point, parts))
     return rows, report.to_dict()
 
 
-def combine(point: Point, parts: list[dict[str, Any]],
-            summarize_us: Callable[[list[int]], dict[str, float]]) -> dict[str, Any]:
-    """One point's row from its fleets' summaries."""
+def combine(point: Point, parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """One point's row from its fleets' summaries; its response times are their histograms added."""
     ok = [p for p in parts if "error" not in p]
     eps = [ep for p in ok for ep in p["episodes"]]
-    samples = [x for p in ok for x in p["response_samples_us"]]
+    hist = Histogram()
+    for p in ok:
+        hist.merge(Histogram.from_dict(p["response_hist_us"]))
     decisions = sum(p["decisions"] for p in ok)
     proto = [p["protocol"] for p in ok]
     total = lambda name: sum(sum(pr[name].values()) if isinstance(pr[name], dict) else pr[name] for pr in proto)  # noqa: E731
-    r = summarize_us(samples)
+    r = hist.summary()
     floor = point.floor_ms()
     planned = sum(p["episodes"] for p in parts if "error" in p) + len(eps)
     return {
@@ -236,8 +237,14 @@ def combine(point: Point, parts: list[dict[str, Any]],
         # decentralized: decisions a rover took past --share-wait without every share, by age; shares after it
         "stale_decisions": total("stale_decisions"), "stale_age": _sum_dicts([pr["stale_age"] for pr in proto]),
         "late_shares": total("late_shares"),
-        "response_samples_us": samples,
+        "response_hist_us": hist.to_dict(),
     }
+
+
+def _box_ms(h: Histogram) -> dict[str, float]:
+    """A box of the response histogram in ms: quartiles and median, whiskers p1-p99 (empty: NaN)."""
+    qs = [q / 1e3 for q in h.quantiles([0.01, 0.25, 0.5, 0.75, 0.99])] if h.n else [np.nan] * 5
+    return dict(zip(("whislo", "q1", "med", "q3", "whishi"), qs))
 
 
 def _sum_dicts(ds: list[dict[str, int]]) -> dict[str, int]:
@@ -300,11 +307,8 @@ def write_outputs(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -
         for r in rows:
             w.writerow({k: _rounded(r.get(k)) for k in CSV_FIELDS} | {f"{q}_ms": _rounded(r["response_ms"].get(q))
                                                                        for q in ("p50", "p90", "p99", "max")})
-    # the samples too (--replot draws from this file alone), one line per point
-    text = json.dumps({**meta, "points": [{**r, "response_samples_us": None} for r in rows]}, indent=1)
-    for r in rows:
-        text = text.replace('"response_samples_us": null', '"response_samples_us": ' + json.dumps(r["response_samples_us"]), 1)
-    (out / "points.json").write_text(text)
+    # the response histograms too (--replot draws from this file alone)
+    (out / "points.json").write_text(json.dumps({**meta, "points": rows}, indent=1))
     return [out / "points.csv", out / "points.json", table(rows, out)] + plot(rows, out)
 
 
@@ -334,8 +338,7 @@ def _response_boxes(plt, rows: list[dict[str, Any]], path: Path) -> Path:
     for ax, c, g in zip(axes[:, 0], copies, groups):
         labels = [(f"{r['mode'][:7]}.\n" if several_modes else "") + f"{r['delay']}/{r['jitter']}\nloss {r['loss']:g}"
                   + (f"\nburst {r['burst']}" if r["burst"] else "") for r in g]
-        data = [np.asarray(r["response_samples_us"]) / 1e3 for r in g]
-        ax.boxplot([d if d.size else [np.nan] for d in data], whis=(1, 99), showfliers=False)
+        ax.bxp([_box_ms(Histogram.from_dict(r["response_hist_us"])) for r in g], showfliers=False)
         ax.scatter(range(1, len(g) + 1), [r["floor_ms"] for r in g], marker="_", s=300, color="red",
                    label="floor: the mode's hops x delay", zorder=3)
         ax.set_yscale("symlog", linthresh=1)

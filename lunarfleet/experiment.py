@@ -40,7 +40,6 @@ from radio.impairment import FAULTS, ImpairmentError, impairment_from, parse_dur
 from radio.lifecycle import add_subcommand, die_with_parent
 from radio.run_flags import DECENTRALIZED, FLEET_MODES
 from worldsim.config import PRESETS, preset
-from worldsim.run import summarize_us
 
 
 # the experiment's fault axes: the fault table's swept entries, each read as launch reads it
@@ -161,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         print("error: --episodes, --parallel and --shard-episodes must be >= 1", file=sys.stderr)
         return 2
     plan = shards(args.episodes, args.parallel, args.seed, args.shard_episodes)
-    fleets = Fleets(partial(run_shard, args), partial(run_shard_on_node, args), summarize_us)
+    fleets = Fleets(partial(run_shard, args), partial(run_shard_on_node, args))
     t0 = time.perf_counter()
     cluster = None
     if args.ray is not None:
@@ -183,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
         print(cluster["summary"], file=sys.stderr if args.json else sys.stdout)
     files = write_outputs(rows, meta, args.out)
     if args.json:
-        print(json.dumps([{k: v for k, v in r.items() if k != "response_samples_us"} for r in rows], indent=1))
+        print(json.dumps([{k: v for k, v in r.items() if k != "response_hist_us"} for r in rows], indent=1))
     else:
         print(text_table(rows))
         print("wrote " + ", ".join(str(f) for f in files))

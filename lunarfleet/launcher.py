@@ -33,7 +33,9 @@ import tempfile
 import textwrap
 import time
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +55,7 @@ from radio.run_flags import (DECENTRALIZED, FAULTS, HOSTS, LAUNCH_GROUPS, OUTPUT
 from radio.session import CONFIG_DIR, spin_seconds
 from radio.wire import Keys
 from worldsim.config import PRESETS, WorldConfig
-from worldsim.run import progress_path, run_config
+from worldsim.run import episodes_path, progress_path, read_episodes, run_config
 
 MAX_RESTARTS = 20  # per child: a child that keeps dying is a bug, not a fault to ride out
 
@@ -111,7 +113,7 @@ def run_problems(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
+def draw_pngs(summary: dict[str, Any], episodes: Iterable[dict[str, Any]], cfg, png: Path) -> list[str]:
     """Re-simulate each episode's actions in process and draw its paths (episode 0 at png)."""
     try:
         from worldsim import render
@@ -120,7 +122,7 @@ def draw_pngs(summary: dict[str, Any], cfg, png: Path) -> list[str]:
     from worldsim.engine import replay
 
     out = []
-    for ep in summary["episodes"]:
+    for ep in episodes:
         world = replay(cfg, ep["seed"], ep["actions"])
         path = png if ep["episode"] == 0 else png.with_name(f"{png.stem}-ep{ep['episode']}{png.suffix}")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -359,6 +361,8 @@ def validate(args: argparse.Namespace) -> tuple[WorldConfig, ImpairmentConfig]:
         Keys(f"lunar/{args.run}")  # ValueError naming what a key chunk may hold
     for flag, path in (("--record", args.record), ("--json", args.json), ("--png", args.png)):
         check_writable(flag, path)
+    if args.json is not None and episodes_path(args.json) == args.json:
+        raise ValueError(f"--json {args.json}: the episodes are streamed to FILE with .jsonl, so FILE cannot end in .jsonl")
     check_policy_fits(args.policy, cfg, args.fleet_mode)
     return cfg, impairment
 
@@ -542,6 +546,7 @@ class Launch:
         cannot be trusted, 3 if its policy failed."""
         args, everyone = self.args, self.fleet.children
         summary = json.loads(self.summary_path.read_text())
+        streamed = episodes_path(self.summary_path)
         summary["command"] = shlex.join(["lunarfleet"] + sys.argv[1:]) if Path(sys.argv[0]).name == "lunarfleet" \
             else shlex.join([Path(sys.executable).name] + sys.argv)
         rovers = [c for c in everyone if c.role.startswith("rover/")]
@@ -564,14 +569,14 @@ class Launch:
         # a policy that failed stopped the run mid-episode: the world's counters were not taken
         summary["problems"] = [summary["failure"]] if summary.get("failure") else run_problems(summary)
         if args.png:
-            summary["png"] = draw_pngs(summary, self.cfg, args.png)
+            summary["png"] = draw_pngs(summary, read_episodes(streamed), self.cfg, args.png)
+        shown = list(islice(read_episodes(streamed), SHOWN_EPISODES))  # before --json moves it, or the log folder goes
         if args.json:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps(summary, indent=1))
+            write_json(summary, streamed, args.json)
         if not summary["problems"]:  # before any printing, which a closed pipe can break off
             self.remove_logs()
         self.tell_errors(summary["problems"])  # first: what went wrong is what a failed run's reader looks for
-        print_summary(summary)
+        print_summary(summary, shown)
         return (3 if summary.get("failure") else 1) if summary["problems"] else 0
 
     def tell_errors(self, errors: list[str]) -> None:
@@ -607,6 +612,21 @@ def run(args: argparse.Namespace) -> int:
     return launch.summarise(wall)
 
 
+def write_json(summary: dict[str, Any], streamed: Path, out: Path) -> None:
+    """--json FILE: the episodes the coordinator streamed, moved beside it (FILE with .jsonl, one line
+    per episode), and the summary with those lines as its `episodes` list, copied a line at a time, so
+    no process holds a long run's episodes at once."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    lines = episodes_path(out)
+    shutil.move(streamed, lines)
+    text = json.dumps(summary | {"episodes_file": str(lines), "episodes": 0}, indent=1)  # `episodes` last
+    with open(out, "w") as f, open(lines) as episodes:
+        f.write(text[:text.rindex('"episodes": 0')] + '"episodes": [')
+        for k, line in enumerate(episodes):
+            f.write(("," if k else "") + "\n  " + line.rstrip("\n"))
+        f.write("\n ]\n}")
+
+
 def exit_text(rc: int | None) -> str:
     """'was killed (SIGKILL)' or 'exited with 3'."""
     if rc is not None and rc < 0:
@@ -640,33 +660,39 @@ def link_text(link: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
-def print_summary(s: dict[str, Any]) -> None:
+SHOWN_EPISODES = 20  # a longer run's episodes are in its --json files, not on the terminal
+
+
+def print_summary(s: dict[str, Any], shown: list[dict[str, Any]]) -> None:
     """The run as aligned text for people (`--json` writes the same figures for scripts): only what was
-    measured, so a row whose figures never came is left out rather than shown as zeros."""
-    rows = played_rows(s) + counted_rows(s) + launch_rows(s)
+    measured, so a row whose figures never came is left out rather than shown as zeros. `shown`: the
+    first episodes (SHOWN_EPISODES of them get a row each)."""
+    rows = played_rows(s, shown) + counted_rows(s) + launch_rows(s)
     width = max(len(k) for k, _ in rows)
     print("\n".join([headline(s)] + [f"  {k:<{width}}  {v}" for k, v in rows]), flush=True)
 
 
 def headline(s: dict[str, Any]) -> str:
     """Who played what, and the episodes finished (a run its policy stopped finished fewer than asked)."""
-    n = len(s["episodes"])
+    n = s["episodes_done"]
     played = (f"{plural(n, 'episode')}{' finished' if s.get('failure') else ''}, success {s['success_rate']:.0%}"
               if n else "no episode finished")
     return (f"{plural(s['n_rovers'], 'rover')} on {s['preset']}, policy {s['policy']}"
             + (" on board (decentralized)" if s.get("mode") == DECENTRALIZED else "") + f": {played}")
 
 
-def played_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
-    """The finished episodes, their decisions and response times (none to show: no rows)."""
+def played_rows(s: dict[str, Any], shown: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The finished episodes (the first SHOWN_EPISODES), their decisions and response times (none to show: no rows)."""
     r, parts = s["response_us"], s["response_parts_us"]
     rows = []
-    for ep in s["episodes"]:
+    for ep in shown[:SHOWN_EPISODES]:
         m = ep["metrics"]
         rows.append((f"episode {ep['episode']}", f"seed {ep['seed']}: {'success' if m['success'] else 'failure'} in "
                      f"{m['decisions']} decisions; path {m['path_length']}, small {m['small_crossings']}, "
                      f"near-large {m['near_large']}, crashes {m['crashes']}"))
-    if s["episodes"]:
+    if s["episodes_done"] > SHOWN_EPISODES:
+        rows.append(("", f"... and {s['episodes_done'] - SHOWN_EPISODES} more episodes (one line each with --json)"))
+    if s["episodes_done"]:
         rows.append(("decisions", f"{s['decisions']} at {s['decisions_per_s']:.0f}/s"))
     if r.get("n"):
         rows.append(("response", f"p50 {r['p50']:.0f} us, p90 {r['p90']:.0f}, p99 {r['p99']:.0f}, max {r['max']:.0f} "

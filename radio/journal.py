@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import os
 import struct
+import tempfile
 import zlib
+from array import array
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -76,3 +79,29 @@ def open_journal(path: Path, fsync: bool = False) -> tuple[Journal, list[Record]
     if path.exists() and path.stat().st_size != good:
         os.truncate(path, good)
     return Journal(path, fsync), records
+
+
+class Spool:
+    """Messages kept on disk instead of in memory, read back by index: a long run's finished results,
+    which the world re-sends to a restarted coordinator, in an unnamed temporary file (gone with the
+    process) with 8 bytes of memory per message for its end offset."""
+
+    def __init__(self, items: Iterable[bytes] = ()):
+        self._file = tempfile.TemporaryFile()
+        self._ends = array("q", [0])
+        for data in items:
+            self.append(data)
+
+    def append(self, data: bytes) -> None:
+        os.pwrite(self._file.fileno(), data, self._ends[-1])
+        self._ends.append(self._ends[-1] + len(data))
+
+    def __len__(self) -> int:
+        return len(self._ends) - 1
+
+    def __getitem__(self, k: int) -> bytes:
+        k = range(len(self))[k]  # a negative index counts from the end; IndexError past it
+        return os.pread(self._file.fileno(), self._ends[k + 1] - self._ends[k], self._ends[k])
+
+    def __iter__(self) -> Iterator[bytes]:
+        return (self[k] for k in range(len(self)))

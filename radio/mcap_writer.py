@@ -34,6 +34,28 @@ def versions() -> dict[str, str]:
     return out
 
 
+class SeqSet:
+    """A set of the world's sequence numbers in memory of the size of its gaps, not of the run: the
+    world numbers its messages 1, 2, 3, ... and re-sends the recorder any it has not acknowledged, so
+    every number up to `floor` is in and only the ones past a gap are kept one by one."""
+
+    def __init__(self, seqs: set[int] = frozenset()):
+        self.floor, self._above = 0, set()
+        for seq in sorted(seqs):
+            self.add(seq)
+
+    def __contains__(self, seq: int) -> bool:
+        return seq <= self.floor or seq in self._above
+
+    def add(self, seq: int) -> None:
+        if seq in self:
+            return
+        self._above.add(seq)
+        while self.floor + 1 in self._above:
+            self.floor += 1
+            self._above.remove(self.floor)
+
+
 class McapSink:
     """An MCAP writer fed from two threads (samples, liveliness) and flushed on a timer;
     `on_flushed` gets the world sequence numbers each flush put on disk."""
@@ -42,8 +64,8 @@ class McapSink:
                  on_flushed: Callable[[list[int]], None] = lambda seqs: None, seen: set[int] | None = None):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.keys, self.flush_s, self.on_flushed = keys, flush_s, on_flushed
-        self.seen: set[int] = set(seen or ())  # world sequence numbers on disk (this file or its predecessors')
-        self.high = max(self.seen, default=0)  # the highest of them
+        self.seen = SeqSet(seen or set())  # world sequence numbers on disk (this file or its predecessors')
+        self.high = max(seen or (), default=0)  # the highest of them
         self._written: list[int] = []  # ... of which not yet flushed
         self.duplicates = 0
         self._file = open(path, "wb")  # Writer.flush() pushes it to the OS

@@ -211,7 +211,7 @@ def test_experiment_writes_csv_json_and_plots(tmp_path):
     assert [(row["delay"], row["loss"]) for row in rows] == [("0", "0.1"), ("3ms", "0.1")]
     points = json.loads((out / "points.json").read_text())["points"]
     assert all(p["success_rate"] == 1.0 and p["double_applied"] == 0 and p["retransmits"] > 0 for p in points)
-    assert points[1]["response_ms"]["p50"] >= 12 and len(points[1]["response_samples_us"]) == points[1]["decisions"]
+    assert points[1]["response_ms"]["p50"] >= 12 and points[1]["response_hist_us"]["n"] == points[1]["decisions"]
     for png in ("response_per_point.png", "metrics_vs_delay.png"):
         (out / png).unlink()
     assert run_cli("experiment", "--replot", "--out", str(out)).returncode == 0

@@ -71,10 +71,11 @@ for a in row["actions"]:
 summary = table6_summary([row], cfg.n_rovers)
 e = {"policy": "bfs", "preset": "paper", "summary": summary, "episodes": [row]}
 ep = {"metrics": {"success": True, "path_length": row["path_length"], "free_moves": row["free_moves"]}}
-point = sweep.combine(sweep.Point(()), [{"episodes": [ep], "response_samples_us": [], "decisions": 1,
+point = sweep.combine(sweep.Point(()), [{"episodes": [ep], "response_hist_us": {"accuracy": 0.005, "n": 0, "sum": 0},
+                                         "decisions": 1,
                                          "decisions_per_s": 1.0, "protocol": {k: 0 for k in (
     "retransmits", "duplicates", "stale_dropped", "safe_stops", "applied", "double_applied", "stale_decisions",
-    "late_shares")} | {"impaired": {}, "stale_age": {}}}], lambda s: {"n": 0})
+    "late_shares")} | {"impaired": {}, "stale_age": {}}}])
 print(json.dumps({"scalar": row["free_moves"], "small": row["small_crossings"], "path": row["path_length"],
                   "batch": m.free_moves, "summary": summary["free_moves"], "table6": format_table([e]),
                   "large": report.LARGE_STYLE.header([], []) + [report.LARGE_STYLE.cells(summary)],

@@ -50,7 +50,7 @@ import numpy as np
 
 from radio import timeline, wire
 from radio.cli_types import positive_int
-from radio.journal import Journal, Record, open_journal
+from radio.journal import Journal, Record, Spool, open_journal
 from radio.lifecycle import add_subcommand, main_of, run_process
 from radio.reliability import Resender
 from radio.retention import Retention
@@ -188,7 +188,7 @@ class WorldServer:
         self._did = 0  # the decision awaited
         self._updated: list[int] = []  # the rovers whose state changed with the decision before it
         self._announce: list[tuple[str, str, bytes]] = []  # the running episode's map and start messages
-        self._results: list[bytes] = []  # every finished episode's result message
+        self._results = Spool()  # every finished episode's result message, on disk (a long run's are many)
         self.applied = 0  # World.step calls: equals the decisions made if no action was ever applied twice
         self._t_pub = 0  # when the pending decision's visions went out (ns)
         self._t_pub_ns = 0  # the same, as time.time_ns (the clock of the messages' send times)
@@ -427,7 +427,7 @@ class WorldServer:
                 self.retention.resend(lacking)
         world = self._rebuild_episode(j) if j.start is not None else None
         with self._lock:
-            self._results, self.next_did, self.applied = list(j.results), j.next_did, j.applied
+            self._results, self.next_did, self.applied = Spool(j.results), j.next_did, j.applied
             self._restored, asked = True, self._sync_asked
         log.warning("restarted from the journal: %d episodes done, %s; numbering on from %d", len(j.results),
                     f"episode {self._episode[0]} at decision {self._did}" if world else "none running", self.seq)

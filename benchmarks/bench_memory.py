@@ -1,0 +1,68 @@
+"""Memory against run length: the peak RSS of every process of a fleet (world, coordinator, rovers,
+recorder) for a short and a long run of the same fast policy, and how much the long one grew.
+
+Each run is `lunarfleet launch --preset paper --policy bfs --episodes N --record ... --json ...`; the
+launcher samples each child's RSS while it runs (its `processes.rss_mib`). The target: a long run's
+peak within 10% of the short one's for every process (a run's memory does not grow with its length).
+Prints one JSON object with the machine's CPU and its load average before and after.
+
+    python benchmarks/bench_memory.py --episodes 100,1000 --out benchmarks/results/memory.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.machine import machine, print_and_save  # noqa: E402
+
+
+def run(episodes: int, policy: str, seed: int, record: bool) -> dict:
+    """One fleet run's peak RSS per process, its wall time and what it played."""
+    with tempfile.TemporaryDirectory(prefix="bench-memory-") as tmp:
+        out = Path(tmp) / "run.json"
+        cmd = [sys.executable, "-m", "lunarfleet.cli", "launch", "--preset", "paper", "--policy", policy,
+               "--episodes", str(episodes), "--seed", str(seed), "--json", str(out), "--timeout", "7200"]
+        if record:
+            cmd += ["--record", str(Path(tmp) / "run.mcap")]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode:
+            raise SystemExit(f"error: {' '.join(cmd)} exited with {p.returncode}: {p.stderr[-2000:]}")
+        s = json.loads(out.read_text())
+        return {"episodes": s["episodes_done"], "decisions": s["decisions"], "success_rate": s["success_rate"],
+                "decisions_per_s": s["decisions_per_s"], "wall_s": round(wall, 1),
+                "summary_bytes": out.stat().st_size, "rss_mib": s["processes"]["rss_mib"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", default="100,1000", help="the short and the long run's episodes, comma-separated")
+    ap.add_argument("--policy", default="bfs")
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--no-record", action="store_true", help="no recorder in the runs")
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args()
+    lengths = [int(x) for x in args.episodes.split(",")]
+    load_before = os.getloadavg()
+    runs = [run(n, args.policy, args.seed, not args.no_record) for n in lengths]
+    short, long = runs[0]["rss_mib"], runs[-1]["rss_mib"]
+    growth = {role: round(long[role] / short[role] - 1, 3) for role in short if role in long and short[role]}
+    print_and_save(json.dumps({
+        "benchmark": "memory", "machine": machine(), "load_before": load_before, "load_after": os.getloadavg(),
+        "command": "python benchmarks/bench_memory.py " + " ".join(sys.argv[1:]), "policy": args.policy,
+        "runs": runs, "growth_long_vs_short": growth,
+        "within_10_percent": all(g <= 0.10 for g in growth.values())}, indent=1), args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -17,6 +17,7 @@ import functools
 import logging
 import math
 import re
+import reprlib
 import threading
 import time
 from collections import Counter
@@ -381,6 +382,16 @@ POLICY_REQUESTS = ("policy_info", "policy_reset", "policy_act")
 KINDS = tuple(SCHEMAS)
 
 
+_BRIEF = reprlib.Repr()
+_BRIEF.maxlevel, _BRIEF.maxstring, _BRIEF.maxother = 3, 40, 40
+
+
+def brief(x: Any) -> str:
+    """A received value in an error's text, cut short at any depth: repr() of a hostile message's
+    thousand-deep nesting would raise RecursionError instead of the WireError it deserves."""
+    return _BRIEF.repr(x)[:80]
+
+
 def _bound(b: int | str | None, limits: Limits) -> int | None:
     return getattr(limits, b) if isinstance(b, str) else b
 
@@ -403,7 +414,7 @@ def _cell_check(name: str, limits: Limits) -> Check:
 
     def check(x: Any) -> None:
         if type(x) is not list or len(x) != 2 or type(x[0]) is not int or type(x[1]) is not int:
-            raise WireError("bad_type", f"{name} must be [row, col] integers, got {x!r:.60}")
+            raise WireError("bad_type", f"{name} must be [row, col] integers, got {brief(x)}")
         if x[0] < 0 or x[1] < 0 or (h is not None and x[0] >= h) or (w is not None and x[1] >= w):
             raise WireError("out_of_range", f"{name}={x} is off the {h}x{w} grid")
     return check
@@ -429,7 +440,7 @@ def _compile_field(name: str, f: F, limits: Limits) -> Check:
     elif t == "floats":
         def inner(x: Any) -> None:
             if type(x) is not list or any(type(e) is not float and type(e) is not int for e in x):
-                raise WireError("bad_type", f"{name} must be a list of numbers, got {x!r:.60}")
+                raise WireError("bad_type", f"{name} must be a list of numbers, got {brief(x)}")
             if not all(math.isfinite(e) for e in x):
                 raise WireError("out_of_range", f"{name} holds a NaN or an infinity")
     else:  # cells, ints, bools: lists
@@ -515,7 +526,7 @@ def decode_header(data: bytes) -> tuple[str, int, int, str, Any]:
     except Exception as e:  # noqa: BLE001 - msgpack raises several types for garbage
         raise WireError("not_msgpack", f"{type(e).__name__}: {e}"[:120]) from None
     if not isinstance(m, dict) or set(m) != {"v", "k", "d", "t", "s", "b"}:
-        raise WireError("bad_envelope", f"expected a map with keys v,k,d,t,s,b, got {str(m)[:80]}")
+        raise WireError("bad_envelope", f"expected a map with keys v,k,d,t,s,b, got {brief(m)}")
     if m["v"] != SCHEMA_VERSION:
         raise WireError("bad_version", f"schema version {m['v']!r:.20}, expected {SCHEMA_VERSION}")
     if not (type(m["k"]) is str and type(m["d"]) is int and type(m["t"]) is int and type(m["s"]) is str):

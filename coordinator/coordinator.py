@@ -63,6 +63,7 @@ class DecisionState:
         self.got: set[int] = set()  # rovers that reported for the pending decision
         self.last_cmd: tuple[int, int, bytes] | None = None  # (decision, rover, wire bytes) of the last command
         self.report = (0, 0)  # the latest report's send time (ns) and one-way latency (us): timing, in cmd
+        self.report_try = 0  # the send number of the vision that report answered (the command echoes it)
         self.finished = False
 
 
@@ -140,7 +141,7 @@ class Coordinator:
             self.counters.sent[self.keys.control] += 1
         send()
         if resend:
-            self.control_resender.arm((op, episode), send)
+            self.control_resender.arm((op, episode), lambda _k: send())
 
     def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int | None, limits: Limits = Limits()) -> Msg:
         """The next valid `kind` message (of this episode, unless None); others are counted and dropped."""
@@ -271,7 +272,9 @@ class Coordinator:
                 counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
                 if self.echo.due(msg.did):
                     counters.sent["retransmits:cmd-on-report"] += 1
-                    self._send_cmd(st.last_cmd[1], st.last_cmd[2])
+                    # a re-send of its own, answering this report's send of the vision
+                    self._send_cmd(st.last_cmd[1], wire.resent(st.last_cmd[2], vision_try=b["try"],
+                                                               **{"try": self.resender.tries}))
                 return "duplicate"
             if st.did0 <= msg.did < st.did:
                 counters.duplicates["obs"] += 1  # a late echo of a decided decision's re-sent vision
@@ -281,13 +284,13 @@ class Coordinator:
             counters.drop(key, reason, f"report for decision {msg.did}, pending {st.did}")
             return reason
         if st.last_cmd is not None:
-            self.resender.answered(st.last_cmd[0])  # a report of the next decision: the command was applied
+            self.resender.answered(st.last_cmd[0], b["answers"])  # a report of the next decision: the command was applied
             st.last_cmd = None
         if i in st.got:
             counters.duplicates["obs"] += 1
         st.need |= set(b["updated"])
         st.obs.report(i, b["vision"], b["pos"], b["mine"], b["blender"], b["carrying"])
-        st.report = (msg.ts, max(0, time.time_ns() - msg.ts) // 1000)
+        st.report, st.report_try = (msg.ts, max(0, time.time_ns() - msg.ts) // 1000), b["try"]
         st.positions[i], st.carrying[i], st.blender = b["pos"], b["carrying"], b["blender"]
         st.got.add(i)
         st.known.add(i)
@@ -318,13 +321,13 @@ class Coordinator:
             self.guard_overrides += guarded
         body = {"rover": turn, "action": action, "policy_us": policy_us,
                 "coord_us": (time.perf_counter_ns() - t_all) // 1000, "guard": guarded,
-                "report_ns": st.report[0], "report_us": st.report[1]}
+                "report_ns": st.report[0], "report_us": st.report[1], "try": 0, "vision_try": st.report_try}
         data = wire.encode("cmd", st.did, body, ROLE)
         self.echo.due(st.did)  # the first send counts as the echo of the reports that made it
         timeline.mark("cmd_put", st.did)
         self._send_cmd(turn, data)
         self.pending_rover = turn
-        self.resender.arm(st.did, lambda: self._send_cmd(turn, data))
+        self.resender.arm(st.did, lambda k: self._send_cmd(turn, wire.resent(data, **{"try": k})))
         self.resender.hold(rover_role(turn) in self.down or "world" in self.down)  # re-sent when they are back
         st.last_cmd = (st.did, turn, data)
         self._send_values(st, turn, action)

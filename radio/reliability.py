@@ -1,6 +1,14 @@
 """Retransmission for the decision protocol: one outstanding request per sender, re-sent
 on a timeout until it is answered.
 
+Every send of a request is numbered (0 the first, k the k-th re-send) and the answer names the
+send it answers (as TCP's timestamps do: `radio.wire`'s `try`, echoed down the loop), so an
+answer to the first send that comes after a re-send went out is still a round-trip sample, not
+one Karn's rule must drop: the timer learns the heavy tail of a busy machine, not only its fast
+answers. Such an answer also says the re-send was spurious (it was not answered sooner than the
+original), and the timer backs off to it at once (`RtoEstimator.spurious`); the floor that sets
+decays with the samples that follow. Requests whose answers name no send keep Karn's rule.
+
 The decision loop is stop-and-wait (decision d+1 cannot start before d is applied), so
 each sender has at most one request in flight: the world its visions of the pending
 decision, the coordinator its command, the rover its report while it waits for a
@@ -54,11 +62,13 @@ class Echo:
 
 
 class RtoEstimator:
-    """Retransmission timeout: 1.5x the median of the recent clean round trips, backed off 1.5x
-    per timeout until the next sample. A sample is only kept: the median is taken when the timeout
-    is next read (arming the next request, after its put), not on the answer's critical path."""
+    """Retransmission timeout: 1.5x the median of the recent round trips, at least 1.5x the floor
+    that spurious re-sends raised, backed off 1.5x per timeout until the next sample. A sample is
+    only kept: the median is taken when the timeout is next read (arming the next request, after
+    its put), not on the answer's critical path."""
 
     WINDOW = 31
+    FLOOR_DECAY = 0.97  # per sample after a spurious re-send: the floor halves in ~23 decisions
 
     def __init__(self, initial_s: float, min_s: float, max_s: float, backoff: float = 1.5):
         if not 0 < min_s <= initial_s <= max_s:
@@ -67,15 +77,26 @@ class RtoEstimator:
         self.min_s, self.max_s, self.factor = min_s, max_s, backoff
         self.samples: deque[float] = deque(maxlen=self.WINDOW)
         self._rto, self._fresh = initial_s, True
+        self.floor = 0.0  # the round trip of the last answer a re-send did not beat, decaying
 
     @property
     def rto(self) -> float:
         if not self._fresh:
-            self._rto, self._fresh = min(self.max_s, max(self.min_s, 1.5 * statistics.median(self.samples))), True
+            est = 1.5 * max(statistics.median(self.samples), self.floor)
+            self._rto, self._fresh = min(self.max_s, max(self.min_s, est)), True
         return self._rto
 
     def sample(self, rtt: float) -> None:
         self.samples.append(rtt)
+        self.floor *= self.FLOOR_DECAY
+        self._fresh = False
+
+    def spurious(self, rtt: float) -> None:
+        """An earlier send was answered after a re-send went out, `rtt` after it: the timeout was too
+        short for this machine now; back off to it at once (the median alone would wait for half the
+        window to be that slow)."""
+        self.samples.append(rtt)
+        self.floor = max(self.floor, rtt)
         self._fresh = False
 
     def backoff(self) -> None:
@@ -85,9 +106,10 @@ class RtoEstimator:
 class Resender:
     """Re-sends the one outstanding request until `answered` (or `clear`) is called.
 
-    `arm(tag, send)` records a request that was just sent; a background thread calls
-    `send()` again each time the timeout passes, counting `retransmits:<name>` in the
-    counters. `hold(True)` pauses it (nobody to answer: a peer's
+    `arm(tag, send)` records a request that was just sent (send 0); a background thread calls
+    `send(k)` for its k-th re-send each time the timeout passes, counting `retransmits:<name>` in
+    the counters; `answered(tag, echo)` takes the send the answer names (`spurious:<name>` counts
+    answers to a send older than the latest). `hold(True)` pauses it (nobody to answer: a peer's
     liveliness is gone) without forgetting the request; `hold(False)` re-sends at once.
 
     The hot path never wakes the thread: idle, it looks every `min_s / 2`, sooner than any
@@ -101,32 +123,46 @@ class Resender:
         self.rto = RtoEstimator(initial_s, min_s, max_s)
         self._cond = threading.Condition()
         self._tag: Any = None
-        self._send: Callable[[], None] | None = None
-        self._sent_at = self._deadline = 0.0
+        self._send: Callable[[int], None] | None = None
+        self._sent_at: list[float] = []  # when each send of the outstanding request went out
+        self._deadline = 0.0
         self._tries = 0
         self._held = False
         self._wake_at = float("inf")  # when the thread will look next
         self.poll_s = min_s / 2  # an idle thread looks this often: arming needs no wake-up
         threading.Thread(target=self._run, name=f"resend-{name}", daemon=True).start()
 
-    def arm(self, tag: Any, send: Callable[[], None]) -> None:
+    @property
+    def tries(self) -> int:
+        """The number of the latest send of the outstanding request (0: not re-sent)."""
+        return self._tries
+
+    def arm(self, tag: Any, send: Callable[[int], None]) -> None:
         with self._cond:
             self._tag, self._send, self._tries = tag, send, 0
-            self._sent_at = time.monotonic()
-            self._deadline = self._sent_at + self.rto.rto
+            self._sent_at = [time.monotonic()]
+            self._deadline = self._sent_at[0] + self.rto.rto
             if self._deadline < self._wake_at:  # rare: an idle thread looks again within poll_s < min_s,
                 self._cond.notify()  # so the hot path never switches threads to arm a request
 
-    def answered(self, tag: Any) -> float | None:
-        """The request `tag` was answered: stop re-sending; its round trip in s (None if it
-        was re-sent, so the sample would be ambiguous, or if tag is not outstanding)."""
+    def answered(self, tag: Any, echo: int | None = None) -> float | None:
+        """The request `tag` was answered, by an answer to its send number `echo` (None: the answer
+        does not say): stop re-sending; its round trip in s (None if tag is not outstanding, or if the
+        answer names no send and the request was re-sent, so the sample would be ambiguous)."""
         with self._cond:
             if self._send is None or self._tag != tag:
                 return None
-            rtt = time.monotonic() - self._sent_at if self._tries == 0 else None
-            if rtt is not None:
-                self.rto.sample(rtt)
             self._send = None
+            if echo is None or not 0 <= echo < len(self._sent_at):
+                echo = 0 if self._tries == 0 else None  # Karn's rule
+            if echo is None:
+                return None
+            rtt = time.monotonic() - self._sent_at[echo]
+            if echo < self._tries:
+                self.rto.spurious(rtt)
+                self.counters.sent[f"spurious:{self.name}"] += 1
+            else:
+                self.rto.sample(rtt)
             return rtt
 
     def clear(self) -> None:
@@ -154,6 +190,7 @@ class Resender:
                 send, tag = self._send, self._tag
                 self._tries += 1
                 tries = self._tries
+                self._sent_at.append(time.monotonic())
                 self.rto.backoff()
                 self._deadline = time.monotonic() + self.rto.rto
             self.counters.sent[f"retransmits:{self.name}"] += 1
@@ -161,6 +198,6 @@ class Resender:
                 log.info("%s %s: no answer, re-sent (try %d, next timeout %.0f ms)", self.name, tag, tries,
                          self.rto.rto * 1e3)
             try:
-                send()
+                send(tries)
             except Exception as e:  # noqa: BLE001 - a closing session: the process is ending
                 log.debug("re-send failed: %s", e)

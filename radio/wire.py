@@ -293,6 +293,7 @@ class F:
     hi: int | str | None = None
     size: int | str | None = None  # length of bytes / list fields
     doc: str = ""
+    default: int | None = None  # a field added since the first schema: what a message without it means
 
 
 _ROVER = F("int", 0, "n_rovers", doc="rover id")
@@ -303,6 +304,10 @@ _US = F("int", 0, None, doc="microseconds")
 _NS = F("int", 0, None, doc="ns since the epoch")
 _REPORT_US = F("int", 0, None, doc="that report's one-way latency, us")
 _CMD_US = F("int", 0, None, doc="the command's one-way latency, us")
+# the send numbers of the decision loop's requests (0 the first, k the k-th re-send), each echoed by its
+# answer so that a late answer to a re-sent request is still a round-trip sample (radio.reliability)
+_TRY = F("int", 0, None, default=0, doc="this message's send number: 0 the first, k the k-th re-send")
+_VISION_TRY = F("int", 0, None, default=0, doc="the send number of the vision the report that completed the decision answered")
 _STATE_FIELDS = {
     "rover": _ROVER, "episode": _COUNT, "t": F("int", 0, None, doc="decision index in the episode"),
     "turn": F("int", 0, "n_rovers", doc="rover whose turn it is"), "pos": F("cell", doc="(row, col)"),
@@ -310,6 +315,8 @@ _STATE_FIELDS = {
     "vision": F("bytes", size="vision_len", doc="int8 (5, 2n+1, 2n+1) window, C order"),
     "updated": F("ints", 0, "n_rovers", doc="rovers whose state is (re)sent for this decision"),
     "done": F("int", 0, 3, doc="0 running, 1 success, 2 truncated"),
+    "try": _TRY,
+    "answers": F("int", 0, None, default=0, doc="the send number of the command whose act the decision before applied"),
 }
 SCHEMAS: dict[str, dict[str, F]] = {
     "vision": _STATE_FIELDS,
@@ -320,9 +327,12 @@ SCHEMAS: dict[str, dict[str, F]] = {
                                                     "3 seen by none of the visions this rover was given")},
     "cmd": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
             "guard": F("bool", doc="the blender synchroniser replaced the policy's action"),
-            "report_ns": _NS, "report_us": _REPORT_US},
+            "report_ns": _NS, "report_us": _REPORT_US, "try": _TRY, "vision_try": _VISION_TRY},
     "act": {"rover": _ROVER, "action": F("int", 0, N_ACTIONS), "policy_us": _US, "coord_us": _US,
-            "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _REPORT_US, "cmd_us": _CMD_US},
+            "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _REPORT_US, "cmd_us": _CMD_US,
+            "cmd_try": F("int", 0, None, default=0, doc="the send number of the command it forwards"),
+            "vision_try": _VISION_TRY},
+
     "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
               "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
               "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),
@@ -471,11 +481,15 @@ def _compile_field(name: str, f: F, limits: Limits) -> Check:
 def _validator(kind: str, limits: Limits) -> Check:
     """The compiled check of one kind's body (compiled once per run: 3-4x faster than interpreting)."""
     checks = [(name, _compile_field(name, f, limits)) for name, f in SCHEMAS[kind].items()]
+    defaults = [(name, f.default) for name, f in SCHEMAS[kind].items() if f.default is not None]
     n = len(checks)
 
     def check(body: Any) -> None:
         if type(body) is not dict:
             raise WireError("bad_type", f"body must be a map, got {type(body).__name__}")
+        if len(body) != n:  # a message from before a field was added (an older recording) reads as its default
+            for name, default in defaults:
+                body.setdefault(name, default)
         if len(body) != n or not all(name in body for name, _ in checks):
             extra = sorted(set(map(str, body)) - set(SCHEMAS[kind]))
             missing = sorted(set(SCHEMAS[kind]) - set(body))
@@ -508,7 +522,8 @@ def _check_history(b: dict[str, Any], limits: Limits) -> None:
 
 
 def validate(kind: str, body: Any, limits: Limits = Limits()) -> None:
-    """Raise WireError unless body fits the schema of kind (extra fields are refused too)."""
+    """Raise WireError unless body fits the schema of kind (extra fields are refused too; a missing
+    field that has a default is filled in with it)."""
     _validator(kind, limits)(body)
 
 
@@ -517,6 +532,16 @@ def encode(kind: str, did: int, body: dict[str, Any], sender: str) -> bytes:
     """The wire bytes of one message (not validated: senders build bodies from typed state)."""
     return msgpack.packb({"v": SCHEMA_VERSION, "k": kind, "d": did, "t": time.time_ns(), "s": sender, "b": body},
                          use_bin_type=True)
+
+
+def resent(data: bytes, **fields: int) -> bytes:
+    """A message's wire bytes sent again with these body fields changed (its send number, the send
+    it answers) and its send time now (a re-send is rare: decoding it again costs the decision path
+    nothing)."""
+    m = msgpack.unpackb(data, raw=False)
+    m["b"].update(fields)
+    m["t"] = time.time_ns()
+    return msgpack.packb(m, use_bin_type=True)
 
 
 def decode_header(data: bytes) -> tuple[str, int, int, str, Any]:

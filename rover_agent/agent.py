@@ -171,14 +171,15 @@ class RoverAgent:
                  report_us: int) -> None:
         """The act of this rover's own decision (`Onboard`'s SendAct): no command crossed, so no rover
         nor command time."""
-        self._put_act(did, action, policy_us, onboard_us, 0, guarded, report_ns, report_us, 0)
+        self._put_act(did, action, policy_us, onboard_us, 0, guarded, report_ns, report_us, 0, 0, 0)
 
     def _put_act(self, did: int, action: int, policy_us: int, coord_us: int, rover_us: int, guard: bool,
-                 report_ns: int, report_us: int, cmd_us: int) -> None:
+                 report_ns: int, report_us: int, cmd_us: int, cmd_try: int, vision_try: int) -> None:
         """The act of decision `did`, kept for re-sends and put: one body whether the rover forwards
-        the coordinator's command or decided on board."""
+        the coordinator's command (echoing its send numbers) or decided on board."""
         body = {"rover": self.i, "action": action, "policy_us": policy_us, "coord_us": coord_us, "rover_us": rover_us,
-                "guard": guard, "report_ns": report_ns, "report_us": report_us, "cmd_us": cmd_us}
+                "guard": guard, "report_ns": report_ns, "report_us": report_us, "cmd_us": cmd_us, "cmd_try": cmd_try,
+                "vision_try": vision_try}
         act = self.acts[did] = wire.encode("act", did, body, self.node.role)
         while len(self.acts) > 2 * self.window + 2:  # older ones are outside the window: stale anyway
             self.acts.popitem(last=False)
@@ -294,7 +295,7 @@ class RoverAgent:
             if b["done"] == DONE_RUNNING and b["turn"] == self.i and msg.did > self.forwarded:
                 if self.awaiting != msg.did:
                     self.awaiting, self.awaiting_since = msg.did, time.monotonic()
-                    self.resender.arm(msg.did, lambda: self.obs_pub.put(data))
+                    self.resender.arm(msg.did, lambda _k: self.obs_pub.put(data))
             elif self.awaiting is not None and msg.did > self.awaiting:
                 self.awaiting = None  # the decision it waited for is past
                 self.resender.clear()
@@ -328,8 +329,8 @@ class RoverAgent:
             return "unsynced"
         if msg.did in self.acts:
             counters.duplicates["cmd"] += 1  # the coordinator re-sent it: its act may be lost, forward again
-            if self._echo_act.due(msg.did):
-                self.act_pub.put(self.acts[msg.did])
+            if self._echo_act.due(msg.did):  # naming the sends it answers now
+                self.act_pub.put(wire.resent(self.acts[msg.did], cmd_try=b["try"], vision_try=b["vision_try"]))
                 counters.sent[self.act_key] += 1
             return "duplicate"
         if msg.did < self.decision - self.window:
@@ -339,7 +340,7 @@ class RoverAgent:
             counters.drop(key, "out_of_window", f"command for decision {msg.did}; decision {self.decision} is known")
             return "out_of_window"
         self._put_act(msg.did, b["action"], b["policy_us"], b["coord_us"], (time.perf_counter_ns() - t0) // 1000,
-                      b["guard"], b["report_ns"], b["report_us"], max(0, t_ns - msg.ts) // 1000)
+                      b["guard"], b["report_ns"], b["report_us"], max(0, t_ns - msg.ts) // 1000, b["try"], b["vision_try"])
         self.resender.answered(msg.did)
         with self._lock:
             if self.awaiting is not None and self.awaiting <= msg.did:

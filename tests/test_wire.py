@@ -19,8 +19,16 @@ LIMITS = Limits.of(n_rovers=2, height=20, width=20, vision_radius=4)
 
 def vision_body(**over):
     b = {"rover": 1, "episode": 0, "t": 3, "turn": 1, "pos": [4, 5], "carrying": False, "mine": [7, 7],
-         "blender": [10, 10], "vision": bytes(LIMITS.vision_len), "updated": [1], "done": 0}
+         "blender": [10, 10], "vision": bytes(LIMITS.vision_len), "updated": [1], "done": 0, "try": 0, "answers": 0}
     return b | over
+
+
+def test_a_message_from_before_the_send_numbers_reads_as_a_first_send():
+    """An older recording's vision has no `try` nor `answers`: it decodes, as the first send answering the first."""
+    old = {k: v for k, v in vision_body().items() if k not in ("try", "answers")}
+    assert wire.decode(wire.encode("vision", 1, old, "world"), "vision", LIMITS).body == vision_body()
+    again = wire.decode(wire.resent(wire.encode("vision", 1, vision_body(), "world"), **{"try": 3}), "vision", LIMITS)
+    assert again.body == vision_body(**{"try": 3})
 
 
 def test_roundtrip_every_kind_has_a_json_schema():

@@ -197,6 +197,7 @@ class WorldServer:
         self._sync_asked = False
         self._parts: dict[str, list[int]] = {}
         self._actions: list[int] = []
+        self._answers = 0  # the send number of the command whose act was applied last (the visions echo it)
         self._recent: OrderedDict[int, int] = OrderedDict()  # the last decisions applied (any episode): id -> action
 
     # ---- publishing ----------------------------------------------------------------------
@@ -249,7 +250,8 @@ class WorldServer:
         m = world.map
         body = {"rover": j, "episode": self._episode[0], "t": int(world.t), "turn": int(world.turn),
                 "pos": world.positions[j].tolist(), "carrying": bool(world.carrying[j]), "mine": m.mines[j].tolist(),
-                "blender": m.blender.tolist(), "vision": world.vision(j).tobytes(), "updated": updated, "done": done}
+                "blender": m.blender.tolist(), "vision": world.vision(j).tobytes(), "updated": updated, "done": done,
+                "try": 0, "answers": self._answers}
         return wire.encode("vision", did, body, ROLE)
 
     def _send_visions(self, out: list[tuple[int, bytes]]) -> None:
@@ -265,7 +267,8 @@ class WorldServer:
         t_pub, self._t_pub_ns = time.perf_counter_ns(), time.time_ns()
         timeline.mark("visions_put", did, t_pub)
         self._send_visions(out)
-        self.resender.arm(did, lambda: self._send_visions(out))  # final visions too: until the next control
+        # final visions too: until the next control; each re-send numbered, so that its answer says which it answers
+        self.resender.arm(did, lambda k: self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in out]))
         return t_pub
 
     # ---- resynchronisation (Zenoh's threads) ---------------------------------------------
@@ -333,7 +336,7 @@ class WorldServer:
         log.info("sync: %s", body)
         if running:
             self._send_visions(out)
-            self.resender.arm(did, lambda: self._send_visions(out))
+            self.resender.arm(did, lambda k: self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in out]))
 
     def _history_msg(self, world: World, role: str) -> bytes:
         """The running episode so far, for `role`'s policy restarted mid-episode (`history_body`); the
@@ -497,7 +500,7 @@ class WorldServer:
         # the four hops (world -> rover -> coordinator -> rover -> world), from the senders' clocks
         hops = {"vision_us": max(0, b["report_ns"] - self._t_pub_ns) // 1000, "report_us": b["report_us"],
                 "cmd_us": b["cmd_us"], "act_us": max(0, time.time_ns() - msg.ts) // 1000}
-        self.resender.answered(did)
+        self.resender.answered(did, None if self.on_board else b["vision_try"])  # on board: no command answers
         with self._lock:
             old = tuple(world.positions[i].tolist())
             res = world.step(b["action"])
@@ -508,6 +511,7 @@ class WorldServer:
                 self._recent.popitem(last=False)
             done = done_code(world)
             self._did = did + 1
+            self._answers = b["cmd_try"]  # the next visions answer this send of the command
             timeline.mark("applied", did)
             # the event journaled first: nothing shows the decision applied before the journal holds it; put
             # after the visions, the next decision's critical path (the coordinator and the recorder read it)

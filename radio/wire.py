@@ -332,7 +332,6 @@ SCHEMAS: dict[str, dict[str, F]] = {
             "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _REPORT_US, "cmd_us": _CMD_US,
             "cmd_try": F("int", 0, None, default=0, doc="the send number of the command it forwards"),
             "vision_try": _VISION_TRY},
-
     "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
               "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
               "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),

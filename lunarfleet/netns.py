@@ -38,6 +38,7 @@ from radio.kernel_links import (DelaySpec, Impairment, Member, NotPermitted, Top
                                 run_delay_daemon, sh)
 from radio.lifecycle import add_subcommand, die_with_parent, main_of
 from radio.run_flags import RTO_MIN_MS, run_argv, run_values
+from worldsim.run import episodes_path, read_episodes
 
 WORLD_PORT = 7447
 EXIT_NOT_PERMITTED = 3
@@ -320,6 +321,8 @@ def run_fleet(opt: RunOptions) -> dict[str, Any]:
             topo.teardown()
     wall = time.perf_counter() - t0
     summary = json.loads(summary_path.read_text())
+    # a namespace run is a few episodes: they are read back whole, as the launcher's --json lists them
+    summary["episodes"] = list(read_episodes(episodes_path(summary_path)))
     if opt.logs is None:
         shutil.rmtree(logs, ignore_errors=True)  # kept, and named, when the run failed
     summary["netns"] = {

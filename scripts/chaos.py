@@ -106,17 +106,25 @@ def main() -> None:
                 print(json.dumps({k: runs[-1].get(k) for k in ("policy", "mode", "case", "seed", "launch_exit",
                                                                 "episodes_identical_to_undisturbed", "episodes")}
                                  | {"kills": runs[-1].get("chaos", {}).get("kills_total")}), file=sys.stderr, flush=True)
+                if args.out:  # a soak stopped early keeps the totals of the runs it finished
+                    args.out.parent.mkdir(parents=True, exist_ok=True)
+                    args.out.write_text(json.dumps(totals(runs, t0, len(matrix) * args.rounds), indent=1) + "\n")
+    print_and_save(json.dumps(totals(runs, t0, len(matrix) * args.rounds), indent=1), args.out)
+
+
+def totals(runs: list[dict], t0: float, planned: int) -> dict:
+    """The soak's result so far (`planned` runs in all): every run, and its kills, episodes and
+    changed episodes summed."""
     kills: dict[str, int] = {}
     for run in runs:
         for kind, n in run.get("chaos", {}).get("kills_by_kind", {}).items():
             kills[kind] = kills.get(kind, 0) + n
-    out = {"experiment": "launch --kill-every (docs/faults.md)", "command": " ".join(["python"] + sys.argv),
-           "machine": machine(), "wall_s": round(time.monotonic() - t0), "runs": runs,
-           "episodes_total": sum(run.get("episodes", 0) for run in runs),
-           "episodes_changed": sum(len(run.get("diverged", [])) for run in runs),
-           "runs_failed": sum(run["launch_exit"] != 0 for run in runs),
-           "kills_by_kind_total": kills, "kills_total": sum(kills.values())}
-    print_and_save(json.dumps(out, indent=1), args.out)
+    return {"experiment": "launch --kill-every (docs/faults.md)", "command": " ".join(["python"] + sys.argv),
+            "machine": machine(), "wall_s": round(time.monotonic() - t0), "runs_planned": planned, "runs": runs,
+            "episodes_total": sum(run.get("episodes", 0) for run in runs),
+            "episodes_changed": sum(len(run.get("diverged", [])) for run in runs),
+            "runs_failed": sum(run["launch_exit"] != 0 for run in runs),
+            "kills_by_kind_total": kills, "kills_total": sum(kills.values())}
 
 
 if __name__ == "__main__":

@@ -270,11 +270,15 @@ class Coordinator:
         if msg.did != st.did:
             if st.last_cmd is not None and msg.did == st.last_cmd[0]:
                 counters.duplicates["obs"] += 1  # the world re-sent this decision's visions: so do we the command
-                if self.echo.due(msg.did):
+                # once per re-sent vision: on the report of the rover it is for (the others' reports of the
+                # same send would re-send it again, each numbered, and make its answer look late)
+                if i == st.last_cmd[1] and self.echo.due(msg.did):
                     counters.sent["retransmits:cmd-on-report"] += 1
-                    # a re-send of its own, answering this report's send of the vision
+                    # a re-send of its own, answering this report's send of the vision: numbered, as it may be
+                    # the one that repairs a lost act
+                    k = self.resender.resend_number(msg.did)
                     self._send_cmd(st.last_cmd[1], wire.resent(st.last_cmd[2], vision_try=b["try"],
-                                                               **{"try": self.resender.tries}))
+                                                               **{"try": self.resender.tries if k is None else k}))
                 return "duplicate"
             if st.did0 <= msg.did < st.did:
                 counters.duplicates["obs"] += 1  # a late echo of a decided decision's re-sent vision
@@ -284,7 +288,9 @@ class Coordinator:
             counters.drop(key, reason, f"report for decision {msg.did}, pending {st.did}")
             return reason
         if st.last_cmd is not None:
-            self.resender.answered(st.last_cmd[0], b["answers"])  # a report of the next decision: the command was applied
+            # a report of the next decision: the command was applied (a re-sent vision's report: the world
+            # repaired a loss after it)
+            self.resender.answered(st.last_cmd[0], b["answers"], repaired=b["try"] > 0)
             st.last_cmd = None
         if i in st.got:
             counters.duplicates["obs"] += 1

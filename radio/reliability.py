@@ -7,7 +7,11 @@ answer to the first send that comes after a re-send went out is still a round-tr
 one Karn's rule must drop: the timer learns the heavy tail of a busy machine, not only its fast
 answers. Such an answer also says the re-send was spurious (it was not answered sooner than the
 original), and the timer backs off to it at once (`RtoEstimator.spurious`); the floor that sets
-decays with the samples that follow. Requests whose answers name no send keep Karn's rule.
+decays slowly with the samples that follow (a busy machine's tail comes back), and halves when a
+re-send is what got answered (a real loss: there, patience only delays the repair). An answer late
+because another sender's re-send repaired a loss further down the loop says so (`repaired`) and
+teaches nothing: under loss such answers had each timer back off to the other's timeout, a spiral
+(`benchmarks/bench_resends.py`). Requests whose answers name no send keep Karn's rule.
 
 The decision loop is stop-and-wait (decision d+1 cannot start before d is applied), so
 each sender has at most one request in flight: the world its visions of the pending
@@ -68,7 +72,13 @@ class RtoEstimator:
     its put), not on the answer's critical path."""
 
     WINDOW = 31
-    FLOOR_DECAY = 0.97  # per sample after a spurious re-send: the floor halves in ~23 decisions
+    # The floor is the busy machine's tail, which the median of 31 does not see: it must outlast the
+    # gaps between tail events (halving in ~700 samples, a re-send's floor covers ~400 decisions:
+    # at 0.97 a busy machine's clean links re-sent 13-15% of decisions, at 0.999 about 2%). A lost
+    # request repaired by its re-send halves it: there, waiting longer only delays the repair
+    # (at 0.999 alone, 10% loss ran at a third of the speed).
+    FLOOR_DECAY = 0.999  # per sample
+    FLOOR_ON_REPAIR = 0.5
 
     def __init__(self, initial_s: float, min_s: float, max_s: float, backoff: float = 1.5):
         if not 0 < min_s <= initial_s <= max_s:
@@ -97,6 +107,12 @@ class RtoEstimator:
         window to be that slow)."""
         self.samples.append(rtt)
         self.floor = max(self.floor, rtt)
+        self._fresh = False
+
+    def repaired(self, rtt: float) -> None:
+        """A re-send was answered, not the sends before it: a loss, repaired; wait less for the next."""
+        self.samples.append(rtt)
+        self.floor *= self.FLOOR_ON_REPAIR
         self._fresh = False
 
     def backoff(self) -> None:
@@ -145,10 +161,14 @@ class Resender:
             if self._deadline < self._wake_at:  # rare: an idle thread looks again within poll_s < min_s,
                 self._cond.notify()  # so the hot path never switches threads to arm a request
 
-    def answered(self, tag: Any, echo: int | None = None) -> float | None:
+    def answered(self, tag: Any, echo: int | None = None, repaired: bool = False) -> float | None:
         """The request `tag` was answered, by an answer to its send number `echo` (None: the answer
         does not say): stop re-sending; its round trip in s (None if tag is not outstanding, or if the
-        answer names no send and the request was re-sent, so the sample would be ambiguous)."""
+        answer names no send and the request was re-sent, so the sample would be ambiguous).
+        `repaired`: the answer came through another sender's re-send further down the loop (a loss
+        repaired there), so a late answer to an earlier send says nothing of this machine's speed:
+        it is no spurious re-send and no sample (under loss such answers raised the floor to the other
+        timer's timeout, and each timer's to the other's)."""
         with self._cond:
             if self._send is None or self._tag != tag:
                 return None
@@ -158,12 +178,27 @@ class Resender:
             if echo is None:
                 return None
             rtt = time.monotonic() - self._sent_at[echo]
+            if echo < self._tries and repaired:
+                return None
             if echo < self._tries:
                 self.rto.spurious(rtt)
                 self.counters.sent[f"spurious:{self.name}"] += 1
+            elif echo > 0:
+                self.rto.repaired(rtt)
             else:
                 self.rto.sample(rtt)
             return rtt
+
+    def resend_number(self, tag: Any) -> int | None:
+        """A re-send of the outstanding request `tag` that the caller makes itself (a peer asked again),
+        numbered as the next send, so that the answer it brings is a sample of its own and not a late
+        answer to an earlier send; None if `tag` is not outstanding."""
+        with self._cond:
+            if self._send is None or self._tag != tag:
+                return None
+            self._tries += 1
+            self._sent_at.append(time.monotonic())
+            return self._tries
 
     def clear(self) -> None:
         with self._cond:

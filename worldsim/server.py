@@ -500,7 +500,8 @@ class WorldServer:
         # the four hops (world -> rover -> coordinator -> rover -> world), from the senders' clocks
         hops = {"vision_us": max(0, b["report_ns"] - self._t_pub_ns) // 1000, "report_us": b["report_us"],
                 "cmd_us": b["cmd_us"], "act_us": max(0, time.time_ns() - msg.ts) // 1000}
-        self.resender.answered(did, None if self.on_board else b["vision_try"])  # on board: no command answers
+        # on board: no command answers; a re-sent command's act waited on the coordinator's repair
+        self.resender.answered(did, None if self.on_board else b["vision_try"], repaired=b["cmd_try"] > 0)
         with self._lock:
             old = tuple(world.positions[i].tolist())
             res = world.step(b["action"])

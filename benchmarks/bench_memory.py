@@ -2,8 +2,10 @@
 recorder) for a short and a long run of the same fast policy, and how much the long one grew.
 
 Each run is `lunarfleet launch --preset paper --policy bfs --episodes N --record ... --json ...`; the
-launcher samples each child's RSS while it runs (its `processes.rss_mib`). The target: a long run's
-peak within 10% of the short one's for every process (a run's memory does not grow with its length).
+launcher samples each child's RSS while it runs (its `processes.rss_mib`) and the private part of it
+(`processes.rss_anon_mib`, RssAnon: without the pages of shared libraries such as Zenoh's 33 MB one, which
+a process touches more of over time and which are the kernel's to share and drop). The target: a long
+run's peak within 10% of the short one's for every process (a run's memory does not grow with its length).
 Prints one JSON object with the machine's CPU and its load average before and after.
 
     python benchmarks/bench_memory.py --episodes 100,1000 --out benchmarks/results/memory.json
@@ -41,7 +43,14 @@ def run(episodes: int, policy: str, seed: int, record: bool) -> dict:
         s = json.loads(out.read_text())
         return {"episodes": s["episodes_done"], "decisions": s["decisions"], "success_rate": s["success_rate"],
                 "decisions_per_s": s["decisions_per_s"], "wall_s": round(wall, 1),
-                "summary_bytes": out.stat().st_size, "rss_mib": s["processes"]["rss_mib"]}
+                "summary_bytes": out.stat().st_size, "rss_mib": s["processes"]["rss_mib"],
+                "rss_anon_mib": s["processes"]["rss_anon_mib"]}
+
+
+def growth_of(runs: list[dict], field: str) -> dict[str, float]:
+    """Each process's peak in the longest run against the shortest, as a fraction (0.1: 10% more)."""
+    short, long = runs[0][field], runs[-1][field]
+    return {role: round(long[role] / short[role] - 1, 3) for role in short if role in long and short[role]}
 
 
 def main() -> None:
@@ -55,13 +64,13 @@ def main() -> None:
     lengths = [int(x) for x in args.episodes.split(",")]
     load_before = os.getloadavg()
     runs = [run(n, args.policy, args.seed, not args.no_record) for n in lengths]
-    short, long = runs[0]["rss_mib"], runs[-1]["rss_mib"]
-    growth = {role: round(long[role] / short[role] - 1, 3) for role in short if role in long and short[role]}
+    growth, anon = growth_of(runs, "rss_mib"), growth_of(runs, "rss_anon_mib")
     print_and_save(json.dumps({
         "benchmark": "memory", "machine": machine(), "load_before": load_before, "load_after": os.getloadavg(),
         "command": "python benchmarks/bench_memory.py " + " ".join(sys.argv[1:]), "policy": args.policy,
-        "runs": runs, "growth_long_vs_short": growth,
-        "within_10_percent": all(g <= 0.10 for g in growth.values())}, indent=1), args.out)
+        "runs": runs, "growth_long_vs_short": growth, "within_10_percent": all(g <= 0.10 for g in growth.values()),
+        "anon_growth_long_vs_short": anon, "anon_within_10_percent": all(g <= 0.10 for g in anon.values())},
+        indent=1), args.out)
 
 
 if __name__ == "__main__":

@@ -51,10 +51,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def rss_mib(pid: int) -> float:
+def rss_mib(pid: int, field: str = "VmRSS") -> float:
+    """A process's resident memory (MiB): all of it (VmRSS), or its private part alone (RssAnon: what
+    it allocated, without the pages of shared libraries it has touched, such as Zenoh's 33 MB one)."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024
     except OSError:
         pass
@@ -71,6 +73,7 @@ class Child:
     cwd: Path | None = None
     proc: subprocess.Popen | None = None
     rss_peak: float = 0.0
+    anon_peak: float = 0.0  # of RssAnon
     rc: int | None = None
     restarts: int = 0
     log_from: int = 0  # where this start's lines begin in the log
@@ -91,6 +94,7 @@ class Child:
     def poll(self) -> int | None:
         if self.proc is not None and self.rc is None:
             self.rss_peak = max(self.rss_peak, rss_mib(self.proc.pid))
+            self.anon_peak = max(self.anon_peak, rss_mib(self.proc.pid, "RssAnon"))
             self.rc = self.proc.poll()
         return self.rc
 

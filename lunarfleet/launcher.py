@@ -289,6 +289,13 @@ def build_fleet(args: argparse.Namespace, n_rovers: int, prefix: str, port: int,
     return fleet
 
 
+def peaks(everyone: list[Child], rovers: list[Child], attr: str) -> dict[str, float]:
+    """Each process's peak memory (`Child.rss_peak` or `anon_peak`), the rovers' as their mean and max."""
+    return {c.role: round(getattr(c, attr), 1) for c in everyone if not c.role.startswith("rover/")} \
+        | {"rover_mean": round(sum(getattr(c, attr) for c in rovers) / len(rovers), 1),
+           "rover_max": round(max(getattr(c, attr) for c in rovers), 1)}
+
+
 def journal_path(logs: Path) -> Path:
     return logs / "world.journal"
 
@@ -552,9 +559,8 @@ class Launch:
         rovers = [c for c in everyone if c.role.startswith("rover/")]
         summary["processes"] = {
             "launch_wall_s": round(wall, 2),
-            "rss_mib": {c.role: round(c.rss_peak, 1) for c in everyone if not c.role.startswith("rover/")}
-            | {"rover_mean": round(sum(c.rss_peak for c in rovers) / len(rovers), 1),
-               "rover_max": round(max(c.rss_peak for c in rovers), 1)},
+            "rss_mib": peaks(everyone, rovers, "rss_peak"),
+            "rss_anon_mib": peaks(everyone, rovers, "anon_peak"),
             "exit_codes": {c.role: c.rc for c in everyone if c.rc},
             "restarts": {c.role: c.restarts for c in everyone if c.restarts}}
         if self.chaos:

@@ -49,7 +49,10 @@ ROLE = "recorder"
 class Recorder:
     def __init__(self, node: Node, sink: McapSink, resumed: set[int]):
         self.node, self.sink, self.keys = node, sink, node.keys
-        self.sub = node.subscriber(self.keys.everything, capacity=1 << 16)
+        # the default ring (RING_CAPACITY): a Zenoh ring keeps the memory of every slot it has filled, ~260 B
+        # each beyond the payload, so 65,536 slots grew a long run's recorder by ~25 MiB once it had seen
+        # that many messages; 8,192 are 10 s of a paper run, and what overflows the world re-sends (backfill)
+        self.sub = node.subscriber(self.keys.everything)
         self.stats_pub = node.publisher(self.keys.stats(ROLE))
         self.ack_pub = node.publisher(self.keys.recorder_ack)
         self.counters = node.counters

@@ -341,7 +341,11 @@ class RoverAgent:
             return "out_of_window"
         self._put_act(msg.did, b["action"], b["policy_us"], b["coord_us"], (time.perf_counter_ns() - t0) // 1000,
                       b["guard"], b["report_ns"], b["report_us"], max(0, t_ns - msg.ts) // 1000, b["try"], b["vision_try"])
-        self.resender.answered(msg.did)
+        # a report re-sent after the command went out is answered by a re-sent, numbered command, so the
+        # command's first send, after a re-send of ours, says that re-send was (nearly always) spurious:
+        # where it was the first report that got lost, a timer made too patient costs nothing, as the
+        # world's re-sent vision repairs that loss too; a re-sent command may answer either: Karn's rule
+        self.resender.answered(msg.did, 0 if b["try"] == 0 else None)
         with self._lock:
             if self.awaiting is not None and self.awaiting <= msg.did:
                 self.awaiting = None

@@ -68,3 +68,13 @@ def test_a_late_answer_that_waited_on_another_senders_repair_neither_backs_off_n
     wait_for(lambda: sends, 5, "a re-send")
     assert r.answered(1, echo=0, repaired=True) is None
     assert not counters.sent["spurious:vision"] and r.rto.floor == 0 and not r.rto.samples
+
+
+def test_a_rovers_re_sent_report_answered_by_the_first_command_backs_its_timer_off():
+    """The rover re-sends its report while its command does not come; the command's first send (try 0)
+    answers the first report, so after a re-send it says the re-send was spurious (a busy machine)."""
+    counters, sends = Counters("test"), []
+    r = Resender(counters, "obs", initial_s=0.02, min_s=0.01, max_s=2.0)
+    r.arm(1, sends.append)
+    wait_for(lambda: sends, 5, "a re-send")
+    assert r.answered(1, 0) is not None and counters.sent["spurious:obs"] == 1

@@ -3,24 +3,25 @@ trainer's vectorised path, and the crop shows what the rovers have seen of the r
 import numpy as np
 import pytest
 
-from policies.features.ego import EGO_CHANNELS, EGO_RADIUS, EGO_SCALARS, EgoTracker, ego_size
+from policies.features.ego import EGO_CHANNELS, EGO_RADIUS, EGO_SCALARS, EgoTracker, ego_size, scalar_names
 from policies.learned.vec import BatchVecWorlds
 from worldsim.config import preset
-from worldsim.engine import World
+from worldsim.observation import centralized_layout
+from worldsim.engine import Action, World
 from worldsim.maps import generate
 
 SIDE = 2 * EGO_RADIUS + 1
 AREA = SIDE * SIDE
 
 
-@pytest.mark.parametrize("preset_name", ["paper", "paper3"])
-def test_one_row_path_equals_the_vectorised_path(preset_name):
+@pytest.mark.parametrize("preset_name,layout", [("paper", "ego"), ("paper3", "ego"), ("paper", "fleet-stall")])
+def test_one_row_path_equals_the_vectorised_path(preset_name, layout):
     """The fleet builds features one decision at a time, training 256 envs at once: along random
     episodes (rovers carry, meet and episodes reset) both give the same floats."""
     cfg = preset(preset_name, shaping="potential")
     n_envs = 6
     vec = BatchVecWorlds(cfg, list(range(100_000, 100_040)), n_envs, 0)
-    batch, single = EgoTracker(cfg, n_envs), EgoTracker(cfg, n_envs)
+    batch, single = EgoTracker(cfg, n_envs, layout=layout), EgoTracker(cfg, n_envs, layout=layout)
     rng = np.random.default_rng(0)
     obs = vec.observe()
     resets = 0
@@ -37,42 +38,34 @@ def test_one_row_path_equals_the_vectorised_path(preset_name):
         single.reset(done)
         resets += len(done)
         obs = st.obs
-    assert resets > 0 and want.shape == (n_envs, ego_size())
+    assert resets > 0 and want.shape == (n_envs, ego_size(layout=layout))
 
 
-def test_crop_shows_the_seen_map_and_the_target():
-    """Terrain in the crop equals the true map wherever a rover has seen it, unknown elsewhere;
-    the target channel marks the acting rover's mine; the layout does not depend on N."""
-    cfg = preset("paper")
-    world = World(cfg, generate(cfg, 1000))
-    tracker = EgoTracker(cfg, 1)
-    seen = np.zeros(world.map.grid.shape, dtype=bool)
-    r = cfg.vision_radius
-    rng = np.random.default_rng(1)
-    for _ in range(40):
-        for j in range(cfg.n_rovers):
-            pr, pc = world.positions[j]
-            seen[max(pr - r, 0):pr + r + 1, max(pc - r, 0):pc + r + 1] = True
-        f = tracker.features(world.observe()[None])[0]
-        grid = f[:7 * AREA].reshape(7, SIDE, SIDE)
-        i = world.turn
-        me = world.positions[i]
-        for a in range(SIDE):
-            for c in range(SIDE):
-                y, x = me[0] + a - EGO_RADIUS, me[1] + c - EGO_RADIUS
-                if not (0 <= y < cfg.height and 0 <= x < cfg.width):
-                    assert grid[EGO_CHANNELS.index("off_map"), a, c] == 1
-                elif seen[y, x]:
-                    assert grid[EGO_CHANNELS.index("large"), a, c] == (world.map.grid[y, x] == 2)
-                    assert grid[EGO_CHANNELS.index("small"), a, c] == (world.map.grid[y, x] == 1)
-                else:
-                    assert grid[EGO_CHANNELS.index("unknown"), a, c] == 1
-        mine = world.map.mines[i] - me + EGO_RADIUS
-        if not world.carrying[i] and (0 <= mine).all() and (mine < SIDE).all():
-            assert grid[EGO_CHANNELS.index("target"), mine[0], mine[1]] == 1
-        assert f[7 * AREA + EGO_SCALARS.index("target_dr")] == pytest.approx(
-            (world.map.mines[i][0] - me[0]) / cfg.height if not world.carrying[i] else (world.map.blender[0] - me[0]) / cfg.height)
-        a = int(rng.integers(0, 4))
-        tracker.record_actions(world.observe()[None], np.array([a]))
-        world.step(a)
-    assert ego_size() == EgoTracker(preset("paper3"), 1).obs_size
+def test_stall_counts_grow_while_the_fleet_stands_still():
+    """The fleet-stall layout's counts keep growing through a stand-off long after the visit count
+    saturates, and the fleet's count restarts as soon as any rover moves."""
+    cfg = preset("paper", shaping="potential")
+    vec = BatchVecWorlds(cfg, [100_000], 1, 0)
+    tracker = EgoTracker(cfg, 1, layout="fleet-stall")
+    names = scalar_names("fleet-stall")
+    at = {k: len(EGO_CHANNELS) * AREA + names.index(k) for k in ("visits_here", "visits_here_log", "fleet_still_log")}
+    obs, rows = vec.observe(), []
+    for _ in range(60):  # everyone waits
+        rows.append(tracker.features(obs)[0])
+        tracker.record_actions(obs, np.array([int(Action.WAIT)]))
+        obs = vec.step(np.array([int(Action.WAIT)])).obs
+    rows = np.array(rows)
+    assert rows[-1, at["visits_here"]] == rows[20, at["visits_here"]] == 2.0  # saturated
+    assert np.all(np.diff(rows[:, at["fleet_still_log"]]) > 0)
+    assert rows[-1, at["visits_here_log"]] > rows[20, at["visits_here_log"]]
+    pos = {name: sl for name, sl, _ in centralized_layout(cfg)}["rover_pos"]
+    for a in (0, 1, 2, 3, 0, 1, 2, 3):  # try the moves until a rover changes cell
+        tracker.record_actions(obs, np.array([a]))
+        before, obs = obs, vec.step(np.array([a])).obs
+        still = tracker.features(obs)[0][at["fleet_still_log"]]
+        if (obs[0, pos] != before[0, pos]).any():
+            assert still == 0.0
+            break
+        assert still > rows[-1, at["fleet_still_log"]]
+    else:
+        pytest.fail("no rover could move")

@@ -23,6 +23,12 @@ The `fleet` layout (the fleet policy's, for 2 to 64 rovers on maps of any size) 
 that read the same on every map size: the unit direction to the target, its log distance,
 the share of the zone's cells taken and the share of rovers carrying.
 
+The `fleet-stall` layout adds two counts that never saturate, so a stand-off can be seen for as
+long as it lasts (the visit count above stops growing after 8): the log of the acting rover's
+visits of its cell in this phase, and the log of the decisions since any rover last changed cell.
+A stationary policy whose input stops changing repeats its action for ever; with these counts a
+wait that has gone on too long reads differently from one that has just begun.
+
 Plain NumPy, vectorised over environments: the trainer calls it for 256 envs at once and
 the coordinator for one, and neither needs a compiler (the fleet's coordinator stays small).
 """
@@ -40,7 +46,11 @@ EGO_CHANNELS = ("large", "small", "unknown", "off_map", "visits", "rovers", "tar
 EGO_SCALARS = ("target_dr", "target_dc", "target_dist", "carrying", "on_own_mine", "in_zone", "all_in_zone",
                "arrived_share", "visits_here") + tuple(f"last_action[{a}]" for a in range(7))
 FLEET_SCALARS = ("target_dir_r", "target_dir_c", "target_log_dist", "zone_taken", "carrying_share")
-LAYOUTS = ("ego", "fleet")
+STALL_SCALARS = ("visits_here_log", "fleet_still_log")
+LAYOUT_SCALARS = {"ego": (), "fleet": FLEET_SCALARS, "fleet-stall": FLEET_SCALARS + STALL_SCALARS}
+LAYOUTS = tuple(LAYOUT_SCALARS)
+FLEET_LAYOUTS = ("fleet", "fleet-stall")  # the layouts of the fleet policy's network
+STALL_SCALE = 0.2  # a count k enters as log1p(k) * STALL_SCALE (1 at k = 147)
 VISIT_SCALE = 0.25  # visit count k enters as min(k * VISIT_SCALE, 2)
 UNKNOWN, OFF_MAP = -1, 3  # belief values beside the terrain classes 0/1/2
 
@@ -48,7 +58,7 @@ UNKNOWN, OFF_MAP = -1, 3  # belief values beside the terrain classes 0/1/2
 def scalar_names(layout: str = "ego") -> tuple[str, ...]:
     if layout not in LAYOUTS:
         raise ValueError(f"layout={layout!r} is invalid: must be one of {LAYOUTS}")
-    return EGO_SCALARS + (FLEET_SCALARS if layout == "fleet" else ())
+    return EGO_SCALARS + LAYOUT_SCALARS[layout]
 
 
 def ego_size(radius: int = EGO_RADIUS, layout: str = "ego") -> int:
@@ -106,6 +116,7 @@ class EgoTracker(LastActions):
         self.phase = np.zeros((n_envs, self.n), dtype=np.int8)
         self.last_action = np.full((n_envs, self.n), -1, dtype=np.int64)
         self.folded_at = np.full((n_envs, self.n, 2), -1, dtype=np.int64)  # where each rover's window was last folded
+        self.still = np.zeros(n_envs, dtype=np.int64)  # decisions since any rover last changed cell
         side = 2 * radius + 1
         self._grid = np.arange(side)
         self._win = np.arange(self.s) - self.s // 2
@@ -122,6 +133,7 @@ class EgoTracker(LastActions):
         self.phase[ids] = 0
         self.last_action[ids] = -1
         self.folded_at[ids] = -1
+        self.still[ids] = 0
 
     def features(self, obs: np.ndarray, env_ids: np.ndarray | None = None) -> np.ndarray:
         """(len(obs), obs_size) float32. Row k of `obs` belongs to env env_ids[k] (default: all
@@ -158,9 +170,15 @@ class EgoTracker(LastActions):
     def _fold(self, obs: np.ndarray, b: np.ndarray, f: _Fleet) -> None:
         """Every rover's window into the belief (on-map cells only); visit counts restart for a rover
         whose task phase changed; one visit of the acting rover."""
+        self._count_still(b, f.pos)
         self._fold_windows(obs, b, f.pos)
         self._new_phases(b, f)
         self.visits[b, f.i, f.me[:, 0] + self.pad, f.me[:, 1] + self.pad] += 1
+
+    def _count_still(self, b: np.ndarray, pos: np.ndarray) -> None:
+        """One more decision without a move in each env of `b`, or none since one (call before folding)."""
+        moved = (pos != self.folded_at[b]).any((1, 2))
+        self.still[b] = np.where(moved, 0, self.still[b] + 1)
 
     def _new_phases(self, b: np.ndarray, f: _Fleet) -> None:
         """Visit counts restart for a rover whose task phase changed."""
@@ -178,6 +196,7 @@ class EgoTracker(LastActions):
         o = obs.reshape(1, -1)
         b = np.array([env])
         f = self._decode(o)
+        self._count_still(b, f.pos)
         self._fold_windows(o, b, f.pos)
         self._new_phases(b, f)
         n, p = self.n, self.pad
@@ -259,12 +278,15 @@ class EgoTracker(LastActions):
         la = self.last_action[b, i]
         acted = np.flatnonzero(la >= 0)
         sc[acted, 9 + la[acted]] = 1.0
-        if self.layout == "fleet":
+        if self.layout in FLEET_LAYOUTS:
             dist = np.abs(d).sum(1)
             sc[:, 16:18] = d / np.maximum(dist, 1)[:, None]
             sc[:, 18] = np.log1p(dist) / 5.0
             sc[:, 19] = f.in_zone.sum(1) / self._zone_cells
             sc[:, 20] = f.carrying.sum(1) / self.n
+        if self.layout == "fleet-stall":
+            sc[:, 21] = np.log1p(self.visits[b, i, me[:, 0] + p, me[:, 1] + p].astype(np.float64)) * STALL_SCALE
+            sc[:, 22] = np.log1p(self.still[b]) * STALL_SCALE
 
     def _features_one(self, o: np.ndarray, b: int) -> np.ndarray:
         """`features` for one row, with slices instead of fancy indexing: the coordinator's
@@ -278,6 +300,7 @@ class EgoTracker(LastActions):
         in_zone = [abs(r - br) <= z and abs(c - bc) <= z for r, c in pos]
         s2, half = self._s2, s // 2
         folded = self.folded_at[b].tolist()
+        self.still[b] = self.still[b] + 1 if all(list(pos[j]) == folded[j] for j in range(n)) else 0
         for j in range(n):
             if list(pos[j]) != folded[j]:
                 self.folded_at[b, j] = pos[j]
@@ -327,8 +350,11 @@ class EgoTracker(LastActions):
                   arrived == n, arrived / n, min(int(self.visits[b, i, mr + p, mc + p]) * VISIT_SCALE, 2.0))
         if la >= 0:
             sc[9 + la] = 1.0
-        if self.layout == "fleet":
+        if self.layout in FLEET_LAYOUTS:
             dist = abs(dr) + abs(dc)
-            sc[16:] = (dr / max(dist, 1), dc / max(dist, 1), np.log1p(dist) / 5.0, sum(in_zone) / self._zone_cells,
-                       sum(carrying) / n)
+            sc[16:21] = (dr / max(dist, 1), dc / max(dist, 1), np.log1p(dist) / 5.0, sum(in_zone) / self._zone_cells,
+                         sum(carrying) / n)
+        if self.layout == "fleet-stall":
+            sc[21:] = (np.log1p(int(self.visits[b, i, mr + p, mc + p])) * STALL_SCALE,
+                       np.log1p(int(self.still[b])) * STALL_SCALE)
         return out

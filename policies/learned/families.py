@@ -13,6 +13,8 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from policies.features.ego import FLEET_LAYOUTS
+
 PURE = {"stall_limit": None}  # a guided network alone: no stall breaker (RainbowPolicy's default has one)
 
 
@@ -74,7 +76,7 @@ FAMILIES: tuple[Family, ...] = (
     ), shipped=(Shipped("mappo", "mappo_paper.npz"),)),
     # one network for 2 to 64 rovers on any map (the egocentric crop's fleet layout), learned from a full-map
     # teacher by DAgger; from 4 rovers a PIBT shield resolves its conflicts (-unshielded: the network alone)
-    Family("fleet", lambda cfg: cfg.get("observation") == "fleet", "policies.learned.fleet_policy:FleetPolicy", commands=(
+    Family("fleet", lambda cfg: cfg.get("observation") in FLEET_LAYOUTS, "policies.learned.fleet_policy:FleetPolicy", commands=(
         Command("train-fleet", "policies.learned.fleet",
                 "train rainbow-fleet (2 to 64 rovers) by DAgger from a full-map teacher"),
     ), shipped=(

@@ -38,14 +38,13 @@ from worldsim.config import PRESETS, SELECTION_SEEDS, WorldConfig, preset, scale
 from worldsim.engine import N_ACTIONS
 
 from policies import checkpoint
-from policies.features.ego import EGO_RADIUS, EgoTracker, ego_size
+from policies.features.ego import EGO_RADIUS, FLEET_LAYOUTS, EgoTracker, ego_size
 from policies.learned.rainbow import RainbowNet, expected_q
 from policies.learned.selection import SELECTION_WORLDS, selection_key
 from policies.learned.train import field_docs, source_commit
 from policies.planners.joint import PRICED, JointCosts, JointTeacher
 from policies.planners.teacher import Teacher, TeacherCosts
 
-LAYOUT = "fleet"
 TEACHERS = ("rules", "joint")
 
 
@@ -126,6 +125,9 @@ class FleetConfig:
     """decisions between selection-suite evaluations"""
     eval_maps: int = 200
     """selection maps per evaluation, for each of paper and paper3"""
+    layout: str = "fleet"
+    """the student's input: fleet (the egocentric crop of policies/features/ego.py) or fleet-stall (the same
+    and two counts of a stand-off that never saturate, so a wait gone on too long reads differently)"""
     init: str = ""
     """start from this checkpoint's weights (a further DAgger round: set --beta0 0 so the student drives from the
     start); empty: fresh weights"""
@@ -135,6 +137,8 @@ class FleetConfig:
             raise ValueError("worlds, envs and maps must have one entry per world")
         for name in self.worlds:
             train_world(name)  # an unknown name fails here, naming the presets
+        if self.layout not in FLEET_LAYOUTS:
+            raise ValueError(f"--layout {self.layout!r}: choose among {', '.join(FLEET_LAYOUTS)}")
         if self.teacher not in TEACHERS:
             raise ValueError(f"--teacher {self.teacher!r}: choose among {', '.join(TEACHERS)}")
         if min(self.envs) < 1 or min(self.maps) < 1 or self.total_decisions < 1 or self.batch_size < 1:
@@ -145,7 +149,7 @@ class FleetConfig:
 
     def rainbow_fields(self) -> dict:
         """What `RainbowPolicy` reads of a checkpoint's training config."""
-        return {"observation": LAYOUT, "ego_radius": EGO_RADIUS, "hidden": list(self.hidden), "atoms": self.atoms,
+        return {"observation": self.layout, "ego_radius": EGO_RADIUS, "hidden": list(self.hidden), "atoms": self.atoms,
                 "v_min": self.v_min, "v_max": self.v_max}
 
 
@@ -203,15 +207,11 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
         wcfg = train_world(name)
         pool = MapPool.generate(wcfg, range(base + k * 100_000, base + k * 100_000 + n_maps))
         kinds.append(Kind(name, BatchWorld(pool, n_envs, seed=cfg.seed + k), make_teacher(cfg, pool),
-                          EgoTracker(wcfg, n_envs, layout=LAYOUT), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
-    size = ego_size(EGO_RADIUS, LAYOUT)
+                          EgoTracker(wcfg, n_envs, layout=cfg.layout), cfg.beta_end if wcfg.n_rovers <= 3 else cfg.beta_end_many))
+    size = ego_size(EGO_RADIUS, cfg.layout)
     net = RainbowNet(size, N_ACTIONS, cfg.hidden, cfg.atoms, sigma0=0.0)
     if cfg.init:
-        ck = checkpoint.load(Path(cfg.init))
-        if ck["rainbow_config"] != cfg.rainbow_fields():
-            raise ValueError(f"--init {cfg.init}: its network ({ck['rainbow_config']}) is not this run's "
-                             f"({cfg.rainbow_fields()})")
-        net.load_state_dict({k: torch.as_tensor(v) for k, v in ck["state_dict"].items()})
+        net.load_state_dict(initial_weights(cfg, size))
     net.eval()
     optim = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
     log_file = open(out_dir / "train_log.csv", "w", newline="")
@@ -224,6 +224,23 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
               log, bar,
               time.perf_counter(), source_commit())
     return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds})
+
+
+def initial_weights(cfg: FleetConfig, size: int) -> dict[str, torch.Tensor]:
+    """`--init`'s weights. A `fleet` checkpoint may start a `fleet-stall` run: the added inputs come last,
+    so their first-layer weights start at 0 and the network starts as the one it was."""
+    ck = checkpoint.load(Path(cfg.init))
+    theirs, ours = dict(ck["rainbow_config"]), cfg.rainbow_fields()
+    grown = theirs.get("observation") == "fleet" and cfg.layout == "fleet-stall"
+    if grown:
+        theirs["observation"] = cfg.layout
+    if theirs != ours:
+        raise ValueError(f"--init {cfg.init}: its network ({ck['rainbow_config']}) is not this run's ({ours})")
+    state = {k: torch.as_tensor(v) for k, v in ck["state_dict"].items()}
+    w = state["trunk.0.weight"]
+    if grown:
+        state["trunk.0.weight"] = torch.cat([w, torch.zeros(w.shape[0], size - w.shape[1], dtype=w.dtype)], 1)
+    return state
 
 
 def make_teacher(cfg: FleetConfig, pool: MapPool) -> Teacher | JointTeacher:
@@ -300,7 +317,7 @@ def evaluate(run: Run, preset_name: str, seeds: list[int]) -> dict[str, float]:
     wcfg = preset(preset_name)
     pool = MapPool.generate(wcfg, seeds)
     world = BatchWorld(pool, len(seeds), schedule=list(range(len(seeds))))
-    tracker = EgoTracker(wcfg, len(seeds), layout=LAYOUT)
+    tracker = EgoTracker(wcfg, len(seeds), layout=run.cfg.layout)
     done: dict[int, Any] = {}
     while len(done) < len(seeds):
         obs = world.observe()
@@ -320,7 +337,7 @@ def save(run: Run, s: LoopState, name: str, ev: dict) -> None:
     cfg = run.cfg
     checkpoint.save(run.out_dir / name, {
         "world_config": preset("paper").to_dict(), "rainbow_config": cfg.rainbow_fields(), "fleet_config": cfg.to_dict(),
-        "obs_size": ego_size(EGO_RADIUS, LAYOUT), "n_actions": N_ACTIONS, "state_dict": run.net.state_dict(),
+        "obs_size": ego_size(EGO_RADIUS, cfg.layout), "n_actions": N_ACTIONS, "state_dict": run.net.state_dict(),
         "train": {"method": "dagger", "decisions": s.decisions, "updates": s.updates, "seed": cfg.seed,
                   "command": " ".join(sys.argv), "wall_s": round(time.perf_counter() - run.t0, 1), "selection": ev,
                   **run.source}})

@@ -30,7 +30,7 @@ from worldsim.maps import Map
 from worldsim.observation import centralized_layout
 
 from policies.checkpoint import CheckpointError
-from policies.features.ego import EGO_CHANNELS, EgoTracker, OFF_MAP, ego_size
+from policies.features.ego import EGO_CHANNELS, FLEET_LAYOUTS, EgoTracker, OFF_MAP, ego_size
 from policies.learned.rainbow_policy import RainbowPolicy
 from policies.planners.pibt import STALL_ROUNDS, OrderedPibt
 
@@ -50,7 +50,8 @@ class FleetPolicy(RainbowPolicy):
     def __init__(self, path: Path | str, shield: bool | None = None):
         super().__init__(path, stall_limit=None)
         self.radius = int(self.meta["rainbow_config"].get("ego_radius", -1))
-        if self.observation != "fleet" or self.meta["obs_size"] != ego_size(max(self.radius, 0), "fleet"):
+        if (self.observation not in FLEET_LAYOUTS
+                or self.meta["obs_size"] != ego_size(max(self.radius, 0), self.observation)):
             raise CheckpointError(f"{self.path}: trained for input layout {self.observation!r} with crop radius "
                                   f"{self.radius} ({self.meta['obs_size']} inputs), not the fleet layout this "
                                   f"policy reads; {_FIX}")
@@ -66,7 +67,7 @@ class FleetPolicy(RainbowPolicy):
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
         self.check_world(cfg)
         if self.tracker is None or self.tracker.cfg != cfg:
-            self.tracker = EgoTracker(cfg, 1, radius=self.radius, layout="fleet")
+            self.tracker = EgoTracker(cfg, 1, radius=self.radius, layout=self.observation)
             lay = {name: sl for name, sl, _ in centralized_layout(cfg)}
             self._slots = lay["rover_pos"], lay["carrying"], lay["turn"], lay["mine_pos"], lay["blender_pos"]
             area = (2 * self.radius + 1) ** 2

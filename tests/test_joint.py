@@ -95,6 +95,30 @@ def test_prices_shorten_the_path_and_the_teacher_labels_its_own_best_action_zero
         world.step(teacher.actions(world, values))
 
 
+def test_a_repeated_state_prices_standing_still_at_the_worst_where_the_teacher_moves():
+    """In a repeated joint state the actions that change nothing (a wait, a blocked move, an invalid
+    COLLECT) are labelled -8 where the teacher's best action moves; elsewhere the labels are the teacher's."""
+    cfg = preset("paper")
+    pool = MapPool.generate(cfg, range(2000, 2008))
+    world = BatchWorld(pool, 8, schedule=range(8))
+    teacher = JointTeacher(pool)
+    stalled = np.arange(8) % 2 == 0
+    moved_rows = 0
+    for _ in range(20):
+        plain, looped = teacher.values(world), teacher.values(world, stalled=stalled)
+        np.testing.assert_array_equal(looped[~stalled], plain[~stalled])
+        for e in np.flatnonzero(stalled):
+            best = int(np.argmax(plain[e]))
+            if best != 4:  # a move, a COLLECT on the mine or the MIX (an invalid one ties with the wait, first)
+                moved_rows += 1
+                assert looped[e, 4] == -8.0 and looped[e, best] == 0.0
+                assert (looped[e] <= plain[e]).all()
+            else:
+                np.testing.assert_array_equal(looped[e], plain[e])
+        world.step(teacher.actions(world, plain))
+    assert moved_rows > 20
+
+
 def test_the_joint_planner_refuses_three_rovers_in_one_line():
     with pytest.raises(ValueError, match="2 rovers"):
         JointPlanner().check_world(preset("paper3"))

@@ -125,6 +125,10 @@ class FleetConfig:
     """decisions between selection-suite evaluations"""
     eval_maps: int = 200
     """selection maps per evaluation, for each of paper and paper3"""
+    stalled_after: int = 0
+    """joint teacher: once this many decisions pass without any rover moving (the joint state repeats), the
+    actions that leave it unchanged are labelled the worst where the teacher's best moves: a student that
+    repeats a state is in a loop, and its wait costs the rest of the episode, not one wait (0: off)"""
     layout: str = "fleet"
     """the student's input: fleet (the egocentric crop of policies/features/ego.py) or fleet-stall (the same
     and two counts of a stand-off that never saturate, so a wait gone on too long reads differently)"""
@@ -251,6 +255,14 @@ def make_teacher(cfg: FleetConfig, pool: MapPool) -> Teacher | JointTeacher:
     return Teacher(pool, TeacherCosts(small_cost=cfg.small_cost, near_cost=cfg.near_cost))
 
 
+def labels_of(cfg: FleetConfig, kind: Kind) -> np.ndarray:
+    """The teacher's advantages of every env's state (the tracker's still count, just updated by
+    `features`, marks the repeated joint states for the joint teacher)."""
+    if cfg.stalled_after and isinstance(kind.teacher, JointTeacher):
+        return kind.teacher.values(kind.world, stalled=kind.tracker.still >= cfg.stalled_after)
+    return kind.teacher.values(kind.world)
+
+
 def beta(cfg: FleetConfig, decisions: int, end: float) -> float:
     frac = min(1.0, decisions / cfg.beta_decisions) if cfg.beta_decisions else 1.0
     return cfg.beta0 + frac * (end - cfg.beta0)
@@ -268,7 +280,7 @@ def collect(run: Run, s: LoopState) -> None:
         w = kind.world
         obs = w.observe()
         feats = kind.tracker.features(obs)
-        values = kind.teacher.values(w)
+        values = labels_of(run.cfg, kind)
         labels = kind.teacher.actions(w, values)
         student = student_actions(run, feats) if s.updates else labels
         agree.append(student == labels)

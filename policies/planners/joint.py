@@ -140,13 +140,15 @@ def _solve(entry: np.ndarray, zone: np.ndarray, mine0: int, mine1: int, wait: in
 
 @numba.njit(cache=True)
 def _q_values(dist: np.ndarray, entry: np.ndarray, zone: np.ndarray, mines: np.ndarray, turn: np.ndarray,
-              carry: np.ndarray, cells: np.ndarray, costs: np.ndarray) -> np.ndarray:
+              carry: np.ndarray, cells: np.ndarray, costs: np.ndarray, stays: np.ndarray) -> np.ndarray:
     """(B, 7) ticks of each action for B joint states (turn (B,), carry (B, 2), cells (B, 2) flat):
-    the action's cost plus the cost-to-go of where it leads; `costs` = (wait, blocked, crash, late)."""
+    the action's cost plus the cost-to-go of where it leads; `costs` = (wait, blocked, crash, late).
+    `stays` (B, 7) is set where the action leaves the joint state as it was (but for the turn)."""
     h, w = entry.shape
     p = h * w
     wait, blocked, crash, late = costs[0], costs[1], costs[2], costs[3]
     out = np.empty((len(turn), 7), dtype=np.float64)
+    stays[:] = True
     for e in range(len(turn)):
         i = turn[e]
         o = 1 - i
@@ -167,14 +169,17 @@ def _q_values(dist: np.ndarray, entry: np.ndarray, zone: np.ndarray, mines: np.n
             moved = pos.copy()
             moved[i] = q
             out[e, a] = entry[r, col] + lag + float(dist[((o * 4 + c) * p + moved[0]) * p + moved[1]])
+            stays[e, a] = False
         out[e, 4] = wait + stay
         if not carry[e, i] and pos[i] == mines[i]:
             c2 = c | (1 << i)
             out[e, 5] = lag + float(dist[((o * 4 + c2) * p + pos[0]) * p + pos[1]])
+            stays[e, 5] = False
         else:
             out[e, 5] = wait + stay
         if c == 3 and zone.flat[pos[0]] and zone.flat[pos[1]]:
             out[e, 6] = 0.0
+            stays[e, 6] = False
         else:
             out[e, 6] = wait + stay
     return out
@@ -196,9 +201,16 @@ class JointSolution:
 
     def q_values(self, turn: np.ndarray, carrying: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """(B, 7) ticks to the end of the episode after each action, for B states (positions (B, 2, 2))."""
+        return self.q_and_stays(turn, carrying, positions)[0]
+
+    def q_and_stays(self, turn: np.ndarray, carrying: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`q_values`, and (B, 7) bool: the actions that leave the joint state unchanged (a wait, a blocked
+        move, a crash, an invalid COLLECT or MIX)."""
         cells = positions[..., 0] * self.shape[1] + positions[..., 1]
-        return _q_values(self.dist, self.entry, self.zone, self.mines, np.asarray(turn, np.int64),
-                         np.asarray(carrying, np.int64), cells.astype(np.int64), self._costs)
+        stays = np.empty((len(cells), 7), dtype=np.bool_)
+        q = _q_values(self.dist, self.entry, self.zone, self.mines, np.asarray(turn, np.int64),
+                      np.asarray(carrying, np.int64), cells.astype(np.int64), self._costs, stays)
+        return q, stays
 
     def cost_to_go(self, turn: int, carrying: np.ndarray, positions: np.ndarray) -> float:
         """Reward units from this state to the mix (inf where no mix can be reached)."""
@@ -257,14 +269,26 @@ class JointTeacher:
             sol = self._solutions[map_id] = JointSolution(self.pool.maps[map_id], self.costs)
         return sol
 
-    def values(self, world: BatchWorld) -> np.ndarray:
-        """(B, 7) float32 advantages of each env's acting rover."""
+    def values(self, world: BatchWorld, stalled: np.ndarray | None = None) -> np.ndarray:
+        """(B, 7) float32 advantages of each env's acting rover.
+
+        `stalled` (B,) marks the envs whose joint state the driver has repeated (a whole round without a
+        move). The teacher's values assume it acts well from the next decision on, so there a wait costs
+        only one wait; but a driver that repeats a state is in a loop, and its wait costs the rest of the
+        episode. Where the teacher's best action changes the state, the actions that do not are labelled
+        the worst (-LOSS), as the driver's own continuation prices them."""
         q = np.empty((world.n_envs, 7), dtype=np.float64)
+        stays = np.zeros((world.n_envs, 7), dtype=bool)
         for m in np.unique(world.map_ids):
             rows = np.flatnonzero(world.map_ids == m)
-            q[rows] = self.solution(int(m)).q_values(world.turn[rows], world.carrying[rows], world.positions[rows])
-        adv = (q.min(axis=1, keepdims=True) - q) / TICKS
-        return np.clip(adv, -LOSS, 0.0).astype(np.float32)
+            q[rows], stays[rows] = self.solution(int(m)).q_and_stays(world.turn[rows], world.carrying[rows],
+                                                                     world.positions[rows])
+        adv = np.clip((q.min(axis=1, keepdims=True) - q) / TICKS, -LOSS, 0.0)
+        if stalled is not None:
+            best = np.argmax(adv, axis=1)
+            loop = stalled & ~stays[np.arange(len(best)), best]
+            adv[loop[:, None] & stays] = -LOSS
+        return adv.astype(np.float32)
 
     def actions(self, world: BatchWorld, values: np.ndarray | None = None) -> np.ndarray:
         """The best action of every env (moves first on a tie, as the planner's)."""

@@ -3,7 +3,8 @@
 viewer, served to no client), for each policy (`--policies`: bfs, memoryless, and belief-greedy and
 rainbow-e2e, whose memory a restarted decision maker rebuilds from the world's history), fleet mode
 (`--modes`: centralized, and decentralized where the policy can run on board) and link (clean, and
-20 ms delay, 5 ms jitter and 10% loss), `--rounds` times on fresh maps (round r plays seeds
+20 ms delay, 5 ms jitter and 10% loss; decentralized with a 2 s `--share-wait`, so that a lost share is
+repaired, not decided without: `MODE_FLAGS`), `--rounds` times on fresh maps (round r plays seeds
 SEED + r*EPISODES on). Each run is checked against the undisturbed run (the same policy in process,
 on the same seeds), for actions applied twice, and by `replay --verify` over the recorder's files
 together. An episode that differs names its first differing decision; `--keep DIR` keeps every
@@ -31,6 +32,10 @@ from policies.registry import load_policy  # noqa: E402
 from worldsim.run import run_config  # noqa: E402
 
 CASES = {"clean": [], "delay-20ms-jitter-5ms-loss-10pct": ["--delay", "20ms", "--jitter", "5ms", "--loss", "0.1"]}
+# Decentralized, a rover whose peer's share is lost decides after --share-wait (100 ms) on what it has: under
+# 10% loss that alone changes episodes, with no kill (docs/faults.md). Waiting past the re-send timer's 1 s
+# ceiling lets the world's re-send repair the share first, so what changes an episode here is a kill.
+MODE_FLAGS = {"centralized": [], "decentralized": ["--share-wait", "2s"]}
 
 
 def played_episodes(s: dict) -> list[dict]:
@@ -51,9 +56,9 @@ def one(case: str, policy: str, mode: str, episodes: int, seed: int, kill_every:
     r = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", policy, "--mode", mode,
                         "--episodes", str(episodes), "--seed", str(seed), "--kill-every", kill_every,
                         "--restart-on-crash", "--record", str(record), "--json", str(summary), "--no-progress",
-                        "--live", f"127.0.0.1:{free_port()}", "--logs", str(tmp / name / "logs"), *CASES[case]],
-                       cwd=ROOT, capture_output=True, text=True)
-    head = {"case": case, "policy": policy, "mode": mode, "seed": seed, "links": CASES[case]}
+                        "--live", f"127.0.0.1:{free_port()}", "--logs", str(tmp / name / "logs"), *CASES[case],
+                        *MODE_FLAGS[mode]], cwd=ROOT, capture_output=True, text=True)
+    head = {"case": case, "policy": policy, "mode": mode, "seed": seed, "links": CASES[case] + MODE_FLAGS[mode]}
     if r.returncode != 0:
         return {**head, "launch_exit": r.returncode, "error": r.stderr[-2000:]}
     s = json.loads(summary.read_text())
@@ -68,7 +73,8 @@ def one(case: str, policy: str, mode: str, episodes: int, seed: int, kill_every:
             "diverged": [diverged(k, a["actions"], b["actions"]) for k, (a, b) in enumerate(zip(got, ref))
                          if a["actions"] != b["actions"]],
             "decisions": s["decisions"], "applied": s["protocol"]["applied"],
-            "applied_twice": s["protocol"]["double_applied"], "chaos": s["chaos"],
+            "applied_twice": s["protocol"]["double_applied"], "stale_decisions": s["protocol"]["stale_decisions"],
+            "chaos": s["chaos"],
             "restarts": s["processes"]["restarts"], "recording_files": len(files),
             "recording_every_world_message_once": s["recording"]["ok"],
             "replay_verify": {"exit": v.returncode, "last_line": v.stdout.strip().splitlines()[-1] if v.stdout else ""}}

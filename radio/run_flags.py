@@ -60,8 +60,9 @@ RUN_FLAGS: tuple[RunFlag, ...] = (
     RunFlag("--expect-recorder", FLEET, {"action": "store_true",
                                          "help": "wait for the recorder before sending anything"}, launcher=None),
     RunFlag("--start-timeout", FLEET, {"type": positive_s, "default": 30.0,
-                                       "help": "seconds to wait for the other processes"},
-            launcher={"default": None, "help": "seconds the processes wait for each other (default 30 + N/2)"}),
+                                       "help": "seconds to wait for the other processes after the last one came up"},
+            launcher={"default": None, "help": "seconds the processes wait for each other after the last one came up "
+                                               "(default 30 + N/2)"}),
     RunFlag("--rto-ms", RESENDERS, {"type": positive_ms, "default": 200.0,
                                     "help": "first timeout before re-sending {resent}"},
             launcher={"default": None, "help": "first retransmission timeout of the world and the coordinator "

@@ -173,18 +173,25 @@ class Presence:
             self.on_change(role, up)
 
     def wait_for(self, roles: Iterable[str], timeout: float, who: str) -> None:
-        """Block until every role's token is seen; SessionError naming the missing ones otherwise."""
+        """Block until every role's token is seen; SessionError naming the missing ones otherwise.
+
+        `timeout` counts from the last role that came up, not from the start: 66 processes starting on
+        2 cores come up one by one over minutes, and a fleet that is still gathering is not stuck."""
         roles = set(roles)
         deadline = time.monotonic() + timeout
         with self._cond:
+            up = len(roles & self.alive)
             while not roles <= self.alive:
-                left = deadline - time.monotonic()
-                if left <= 0:
+                now = time.monotonic()
+                if len(roles & self.alive) > up:  # progress: the wait starts again
+                    up, deadline = len(roles & self.alive), now + timeout
+                if deadline <= now:
                     missing = sorted(roles - self.alive)
-                    raise SessionError(f"{who}: waited {timeout:.0f} s for {', '.join(missing)} to come up on "
+                    raise SessionError(f"{who}: waited {timeout:.0f} s since the last process came up ({up} of "
+                                       f"{len(roles)} up) for {', '.join(missing)} to come up on "
                                        f"{self.keys.all_alive}; check that they run with the same --run/--prefix "
                                        "and can reach each other's endpoints")
-                self._cond.wait(min(left, 0.5))
+                self._cond.wait(min(deadline - now, 0.5))
 
 
 class RepeatingPublisher:

@@ -11,7 +11,8 @@ published-random.json's, which the output quotes per agent count (LaCAM, SCRIMP,
 SoC_lower_bound: the mean sum of shortest paths, below which no solver's SoC can be.
 
 Runners (--runners, comma-separated):
-  lacam          policies.planners.lacam on the full map: one search, its plan replayed step by step
+  lacam          policies.planners.lacam on the full map: one search, refined for --lacam-refine CPU s
+                 (policies.planners.lacam_refine, LaCAM*'s anytime improvement), its plan replayed step by step
   pibt           PibtPolicy's joint rounds for simultaneous moves, full map (the same as policy:pibt)
   pogema-astar   POGEMA's bundled BatchAStarAgent, on its own 11x11 window
   policy:SPEC    any policy policies.registry.load_policy(SPEC) gives that offers
@@ -48,6 +49,7 @@ sys.path.insert(0, str(ROOT))  # benchmarks.machine, and the project when it is 
 from benchmarks.machine import machine, print_and_save  # noqa: E402
 from policies.features.belief import cost_to_go  # noqa: E402
 from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams, uniform_costs  # noqa: E402
+from policies.planners.lacam_refine import RefineParams, refine  # noqa: E402
 from policies.registry import check_fits, load_policy  # noqa: E402
 from worldsim.pogema_adapter import PogemaInstance, from_env, pogema_actions, to_map, world_config  # noqa: E402
 
@@ -133,17 +135,26 @@ def run_astar(env: Any, obs: list) -> dict:
     return play(env, obs, lambda o, _: agent.act(o))
 
 
-def run_lacam(env: Any, obs: list, time_limit_s: float) -> dict:
-    """Search once, then replay; the search CPU time is spread over the steps played. A search over its budget
-    leaves every agent waiting, which POGEMA scores as the failure it is."""
+def run_lacam(env: Any, obs: list, time_limit_s: float, refine_s: float) -> dict:
+    """Search once, refine the plan for refine_s CPU s (none at 0), then replay; the search and refinement CPU time
+    is spread over the steps played. A search over its budget leaves every agent waiting, which POGEMA scores as
+    the failure it is. plan_soc_first / plan_soc: the plan's sum of costs before and after refinement."""
     inst, w = from_env(env), width(env)
     t = time.process_time()
+    extra: dict[str, Any] = {}
     try:
-        plan = Lacam(inst.obstacles, inst.starts, inst.targets, LacamParams(time_limit_s=time_limit_s)).solve().configs
-        note = None if plan else "no solution"
+        lacam = Lacam(inst.obstacles, inst.starts, inst.targets, LacamParams(time_limit_s=time_limit_s))
+        plan = lacam.solve().configs
+        if plan:
+            extra["search_s"] = time.process_time() - t
+            if refine_s > 0:
+                res = refine(inst.obstacles, plan, lacam.goals, lacam.pibt.dist, RefineParams(time_limit_s=refine_s))
+                plan, extra["plan_soc_first"], extra["plan_soc"] = res.configs, res.soc_first, res.soc
+        else:
+            extra["failed"] = "no solution"
     except LacamBudgetError as e:
-        plan, note = None, str(e)
-    search_s = time.process_time() - t
+        plan, extra["failed"] = None, str(e)
+    spent_s = time.process_time() - t
     plan = plan or [tuple(cells(env, w))]
     k = [0]
 
@@ -152,8 +163,8 @@ def run_lacam(env: Any, obs: list, time_limit_s: float) -> dict:
         return pogema_actions(cur, list(plan[min(k[0], len(plan) - 1)]), w)
 
     out = play(env, obs, act)
-    out["ms_per_step"] += 1e3 * search_s / k[0]
-    return {**out, "search_s": search_s, **({"failed": note} if note else {})}
+    out["ms_per_step"] += 1e3 * spent_s / k[0]
+    return {**out, "search_s": extra.pop("search_s", spent_s), "planner_s": spent_s, **extra}
 
 
 def run_joint(env: Any, obs: list, policy: Any, spec: str) -> dict:
@@ -177,10 +188,10 @@ def run_joint(env: Any, obs: list, policy: Any, spec: str) -> dict:
 Runner = Callable[[Any, list], dict]  # (a reset env, its first observations) -> one row
 
 
-def make_runner(name: str, lacam_time_s: float) -> Runner | str:
+def make_runner(name: str, lacam_time_s: float, lacam_refine_s: float) -> Runner | str:
     """The runner a --runners name gives, or why it is skipped; ValueError for a policy load_policy refuses."""
     if name == "lacam":
-        return lambda env, obs: run_lacam(env, obs, lacam_time_s)
+        return lambda env, obs: run_lacam(env, obs, lacam_time_s, lacam_refine_s)
     if name == "pogema-astar":
         return run_astar
     spec = "pibt" if name == "pibt" else name.removeprefix("policy:")
@@ -191,13 +202,13 @@ def make_runner(name: str, lacam_time_s: float) -> Runner | str:
     return lambda env, obs: run_joint(env, obs, policy, spec)
 
 
-def parse_runners(text: str, lacam_time_s: float) -> tuple[dict[str, Runner], dict[str, str]]:
+def parse_runners(text: str, lacam_time_s: float, lacam_refine_s: float) -> tuple[dict[str, Runner], dict[str, str]]:
     """The runners to play and the skipped ones with why; ValueError names an unknown runner."""
     runners, skipped = {}, {}
     for name in filter(None, text.split(",")):
         if name not in BUILTIN_RUNNERS and not name.startswith("policy:"):
             raise ValueError(f"unknown runner {name!r}: choose from {', '.join(BUILTIN_RUNNERS)} or policy:SPEC")
-        r = make_runner(name, lacam_time_s)
+        r = make_runner(name, lacam_time_s, lacam_refine_s)
         if isinstance(r, str):
             skipped[name] = r
         else:
@@ -216,6 +227,10 @@ def summary(rows: list[dict]) -> dict:
     if "search_s" in rows[0]:
         out["search_s_max"] = max(r["search_s"] for r in rows)
         out["search_failed"] = sum("failed" in r for r in rows)
+        out["planner_s_max"] = max(r["planner_s"] for r in rows)
+    if "plan_soc" in rows[0]:
+        out["plan_soc_first"] = float(np.mean([r.get("plan_soc_first", 0) for r in rows]))
+        out["plan_soc"] = float(np.mean([r.get("plan_soc", 0) for r in rows]))
     if "refused_steps" in rows[0]:
         out["refused_steps"] = sum(r["refused_steps"] for r in rows)
     return rounded(out)
@@ -240,18 +255,26 @@ def warm_up(suite: Suite, runners: dict[str, Runner]) -> None:
         run(env, env.reset()[0])
 
 
+def versus_lacam(ours: dict[str, dict], pub: dict[str, dict]) -> dict[str, float]:
+    """Runner -> its mean SoC over the published LaCAM's (over all 128 instances: a --maps subset is not matched)."""
+    return {r: round(m["SoC"] / pub["LaCAM"]["SoC"], 4) for r, m in ours.items()} if "LaCAM" in pub else {}
+
+
 def report(suite: Suite, names: list[str], agents: list[int], rows: dict, skipped: dict[str, str],
-           lacam_time_s: float, wall_s: float) -> dict:
+           lacam_s: tuple[float, float], wall_s: float) -> dict:
     bounds = lower_bounds(suite, names, agents)
     pub = published()
+    ours = {n: {r: summary(rows[r][n]) for r in rows} for n in agents}
+    pub_n = {n: {s: pub[s][str(n)] for s in pub if str(n) in pub[s]} for n in agents}
     return {
         "instances": {"data": "benchmarks/data/pogema (the POGEMA benchmark's random maps)", "maps": len(names),
                       "of_maps": len(suite.maps), "map_names": f"{names[0]} ... {names[-1]}", "agents": agents,
                       "grid_config": {"map": "random-maps.yaml[map_name]", "num_agents": "n", **suite.env}},
-        "lacam_time_limit_s": lacam_time_s,
+        "lacam_time_limit_s": lacam_s[0],
+        "lacam_refine_s": lacam_s[1],
         "skipped": skipped,
-        "results": {str(n): {"SoC_lower_bound": bounds[n], "ours": {r: summary(rows[r][n]) for r in rows},
-                             "published": {s: pub[s][str(n)] for s in pub if str(n) in pub[s]}} for n in agents},
+        "results": {str(n): {"SoC_lower_bound": bounds[n], "ours": ours[n], "published": pub_n[n],
+                             "SoC_over_published_LaCAM": versus_lacam(ours[n], pub_n[n])} for n in agents},
         "rows": {r: {str(n): rows[r][n] for n in agents} for r in rows},
         "machine": {**machine(), "pogema": pogema.__version__, "loadavg_1m": os.getloadavg()[0]},
         "wall_s": wall_s,
@@ -274,6 +297,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runners", default="lacam,pibt,pogema-astar",
                     help="comma-separated: lacam, pibt, pogema-astar, policy:SPEC (default: lacam,pibt,pogema-astar)")
     ap.add_argument("--lacam-time", type=float, default=10.0, help="LaCAM search limit per instance, CPU s (default 10)")
+    ap.add_argument("--lacam-refine", type=float, default=1.0,
+                    help="LaCAM's anytime refinement per instance after its first solution, CPU s (default 1; 0: none)")
     ap.add_argument("--out", help="write the JSON here as well")
     args = ap.parse_args(argv)
     agents = [int(x) for x in args.agents.split(",")]
@@ -282,7 +307,7 @@ def main(argv: list[str] | None = None) -> None:
     if not 1 <= args.maps <= len(suite.maps):
         ap.error(f"--maps must be 1..{len(suite.maps)}")
     try:
-        runners, skipped = parse_runners(args.runners, args.lacam_time)
+        runners, skipped = parse_runners(args.runners, args.lacam_time, args.lacam_refine)
     except ValueError as e:
         ap.error(str(e))
     for name, why in skipped.items():
@@ -293,7 +318,8 @@ def main(argv: list[str] | None = None) -> None:
     warm_up(suite, runners)
     names = list(suite.maps)[:args.maps]
     rows = run_all(suite, names, agents, runners)
-    print_and_save(dumps(report(suite, names, agents, rows, skipped, args.lacam_time, time.time() - t0)), args.out)
+    print_and_save(dumps(report(suite, names, agents, rows, skipped, (args.lacam_time, args.lacam_refine),
+                                time.time() - t0)), args.out)
 
 
 if __name__ == "__main__":

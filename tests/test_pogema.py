@@ -171,5 +171,7 @@ def test_benchmark_plays_a_pogema_instance(pogema_python):
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout)["results"]["8"]
     assert res["ours"]["lacam"]["CSR"] == 1.0 and res["ours"]["pibt"]["refused_steps"] == 0
+    assert res["ours"]["lacam"]["plan_soc"] <= res["ours"]["lacam"]["plan_soc_first"]  # refinement keeps the best
+    assert set(res["SoC_over_published_LaCAM"]) == set(res["ours"])
     assert set(res["ours"]) == {"lacam", "pibt", "pogema-astar"} and res["published"]["LaCAM"]["instances"] == 128
     assert "policy:rainbow: skipped: a RainbowPolicy has no joint_step" in out.stderr

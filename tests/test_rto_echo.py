@@ -26,7 +26,9 @@ def test_an_answer_to_the_re_send_is_a_sample_and_one_naming_none_is_not():
     r = Resender(counters, "vision", initial_s=0.02, min_s=0.01, max_s=2.0)
     r.arm(1, sends.append)
     wait_for(lambda: sends, 5, "a re-send")
-    assert r.answered(1, echo=sends[-1]) is not None and not counters.sent["spurious:vision"]
+    r.hold(True)  # no further re-send between reading the latest and answering it (a loaded machine)
+    assert r.answered(1, echo=r.tries) is not None and not counters.sent["spurious:vision"]
+    r.hold(False)
     r.arm(2, sends.append)
     wait_for(lambda: len(sends) >= 2, 5, "a re-send")
     assert r.answered(2) is None  # re-sent, and the answer does not say which: ambiguous

@@ -11,6 +11,8 @@ together. An episode that differs names its first differing decision; `--keep DI
 run's logs there.
 
     python scripts/chaos.py --out docs/results/chaos.json      # ~40 min on 2 cores
+    python scripts/chaos.py --episodes 40 --seed 2000 --kill-every 1s --cases clean \
+        --out docs/results/chaos_soak/clean-seed2000.json       # the soak's invocations: docs/faults.md
 """
 from __future__ import annotations
 

@@ -12,7 +12,8 @@ from tests.test_retention import node
 from tests.test_trust import plain_config
 from worldsim.engine import World
 from worldsim.run import run_config
-from worldsim.server import WorldServer, changed_rovers
+from radio.wire import rover_role
+from worldsim.server import Journaled, WorldServer, changed_rovers, done_code
 
 CFG = run_config("paper")
 SEED = 1000
@@ -59,6 +60,79 @@ def test_a_rover_that_comes_back_is_told_who_changed():
         msg = wire.decode(sample.payload.to_bytes(), "vision")
         assert msg.did == 1 and msg.body["rover"] == 1
         assert set(msg.body["updated"]) == changed | {1} and 0 in msg.body["updated"]
+    finally:
+        other.close()
+        server.node.close()
+
+
+def next_copy(sub: zenoh.Subscriber, timeout: float = 5.0) -> wire.Msg | None:
+    """The next message on `sub` within `timeout` s, decoded (None if none came)."""
+    deadline = time.monotonic() + timeout
+    while (sample := sub.try_recv()) is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return None if sample is None else wire.decode_header(sample.payload.to_bytes())
+
+
+def test_a_returning_rovers_vision_is_re_sent_until_the_decision_is_answered():
+    """A rover whose state the pending decision did not change comes back: its vision is re-sent with
+    the decision's others, not once (a chaos run's restarted rover lost that one send and dropped every
+    command as unsynced, for ever). Here its first send is discarded, as if lost."""
+    port = free_port()
+    server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0))
+    other = zenoh.open(plain_config(port))
+    try:
+        server.go(server.begin_episode(0, SEED))
+        while len(server._updated) == CFG.n_rovers:  # wait in turn until a decision leaves a rover unchanged
+            i, did = server._world.turn, server._did
+            body = {"rover": i, "action": 0, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False,
+                    "report_ns": 0, "report_us": 0, "cmd_us": 0}
+            assert server.on_act(server.keys.act(i), wire.encode("act", did, body, rover_role(i))) == "applied"
+        back, did = next(j for j in range(CFG.n_rovers) if j not in server._updated), server._did
+        sub = other.declare_subscriber(server.keys.vision(back), zenoh.handlers.RingChannel(64))
+        time.sleep(0.5)  # the subscription routed to the world's session
+        server.on_presence(rover_role(back), True)
+        first = next_copy(sub)
+        assert first is not None and first[4]["try"] == 0, "the comeback's vision did not go out"
+        again = next_copy(sub)  # the first one lost: only a re-send syncs the rover
+        assert again is not None, f"rover {back}'s vision was sent once, never re-sent"
+        assert again[1] == did and again[4]["rover"] == back and again[4]["try"] > 0
+    finally:
+        other.close()
+        server.node.close()
+
+
+def finished_result() -> tuple[bytes, World]:
+    """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
+    w = World.from_seed(CFG, SEED)
+    actions = []
+    while not w.done:
+        w.step(0)
+        actions.append(0)
+    body = {"episode": 0, "seed": SEED, "metrics": w.metrics.to_dict(), "map_hash": w.map.hash(), "actions": actions,
+            "response": {}, "wall_ms": 1.0}
+    return wire.encode("result", wire.NO_DECISION, body, "world"), w
+
+
+def test_a_world_restarted_between_episodes_re_sends_the_episodes_end_until_the_next_control():
+    """The world died after finishing an episode, before the coordinator heard of it: the restart re-sends
+    the episode's final visions and its result until the coordinator's next control, not once (a chaos
+    run's coordinator missed the one re-send and waited for the episode's end for 15 minutes). Here the
+    first sends are discarded, as if lost."""
+    port = free_port()
+    result, w = finished_result()
+    j = Journaled(results=[result], next_did=len(wire.decode(result, "result").body["actions"]) + 1)
+    server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0), journaled=j)
+    other = zenoh.open(plain_config(port))
+    try:
+        visions = other.declare_subscriber(server.keys.vision(0), zenoh.handlers.RingChannel(64))
+        results = other.declare_subscriber(server.keys.result, zenoh.handlers.RingChannel(64))
+        time.sleep(0.5)  # both subscriptions routed to the world's session
+        server.resume(j, 1.0)
+        assert next_copy(visions) is not None and next_copy(results) is not None, "the episode's end did not go out"
+        vision = next_copy(visions)
+        assert vision is not None, "the final vision was sent once, never re-sent"
+        assert vision[1] == j.next_did - 1 and vision[4]["done"] == done_code(w) and vision[4]["try"] > 0
+        assert next_copy(results) is not None, "the result was sent once, never re-sent"
     finally:
         other.close()
         server.node.close()

@@ -199,6 +199,7 @@ class WorldServer:
         self._actions: list[int] = []
         self._answers = 0  # the send number of the command whose act was applied last (the visions echo it)
         self._recent: OrderedDict[int, int] = OrderedDict()  # the last decisions applied (any episode): id -> action
+        self._pending: dict[int, bytes] = {}  # the visions the resender re-sends (guarded by _lock)
 
     # ---- publishing ----------------------------------------------------------------------
     def _emit(self, pub: Any, key: str, data: bytes, journal: bool = False) -> None:
@@ -268,8 +269,22 @@ class WorldServer:
         timeline.mark("visions_put", did, t_pub)
         self._send_visions(out)
         # final visions too: until the next control; each re-send numbered, so that its answer says which it answers
-        self.resender.arm(did, lambda k: self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in out]))
+        self._arm_visions(did, out)
         return t_pub
+
+    def _arm_visions(self, did: int, out: list[tuple[int, bytes]], then: tuple[bytes, int] | None = None) -> None:
+        """Re-send decision `did`'s visions `out` (and `then`, a result and its number) until answered. The
+        re-sends read `self._pending`, to which `on_presence` adds a returning rover's vision: its one send
+        may be lost, and a rover that never hears from the world drops every command as unsynced."""
+        pending = self._pending = dict(out)
+
+        def resend(k: int) -> None:
+            with self._lock:
+                items = list(pending.items())
+            self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in items])
+            if then is not None:
+                self._send(self.pubs["result"], self.keys.result, *then)
+        self.resender.arm(did, resend)
 
     # ---- resynchronisation (Zenoh's threads) ---------------------------------------------
     def on_presence(self, role: str, alive: bool) -> None:
@@ -290,6 +305,7 @@ class WorldServer:
                 for name, key, announced in self._announce:
                     self._emit(self.pubs[name], key, announced)
                 self._emit(self.pubs["history"], self.keys.history, self._history_msg(world, role))
+            self._pending[j] = data  # re-sent with the others until the decision is answered
         self.counters.sent["resync:rover"] += 1
         log.info("%s is back: re-sent its vision of decision %d", role, self._did)
         self._send_visions([(j, data)])
@@ -336,7 +352,7 @@ class WorldServer:
         log.info("sync: %s", body)
         if running:
             self._send_visions(out)
-            self.resender.arm(did, lambda k: self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in out]))
+            self._arm_visions(did, out)
 
     def _history_msg(self, world: World, role: str) -> bytes:
         """The running episode so far, for `role`'s policy restarted mid-episode (`history_body`); the
@@ -438,7 +454,7 @@ class WorldServer:
             self._answer_sync()
         if world is None:
             if j.results:
-                self._emit(self.pubs["result"], self.keys.result, j.results[-1])
+                self._resend_end(j.results[-1])
             return
         if j.ready_ns is None:  # the coordinator re-sends `ready` until the first report: no vision went out
             for name, key, data in self._announce:
@@ -452,6 +468,23 @@ class WorldServer:
                 rovers = list(range(self.cfg.n_rovers))
                 self._t_pub = self._publish_visions(world, rovers, self._did, done_code(world))
         self.play(world)
+
+    def _resend_end(self, result: bytes) -> None:
+        """A restart between episodes: the last episode's final visions (its world rebuilt from the result's
+        seed and actions) and its result, re-sent until the coordinator's next control. The first world may
+        have died before either reached the coordinator, which then waits for the episode's end for ever."""
+        b = wire.decode(result, "result").body
+        world = World.from_seed(self.cfg, b["seed"])
+        for action in b["actions"]:
+            world.step(action)
+        did, n = self.next_did - 1, self.cfg.n_rovers
+        seq = self._number(self.keys.result, result, journal=False)
+        with self._lock:
+            self._episode = (b["episode"], b["seed"], did - len(b["actions"]))
+            out = [(j, self._vision_msg(world, j, did, list(range(n)), done_code(world))) for j in range(n)]
+        self._send_visions(out)
+        self._send(self.pubs["result"], self.keys.result, result, seq)
+        self._arm_visions(did, out, then=(result, seq))
 
     def _rebuild_episode(self, j: Journaled) -> World:
         """The running episode's world, its journaled decisions applied again (each checked against the

@@ -57,7 +57,7 @@ def test_a_period_shorter_than_a_restart_defers_kills_until_the_fleet_has_recove
     """A kill about every 100 ms, less than a process takes to come back: without waiting for the last
     victim to be back and for a new decision, each comeback would be killed before it did anything and
     the run would never end; the kills that waited are counted."""
-    chaos = chaos_run(tmp_path, 4, "100ms", "coordinator", "rover")
+    chaos = chaos_run(tmp_path, 12, "100ms", "coordinator", "rover")  # enough episodes for a second kill on a fast machine
     assert chaos["kills_total"] >= 2 and chaos["deferred_for_recovery"] >= 1, chaos
     assert chaos["recovery_s"]["max"] > 0.15, chaos  # longer than any interval drawn: a kill waited for it
 

@@ -39,7 +39,8 @@ def _points(out) -> list[dict]:
     return load_json(out / "points.json")["points"]
 
 
-@pytest.mark.timeout(600)  # two sweeps, one after the other, on a loaded 2-core machine
+@pytest.mark.slow  # two sweeps one after the other (34-40 s); the other tests here run every Ray path but this comparison
+@pytest.mark.timeout(600)
 def test_experiment_on_ray_matches_the_local_run(tmp_path, cluster):
     c, _ = cluster
     local = run_cli("experiment", *SWEEP, "--parallel", "2", "--out", str(tmp_path / "local"), timeout=280)

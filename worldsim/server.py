@@ -59,7 +59,7 @@ from radio.session import DEFAULT_ENDPOINT, Node, add_zenoh_args, receive
 from radio.wire import DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED, rover_role
 
 from .config import PRESETS, ConfigError, WorldConfig
-from .engine import World
+from .engine import World, replay
 from .run import RESPONSE_PARTS, limits_of, run_config, summarize_us
 
 ROLE = "world"
@@ -474,9 +474,7 @@ class WorldServer:
         seed and actions) and its result, re-sent until the coordinator's next control. The first world may
         have died before either reached the coordinator, which then waits for the episode's end for ever."""
         b = wire.decode(result, "result").body
-        world = World.from_seed(self.cfg, b["seed"])
-        for action in b["actions"]:
-            world.step(action)
+        world = replay(self.cfg, b["seed"], b["actions"])
         did, n = self.next_did - 1, self.cfg.n_rovers
         seq = self._number(self.keys.result, result, journal=False)
         with self._lock:

@@ -300,9 +300,10 @@ class EgoTracker(LastActions):
         in_zone = [abs(r - br) <= z and abs(c - bc) <= z for r, c in pos]
         s2, half = self._s2, s // 2
         folded = self.folded_at[b].tolist()
-        self.still[b] = self.still[b] + 1 if all(list(pos[j]) == folded[j] for j in range(n)) else 0
+        moved = False
         for j in range(n):
             if list(pos[j]) != folded[j]:
+                moved = True
                 self.folded_at[b, j] = pos[j]
                 v = o[self._vision[j]]
                 terrain = v[self._ch_terrain * s2:(self._ch_terrain + 1) * s2].reshape(s, s)
@@ -313,6 +314,7 @@ class EgoTracker(LastActions):
             if ph != self.phase[b, j]:
                 self.visits[b, j] = 0
                 self.phase[b, j] = ph
+        self.still[b] = 0 if moved else self.still[b] + 1
         mr, mc = pos[i]
         self.visits[b, i, mr + p, mc + p] += 1
 

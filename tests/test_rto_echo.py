@@ -29,8 +29,9 @@ def test_an_answer_to_the_re_send_is_a_sample_and_one_naming_none_is_not():
     r.hold(True)  # no further re-send between reading the latest and answering it (a loaded machine)
     assert r.answered(1, echo=r.tries) is not None and not counters.sent["spurious:vision"]
     r.hold(False)
+    before = len(sends)  # the first request may have been re-sent more than once on a loaded machine
     r.arm(2, sends.append)
-    wait_for(lambda: len(sends) >= 2, 5, "a re-send")
+    wait_for(lambda: 2 in sends[before:], 5, "a re-send of the second request")
     assert r.answered(2) is None  # re-sent, and the answer does not say which: ambiguous
 
 

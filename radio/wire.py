@@ -88,6 +88,7 @@ ROUTES: dict[str, Route] = {
     "cmd": Route("rover/{i}/cmd", "cmd", "coordinator", "rover"),  # the action for decision d
     "act": Route("rover/{i}/act", "act", "rover", "world"),  # the action, forwarded
     "share": Route("rover/{i}/share", "share", "rover", "rovers"),  # decentralized mode: rover i's state, to the fleet
+    "plan": Route("rover/{i}/plan", "plan", "rover", "rovers"),  # decentralized mode: the round plan rover i's turn made (joint policies), to the fleet
     "belief": Route("rover/{i}/belief", "belief", "rover", "viewer"),  # decentralized mode: the map as rover i knows it, off the decision path
     "start": Route("world/start", "start", "world", "all"),  # an episode begins (config, seed, first decision id)
     "map": Route("world/map", "map", "world", "all"),  # the full map (read only by policies with needs_full_map)
@@ -174,6 +175,9 @@ class Keys:
     def share(self, i: int) -> str:
         return self.key("share", i=i)
 
+    def plan(self, i: int) -> str:
+        return self.key("plan", i=i)
+
     def belief(self, i: int) -> str:
         return self.key("belief", i=i)
 
@@ -185,6 +189,7 @@ class Keys:
     all_obs = property(lambda self: self.key("obs"))
     all_act = property(lambda self: self.key("act"))
     all_share = property(lambda self: self.key("share"))
+    all_plan = property(lambda self: self.key("plan"))
     start = property(lambda self: self.key("start"))
     map = property(lambda self: self.key("map"))
     event = property(lambda self: self.key("event"))
@@ -322,6 +327,11 @@ SCHEMAS: dict[str, dict[str, F]] = {
     "vision": _STATE_FIELDS,
     "obs": _STATE_FIELDS,
     "share": _STATE_FIELDS,  # decentralized mode: the vision a rover was sent, passed on to every other rover
+    # decentralized mode, a policy that plans jointly once a round (rainbow-fleet's shield): the plan rover i's
+    # turn made, so that the other rovers take it instead of each making it again (policies.base: round plans)
+    "plan": {"rover": _ROVER, "episode": _COUNT,
+             "cells": F("ints", 0, "cells", size="n_rovers", doc="each rover's next cell (flat, row * width + col)"),
+             "q": F("floats", doc="the network's values, n_rovers x 7, row-major")},
     "belief": {"rover": _ROVER, "episode": _COUNT, "fed": F("int", -1, None, doc="the newest decision folded in"),
                "grid": F("bytes", size="cells", doc="uint8 (H, W), C order: 0 free, 1 small, 2 large obstacle, "
                                                     "3 seen by none of the visions this rover was given")},

@@ -21,7 +21,8 @@ its vision (the world does so when it sees the agent's liveliness come back).
 
 In decentralized mode (`--fleet-mode decentralized`) there are no reports and no commands: the
 rover passes every vision it is sent on to the other rovers (its share, `rover/<i>/share`), takes
-theirs, runs the policy on board (`rover_agent.onboard`) and puts its act for its own turns itself;
+theirs, runs the policy on board (`rover_agent.onboard`) and puts its act for its own turns itself
+(and, for a policy that plans once a round, the round plan its turn made: `rover/<i>/plan`);
 a re-sent vision of a decision it has decided is answered with its act again. It re-shares its
 latest state when a rover comes back, so that a restarted rover learns the fleet again.
 
@@ -105,6 +106,10 @@ class RoverAgent:
         self.start_sub = self.node.session.declare_subscriber(k.start, self._on_start)
         self.history_sub = self.node.session.declare_subscriber(k.history, self._on_history)
         self.belief_pub = self.node.publisher(k.belief(self.i))
+        self.plan_key = k.plan(self.i)
+        self.plan_pub = self.node.publisher(self.plan_key)
+        self.plan_sub = self.node.session.declare_subscriber(k.all_plan, self._on_plan,
+                                                             allowed_origin=zenoh.Locality.REMOTE)
         threading.Thread(target=self._shares, name="shares", daemon=True).start()
         threading.Thread(target=self._beliefs, name="beliefs", daemon=True).start()
 
@@ -166,6 +171,32 @@ class RoverAgent:
             return "out_of_window"
         timeline.mark("share_in", msg.did, t_in)
         return self.onboard.on_state(j, msg.did, msg.ts, msg.body)
+
+    def _on_plan(self, sample: zenoh.Sample) -> None:
+        self.on_plan(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_plan(self, key: str, data: bytes) -> str:
+        """Another rover's round plan: checked as a share is, its values' count too, and handed to the policy
+        on board."""
+        msg = wire.receive_from_rover(key, data, "plan", self.keys, self.limits, self.counters)
+        if isinstance(msg, str):
+            return msg
+        j = msg.body["rover"]
+        if j == self.i:
+            self.counters.drop(key, "wrong_sender", f"plan of rover {j} sent by {msg.sender!r:.30}")
+            return "wrong_sender"
+        if len(msg.body["q"]) != self.limits.n_rovers * wire.N_ACTIONS:
+            self.counters.drop(key, "bad_size", f"{len(msg.body['q'])} values for {self.limits.n_rovers} rovers")
+            return "bad_size"
+        if self.decision != wire.NO_DECISION and msg.did > self.decision + self.window:
+            self.counters.drop(key, "out_of_window", f"plan for decision {msg.did}, {self.decision} is known")
+            return "out_of_window"
+        return self.onboard.on_plan(j, msg.did, msg.body)
+
+    def send_plan(self, did: int, body: dict) -> None:
+        """The round plan this rover's turn made (`Onboard`'s SendPlan), to the fleet."""
+        self.plan_pub.put(wire.encode("plan", did, body, self.node.role))
+        self.counters.sent[self.plan_key] += 1
 
     def send_act(self, did: int, action: int, policy_us: int, onboard_us: int, guarded: bool, report_ns: int,
                  report_us: int) -> None:
@@ -390,7 +421,7 @@ def run(args: argparse.Namespace) -> int:
             warm_up(policy, cfg, 0)
             agent.decide_on_board(Onboard(args.rover, cfg, policy, node.counters, agent.send_act,
                                           agent.on_board_failure, args.share_wait, not args.no_blender_sync,
-                                          args.policy_timeout or default_policy_timeout(cfg)))
+                                          args.policy_timeout or default_policy_timeout(cfg), agent.send_plan))
         node.announce()
         agent.run(args.start_timeout)
 

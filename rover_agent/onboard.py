@@ -7,7 +7,11 @@ stream. So every rover feeds its own instance of the policy every decision's obs
 order, built by the same `ObsAssembler` from the same states: decision d's observation is
 complete once every rover whose state the last decision changed (the vision's `updated`) has
 shared it. The other rovers' decisions go through the policy's `observe` where it has one (its
-memory without the forward pass: policies.base), else its `act`. The
+memory without the forward pass: policies.base), else its `act`. A policy that plans jointly once a
+round (rainbow-fleet's shield from 4 rovers: `starts_round`, `round_plan`, `take_plan`) plans at the
+turn that starts the round only on the rover whose turn it is, which sends the plan to the fleet
+(`send_plan`); the others take it for that decision instead of making it again, so that the fleet
+plans each round once, not once per rover. The
 rover uses the action only at its own turn, after the same `blender_guard` on the same positions
 and carrying the coordinator would have had. With no faults the fleet plays the centralized
 episodes action for action (tests/test_decentralized.py).
@@ -39,6 +43,7 @@ from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard, history_st
 log = logging.getLogger("lunarfleet.rover")
 # (decision, action, policy_us, onboard_us, guarded, report_ns, report_us): what the agent puts as the act
 SendAct = Callable[[int, int, int, int, bool, int, int], None]
+SendPlan = Callable[[int, dict[str, Any]], None]  # (decision, `plan` body): what the agent puts as the round plan
 
 
 @dataclass
@@ -59,11 +64,13 @@ class Onboard:
 
     def __init__(self, rover: int, cfg: WorldConfig, policy: Policy, counters: Counters, send_act: SendAct,
                  fail: Callable[[str], None], share_wait_s: float, blender_sync: bool,
-                 policy_timeout_s: float | None = None):
+                 policy_timeout_s: float | None = None, send_plan: SendPlan | None = None):
         self.i, self.cfg, self.n, self.policy, self.counters = rover, cfg, cfg.n_rovers, policy, counters
         self.fail = fail  # a failing policy: the rover's one line, and the run stops
         self.send_act, self.share_wait_s, self.blender_sync = send_act, share_wait_s, blender_sync
-        self.policy_timeout_s = policy_timeout_s
+        self.policy_timeout_s, self.send_plan = policy_timeout_s, send_plan
+        self.joint = callable(getattr(policy, "starts_round", None)) and send_plan is not None  # plans once a round
+        self.plans: dict[int, dict[str, Any]] = {}  # the round plans other rovers sent, by decision, not fed yet
         self._cond = threading.Condition(threading.RLock())
         self.episode, self.did0 = -1, 0
         self.down: set[int] = set()  # rovers whose liveliness is gone
@@ -85,6 +92,7 @@ class Onboard:
         self.pending: dict[int, Pending] = {}
         self.turn: int | None = None  # the decision of this rover's turn, not decided yet
         self.deadline = 0.0
+        self.awaiting_plan: int | None = None  # the decision whose round plan it waits for
 
     def belief(self) -> dict[str, Any] | None:
         """The `belief` body of what this rover knows of the map, if it learned of a decision since the last."""
@@ -108,6 +116,8 @@ class Onboard:
         for d in range(self.fed + 1, (self.turn if self.turn is not None else self.fed) + 1):
             p = self.pending.get(d)
             out |= p.need - p.states.keys() if p is not None else set()
+        if self.awaiting_plan is not None and self.awaiting_plan > self.fed:
+            out.add((self.awaiting_plan - self.did0) % self.n)  # the planner
         return out
 
     def start(self, episode: int, seed: int, did0: int) -> None:
@@ -145,6 +155,38 @@ class Onboard:
             self.guarded_advance(False)
             return outcome
 
+    def on_plan(self, rover: int, did: int, body: dict[str, Any]) -> str:
+        """Rover `rover`'s round plan of decision `did` (checked by the agent). Returns what happened to it."""
+        with self._cond:
+            if body["episode"] < self.episode:
+                self.counters.drop("plan", "wrong_episode", f"plan of episode {body['episode']}, running {self.episode}")
+                return "wrong_episode"
+            if did <= self.fed:  # its decision was fed without it: planned here
+                self.counters.recv["late_plans"] += 1
+                return "late"
+            if did in self.plans:
+                self.counters.duplicates["plan"] += 1
+                return "duplicate"
+            self.plans[did] = body
+            self.guarded_advance(False)
+            return "taken"
+
+    def _plan_taken(self, d: int, obs: Any) -> bool:
+        """Whether another rover's decision `d` can be fed: it starts no round plan here, or the plan its
+        rover made is in (and given to the policy). Without it the policy would make the plan itself."""
+        if not self.joint or not self.policy.starts_round(obs):
+            return True
+        plan = self.plans.pop(d, None)
+        if plan is None:
+            self.awaiting_plan = d
+            return False
+        try:
+            self.policy.take_plan(plan)
+        except ValueError as e:
+            self.counters.drop("plan", "bad_plan", str(e))
+            return False
+        return True
+
     def history(self, body: dict[str, Any]) -> str:
         """The world's history of the running episode, sent to this rover restarted mid-episode (after the
         episode's start, before its vision of the pending decision): every decision before the pending one
@@ -168,6 +210,7 @@ class Onboard:
                 self.fail(f"policy {self.policy.name} failed on board rover {self.i} at episode {self.episode}, "
                           f"replaying decision {self.fed - self.did0}: {e}")
                 return "failed"
+            self.plans = {d: p for d, p in self.plans.items() if d > self.fed}  # made here in the replay
             for d in sorted(d for d in self.pending if d < pending):  # shares that came before it: late now
                 for rover, (_, _, state) in self.pending.pop(d).states.items():
                     self._apply(rover, d, state)
@@ -241,11 +284,17 @@ class Onboard:
                 if any(body["done"] != DONE_RUNNING for _, _, body in p.states.values()):
                     return  # the episode's final state: nothing to decide
                 for rover, (ts, t_recv, body) in p.states.items():
-                    self._apply(rover, d, body)
+                    self._apply(rover, d, body)  # (taken once: a second time for the same decision is a no-op)
                     latest = max(latest, (t_recv, ts))
+            obs = self.obs.build(turn)
+            if turn != self.i and not self._plan_taken(d, obs):
+                if not forcing:
+                    return
+                first_forced = d if first_forced is None else first_forced
             self.pending.pop(d, None)
             self.fed = d
-            obs = self.obs.build(turn)
+            if self.plans:
+                self.plans = {k: v for k, v in self.plans.items() if k > d}
             if turn != self.i:  # another rover's turn, for the memory only: `observe` skips a network's forward pass
                 checked_observe(self.policy, obs, self.policy_timeout_s)
                 continue
@@ -255,6 +304,9 @@ class Onboard:
             timeline.mark("policy_end", d)
             if d == self.turn:
                 policy_us = (time.perf_counter_ns() - t_policy) // 1000
+                plan = self.policy.round_plan() if self.joint else None
+                if plan is not None:  # this turn started a round: the others take its plan
+                    self.send_plan(d, {"rover": self.i, "episode": self.episode, **plan})
                 age = 0 if first_forced is None else d - first_forced + 1
                 self._decide(d, action, policy_us, t0, age, latest)
                 return

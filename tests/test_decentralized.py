@@ -221,6 +221,56 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
     assert onboard.on_state(0, 2, time.time_ns(), late[0]) == "late" and counters.recv["late_shares"] == 1
 
 
+def test_a_round_plan_is_made_once_by_the_rover_whose_turn_starts_it():
+    """rainbow-fleet with its shield (4 rovers), 4 on-board rovers on the world's messages alone (no
+    processes): the rover whose turn starts a round plans it and sends the plan; the three others take it
+    instead of running the network and the shield, and every rover's turn still plays the centralized action.
+    A rover whose plan is lost makes it itself at its turn, after the share wait (counted stale), the same."""
+    cfg, seed = run_config("paper", 4), SEED
+    central = load_policy("rainbow-fleet")
+    central.reset(cfg, None, seed)
+    world = World.from_seed(cfg, seed)
+    inbox: list[tuple] = []  # (what, to, args): the messages between the rovers, delivered in order
+    acts: list[tuple[int, int]] = []
+    made = [0] * cfg.n_rovers
+    rovers = []
+    for i in range(cfg.n_rovers):
+        policy = load_policy("rainbow-fleet")
+        q_values = policy.q_values
+        policy.q_values = lambda x, i=i, q=q_values: (made.__setitem__(i, made[i] + 1), q(x))[1]
+        send_plan = lambda d, body, i=i: inbox.extend(("plan", j, (i, d, body)) for j in range(cfg.n_rovers) if j != i)
+        rovers.append(Onboard(i, cfg, policy, Counters(f"rover/{i}"), lambda d, a, *rest: acts.append((d, a)),
+                              pytest.fail, share_wait_s=0.05, blender_sync=True, send_plan=send_plan))
+    for r in rovers:
+        r.start(0, seed, 0)
+    updated, expected = list(range(cfg.n_rovers)), []
+    for d in range(6 * cfg.n_rovers):
+        turn = int(world.turn)
+        for j, body in visions_of(world, d, sorted(set(updated) | {turn})):
+            body["updated"] = updated
+            inbox.append(("state", j, (j, d, body)))  # its own vision
+            if j in updated:
+                inbox.extend(("state", k, (j, d, body)) for k in range(cfg.n_rovers) if k != j)  # its share
+        while inbox:
+            what, to, (j, did, body) = inbox.pop(0)
+            if (what, to, did) == ("plan", 2, 3 * cfg.n_rovers):
+                continue  # lost
+            if what == "state":
+                rovers[to].on_state(j, did, time.time_ns(), body)
+            else:
+                rovers[to].on_plan(j, did, body)
+        expected.append(central.act(world.observe()))
+        deadline = time.monotonic() + 5
+        while acts[-1][0] != d and time.monotonic() < deadline:  # (rover 2 past its share wait)
+            time.sleep(0.01)
+        assert acts[-1] == (d, expected[-1]), d
+        old = tuple(world.positions[turn].tolist())
+        world.step(expected[-1])
+        updated = changed_rovers(world, turn, old)
+    assert made[0] >= 6 and made[1] == made[3] == 0 and made[2] > 0  # rover 0's turn starts every round here
+    assert [r.counters.recv["stale_decisions"] for r in rovers] == [0, 0, 1, 0]
+
+
 @pytest.mark.parametrize("victim", ["--rover 1 ", "coordinator.coordinator"])
 def test_kill9_on_board_the_run_goes_on_with_the_same_actions(tmp_path, victim):
     """kill -9 of a rover (it comes back, is sent the episode's start again, resets its policy and

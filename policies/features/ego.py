@@ -193,18 +193,25 @@ class EgoTracker(LastActions):
         """(N, obs_size): the crop of every rover of env `env` as if it were acting, from one Eq. 12 row,
         each counting its visit: the features of a whole round at once (its decisions batched), where
         each rover's own cell is the one it decides from (only the rover itself moves it)."""
+        f = self.fold_round(obs, env)
+        n = self.n
+        rep = lambda a: np.repeat(a, n, axis=0)
+        fa = _Fleet(rep(f.pos), rep(f.mines), rep(f.blender), rep(f.carrying), np.arange(n), rep(f.in_zone),
+                    rep(f.arrived), f.pos[0])
+        return self._crops(np.full(n, env), fa)
+
+    def fold_round(self, obs: np.ndarray, env: int = 0) -> _Fleet:
+        """What `features_all` does to the memory (the windows folded, every rover's visit counted),
+        without the crops: on board, a round another rover planned. Returns the decoded row."""
         o = obs.reshape(1, -1)
         b = np.array([env])
         f = self._decode(o)
         self._count_still(b, f.pos)
         self._fold_windows(o, b, f.pos)
         self._new_phases(b, f)
-        n, p = self.n, self.pad
-        rep = lambda a: np.repeat(a, n, axis=0)
-        fa = _Fleet(rep(f.pos), rep(f.mines), rep(f.blender), rep(f.carrying), np.arange(n), rep(f.in_zone),
-                    rep(f.arrived), f.pos[0])
-        self.visits[env, fa.i, fa.me[:, 0] + p, fa.me[:, 1] + p] += 1
-        return self._crops(np.full(n, env), fa)
+        pos, p = f.pos[0], self.pad
+        self.visits[env, np.arange(self.n), pos[:, 0] + p, pos[:, 1] + p] += 1
+        return f
 
     def _fold_windows(self, obs: np.ndarray, b: np.ndarray, pos: np.ndarray) -> None:
         """The terrain windows of the rovers that moved since their last fold (a window of an unmoved

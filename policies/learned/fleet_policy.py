@@ -78,6 +78,9 @@ class FleetPolicy(RainbowPolicy):
         self._scale = np.array([max(cfg.height - 1, 1), max(cfg.width - 1, 1)])  # Eq. 12's coordinates -> cells
         self._rng = np.random.default_rng(seed)
         self._planner: OrderedPibt | None = None
+        self._zone_all: np.ndarray | None = None  # the zone's cells where no planner is made (`_zone`)
+        self._given: tuple[np.ndarray, list[int]] | None = None  # `take_plan`'s, for the next round start
+        self._made: dict | None = None  # the plan the last `act` made (`round_plan`)
         self._plan: list[int] | None = None
         self._used = [True] * cfg.n_rovers
         self._q = np.zeros((cfg.n_rovers, 7), np.float32)
@@ -96,23 +99,67 @@ class FleetPolicy(RainbowPolicy):
                 "shield_share": self.changed / max(self.decisions, 1)}
 
     def observe(self, obs: np.ndarray) -> None:
-        """Another rover's turn (on board): shielded, the round's plan and priorities advance as in `act`."""
+        """Another rover's turn (on board): shielded, the round's plan and priorities advance as in `act`,
+        the plan taken from `take_plan` where one was given (no forward pass, no shield), else made here."""
         if self.shielded:
-            self.act(obs)
+            self._step(obs.reshape(-1).astype(np.float32, copy=False))
         else:
             super().observe(obs)
+
+    def starts_round(self, obs: np.ndarray) -> bool:
+        """Whether deciding on `obs` makes a round plan (on board: the acting rover's, to be taken)."""
+        if not self.shielded:
+            return False
+        if self._plan is None:
+            return True
+        o = obs.reshape(-1)
+        pos_sl, _, turn_sl = self._slots[:3]
+        i = int(np.argmax(o[turn_sl]))
+        r, c = np.rint(o[pos_sl.start + 2 * i: pos_sl.start + 2 * i + 2] * self._scale).astype(np.int64).tolist()
+        return self._used[i] or r * self.cfg.width + c != self._plan_from[i]
+
+    def take_plan(self, plan: dict) -> None:
+        """The round plan another rover's `act` made (`round_plan`), for the next decision that starts a
+        round: its values and cells are taken as they are; only the memory (belief, visits, priorities) is
+        advanced here. ValueError if it does not fit the fleet."""
+        q = np.asarray(plan["q"], dtype=np.float32)
+        if q.size != self.cfg.n_rovers * self.n_actions or len(plan["cells"]) != self.cfg.n_rovers:
+            raise ValueError(f"a round plan of {len(plan['cells'])} cells and {q.size} values does not fit "
+                             f"{self.cfg.n_rovers} rovers")
+        self._given = (q.reshape(self.cfg.n_rovers, self.n_actions), list(plan["cells"]))
+
+    def round_plan(self) -> dict | None:
+        """The round plan the last `act` made, once, as `take_plan` takes it; None if it made none."""
+        made, self._made = self._made, None
+        return made
 
     def act(self, obs: np.ndarray) -> int:
         if not self.shielded:
             return super().act(obs)
-        o = obs.reshape(-1).astype(np.float32, copy=False)
+        self._given = None  # its own turn: it plans itself
+        a, made = self._step(obs.reshape(-1).astype(np.float32, copy=False))
+        self._made = {"cells": [int(c) for c in self._plan], "q": self._q.ravel().tolist()} if made else None
+        return a
+
+    def _starts_round(self, cur: list[int], i: int) -> bool:
+        """A new round; or this rover is not where the round's plan started it: on board, a decision taken
+        on what had come in (a stale one) planned from positions the shares since have corrected."""
+        return self._used[i] or self._plan is None or cur[i] != self._plan_from[i]
+
+    def _step(self, o: np.ndarray) -> tuple[int, bool]:
+        """The acting rover's shielded action, and whether this decision made the round's plan."""
         cur, carrying, i = self._state(o)
-        # a new round; or this rover is not where the round's plan started it: on board, a decision taken
-        # on what had come in (a stale one) planned from positions the shares since have corrected
-        if self._used[i] or self._plan is None or cur[i] != self._plan_from[i]:
-            x = self.tracker.features_all(o)
-            self._q = self.q_values(x)
-            self._replan(o, x, cur, carrying, i)
+        made = False
+        if self._starts_round(cur, i):
+            given, self._given = self._given, None
+            if given is None:
+                x = self.tracker.features_all(o)
+                self._q = self.q_values(x)
+                self._replan(o, x, cur, carrying, i)
+                made = True
+            else:
+                self.tracker.fold_round(o)
+                self._take_round(o, cur, carrying, *given)
         self._used[i] = True
         q = self._q[i]
         self.last_values = q
@@ -120,7 +167,7 @@ class FleetPolicy(RainbowPolicy):
         self.decisions += 1
         self.changed += a != int(np.argmax(q))
         self.tracker.record_actions(o[None], np.array([a]))
-        return a
+        return a, made
 
     def joint_step(self, cur: list[int]) -> list[int]:
         """One round of simultaneous moves (POGEMA's rules, the reach task) for rovers at flat cells `cur`:
@@ -189,6 +236,28 @@ class FleetPolicy(RainbowPolicy):
         self._plan, self._plan_from = self._planner.plan_ordered(cur, prefer, resting, prio, first, inward), list(cur)
         self._used = [False] * n
 
+    def _take_round(self, o: np.ndarray, cur: list[int], carrying: list[bool], q: np.ndarray,
+                    cells: list[int]) -> None:
+        """A round another rover planned: its values and cells, and this policy's priorities advanced as
+        `_replan` advances them, so that a round it plans itself later starts from the same ones."""
+        mines, blender = self._targets(o)
+        self._blender = blender
+        zone = self._zone(mines, blender)
+        resting = [c and bool(zone[v]) for c, v in zip(carrying, cur)]
+        self._update_priorities(cur, carrying, resting, mines, blender)
+        self._q, self._plan, self._plan_from = q, cells, list(cur)
+        self._used = [False] * self.cfg.n_rovers
+
+    def _zone(self, mines: np.ndarray, blender: np.ndarray) -> np.ndarray:
+        """The blender zone's cells (flat), from the planner where it is made, else made once an episode."""
+        if self._planner is not None:
+            return self._planner.zone_all
+        if self._zone_all is None:
+            cfg = self.cfg
+            self._zone_all = Map(np.zeros((cfg.height, cfg.width), np.int8), mines, mines, blender,
+                                 cfg.zone_radius).zone_mask().ravel()
+        return self._zone_all
+
     def _rover_free_values(self, x: np.ndarray, cur: list[int], resting: list[bool]) -> np.ndarray:
         """The network's values with the other rovers left out of the crop, for the rovers on their way
         beside one: how good a cell another rover holds is as a route (the shield's question), not as a
@@ -205,8 +274,7 @@ class FleetPolicy(RainbowPolicy):
     def _shield(self, mines: np.ndarray, blender: np.ndarray) -> OrderedPibt:
         """The conflict resolver over the fleet's belief map, made once, its costs raised as obstacles are seen."""
         if self._planner is None:
-            cfg = self.cfg
-            zone = Map(np.zeros((cfg.height, cfg.width), np.int8), mines, mines, blender, cfg.zone_radius).zone_mask()
+            zone = self._zone(mines, blender).reshape(self.cfg.height, self.cfg.width)
             self._planner = OrderedPibt(self._known_costs(), zone, mines)
         else:
             self._planner.raise_costs(self._known_costs())

@@ -412,7 +412,7 @@ class Launch:
 
     def start(self) -> None:
         """The router, the world and the viewer first, each until READY (the others connect to them,
-        and the viewer sees the run from its start), then everyone else."""
+        and the viewer sees the run from its start), then the recorder and the coordinator, then the rovers."""
         args = self.args
         scheme = "tls (ACL, certificates from " + str(args.secure) + ")" if args.secure else "tcp"
         print(f"launching {self.cfg.n_rovers} rovers on {args.preset} ({args.topology}, {scheme}/127.0.0.1:{self.port}, "
@@ -427,9 +427,34 @@ class Launch:
         if args.live:
             print(next(ln for ln in first[-1].text().splitlines() if ln.startswith("READY viewer"))
                   .replace("READY viewer", "live view on"), flush=True)
-        for c in self.fleet.children:
-            if c.proc is None:
+        rest = [c for c in self.fleet.children if c.proc is None]
+        for c in rest:
+            if not c.role.startswith("rover/"):
                 c.start(self.env)
+        self.start_rovers([c for c in rest if c.role.startswith("rover/")])
+
+    def start_rovers(self, rovers: list[Child]) -> None:
+        """The rovers, at most one more than the machine has cores starting at once, the next as one says
+        READY: 64 rovers loading their policy all at once on 2 cores took minutes, and none came up within
+        the world's start wait (which counts from the last process that came up); paced, one comes up
+        every second or so. FleetError if one exits at start, or none comes up within the start wait."""
+        at_once, wait = (os.cpu_count() or 1) + 1, self.args.start_timeout or 30.0 + len(rovers) / 2
+        starting: list[Child] = []
+        last_up = time.monotonic()
+        for c in rovers:
+            while len(starting) >= at_once:
+                for s in starting:
+                    if s.poll() is not None:
+                        raise FleetError(f"{s.role} exited with {s.rc} at start:\n{s.tail()}")
+                up = [s for s in starting if s.ready()]
+                if up:
+                    starting, last_up = [s for s in starting if s not in up], time.monotonic()
+                elif time.monotonic() - last_up > wait:
+                    raise FleetError(f"none of {', '.join(s.role for s in starting)} came up within {wait:.0f} s")
+                else:
+                    time.sleep(0.02)
+            c.start(self.env)
+            starting.append(c)
 
     def wait_for_a_client(self, viewer: Child) -> None:
         """--live-wait: the viewer's address, then nothing starts until a Foxglove client subscribes."""
@@ -620,11 +645,15 @@ def run(args: argparse.Namespace) -> int:
 
 def write_json(summary: dict[str, Any], streamed: Path, out: Path) -> None:
     """--json FILE: the episodes the coordinator streamed, moved beside it (FILE with .jsonl, one line
-    per episode), and the summary with those lines as its `episodes` list, copied a line at a time, so
-    no process holds a long run's episodes at once."""
+    per episode), and the summary; a run of at most INLINE_EPISODES lists those lines in it too (its
+    `episodes`, copied a line at a time), a longer one's summary has none, so that it stays the size
+    of its histograms and counters whatever the run's length (its reader iterates FILE.jsonl)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     lines = episodes_path(out)
     shutil.move(streamed, lines)
+    if summary["episodes_done"] > INLINE_EPISODES:
+        out.write_text(json.dumps(summary | {"episodes_file": str(lines)}, indent=1))
+        return
     text = json.dumps(summary | {"episodes_file": str(lines), "episodes": 0}, indent=1)  # `episodes` last
     with open(out, "w") as f, open(lines) as episodes:
         f.write(text[:text.rindex('"episodes": 0')] + '"episodes": [')
@@ -667,6 +696,7 @@ def link_text(link: dict[str, Any]) -> str:
 
 
 SHOWN_EPISODES = 20  # a longer run's episodes are in its --json files, not on the terminal
+INLINE_EPISODES = 100  # a longer run's --json summary lists no episodes: they are in FILE.jsonl alone
 
 
 def print_summary(s: dict[str, Any], shown: list[dict[str, Any]]) -> None:

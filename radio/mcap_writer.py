@@ -15,13 +15,14 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Callable
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from . import wire
 from .foxglove_channels import TOPICS, FoxgloveView, topic
 from .mcap_reader import END_METADATA, RUN_METADATA, is_world_key
 
 log = logging.getLogger("lunarfleet.recorder")
+INDEXES = IndexType.ALL & ~IndexType.MESSAGE  # chunk, attachment and metadata indexes
 
 
 def versions() -> dict[str, str]:
@@ -69,8 +70,11 @@ class McapSink:
         self._written: list[int] = []  # ... of which not yet flushed
         self.duplicates = 0
         self._file = open(path, "wb")  # Writer.flush() pushes it to the OS
+        # no message indexes: the writer keeps each chunk's index entry until the file closes, and with the
+        # per-channel message index offsets that entry is ~1.5 KB (~0.3 KB without), one per flush, 5 a second
+        # for a run's whole length; readers find a chunk's channels by reading it (chunks are 256 KiB)
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD,
-                              enable_data_crcs=True)
+                              index_types=INDEXES, enable_data_crcs=True)
         self._writer.start(profile="", library=f"lunarfleet {versions()['lunarfleet']}")
         self._writer.add_metadata(RUN_METADATA, run_meta)
         self._schemas: dict[str, int] = {}

@@ -159,7 +159,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume-from", action="append", default=[], type=Path, metavar="FILE.mcap",
                    help="a crashed predecessor's file (repeatable): what it holds is not recorded again, the world "
                         "re-sends the rest")
-    # the MCAP writer keeps an index entry (~2.4 KB) per chunk until the file closes: big chunks keep a long run's few
+    # the MCAP writer keeps an index entry (~0.3 KB) per chunk until the file closes: big chunks keep a long run's few
     p.add_argument("--chunk-kib", type=positive_int, default=256, help="chunk size before compression (KiB)")
     p.add_argument("--flush-ms", type=positive_ms, default=200.0, help="close the open chunk at least this often")
     p.add_argument("--drain-ms", type=non_negative_ms, default=500.0,

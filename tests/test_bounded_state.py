@@ -1,15 +1,20 @@
 """What a long run keeps instead of lists that grow with it: the world's finished results on disk
 (radio.journal.Spool), the recorder's sequence numbers as a floor and its gaps (radio.mcap_writer.SeqSet),
 the coordinator's episodes streamed to JSON Lines with histograms of their response times
-(worldsim.run.EpisodeLog)."""
+(worldsim.run.EpisodeLog), a long run's summary without its episodes (lunarfleet.launcher.write_json),
+and the recording's index without per-chunk message indexes (radio.mcap_writer.McapSink)."""
 from __future__ import annotations
 
 import json
+import threading
 
+import mcap.reader
 import numpy as np
 
+from lunarfleet.launcher import INLINE_EPISODES, write_json
+from radio import wire
 from radio.journal import Spool
-from radio.mcap_writer import SeqSet
+from radio.mcap_writer import McapSink, SeqSet
 from worldsim.run import RESPONSE_PARTS, EpisodeLog, read_episodes
 
 
@@ -45,3 +50,32 @@ def test_episode_log_streams_lines_and_counts_each_episode_once(tmp_path):
     assert (len(log), log.successes, log.decisions, 1 in log, 3 in log) == (3, 2, 18, True, False)
     assert log.parts["response_us"].n == 18 and log.parts["transport_us"].summary()["max"] == 0
     assert json.loads(json.dumps(log.parts["response_us"].to_dict()))["n"] == 18
+
+
+def test_a_long_runs_summary_lists_no_episodes_and_stays_its_size(tmp_path):
+    def summary_of(n: int) -> tuple[dict, int]:
+        streamed, out = tmp_path / f"s{n}.jsonl", tmp_path / f"out{n}" / "run.json"
+        streamed.write_text("".join(json.dumps({"episode": k, "actions": [1] * 60}) + "\n" for k in range(n)))
+        write_json({"episodes_done": n, "decisions": 60 * n}, streamed, out)
+        assert len(list(read_episodes(out.with_suffix(".jsonl")))) == n  # every episode in FILE.jsonl
+        return json.loads(out.read_text()), out.stat().st_size
+
+    short, _ = summary_of(INLINE_EPISODES)
+    assert [ep["episode"] for ep in short["episodes"]] == list(range(INLINE_EPISODES))
+    (long, size), (_, longer_size) = summary_of(INLINE_EPISODES + 1), summary_of(10 * INLINE_EPISODES)
+    assert "episodes" not in long and long["episodes_file"].endswith(".jsonl") and longer_size - size < 8  # digits only
+
+
+def test_the_recording_indexes_its_chunks_without_message_indexes(tmp_path):
+    """The writer keeps every chunk's index entry until the file closes; without the per-channel message
+    index offsets in it, ~0.3 KB per flush instead of ~1.5 KB (benchmarks/bench_memory.py)."""
+    keys, flushed = wire.Keys("lunar/t"), threading.Semaphore(0)
+    sink = McapSink(tmp_path / "r.mcap", keys, {}, 1024, 0.001, on_flushed=lambda seqs: flushed.release())
+    data = wire.encode("control", wire.NO_DECISION, {"op": "exit", "episode": 0, "seed": 0, "nonce": 0}, "coordinator")
+    for k in range(1, 4):
+        sink.write(keys.event, data, k, world_seq=k)
+        assert flushed.acquire(timeout=10)
+    sink.close()
+    with open(tmp_path / "r.mcap", "rb") as f:
+        s = mcap.reader.make_reader(f).get_summary()
+    assert len(s.chunk_indexes) == 3 and all(not c.message_index_offsets for c in s.chunk_indexes)

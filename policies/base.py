@@ -116,7 +116,7 @@ def checked_act(policy: Policy, obs: np.ndarray, timeout_s: float | None = None)
 # Optional, for policies that plan jointly once a round (rainbow-fleet's shield), so that on board the round is
 # planned by one rover, not by every rover (rover_agent.onboard; the plan travels as the wire's `plan`):
 #   starts_round(obs) -> bool   whether deciding on `obs` makes a new round plan
-#   round_plan() -> dict | None the plan the last `act` made ({"cells": [...], "q": [...]}), None if it made none
+#   round_plan() -> dict | None the plan the last `act` made ({"cells", "from", "q"}: lists), None if it made none
 #   take_plan(plan) -> None     another instance's `round_plan`, used by the next `observe` that starts a round
 #                               instead of making the plan (only the memory is advanced); ValueError if it is unfit
 

@@ -331,6 +331,7 @@ SCHEMAS: dict[str, dict[str, F]] = {
     # turn made, so that the other rovers take it instead of each making it again (policies.base: round plans)
     "plan": {"rover": _ROVER, "episode": _COUNT,
              "cells": F("ints", 0, "cells", size="n_rovers", doc="each rover's next cell (flat, row * width + col)"),
+             "from": F("ints", 0, "cells", size="n_rovers", doc="each rover's cell the plan was made from"),
              "q": F("floats", doc="the network's values, n_rovers x 7, row-major")},
     "belief": {"rover": _ROVER, "episode": _COUNT, "fed": F("int", -1, None, doc="the newest decision folded in"),
                "grid": F("bytes", size="cells", doc="uint8 (H, W), C order: 0 free, 1 small, 2 large obstacle, "

@@ -418,7 +418,11 @@ def run(args: argparse.Namespace) -> int:
             refusal = on_board_refusal(policy, args.policy)
             if refusal:
                 raise ValueError(refusal)
-            warm_up(policy, cfg, 0)
+            # a policy that plans once a round: rover 0's turn starts every round while nothing is lost, so rover 0
+            # alone warms its planner up; the others take its plans and would hold the planner's compiled kernels
+            # (numba, ~60 MiB a rover) for nothing; a lost plan makes one there, its first slower by the import
+            if args.rover == 0 or not callable(getattr(policy, "starts_round", None)):
+                warm_up(policy, cfg, 0)
             agent.decide_on_board(Onboard(args.rover, cfg, policy, node.counters, agent.send_act,
                                           agent.on_board_failure, args.share_wait, not args.no_blender_sync,
                                           args.policy_timeout or default_policy_timeout(cfg), agent.send_plan))

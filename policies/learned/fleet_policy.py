@@ -79,7 +79,7 @@ class FleetPolicy(RainbowPolicy):
         self._rng = np.random.default_rng(seed)
         self._planner: OrderedPibt | None = None
         self._zone_all: np.ndarray | None = None  # the zone's cells where no planner is made (`_zone`)
-        self._given: tuple[np.ndarray, list[int]] | None = None  # `take_plan`'s, for the next round start
+        self._given: tuple[np.ndarray, list[int], list[int]] | None = None  # `take_plan`'s, for the next round
         self._made: dict | None = None  # the plan the last `act` made (`round_plan`)
         self._plan: list[int] | None = None
         self._used = [True] * cfg.n_rovers
@@ -120,13 +120,14 @@ class FleetPolicy(RainbowPolicy):
 
     def take_plan(self, plan: dict) -> None:
         """The round plan another rover's `act` made (`round_plan`), for the next decision that starts a
-        round: its values and cells are taken as they are; only the memory (belief, visits, priorities) is
-        advanced here. ValueError if it does not fit the fleet."""
-        q = np.asarray(plan["q"], dtype=np.float32)
-        if q.size != self.cfg.n_rovers * self.n_actions or len(plan["cells"]) != self.cfg.n_rovers:
-            raise ValueError(f"a round plan of {len(plan['cells'])} cells and {q.size} values does not fit "
-                             f"{self.cfg.n_rovers} rovers")
-        self._given = (q.reshape(self.cfg.n_rovers, self.n_actions), list(plan["cells"]))
+        round: its values, cells and the cells it planned from are taken as they are (a rover the planner
+        saw elsewhere, on what had come in, plans its own turn itself); only the memory (belief, visits,
+        priorities) is advanced here. ValueError if it does not fit the fleet."""
+        q, n = np.asarray(plan["q"], dtype=np.float32), self.cfg.n_rovers
+        if q.size != n * self.n_actions or len(plan["cells"]) != n or len(plan["from"]) != n:
+            raise ValueError(f"a round plan of {len(plan['cells'])} cells from {len(plan['from'])} and {q.size} "
+                             f"values does not fit {n} rovers")
+        self._given = (q.reshape(n, self.n_actions), list(plan["cells"]), list(plan["from"]))
 
     def round_plan(self) -> dict | None:
         """The round plan the last `act` made, once, as `take_plan` takes it; None if it made none."""
@@ -138,7 +139,8 @@ class FleetPolicy(RainbowPolicy):
             return super().act(obs)
         self._given = None  # its own turn: it plans itself
         a, made = self._step(obs.reshape(-1).astype(np.float32, copy=False))
-        self._made = {"cells": [int(c) for c in self._plan], "q": self._q.ravel().tolist()} if made else None
+        self._made = ({"cells": [int(c) for c in self._plan], "from": [int(c) for c in self._plan_from],
+                       "q": self._q.ravel().tolist()} if made else None)
         return a
 
     def _starts_round(self, cur: list[int], i: int) -> bool:
@@ -237,7 +239,7 @@ class FleetPolicy(RainbowPolicy):
         self._used = [False] * n
 
     def _take_round(self, o: np.ndarray, cur: list[int], carrying: list[bool], q: np.ndarray,
-                    cells: list[int]) -> None:
+                    cells: list[int], planned_from: list[int]) -> None:
         """A round another rover planned: its values and cells, and this policy's priorities advanced as
         `_replan` advances them, so that a round it plans itself later starts from the same ones."""
         mines, blender = self._targets(o)
@@ -245,7 +247,7 @@ class FleetPolicy(RainbowPolicy):
         zone = self._zone(mines, blender)
         resting = [c and bool(zone[v]) for c, v in zip(carrying, cur)]
         self._update_priorities(cur, carrying, resting, mines, blender)
-        self._q, self._plan, self._plan_from = q, cells, list(cur)
+        self._q, self._plan, self._plan_from = q, cells, planned_from
         self._used = [False] * self.cfg.n_rovers
 
     def _zone(self, mines: np.ndarray, blender: np.ndarray) -> np.ndarray:

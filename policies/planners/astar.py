@@ -27,7 +27,6 @@ from worldsim.maps import LARGE, SMALL, Map
 from worldsim.observation import centralized_layout
 
 from policies.base import MEMORY_BUDGET, PlannerBudgetError
-from policies.features.belief import cost_to_go
 
 SMALL_COST = 3.0
 NEAR_LARGE_COST = 1.0
@@ -54,6 +53,7 @@ def step_costs(grid: np.ndarray) -> np.ndarray:
 
 def dijkstra(cost: np.ndarray, goals: list[tuple[int, int]]) -> np.ndarray:
     """Static cost-to-go to the nearest goal (the admissible A* heuristic), compiled."""
+    from policies.features.belief import cost_to_go  # numba (~60 MiB): imported where it is used
     return cost_to_go(cost, np.asarray(goals, dtype=np.int64).reshape(-1, 2), len(goals))
 
 

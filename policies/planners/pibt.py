@@ -36,7 +36,6 @@ from worldsim.observation import CH_OFF_MAP, CH_TERRAIN, TERRAIN_SCALE, VISION_C
 
 from policies.planners.astar import step_costs
 from policies.base import MEMORY_BUDGET, PlannerBudgetError
-from policies.features.belief import UNKNOWN, cost_to_go
 
 STALL_ROUNDS = 4  # rounds a rover may get no closer to its goal before it yields its priority
 STAY_PENALTY = 1.5  # staying costs more than a step along an equally short route, less than a step back
@@ -125,6 +124,7 @@ class Pibt:
         return to_free, to_free + LEAVE_ZONE * ~zone
 
     def _field(self, goals: list[tuple[int, int]]) -> np.ndarray:
+        from policies.features.belief import cost_to_go  # numba (~60 MiB): only where a field is built
         self.field_builds += 1
         cost = self.cost.reshape(self.shape)
         return cost_to_go(cost, np.asarray(goals, dtype=np.int64).reshape(-1, 2), len(goals)).ravel()
@@ -359,6 +359,7 @@ class BeliefPibtPolicy(PibtPolicy):
     needs_full_map = False
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
+        from policies.features.belief import UNKNOWN
         lay = self._setup(cfg)
         self._mine_sl, self._blender_sl = lay["mine_pos"], lay["blender_pos"]
         self._r = cfg.vision_radius
@@ -368,6 +369,7 @@ class BeliefPibtPolicy(PibtPolicy):
         self._start_episode(seed)
 
     def _see(self, obs: np.ndarray, cur: list[int]) -> None:
+        from policies.features.belief import UNKNOWN
         n, s, r = self.cfg.n_rovers, self._s, self._r
         v = obs[: n * len(VISION_CHANNELS) * s * s].reshape(n, len(VISION_CHANNELS), s, s)
         terrain = np.rint(v[:, CH_TERRAIN] / TERRAIN_SCALE).astype(np.int8)

@@ -412,7 +412,7 @@ class Launch:
 
     def start(self) -> None:
         """The router, the world and the viewer first, each until READY (the others connect to them,
-        and the viewer sees the run from its start), then everyone else."""
+        and the viewer sees the run from its start), then the recorder and the coordinator, then the rovers."""
         args = self.args
         scheme = "tls (ACL, certificates from " + str(args.secure) + ")" if args.secure else "tcp"
         print(f"launching {self.cfg.n_rovers} rovers on {args.preset} ({args.topology}, {scheme}/127.0.0.1:{self.port}, "
@@ -427,9 +427,34 @@ class Launch:
         if args.live:
             print(next(ln for ln in first[-1].text().splitlines() if ln.startswith("READY viewer"))
                   .replace("READY viewer", "live view on"), flush=True)
-        for c in self.fleet.children:
-            if c.proc is None:
+        rest = [c for c in self.fleet.children if c.proc is None]
+        for c in rest:
+            if not c.role.startswith("rover/"):
                 c.start(self.env)
+        self.start_rovers([c for c in rest if c.role.startswith("rover/")])
+
+    def start_rovers(self, rovers: list[Child]) -> None:
+        """The rovers, at most one more than the machine has cores starting at once, the next as one says
+        READY: 64 rovers loading their policy all at once on 2 cores took minutes, and none came up within
+        the world's start wait (which counts from the last process that came up); paced, one comes up
+        every second or so. FleetError if one exits at start, or none comes up within the start wait."""
+        at_once, wait = (os.cpu_count() or 1) + 1, self.args.start_timeout or 30.0 + len(rovers) / 2
+        starting: list[Child] = []
+        last_up = time.monotonic()
+        for c in rovers:
+            while len(starting) >= at_once:
+                for s in starting:
+                    if s.poll() is not None:
+                        raise FleetError(f"{s.role} exited with {s.rc} at start:\n{s.tail()}")
+                up = [s for s in starting if s.ready()]
+                if up:
+                    starting, last_up = [s for s in starting if s not in up], time.monotonic()
+                elif time.monotonic() - last_up > wait:
+                    raise FleetError(f"none of {', '.join(s.role for s in starting)} came up within {wait:.0f} s")
+                else:
+                    time.sleep(0.02)
+            c.start(self.env)
+            starting.append(c)
 
     def wait_for_a_client(self, viewer: Child) -> None:
         """--live-wait: the viewer's address, then nothing starts until a Foxglove client subscribes."""

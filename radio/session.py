@@ -175,16 +175,17 @@ class Presence:
     def wait_for(self, roles: Iterable[str], timeout: float, who: str) -> None:
         """Block until every role's token is seen; SessionError naming the missing ones otherwise.
 
-        `timeout` counts from the last role that came up, not from the start: 66 processes starting on
-        2 cores come up one by one over minutes, and a fleet that is still gathering is not stuck."""
+        `timeout` counts from the last process of the run that came up (any role, not only these), not
+        from the start: 66 processes starting on 2 cores come up one by one over minutes, and a fleet that
+        is still gathering is not stuck (a rover waiting for the coordinator waits while rovers come up)."""
         roles = set(roles)
         deadline = time.monotonic() + timeout
         with self._cond:
-            up = len(roles & self.alive)
+            up, gathered = len(roles & self.alive), len(self.seen)
             while not roles <= self.alive:
                 now = time.monotonic()
-                if len(roles & self.alive) > up:  # progress: the wait starts again
-                    up, deadline = len(roles & self.alive), now + timeout
+                if len(self.seen) > gathered:  # progress: the wait starts again
+                    up, gathered, deadline = len(roles & self.alive), len(self.seen), now + timeout
                 if deadline <= now:
                     missing = sorted(roles - self.alive)
                     raise SessionError(f"{who}: waited {timeout:.0f} s since the last process came up ({up} of "

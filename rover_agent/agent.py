@@ -427,6 +427,7 @@ def run(args: argparse.Namespace) -> int:
                                           agent.on_board_failure, args.share_wait, not args.no_blender_sync,
                                           args.policy_timeout or default_policy_timeout(cfg), agent.send_plan))
         node.announce()
+        print(f"READY {node.role}", flush=True)  # the launcher starts the next rover (`Launch.start_rovers`)
         agent.run(args.start_timeout)
 
     def on_shutdown(s: Shutdown) -> int:

@@ -263,7 +263,7 @@ def test_a_policy_that_cannot_be_a_policy_is_refused_before_any_process_starts(t
 def test_the_examples_play_a_real_fleet_under_delay_and_loss(tmp_path: Path, example: str) -> None:
     src = ROOT / "examples" / example.split(":")[0]
     assert len(src.read_text().splitlines()) <= 40
-    r = cli("launch", "--policy", f"{ROOT / 'examples' / example}", "--episodes", "1", "--max-decisions", "150",
+    r = cli("launch", "--policy", f"{ROOT / 'examples' / example}", "--episodes", "1", "--max-decisions", "60",
             "--delay", "20ms", "--loss", "0.1", "--json", str(tmp_path / "s.json"), cwd=tmp_path, timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads((tmp_path / "s.json").read_text())

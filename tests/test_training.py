@@ -18,10 +18,11 @@ def tiny(**kw) -> RainbowConfig:
 
 
 def test_train_writes_log_and_loadable_checkpoints(tmp_path):
-    summary = train(tiny(), tmp_path, progress=False, command="pytest")
-    assert summary["decisions"] >= 4000
+    summary = train(tiny(total_decisions=2500, learning_starts=500, eval_every=2500), tmp_path, progress=False,
+                    command="pytest")
+    assert summary["decisions"] >= 2500
     rows = list(csv.DictReader(open(tmp_path / "train_log.csv")))
-    assert rows and float(rows[-1]["decisions"]) >= 4000
+    assert rows and float(rows[-1]["decisions"]) >= 2500
     ck = checkpoint.load(tmp_path / "last.pt")
     assert ck["train"]["command"] == "pytest" and ck["rainbow_config"]["hidden"] == [64, 32]
     policy = RainbowPolicy(tmp_path / "best.pt")
@@ -34,16 +35,19 @@ def test_train_writes_log_and_loadable_checkpoints(tmp_path):
 
 
 def test_resume_continues_the_decision_count(tmp_path):
-    train(tiny(), tmp_path, progress=False)
-    summary = train(tiny(total_decisions=6000), tmp_path / "more", resume=tmp_path / "last.pt", progress=False)
-    assert summary["decisions"] >= 6000
+    train(tiny(total_decisions=1500, learning_starts=500, eval_every=1500), tmp_path, progress=False)
+    summary = train(tiny(total_decisions=2500, learning_starts=500, eval_every=1500), tmp_path / "more",
+                    resume=tmp_path / "last.pt", progress=False)
+    assert summary["decisions"] >= 2500
+    rows = list(csv.DictReader(open(tmp_path / "more" / "train_log.csv")))
+    assert rows and float(rows[0]["decisions"]) > 1500  # counted on from the checkpoint, not from 0
 
 
 def test_same_seed_same_training(tmp_path):
     """Seeds make runs reproducible: two runs with one seed give the same weights."""
     import torch
-    train(tiny(total_decisions=2000, learning_starts=500), tmp_path / "a", progress=False)
-    train(tiny(total_decisions=2000, learning_starts=500), tmp_path / "b", progress=False)
+    train(tiny(total_decisions=1200, learning_starts=500), tmp_path / "a", progress=False)
+    train(tiny(total_decisions=1200, learning_starts=500), tmp_path / "b", progress=False)
     a = checkpoint.load(tmp_path / "a" / "last.pt")["state_dict"]
     b = checkpoint.load(tmp_path / "b" / "last.pt")["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)

@@ -160,10 +160,13 @@ class LoopState:
 
 
 def open_log(out_dir: Path, resume: bool) -> tuple[TextIO, Any]:
-    """train_log.csv, appended to on a resume, else new with its header."""
-    log_file = open(out_dir / "train_log.csv", "a" if resume else "w", newline="")
+    """train_log.csv, appended to on a resume into the same folder, else new with its header (a resume
+    into a fresh folder starts one too, so its log reads on its own)."""
+    path = out_dir / "train_log.csv"
+    fresh = not resume or not path.exists() or path.stat().st_size == 0
+    log_file = open(path, "w" if fresh else "a", newline="")
     log = csv.writer(log_file)
-    if not resume:
+    if fresh:
         log.writerow(["decisions", "wall_s", "episodes", "mean_reward", "train_success", "mean_length", "loss", "q",
                       "eval_success", "eval_path_length", "eval_small", "eval_near_large", "eval_return", "epsilon", "updates"])
     return log_file, log

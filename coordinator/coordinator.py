@@ -46,6 +46,11 @@ from worldsim.maps import Map
 from worldsim.run import EpisodeLog, episodes_path, limits_of, progress_path, run_config
 
 ROLE = "coordinator"
+# the ring of a key the world puts on once per episode or per restart (start, map, sync, history), each
+# message read as it comes (a lost one is asked for again: `control_resender`). A Zenoh ring fills a new
+# slot (~256 B, kept) with every message however soon it is read, so the default ring (8,192) on such a
+# key grew the coordinator by ~8 MiB (start and map) over a run's first 8,192 episodes (benchmarks/bench_memory.py)
+ANNOUNCE_RING = 16
 log = logging.getLogger("lunarfleet.coordinator")
 
 
@@ -77,13 +82,14 @@ class Coordinator:
         self.keys, self.counters = node.keys, node.counters
         k = self.keys
         self.obs_sub = node.subscriber(k.all_obs)
-        self.start_sub = node.subscriber(k.start)
+        self.start_sub = node.subscriber(k.start, ANNOUNCE_RING)
+        # the default ring: a restarted coordinator is re-sent every finished episode's result at once
         self.result_sub = node.subscriber(k.result)
-        self.sync_sub = node.subscriber(k.sync)
+        self.sync_sub = node.subscriber(k.sync, ANNOUNCE_RING)
         # declared before `sync` is asked: the world answers a restart taking over an episode with its history
-        self.history_sub = node.subscriber(k.history) if policy is not None else None
+        self.history_sub = node.subscriber(k.history, ANNOUNCE_RING) if policy is not None else None
         # None: decentralized mode, the policy is on board the rovers
-        self.map_sub = node.subscriber(k.map) if policy is not None and policy.needs_full_map else None
+        self.map_sub = node.subscriber(k.map, ANNOUNCE_RING) if policy is not None and policy.needs_full_map else None
         self.cmd_pubs = [node.publisher(k.cmd(i)) for i in range(n_rovers)]
         self.control_pub = node.publisher(k.control)
         self.values_pub = node.publisher(k.values)

@@ -48,8 +48,10 @@ def played_episodes(s: dict) -> list[dict]:
         return [json.loads(line) for line in f]
 
 
-def one(case: str, policy: str, mode: str, episodes: int, seed: int, kill_every: str, tmp: Path) -> dict:
-    """One chaos run, and what checks it."""
+def one(case: str, policy: str, mode: str, episodes: int, seed: int, kill_every: str, tmp: Path,
+        timeout_s: float) -> dict:
+    """One chaos run, and what checks it. A run that hangs is ended by launch's own `--timeout` (which
+    stops the fleet and says so) and counted as failed; the soak goes on with the next."""
     from tests.fleet_helpers import free_port
 
     name = f"{policy}-{mode}-{case}-{seed}"
@@ -58,8 +60,8 @@ def one(case: str, policy: str, mode: str, episodes: int, seed: int, kill_every:
     r = subprocess.run([sys.executable, "-m", "lunarfleet.cli", "launch", "--policy", policy, "--mode", mode,
                         "--episodes", str(episodes), "--seed", str(seed), "--kill-every", kill_every,
                         "--restart-on-crash", "--record", str(record), "--json", str(summary), "--no-progress",
-                        "--live", f"127.0.0.1:{free_port()}", "--logs", str(tmp / name / "logs"), *CASES[case],
-                        *MODE_FLAGS[mode]], cwd=ROOT, capture_output=True, text=True)
+                        "--live", f"127.0.0.1:{free_port()}", "--logs", str(tmp / name / "logs"), "--timeout", str(timeout_s),
+                        *CASES[case], *MODE_FLAGS[mode]], cwd=ROOT, capture_output=True, text=True)
     head = {"case": case, "policy": policy, "mode": mode, "seed": seed, "links": CASES[case] + MODE_FLAGS[mode]}
     if r.returncode != 0:
         return {**head, "launch_exit": r.returncode, "error": r.stderr[-2000:]}
@@ -99,6 +101,8 @@ def main() -> None:
     p.add_argument("--cases", default=",".join(CASES), help="which of: " + ", ".join(CASES))
     p.add_argument("--rounds", type=int, default=1, help="play the whole matrix this many times, on fresh maps")
     p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--timeout", type=float, default=1200.0,
+                   help="seconds a run may take before launch ends it as hung (default: 1200)")
     p.add_argument("--keep", type=Path, help="keep every run's logs and recordings under this directory")
     p.add_argument("--out", type=Path)
     args = p.parse_args()
@@ -110,7 +114,8 @@ def main() -> None:
         where = args.keep or Path(tmp)
         for r in range(args.rounds):
             for case, policy, mode in matrix:
-                runs.append(one(case, policy, mode, args.episodes, args.seed + r * args.episodes, args.kill_every, where))
+                runs.append(one(case, policy, mode, args.episodes, args.seed + r * args.episodes, args.kill_every, where,
+                                args.timeout))
                 print(json.dumps({k: runs[-1].get(k) for k in ("policy", "mode", "case", "seed", "launch_exit",
                                                                 "episodes_identical_to_undisturbed", "episodes")}
                                  | {"kills": runs[-1].get("chaos", {}).get("kills_total")}), file=sys.stderr, flush=True)

@@ -159,6 +159,9 @@ class Coordinator:
                 continue
             if episode is None or msg.body["episode"] == episode:
                 return msg
+            if msg.body["episode"] < episode:  # the world re-sends a finished episode's result until our next control
+                self.counters.duplicates[kind] += 1
+                continue
             self.counters.drop(key, "wrong_episode", f"{kind} of episode {msg.body['episode']}, running {episode}")
 
     @staticmethod

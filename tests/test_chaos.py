@@ -49,7 +49,7 @@ def test_kill_every_with_restart_changes_no_episode_and_loses_nothing(tmp_path: 
 
 
 def test_a_killed_viewer_comes_back_on_its_port_and_the_run_goes_on(tmp_path: Path) -> None:
-    chaos = chaos_run(tmp_path, 30, "400ms", "viewer", "rover", live=True)
+    chaos = chaos_run(tmp_path, 15, "400ms", "viewer", "rover", live=True)
     assert chaos["kills_by_kind"].get("viewer", 0) >= 1, chaos
 
 

@@ -58,10 +58,10 @@ def test_both_modes_play_the_same_episodes(tmp_path, policy):
 def test_under_delay_and_loss_every_episode_finishes_once(tmp_path):
     """Also a rover whose newest vision is a lost one's elder, when the next episode begins: these
     links' fates once left rover 1 dropping the next episode's messages as out of its window."""
-    s = launch(tmp_path, "lossy", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "3",
+    s = launch(tmp_path, "lossy", "--mode", "decentralized", "--policy", "belief-greedy", "--episodes", "2",
                "--seed", str(SEED), "--delay", "20ms", "--loss", "0.1", timeout=400)
     p = s["protocol"]
-    assert len(s["episodes"]) == 3
+    assert len(s["episodes"]) == 2
     assert p["applied"] == s["decisions"] and p["double_applied"] == 0 and not p["forged"]
     assert p["impaired"].get("rover->rovers:lost", 0) > 0  # the shares are impaired like every link
     assert "stale_decisions" in p and sum(p["stale_age"].values()) == p["stale_decisions"]

@@ -182,7 +182,9 @@ def run_joint(env: Any, obs: list, policy: Any, spec: str) -> dict:
         planned.append(list(policy.joint_step(cur)))
         return pogema_actions(cur, planned[-1], w)
 
-    return {**play(env, obs, act), "refused_steps": refused[0]}
+    out = {**play(env, obs, act), "refused_steps": refused[0]}
+    stats = getattr(policy, "joint_stats", None)  # e.g. the share of moves a learned policy's shield changed
+    return {**out, **(stats() if callable(stats) else {})}
 
 
 Runner = Callable[[Any, list], dict]  # (a reset env, its first observations) -> one row
@@ -233,6 +235,8 @@ def summary(rows: list[dict]) -> dict:
         out["plan_soc"] = float(np.mean([r.get("plan_soc", 0) for r in rows]))
     if "refused_steps" in rows[0]:
         out["refused_steps"] = sum(r["refused_steps"] for r in rows)
+    if "shield_share" in rows[0]:
+        out["shield_share"] = float(np.mean([r["shield_share"] for r in rows]))
     return rounded(out)
 
 

@@ -86,6 +86,7 @@ class RoverAgent:
         self.onboard: Onboard | None = None  # decentralized mode: the policy on board (`decide_on_board`)
         self._seen: set[str] = set()  # rovers whose liveliness came up once: a second time is a restart
         self.last_share = b""
+        self._reshared = wire.NO_DECISION  # the newest decision whose re-sent vision was shared again
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
 
     def decide_on_board(self, onboard: Onboard) -> None:
@@ -335,8 +336,14 @@ class RoverAgent:
     def _share(self, msg: wire.Msg, outcome: str) -> str:
         """Decentralized mode: pass the vision on to the fleet (where it changed: the others wait
         for those), answer a re-sent vision of a decision decided already with its act again, hand
-        the rest to the policy on board."""
-        if self.i in msg.body["updated"] and self._echo_obs.due(msg.did):  # else its state is known: unchanged
+        the rest to the policy on board. A re-sent vision is shared again once per decision: the world
+        re-sends every vision of a decision until its act comes, and at a slow turn (the first round
+        plan on large64) each re-send re-shared to every rover made 64 x 63 messages a time, which
+        starved the turn (23 s, past the policy timeout); a share lost twice leaves that decision stale."""
+        again = outcome == "duplicate"
+        if (self.i in msg.body["updated"] and not (again and self._reshared == msg.did)
+                and self._echo_obs.due(msg.did)):  # else its state is known: unchanged
+            self._reshared = msg.did if again else self._reshared
             data = wire.encode("share", msg.did, msg.body, self.node.role)
             timeline.mark("share_put", msg.did)
             self.share_pub.put(data)

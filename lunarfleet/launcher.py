@@ -436,24 +436,21 @@ class Launch:
     def start_rovers(self, rovers: list[Child]) -> None:
         """The rovers, at most one more than the machine has cores starting at once, the next as one says
         READY: 64 rovers loading their policy all at once on 2 cores took minutes, and none came up within
-        the world's start wait (which counts from the last process that came up); paced, one comes up
-        every second or so. FleetError if one exits at start, or none comes up within the start wait."""
-        at_once, wait = (os.cpu_count() or 1) + 1, self.args.start_timeout or 30.0 + len(rovers) / 2
+        the world's start wait (which counts from the last process that came up); paced, they come up one
+        after another. No deadline of its own: the world's and the coordinator's start waits judge progress.
+        FleetError if a child started so far exits meanwhile."""
+        at_once = (os.cpu_count() or 1) + 1
+        started = [c for c in self.fleet.children if c.proc is not None]
         starting: list[Child] = []
-        last_up = time.monotonic()
         for c in rovers:
             while len(starting) >= at_once:
-                for s in starting:
+                for s in started:
                     if s.poll() is not None:
-                        raise FleetError(f"{s.role} exited with {s.rc} at start:\n{s.tail()}")
-                up = [s for s in starting if s.ready()]
-                if up:
-                    starting, last_up = [s for s in starting if s not in up], time.monotonic()
-                elif time.monotonic() - last_up > wait:
-                    raise FleetError(f"none of {', '.join(s.role for s in starting)} came up within {wait:.0f} s")
-                else:
-                    time.sleep(0.02)
+                        raise FleetError(f"{s.role} exited with {s.rc} while the rovers started:\n{s.tail()}")
+                starting = [s for s in starting if not s.ready()]
+                time.sleep(0.02)
             c.start(self.env)
+            started.append(c)
             starting.append(c)
 
     def wait_for_a_client(self, viewer: Child) -> None:

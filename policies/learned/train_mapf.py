@@ -53,8 +53,9 @@ class Config:
     max_steps: int = 128  # POGEMA's episode length on the benchmark
     teacher_refine_s: float = 0.5  # CPU s of LaCAM refinement per teacher plan
     dagger_refine_s: float = 0.2  # per re-solve from a student's configuration
-    dagger_every: int = 4  # steps between re-solved states along a student's episode
-    dagger_rounds: int = 1
+    dagger_every: int = 8  # steps between re-solved states along a student's episode
+    dagger_rounds: int = 2
+    dagger_weight: int = 4  # each DAgger sample counts this many times in training (they are ~10% of the states)
     lacam_time_s: float = 10.0
     hidden: tuple[int, ...] = (256, 128)
     epochs: int = 6
@@ -197,8 +198,9 @@ def train(cfg: Config, out: Path, k: int, insts: list[dict]) -> None:
     torch.set_num_threads(1)
     torch.manual_seed(cfg.torch_seed + k)
     parts = [features_of(out / f"data_{j}.npz", insts) for j in range(k + 1)]
-    x = torch.from_numpy(np.concatenate([p[0] for p in parts]).astype(np.float32))
-    y = torch.from_numpy(np.concatenate([p[1] for p in parts]))
+    reps = [1] + [cfg.dagger_weight] * k
+    x = torch.from_numpy(np.concatenate([p[0] for p, r in zip(parts, reps) for _ in range(r)]).astype(np.float32))
+    y = torch.from_numpy(np.concatenate([p[1] for p, r in zip(parts, reps) for _ in range(r)]))
     net = build_net(cfg)
     if k > 0:  # DAgger rounds go on from the last round's net
         net.load_state_dict(torch.load(out / f"net_{k - 1}.pt"))
@@ -218,7 +220,7 @@ def train(cfg: Config, out: Path, k: int, insts: list[dict]) -> None:
             loss.backward()
             opt.step()
             sched.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
             right += int((logits.argmax(1) == y[idx]).sum())
         print(f"train {k}: epoch {epoch}: loss {total / len(y):.4f} acc {right / len(y):.4f} "
               f"({len(y)} samples, {time.time() - t0:.0f} s)", flush=True)

@@ -68,28 +68,34 @@ def check_recording(paths: list[Path], world_sent: dict[str, int] | None, prefix
     keys (events, starts, maps, results) are checked then. The last file must be finalised,
     every file's CRCs must hold. Without the world's counts (None: a run its policy stopped) what
     is missing is not known: `world_messages_missing` is None, the rest is checked."""
-    from radio.mcap_reader import read_recording
+    from radio.mcap_reader import is_world_key, read_recording
 
-    recs, keys = [read_recording(p) for p in paths], Keys(prefix)
-    seen: dict[tuple[str, int], int] = {}
-    for rec in recs:
-        for t, seq in rec.world_seqs():
-            seen[(t, seq)] = seen.get((t, seq), 0) + 1
-    counts: dict[str, int] = {}
-    for t, _ in seen:
-        counts[t] = counts.get(t, 0) + 1
+    keys = Keys(prefix)
+    # streamed: the check holds a byte per world message (its copies recorded, by the world's one
+    # sequence over all keys) and a count per key, not the run's messages
+    copies, counts = bytearray(), dict[str, int]()
+
+    def count(rec: Any, m: Any) -> None:
+        if m.sequence > 0 and is_world_key(keys, t := rec.channels[m.channel_id].topic):
+            if m.sequence >= len(copies):
+                copies.extend(bytes(max(m.sequence + 1 - len(copies), len(copies))))
+            if not copies[m.sequence]:
+                counts[t] = counts.get(t, 0) + 1
+            copies[m.sequence] = min(copies[m.sequence] + 1, 255)
+
+    recs = [read_recording(p, on_message=count) for p in paths]
     missing = None if world_sent is None else {
         k: n - counts.get(k, 0) for k, n in world_sent.items()
         if "/" in k and counts.get(k, 0) < n and not (impaired and keys.link_of(k))}
-    twice = sum(n - 1 for n in seen.values())
+    twice = sum(n - 1 for n in copies if n > 1)
     damaged = [r.describe() for r in recs if r.bad_chunks or r.crc_errors or r.orphans]
     last = recs[-1]
-    return {"path": str(paths[-1]), "complete": last.complete, "messages": sum(len(r.messages) for r in recs),
+    return {"path": str(paths[-1]), "complete": last.complete, "messages": sum(r.message_count for r in recs),
             "channels": len(last.channels), "bytes": sum(r.bytes_total for r in recs),
             "world_messages_missing": missing, "world_messages_twice": twice, "damaged": damaged,
             "ok": last.complete and not missing and not twice and not damaged,
             "description": last.describe(),
-            "parts": [{"path": str(p), "complete": r.complete, "messages": len(r.messages), "description": r.describe()}
+            "parts": [{"path": str(p), "complete": r.complete, "messages": r.message_count, "description": r.describe()}
                       for p, r in zip(paths, recs)]}
 
 

@@ -6,15 +6,19 @@ read with; the writing half is `radio.mcap_writer`, as in the mcap library's rea
 `read_recording` reads a file front to back with the mcap library's stream reader, which
 needs no footer, so a killed recorder's file reads up to its last complete record: every
 chunk whose CRC holds, the damaged ones counted and skipped, and how much of the file that
-covers; of a finalised file it checks the data section's and the summary's CRCs too.
+covers; of a finalised file it checks the data section's and the summary's CRCs too. The file is
+mapped, not read into memory, and `on_message` takes each message as it is read instead of the
+recording keeping it: so a check of a run of any length (the launcher's) holds what it counts, not
+the run.
 """
 from __future__ import annotations
 
-import io
 import logging
+import mmap
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.reader import FOOTER_SIZE
@@ -52,6 +56,8 @@ class Recording:
     # does not parse (its bytes are damaged, so the data section's CRC cannot hold)
     crc_errors: list[str] = field(default_factory=list)
     orphans: int = 0  # messages whose channel record was lost (in a bad chunk): dropped
+    message_count: int = 0  # messages read (kept in `messages`, or handed to `on_message`)
+    on_message: Callable[["Recording", Message], None] | None = field(default=None, repr=False, compare=False)
     note: str = ""
     mcap: bool = True  # False: the file does not begin with MCAP's magic (empty, or something else)
 
@@ -83,7 +89,7 @@ class Recording:
         state = "complete" if self.complete else f"INCOMPLETE (recovered by linear scan: {self.note})"
         crc = f"; CRC FAILED: {', '.join(self.crc_errors)}" if self.crc_errors else ""
         crc += f"; {self.orphans} messages of unknown channels" if self.orphans else ""
-        return (f"{self.path}: {state}; {len(self.messages)} messages on {len(self.channels)} channels, "
+        return (f"{self.path}: {state}; {self.message_count} messages on {len(self.channels)} channels, "
                 f"{self.chunks} chunks ({self.bad_chunks} bad), {self.bytes_recovered}/{self.bytes_total} bytes "
                 f"({pct:.1f}%) readable{crc}")
 
@@ -127,22 +133,30 @@ def merge_recordings(recs: list[Recording]) -> Recording:
         out.bad_chunks += rec.bad_chunks
         out.crc_errors += rec.crc_errors
         out.orphans += rec.orphans
+    out.message_count = len(out.messages)
     return out
 
 
-class _WholeReads(io.BytesIO):
-    """A file in memory whose reads are whole or empty. The mcap library's stream hands a short
-    read back as it is (a record cut by a killed writer would come back truncated, as if whole)
-    and raises `EndOfFile` only on an empty one: so a short read is made an empty one."""
+class _WholeReads:
+    """A file's bytes (mapped) read as a stream whose reads are whole or empty. The mcap library's
+    stream hands a short read back as it is (a record cut by a killed writer would come back
+    truncated, as if whole) and raises `EndOfFile` only on an empty one: so a short read is made an
+    empty one."""
 
-    def __init__(self, data: bytes) -> None:
-        super().__init__(data)
-        self._size = len(data)
+    def __init__(self, data: bytes | mmap.mmap) -> None:
+        self._data, self._size, self._at = data, len(data), 0
 
     def read(self, size: int | None = -1) -> bytes:
-        if size is None or not 0 <= size <= self._size - self.tell():
+        if size is None or not 0 <= size <= self._size - self._at:
             return b""
-        return super().read(size)
+        self._at += size
+        return self._data[self._at - size:self._at]
+
+    def tell(self) -> int:
+        return self._at
+
+    def seek(self, at: int) -> None:
+        self._at = at
 
 
 def _keep(rec: Recording, record: McapRecord) -> None:
@@ -152,7 +166,14 @@ def _keep(rec: Recording, record: McapRecord) -> None:
     elif isinstance(record, Channel):
         rec.channels[record.id] = record
     elif isinstance(record, Message):
-        rec.messages.append(record)
+        if record.channel_id not in rec.channels:  # channel records come before their messages
+            rec.orphans += 1
+            return
+        rec.message_count += 1
+        if rec.on_message is None:
+            rec.messages.append(record)
+        else:
+            rec.on_message(rec, record)
     elif isinstance(record, Metadata):
         rec.metadata[record.name] = record.metadata
 
@@ -245,19 +266,31 @@ def _summary_errors(buf: bytes, stream: _WholeReads, data_end: int) -> list[str]
     return ["summary"] if footer.summary_crc and zlib.crc32(summary) != footer.summary_crc else []
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path,
+                   on_message: Callable[[Recording, Message], None] | None = None) -> Recording:
     """Every complete record of an MCAP file, in file order, whether or not it was finalised; of a
-    finalised one its CRCs checked too (a chunk's, the data section's, the summary's)."""
-    buf = Path(path).read_bytes()
-    rec = Recording(str(path), bytes_total=len(buf), bytes_recovered=len(MAGIC) if buf.startswith(MAGIC) else 0)
+    finalised one its CRCs checked too (a chunk's, the data section's, the summary's). With
+    `on_message`, each message goes to it as it is read (its channel known) and `messages` stays
+    empty."""
+    with open(path, "rb") as f:
+        size = Path(path).stat().st_size
+        buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+    try:
+        return _read(Recording(str(path), bytes_total=len(buf), on_message=on_message), buf)
+    finally:
+        if isinstance(buf, mmap.mmap):
+            buf.close()
+
+
+def _read(rec: Recording, buf: bytes | mmap.mmap) -> Recording:
+    rec.bytes_recovered = len(MAGIC) if buf[:len(MAGIC)] == MAGIC else 0
     stream = _WholeReads(buf)
     if _read_data_section(rec, buf, stream):
-        rec.complete = buf.endswith(MAGIC)
+        rec.complete = buf[len(buf) - len(MAGIC):] == MAGIC
         if rec.complete:
             rec.bytes_recovered = len(buf)
             rec.crc_errors += _summary_errors(buf, stream, stream.tell())
         else:
             rec.note = "the summary after the data end is cut short"
-    known = [m for m in rec.messages if m.channel_id in rec.channels]
-    rec.orphans, rec.messages = len(rec.messages) - len(known), known
+    rec.on_message = None
     return rec

@@ -95,6 +95,7 @@ def main() -> int:
     p.add_argument("--modes", help="comma-separated launch --mode values, each run per preset (default: launch's)")
     p.add_argument("--policy", help="launch --policy (default: each preset's)")
     p.add_argument("--max-decisions", type=int, help="launch --max-decisions: cap each episode (default: the preset's)")
+    p.add_argument("--topology", choices=("peer", "router"), help="launch --topology (default: launch's, peer)")
     p.add_argument("--loss", help="launch --loss: every link drops this share of its messages")
     p.add_argument("--rto-min-ms", help="launch --rto-min-ms: the re-send timeout's floor, comma-separated values "
                                         "each run (default: launch's)")
@@ -104,7 +105,7 @@ def main() -> int:
     a = p.parse_args()
     modes = a.modes.split(",") if a.modes else [None]
     before = os.getloadavg()
-    loss = ["--loss", a.loss] if a.loss else []
+    loss = (["--loss", a.loss] if a.loss else []) + (["--topology", a.topology] if a.topology else [])
     floors = [["--rto-min-ms", f] for f in a.rto_min_ms.split(",")] if a.rto_min_ms else [[]]
     runs = [run(x, a.episodes, a.seed, a.timeout, m, a.policy, a.max_decisions, loss + floor)
             for _ in range(a.repeats) for x in a.presets.split(",") for m in modes for floor in floors]

@@ -63,6 +63,7 @@ except ImportError as e:  # the adapter's message says how to make the venv
 DATA = ROOT / "benchmarks" / "data" / "pogema"
 BUILTIN_RUNNERS = ("lacam", "pibt", "pogema-astar")
 METRICS = ("CSR", "ISR", "SoC", "makespan", "ms_per_step")
+JOINT_STATS = ("argmax_share", "shield_share")  # a learned policy's moves other than its argmax / its first choice
 Act = Callable[[list, list[int]], list[int]]  # (POGEMA's observations, every agent's flat cell) -> actions
 
 
@@ -235,8 +236,9 @@ def summary(rows: list[dict]) -> dict:
         out["plan_soc"] = float(np.mean([r.get("plan_soc", 0) for r in rows]))
     if "refused_steps" in rows[0]:
         out["refused_steps"] = sum(r["refused_steps"] for r in rows)
-    if "shield_share" in rows[0]:
-        out["shield_share"] = float(np.mean([r["shield_share"] for r in rows]))
+    for k in JOINT_STATS:
+        if k in rows[0]:
+            out[k] = float(np.mean([r[k] for r in rows]))
     return rounded(out)
 
 

@@ -105,7 +105,7 @@ def test_learned_mapf_plays_a_generated_instance():
     seen = play(policy, inst, 128)
     w = inst.obstacles.shape[1]
     goals = [int(r) * w + int(c) for r, c in inst.targets]
-    assert seen[-1] == goals, "8 agents on an open 18x18 map should all be home within 128 steps"
+    assert goals in seen, "8 agents on an open 18x18 map should all be home at once within 128 steps"
 
 
 def test_numpy_net_equals_the_torch_net(tmp_path):

@@ -2,12 +2,16 @@
 CS-PIBT shield; NumPy inference (no torch at play time).
 
 Every step the network scores the five moves of every agent (POGEMA's order: wait, up, down, left,
-right) from `mapf_features` in one batched forward pass. PIBT (`planners.pibt.OrderedPibt`) then takes
-each agent's scores as its order of candidate cells (CS-PIBT, Veerapaneni et al. 2024): it decides
-who goes first, who is pushed aside and who waits, never a route, so the joint step has no vertex
-or edge conflict whatever the network says. Priorities are PIBT's: the steps an agent has pursued its
-goal, back to a random tie-break on arrival or after STALL_ROUNDS steps without getting closer.
-`joint_stats` counts the moves the shield changed (the network's best move against the one made).
+right) from `mapf_features` in one batched forward pass, and each agent's order of moves is drawn from
+the network's softmax (without replacement: Gumbel noise on the log-probabilities, seeded at reset).
+PIBT (`planners.pibt.OrderedPibt`) then takes that order as the agent's candidate cells (CS-PIBT,
+Veerapaneni et al. 2024): it decides who goes first, who is pushed aside and who waits, never a route,
+so the joint step has no vertex or edge conflict whatever the network says. Drawing rather than taking
+the argmax order breaks the livelocks a deterministic order repeats: on 16 held-out generated
+instances of 48-64 agents it solved 12, the argmax order 2 (docs/pogema.md). Priorities are PIBT's: the
+steps an agent has pursued its goal, back to a random tie-break on arrival or after STALL_ROUNDS steps
+without getting closer. `joint_stats` counts the moves made other than the network's argmax and other
+than the drawn first choice (what the shield itself changed).
 
 Trained by policies/learned/train_mapf.py (scripts/mapf.sh) on instances POGEMA's generator made,
 never on the benchmark's; docs/pogema.md has its numbers.
@@ -56,8 +60,9 @@ class LearnedMapfPolicy:
     name = "learned-mapf"
     needs_full_map = True  # the shield and the cost-to-go fields are built from it; the network sees its window
 
-    def __init__(self, path: Path | str = SHIPPED):
+    def __init__(self, path: Path | str = SHIPPED, sample: bool = True):
         self.net = MapfNet(path)
+        self.sample = sample  # False: the argmax order (deterministic whatever the seed)
 
     def reset(self, cfg: WorldConfig, world_map: Map | None, seed: int) -> None:
         if world_map is None:
@@ -72,7 +77,7 @@ class LearnedMapfPolicy:
         self.priority = self._rng.random(n) * 1e-3  # integer part: steps pursued; fraction: tie-break
         self._best = np.full(n, np.inf)
         self._stall = np.zeros(n, dtype=np.int64)
-        self.decisions = self.changed = 0
+        self.decisions = self.off_argmax = self.changed = 0
 
     def act(self, obs: np.ndarray) -> int:
         raise NotImplementedError(f"{self.name} plays simultaneous moves only: call joint_step (bench_pogema.py)")
@@ -89,14 +94,19 @@ class LearnedMapfPolicy:
         h, w = self.shape
         inside = (dest[..., 0] >= 0) & (dest[..., 0] < h) & (dest[..., 1] >= 0) & (dest[..., 1] < w)
         flat = np.where(inside, dest[..., 0] * w + dest[..., 1], -1)
-        prefer = [dict(zip(f.tolist(), s.tolist())) for f, s in zip(flat, q)]
+        order = q - np.log(np.exp(q - q.max(1, keepdims=True)).sum(1, keepdims=True)) - q.max(1, keepdims=True)
+        if self.sample:
+            order = order + self._rng.gumbel(size=q.shape)
+        prefer = [dict(zip(f.tolist(), s.tolist())) for f, s in zip(flat, order)]
         self._update_priorities(rc)
         n = len(cur)
-        nxt = self.shield.plan_ordered(list(cur), prefer, [False] * n, self.priority.tolist(), None, [False] * n)
-        wanted = flat[np.arange(n), np.argmax(np.where(flat >= 0, q, -np.inf), axis=1)]
+        nxt = np.asarray(self.shield.plan_ordered(list(cur), prefer, [False] * n, self.priority.tolist(), None,
+                                                  [False] * n))
+        rows = np.arange(n)
         self.decisions += n
-        self.changed += int(np.sum(wanted != np.asarray(nxt)))
-        return nxt
+        self.off_argmax += int(np.sum(flat[rows, np.argmax(np.where(flat >= 0, q, -np.inf), axis=1)] != nxt))
+        self.changed += int(np.sum(flat[rows, np.argmax(np.where(flat >= 0, order, -np.inf), axis=1)] != nxt))
+        return nxt.tolist()
 
     def _update_priorities(self, rc: np.ndarray) -> None:
         """PIBT's rule: +1 per step pursuing the goal; tie-break only on the goal or after a stall."""
@@ -113,5 +123,7 @@ class LearnedMapfPolicy:
             self._stall[stalled] = 0
 
     def joint_stats(self) -> dict[str, float]:
-        """The share of moves the shield changed this episode (network's best move vs the one made)."""
-        return {"shield_share": self.changed / max(self.decisions, 1)}
+        """This episode's shares of agent-moves made other than the network's argmax, and other than the drawn
+        first choice (the shield's own changes)."""
+        k = max(self.decisions, 1)
+        return {"argmax_share": self.off_argmax / k, "shield_share": self.changed / k}

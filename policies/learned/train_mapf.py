@@ -54,7 +54,7 @@ class Config:
     teacher_refine_s: float = 0.5  # CPU s of LaCAM refinement per teacher plan
     dagger_refine_s: float = 0.2  # per re-solve from a student's configuration
     dagger_every: int = 8  # steps between re-solved states along a student's episode
-    dagger_rounds: int = 2
+    dagger_rounds: int = 3
     dagger_weight: int = 4  # each DAgger sample counts this many times in training (they are ~10% of the states)
     lacam_time_s: float = 10.0
     hidden: tuple[int, ...] = (256, 128)

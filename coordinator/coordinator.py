@@ -176,11 +176,16 @@ class Coordinator:
         """Ask the world where the run stands: its sync body, the finished episodes' results into
         `done`. A fresh run answers episode 0, not running; a restarted coordinator learns what its
         predecessor did."""
-        self._control("sync")
-        sync = self._recv(self.sync_sub, "sync", None).body
-        while len(done) < len(sync["completed"]):  # re-sent before the sync answer: already here
-            done.add(self._episode_summary(self._recv(self.result_sub, "result", None).body))
-        return sync
+        first = 0
+        while True:  # a page of results a request: a long run's would overflow the result ring at once
+            self._control("sync", first)
+            sync = self._recv(self.sync_sub, "sync", None).body
+            last = min(sync["completed"], first + wire.SYNC_PAGE)
+            while len(done) < last:  # re-sent before the sync answer: already here
+                done.add(self._episode_summary(self._recv(self.result_sub, "result", None).body))
+            if last == sync["completed"]:
+                return sync
+            first = last
 
     def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
         """One episode; with `resume` (a sync body), take over the running one from its pending decision."""
@@ -575,7 +580,7 @@ def run(args: argparse.Namespace) -> int:
         closing.callback(done.close)
         sync = coord.sync(done)
         if sync["completed"] or sync["running"]:
-            log.warning("taking over a run in progress: %d episodes done, %s", len(sync["completed"]),
+            log.warning("taking over a run in progress: %d episodes done, %s", sync["completed"],
                         f"episode {sync['episode']} at decision {sync['pending']}" if sync["running"] else "none running")
         if args.summary:
             threading.Thread(target=report_progress, args=(coord, progress_path(args.summary), done), daemon=True,

@@ -38,6 +38,9 @@ ACTION_NAMES = ("up", "down", "left", "right", "wait", "collect", "mix")
 EVENT_NAMES = ("moved", "moved_small", "blocked", "crash", "waited", "collected", "invalid", "mixed")
 DONE_RUNNING, DONE_SUCCESS, DONE_TRUNCATED = 0, 1, 2
 CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
+# a `sync` request's answer re-sends at most this many finished results, from the request's `episode` on: a
+# restarted coordinator pages through a long run's results, which would overflow its subscriber's ring at once
+SYNC_PAGE = 1024
 VALUE_MEANINGS = ("q", "logit")  # a `values` message's numbers: expected returns (DQN) or an actor's logits
 # drop reasons that only a message that lies can earn (a well-formed envelope naming the wrong sender,
 # rover or an id no run can reach): any of them makes `launch` fail, loudly
@@ -357,7 +360,8 @@ SCHEMAS: dict[str, dict[str, F]] = {
                "wall_ms": F("float"), "map_hash": F("str"), "actions": F("ints", 0, N_ACTIONS, doc="applied, in order")},
     "sync": {"episode": F("int", 0, None, doc="the episode running, or the next one"), "seed": _COUNT,
              "running": F("bool"), "did0": _COUNT, "pending": F("int", 0, None, doc="the decision awaited"),
-             "completed": F("ints", 0, None, doc="episodes finished (their results are re-sent first)")},
+             "completed": F("int", 0, None, doc="episodes finished: results 0 .. completed-1, the asked page of them "
+                            "(SYNC_PAGE from the request's episode) re-sent first")},
     # what a restarted decision maker (the coordinator, or a rover on board) missed of the running episode: every
     # state the world sent for its decisions up to the pending one, column by column, replayed through its policy
     "history": {"for": F("str", doc="the role it rebuilds: coordinator or rover/<i>"), "episode": _COUNT,

@@ -4,9 +4,14 @@ finish with the same actions as in process, apply no action twice, and keep the
 recording readable up to the fault."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
 
 from experiments.evaluate import run_episode
 from policies.registry import load_policy
@@ -117,6 +122,36 @@ def test_kill9_coordinator_restarted_rebuilds_from_rovers_and_world(tmp_path):
     assert pr["resyncs"]["coordinator"] == 2 and pr["double_applied"] == 0
     assert pr["safe_stops"] >= 1  # the rovers held while no coordinator was alive
     _recording_is_whole(s, tmp_path / "r.mcap")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_coordinator_restarted_after_more_than_a_page_of_episodes_pages_through_their_results(tmp_path):
+    """A long run's finished results come back to a restarted coordinator a page (wire.SYNC_PAGE) per
+    request, two pages here: all at once, past its result ring's 8,192 slots, they overflowed it and it
+    waited for ever for the oldest (that takes a run of 8,192 episodes, ~10 min: this checks the paging)."""
+    from radio.wire import SYNC_PAGE
+    n = SYNC_PAGE + 300
+    run = fresh_run()
+    proc = lunarfleet("launch", "--run", run, "--policy", "bfs", "--episodes", str(n), "--max-decisions", "1",
+                      "--restart-on-crash", "--json", str(tmp_path / "s.json"), "--no-progress")
+
+    def past_a_page() -> bool:  # the coordinator's episodes file, in the run's folder, one line an episode
+        runs = Path(os.environ.get("TMPDIR", tempfile.gettempdir()))  # where launch puts the run folder
+        lines = [p.read_bytes().count(b"\n") for p in runs.glob(f"lunarfleet-{run}-*/*.jsonl")]
+        return bool(lines) and max(lines) > SYNC_PAGE + 50
+
+    wait_for(past_a_page, 600, f"{SYNC_PAGE + 50} episodes finished")
+    victims = [pid for pid, cmd in processes_with(f"lunar/{run}") if "coordinator.coordinator" in cmd]
+    assert len(victims) == 1, victims
+    os.kill(victims[0], signal.SIGKILL)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out
+    s = load_json(tmp_path / "s.json")
+    assert s["processes"]["restarts"] == {"coordinator": 1} and s["took_over"]["completed"] > SYNC_PAGE
+    assert s["protocol"]["resyncs"]["coordinator"] == 3  # the first coordinator's sync, then two pages
+    episodes = [json.loads(line)["episode"] for line in (tmp_path / "s.jsonl").read_text().splitlines()]
+    assert sorted(episodes) == list(range(n)) and s["episodes_done"] == n
 
 
 def test_kill9_recorder_loses_no_world_message(tmp_path):

@@ -195,6 +195,7 @@ class WorldServer:
         self._t_go_ns = 0  # when the episode's first visions went out (or, resumed, its `ready` came)
         self._restored = journaled is None  # a restart answers `sync` only once the journal is replayed
         self._sync_asked = False
+        self._sync_from = 0
         self._parts: dict[str, list[int]] = {}
         self._actions: list[int] = []
         self._answers = 0  # the send number of the command whose act was applied last (the visions echo it)
@@ -322,6 +323,7 @@ class WorldServer:
         if msg.body["op"] == "sync":
             with self._lock:
                 self._sync_asked = not self._restored  # a restart answers once it knows where the run stands
+                self._sync_from = msg.body["episode"]  # the first finished result the coordinator asks for
             if not self._sync_asked:
                 self._answer_sync()
             return "sync"
@@ -329,28 +331,30 @@ class WorldServer:
         return "queued"
 
     def _answer_sync(self) -> None:
-        """Tell a (re)started coordinator where the run stands: finished results, the running
-        episode's map and start, then every rover's vision of the pending decision."""
+        """Tell a (re)started coordinator where the run stands: the page of finished results it asked
+        for and their count; after the last page, the running episode's map and start, then every
+        rover's vision of the pending decision."""
         with self._lock:
             world, (episode, seed, did0), did = self._world, self._episode, self._did
+            n, first = len(self._results), self._sync_from
             running = world is not None and not world.done
-            for data in self._results:
-                self._emit(self.pubs["result"], self.keys.result, data)
-            if running:
+            resume = running and first + wire.SYNC_PAGE >= n  # the last page: the running episode follows it
+            for k in range(first, min(n, first + wire.SYNC_PAGE)):
+                self._emit(self.pubs["result"], self.keys.result, self._results[k])
+            if resume:
                 for name, key, data in self._announce:
                     self._emit(self.pubs[name], key, data)
                 if not self.on_board:  # its policy replays the episode so far
                     self._emit(self.pubs["history"], self.keys.history, self._history_msg(world, "coordinator"))
-                n = self.cfg.n_rovers
-                out = [(j, self._vision_msg(world, j, did, list(range(n)), DONE_RUNNING)) for j in range(n)]
-            completed = list(range(len(self._results)))
-            body = {"episode": episode if running else len(self._results), "seed": seed, "running": running,
+                rovers = list(range(self.cfg.n_rovers))
+                out = [(j, self._vision_msg(world, j, did, rovers, DONE_RUNNING)) for j in rovers]
+            body = {"episode": episode if running else n, "seed": seed, "running": running,
                     "did0": did0 if running else self.next_did, "pending": did if running else self.next_did,
-                    "completed": completed}
+                    "completed": n}
             self._put("sync", self.keys.sync, "sync", wire.NO_DECISION, body)
             self.counters.sent["resync:coordinator"] += 1
         log.info("sync: %s", body)
-        if running:
+        if resume:
             self._send_visions(out)
             self._arm_visions(did, out)
 

@@ -60,11 +60,6 @@ def _memoryless(name: str) -> Callable[[], Policy]:
     return make
 
 
-def _learned_mapf() -> Policy:
-    from policies.learned.mapf_policy import LearnedMapfPolicy
-    return LearnedMapfPolicy()
-
-
 def _shipped(family: Family, shipped: Shipped) -> Callable[[], Policy]:
     def make() -> Policy:
         return family.policy_class()(SHIPPED_DIR / shipped.file, **shipped.options)
@@ -95,8 +90,6 @@ BUILTIN: dict[str, Callable[[], Policy]] = {
     **_learned(beside_baselines=False),
     "apf-descent": _memoryless("apf-descent"),  # hand-written, memoryless, Eq. 12 information only
     "window-planner": _memoryless("window-planner"),
-    # trained on POGEMA's task (its own window per agent, CS-PIBT shield): joint_step only (docs/pogema.md)
-    "learned-mapf": _learned_mapf,
     **_learned(beside_baselines=True),
 }
 

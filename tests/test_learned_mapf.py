@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from policies.learned.mapf_features import CHANNELS, COST_SCALE, N_FEATURES, RADIUS, SIDE, UNREACHABLE, MapfFeatures
-from policies.learned.mapf_policy import SHIPPED, LearnedMapfPolicy, MapfNet
+from policies.learned.mapf_policy import LearnedMapfPolicy, MapfNet
 from policies.planners.lacam import uniform_costs
 from policies.registry import load_policy
 from policies.features.belief import cost_to_go
@@ -63,9 +63,10 @@ def test_features_see_only_the_window():
 
 
 def random_net(path, rng: np.random.Generator) -> None:
+    from policies.learned.train_mapf import Config, save_net
     sizes = [N_FEATURES, 32, 5]
-    np.savez(path, **{f"w{i}": rng.normal(0, 0.3, (a, b)) for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:]))},
-             **{f"b{i}": rng.normal(0, 0.3, b) for i, b in enumerate(sizes[1:])})
+    save_net(path, [rng.normal(0, 0.3, (a, b)) for a, b in zip(sizes[:-1], sizes[1:])],
+             [rng.normal(0, 0.3, b) for b in sizes[1:]], Config(hidden=(32,)))
 
 
 def play(policy, inst: PogemaInstance, steps: int) -> list[list[int]]:
@@ -97,7 +98,6 @@ def test_shield_never_conflicts_whatever_the_net_says(tmp_path):
     assert 0.0 <= policy.joint_stats()["shield_share"] <= 1.0
 
 
-@pytest.mark.skipif(not SHIPPED.exists(), reason="no shipped learned_mapf.npz: scripts/mapf.sh makes it")
 def test_learned_mapf_plays_a_generated_instance():
     rng = np.random.default_rng(11)
     inst = random_instance(rng, 18, 18, 8, 0.15)
@@ -116,7 +116,7 @@ def test_numpy_net_equals_the_torch_net(tmp_path):
     with torch.no_grad():
         for p in net.parameters():
             p.copy_(p.half().float())  # the shipped file is float16: compare the same weights
-    export(net, tmp_path / "net.npz")
+    export(net, tmp_path / "net.npz", Config())
     x = np.random.default_rng(0).normal(size=(64, N_FEATURES)).astype(np.float32)
     with torch.no_grad():
         want = net(torch.from_numpy(x)).numpy()

@@ -83,6 +83,10 @@ FAMILIES: tuple[Family, ...] = (
         Shipped("rainbow-fleet", "rainbow_fleet.npz"),
         Shipped("rainbow-fleet-unshielded", "rainbow_fleet.npz", {"shield": False}),
     )),
+    # POGEMA's task (every agent to its own goal, simultaneous moves, joint_step only): an MLP on each agent's
+    # 11x11 window, learned from our refined LaCAM by DAgger, with a CS-PIBT shield (scripts/mapf.sh)
+    Family("mapf", lambda cfg: cfg.get("algo") == "mapf-dagger", "policies.learned.mapf_policy:LearnedMapfPolicy",
+           shipped=(Shipped("learned-mapf", "learned_mapf.npz"),)),
     # the paper's own experiment (Eq. 12 observation, paper shaping, epsilon-greedy; docs/results.md), trained by
     # `lunarfleet train --base paper-experiment`: best of 3 seeds
     Family("rainbow-paper", lambda cfg: cfg.get("observation") == "paper", "policies.learned.rainbow_policy:RainbowPolicy",

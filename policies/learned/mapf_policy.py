@@ -26,6 +26,8 @@ from worldsim.config import WorldConfig
 from worldsim.maps import LARGE, Map
 from worldsim.pogema_adapter import POGEMA_MOVES
 
+from policies import checkpoint
+from policies.learned.families import family_of
 from policies.learned.mapf_features import N_FEATURES, RADIUS, MapfFeatures
 from policies.planners.lacam import uniform_costs
 from policies.planners.pibt import STALL_ROUNDS, OrderedPibt
@@ -35,12 +37,17 @@ MOVES = np.asarray(POGEMA_MOVES, dtype=np.int64)  # the network's outputs, in PO
 
 
 class MapfNet:
-    """The MLP of a weights file: layers w0, b0, w1, b1, ... (ReLU between, none after the last)."""
+    """The MLP of a checkpoint (the project's plain-weights container, policies.checkpoint): layers w0, b0,
+    w1, b1, ... (ReLU between, none after the last)."""
 
     def __init__(self, path: Path | str):
-        with np.load(path) as z:
-            k = sum(name.startswith("w") for name in z.files)
-            self.layers = [(z[f"w{i}"].astype(np.float32), z[f"b{i}"].astype(np.float32)) for i in range(k)]
+        ck = checkpoint.load(Path(path))
+        if family_of(ck["rainbow_config"]).name != "mapf":
+            raise checkpoint.CheckpointError(f"{path}: a {family_of(ck['rainbow_config']).name} checkpoint, not "
+                                             "learned-mapf's (scripts/mapf.sh trains one)")
+        sd = ck["state_dict"]
+        k = sum(name.startswith("w") for name in sd)
+        self.layers = [(np.asarray(sd[f"w{i}"], np.float32), np.asarray(sd[f"b{i}"], np.float32)) for i in range(k)]
         if self.layers[0][0].shape[0] != N_FEATURES or self.layers[-1][0].shape[1] != len(MOVES):
             raise ValueError(f"{path}: a net of {self.layers[0][0].shape[0]} inputs and {self.layers[-1][0].shape[1]} "
                              f"outputs, not the {N_FEATURES} features and {len(MOVES)} moves of mapf_features; "

@@ -35,7 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from policies.learned.mapf_features import N_FEATURES, MapfFeatures  # noqa: E402
+from policies import checkpoint  # noqa: E402
+from policies.learned.mapf_features import N_FEATURES, RADIUS, MapfFeatures  # noqa: E402
 from policies.learned.mapf_policy import MOVES, SHIPPED, LearnedMapfPolicy  # noqa: E402
 from policies.planners.lacam import Lacam, LacamBudgetError, LacamParams  # noqa: E402
 from policies.planners.lacam_refine import RefineParams, refine  # noqa: E402
@@ -185,12 +186,24 @@ def build_net(cfg: Config):
     return nn.Sequential(*layers[:-1])
 
 
-def export(net, path: Path) -> None:
-    """The Linear layers as w0, b0, w1, ... (w as inputs x outputs), float16: the shipped file stays small."""
+def export(net, path: Path, cfg: Config) -> None:
+    """The Linear layers as w0, b0, w1, ... (w as inputs x outputs), rounded to float16 (the network plays
+    the same on any machine that rounds alike), in the project's checkpoint container."""
     import torch.nn as nn
     lin = [m for m in net if isinstance(m, nn.Linear)]
-    np.savez(path, **{f"w{i}": m.weight.detach().numpy().T.astype(np.float16) for i, m in enumerate(lin)},
-             **{f"b{i}": m.bias.detach().numpy().astype(np.float16) for i, m in enumerate(lin)})
+    save_net(path, [m.weight.detach().numpy().T for m in lin], [m.bias.detach().numpy() for m in lin], cfg)
+
+
+def save_net(path: Path, weights: list[np.ndarray], biases: list[np.ndarray], cfg: Config) -> None:
+    """A learned-mapf checkpoint: its layers, the task it plays and how it was trained; the family
+    table (policies/learned/families.py) knows it by its algo."""
+    round16 = lambda a: np.asarray(a, np.float16).astype(np.float32)  # noqa: E731
+    checkpoint.save_npz(path, {
+        "world_config": {"task": "pogema-mapf", "observation_radius": RADIUS, "max_steps": cfg.max_steps},
+        "rainbow_config": {"algo": "mapf-dagger", "hidden": list(cfg.hidden)}, "obs_size": N_FEATURES,
+        "state_dict": {**{f"w{i}": round16(w) for i, w in enumerate(weights)},
+                       **{f"b{i}": round16(b) for i, b in enumerate(biases)}},
+        "train": {"config": asdict(cfg), "command": "scripts/mapf.sh"}})
 
 
 def train(cfg: Config, out: Path, k: int, insts: list[dict]) -> None:
@@ -225,7 +238,7 @@ def train(cfg: Config, out: Path, k: int, insts: list[dict]) -> None:
         print(f"train {k}: epoch {epoch}: loss {total / len(y):.4f} acc {right / len(y):.4f} "
               f"({len(y)} samples, {time.time() - t0:.0f} s)", flush=True)
     torch.save(net.state_dict(), out / f"net_{k}.pt")
-    export(net, out / f"net_{k}.npz")
+    export(net, out / f"net_{k}.npz", cfg)
 
 
 # ---- stages -------------------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 whose state that decision changed, so that nobody decides on their old states with it."""
 from __future__ import annotations
 
+import threading
 import time
 
 import zenoh
@@ -13,7 +14,8 @@ from tests.test_trust import plain_config
 from worldsim.engine import World
 from worldsim.run import run_config
 from radio.wire import rover_role
-from worldsim.server import Journaled, WorldServer, changed_rovers, done_code
+from radio.journal import open_journal, read_journal
+from worldsim.server import Journaled, WorldServer, changed_rovers, done_code, read_run
 
 CFG = run_config("paper")
 SEED = 1000
@@ -133,6 +135,46 @@ def test_a_world_restarted_between_episodes_re_sends_the_episodes_end_until_the_
         assert vision is not None, "the final vision was sent once, never re-sent"
         assert vision[1] == j.next_did - 1 and vision[4]["done"] == done_code(w) and vision[4]["try"] > 0
         assert next_copy(results) is not None, "the result was sent once, never re-sent"
+    finally:
+        other.close()
+        server.node.close()
+
+
+def test_a_world_restarted_mid_episode_answers_a_waiting_sync_with_the_running_episode(tmp_path):
+    """A coordinator restarted while the world was rebuilding its run from the journal asks `sync` before
+    the world knows where the run stands; the answer, sent once the journal is read, said no episode was
+    running (the rebuilt world was not yet the running one), so the coordinator asked for that episode
+    afresh, the world played on at its pending decision, and both waited for ever (a chaos run)."""
+    journal, _ = open_journal(tmp_path / "world.journal")
+    first = WorldServer(node(f"lunar/{fresh_run()}", "world", free_port()), CFG, "paper", [], (0.2, 0.05, 1.0),
+                        journal=journal)
+    try:
+        first.go(first.begin_episode(0, SEED))
+        for _ in range(3):
+            i, did = first._world.turn, first._did
+            body = {"rover": i, "action": 0, "policy_us": 0, "coord_us": 0, "rover_us": 0, "guard": False,
+                    "report_ns": 0, "report_us": 0, "cmd_us": 0}
+            assert first.on_act(first.keys.act(i), wire.encode("act", did, body, rover_role(i))) == "applied"
+    finally:
+        first.node.close()
+        journal.close()
+    j = read_run(read_journal(tmp_path / "world.journal")[0], CFG)
+    j.ready_ns = time.time_ns()  # the coordinator had said `ready` (go was called directly above)
+    port = free_port()
+    server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0), journaled=j)
+    other = zenoh.open(plain_config(port))
+    try:
+        syncs = other.declare_subscriber(server.keys.sync, zenoh.handlers.RingChannel(8))
+        time.sleep(0.5)  # the subscription routed to the world's session
+        ask = {"op": "sync", "episode": 0, "seed": 0, "nonce": 0}
+        assert server.on_control(server.keys.control, wire.encode("control", wire.NO_DECISION, ask, "coordinator")) == "sync"
+        threading.Thread(target=server.resume, args=(j, 0.5), daemon=True).start()  # then plays on: daemon
+        deadline = time.monotonic() + 10
+        while (sample := syncs.try_recv()) is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sample is not None, "the waiting sync was never answered"
+        body = wire.decode(sample.payload.to_bytes(), "sync").body
+        assert body["running"] and body["episode"] == 0 and body["pending"] == 3, body
     finally:
         other.close()
         server.node.close()

@@ -449,8 +449,11 @@ class WorldServer:
             if self.retain and lacking:
                 self.retention.resend(lacking)
         world = self._rebuild_episode(j) if j.start is not None else None
+        playing = world is not None and j.ready_ns is not None  # its decisions had begun: it runs on
         with self._lock:
             self._results, self.next_did, self.applied = Spool(j.results), j.next_did, j.applied
+            if playing:  # before a waiting sync is answered, or it says no episode is running
+                self._world, self._t_go_ns = world, j.ready_ns
             self._restored, asked = True, self._sync_asked
         log.warning("restarted from the journal: %d episodes done, %s; numbering on from %d", len(j.results),
                     f"episode {self._episode[0]} at decision {self._did}" if world else "none running", self.seq)
@@ -466,9 +469,7 @@ class WorldServer:
             self._await_ready(self._episode[0])
             self.go(world)
         else:
-            self._t_go_ns = j.ready_ns
             with self._lock:
-                self._world = world
                 rovers = list(range(self.cfg.n_rovers))
                 self._t_pub = self._publish_visions(world, rovers, self._did, done_code(world))
         self.play(world)

@@ -163,18 +163,31 @@ def test_a_world_restarted_mid_episode_answers_a_waiting_sync_with_the_running_e
     port = free_port()
     server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0), journaled=j)
     other = zenoh.open(plain_config(port))
+    closing, errors = threading.Event(), []
+
+    def resume() -> None:  # it then plays on, until the test closes its session under it
+        try:
+            server.resume(j, 0.5)
+        except Exception as e:  # noqa: BLE001 - kept, unless it is the closed session's
+            if not closing.is_set():
+                errors.append(e)
+    player = threading.Thread(target=resume, daemon=True)
     try:
         syncs = other.declare_subscriber(server.keys.sync, zenoh.handlers.RingChannel(8))
         time.sleep(0.5)  # the subscription routed to the world's session
         ask = {"op": "sync", "episode": 0, "seed": 0, "nonce": 0}
         assert server.on_control(server.keys.control, wire.encode("control", wire.NO_DECISION, ask, "coordinator")) == "sync"
-        threading.Thread(target=server.resume, args=(j, 0.5), daemon=True).start()  # then plays on: daemon
+        player.start()
         deadline = time.monotonic() + 10
         while (sample := syncs.try_recv()) is None and time.monotonic() < deadline:
             time.sleep(0.01)
         assert sample is not None, "the waiting sync was never answered"
         body = wire.decode(sample.payload.to_bytes(), "sync").body
         assert body["running"] and body["episode"] == 0 and body["pending"] == 3, body
+        assert not errors, errors
     finally:
+        closing.set()
         other.close()
         server.node.close()
+        if player.is_alive():
+            player.join(5)

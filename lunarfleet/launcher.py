@@ -68,7 +68,7 @@ def check_recording(paths: list[Path], world_sent: dict[str, int] | None, prefix
     keys (events, starts, maps, results) are checked then. The last file must be finalised,
     every file's CRCs must hold. Without the world's counts (None: a run its policy stopped) what
     is missing is not known: `world_messages_missing` is None, the rest is checked."""
-    from radio.mcap_reader import is_world_key, read_recording
+    from radio.mcap_reader import read_recording
 
     keys = Keys(prefix)
     # streamed: the check holds a byte per world message (its copies recorded, by the world's one
@@ -76,12 +76,14 @@ def check_recording(paths: list[Path], world_sent: dict[str, int] | None, prefix
     copies, counts = bytearray(), dict[str, int]()
 
     def count(rec: Any, m: Any) -> None:
-        if m.sequence > 0 and is_world_key(keys, t := rec.channels[m.channel_id].topic):
-            if m.sequence >= len(copies):
-                copies.extend(bytes(max(m.sequence + 1 - len(copies), len(copies))))
-            if not copies[m.sequence]:
-                counts[t] = counts.get(t, 0) + 1
-            copies[m.sequence] = min(copies[m.sequence] + 1, 255)
+        if (numbered := rec.world_seq(m, keys)) is None:
+            return
+        t, seq = numbered
+        if seq >= len(copies):
+            copies.extend(bytes(max(seq + 1 - len(copies), len(copies))))
+        if not copies[seq]:
+            counts[t] = counts.get(t, 0) + 1
+        copies[seq] = min(copies[seq] + 1, 255)
 
     recs = [read_recording(p, on_message=count) for p in paths]
     missing = None if world_sent is None else {

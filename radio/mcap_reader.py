@@ -97,11 +97,15 @@ class Recording:
         """The key expressions of the recorded run (its prefix is in the run metadata)."""
         return wire.Keys(self.metadata.get(RUN_METADATA, {}).get("prefix", default))
 
+    def world_seq(self, m: Message, keys: wire.Keys) -> tuple[str, int] | None:
+        """(topic, world sequence number) of `m` if it is a numbered world message of the run `keys` name."""
+        t = self.topic(m)
+        return (t, m.sequence) if m.sequence > 0 and is_world_key(keys, t) else None
+
     def world_seqs(self) -> list[tuple[str, int]]:
         """(topic, world sequence number) of every numbered world message."""
         keys = self.keys()
-        return [(t, m.sequence) for m in self.messages
-                if m.sequence > 0 and is_world_key(keys, t := self.topic(m))]
+        return [s for m in self.messages if (s := self.world_seq(m, keys)) is not None]
 
 
 def merge_recordings(recs: list[Recording]) -> Recording:

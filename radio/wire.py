@@ -41,6 +41,7 @@ CONTROL_OPS = ("sync", "episode", "ready", "finish", "exit")
 # a `sync` request's answer re-sends at most this many finished results, from the request's `episode` on: a
 # restarted coordinator pages through a long run's results, which would overflow its subscriber's ring at once
 SYNC_PAGE = 1024
+HELLO_S = 0.5  # a rover with no state from the world yet says `hello` this often
 VALUE_MEANINGS = ("q", "logit")  # a `values` message's numbers: expected returns (DQN) or an actor's logits
 # drop reasons that only a message that lies can earn (a well-formed envelope naming the wrong sender,
 # rover or an id no run can reach): any of them makes `launch` fail, loudly
@@ -90,6 +91,7 @@ ROUTES: dict[str, Route] = {
     "obs": Route("rover/{i}/obs", "obs", "rover", "coordinator"),  # what rover i reports
     "cmd": Route("rover/{i}/cmd", "cmd", "coordinator", "rover"),  # the action for decision d
     "act": Route("rover/{i}/act", "act", "rover", "world"),  # the action, forwarded
+    "hello": Route("rover/{i}/hello", "hello", "rover", "world"),  # a rover up that knows no state yet: send it mine
     "share": Route("rover/{i}/share", "share", "rover", "rovers"),  # decentralized mode: rover i's state, to the fleet
     "plan": Route("rover/{i}/plan", "plan", "rover", "rovers"),  # decentralized mode: the round plan rover i's turn made (joint policies), to the fleet
     "belief": Route("rover/{i}/belief", "belief", "rover", "viewer"),  # decentralized mode: the map as rover i knows it, off the decision path
@@ -184,6 +186,9 @@ class Keys:
     def belief(self, i: int) -> str:
         return self.key("belief", i=i)
 
+    def hello(self, i: int) -> str:
+        return self.key("hello", i=i)
+
     def rover_inbox(self, i: int) -> str:
         """What rover i subscribes to: its own keys (its vision and cmd; it declares with
         allowed_origin=REMOTE, so its own obs and act never come back)."""
@@ -193,6 +198,7 @@ class Keys:
     all_act = property(lambda self: self.key("act"))
     all_share = property(lambda self: self.key("share"))
     all_plan = property(lambda self: self.key("plan"))
+    all_hello = property(lambda self: self.key("hello"))
     start = property(lambda self: self.key("start"))
     map = property(lambda self: self.key("map"))
     event = property(lambda self: self.key("event"))
@@ -346,6 +352,10 @@ SCHEMAS: dict[str, dict[str, F]] = {
             "rover_us": _US, "guard": F("bool"), "report_ns": _NS, "report_us": _REPORT_US, "cmd_us": _CMD_US,
             "cmd_try": F("int", 0, None, default=0, doc="the send number of the command it forwards"),
             "vision_try": _VISION_TRY},
+    # a rover that has no state from the world yet ((re)started) asks for it, every HELLO_S until it comes: the
+    # world's liveliness callback alone cannot be relied on (a token restarted before the router saw the old one
+    # go is a twin of it, and its subscribers are told nothing)
+    "hello": {"rover": _ROVER},
     "event": {"episode": _COUNT, "t": _COUNT, "rover": _ROVER, "action": F("int", 0, N_ACTIONS),
               "event": F("int", 0, N_EVENTS), "entered": F("bool"), "reward": F("float"),
               "positions": F("cells", size="n_rovers"), "carrying": F("bools", size="n_rovers"),

@@ -17,7 +17,9 @@ or the coordinator's liveliness is gone, it holds position (safe stop), says so 
 its log and counters, and re-sends its report until a command comes.
 
 A restarted agent knows nothing: it takes no command before the world has re-sent
-its vision (the world does so when it sees the agent's liveliness come back).
+its vision. The world does so when it sees the agent's liveliness come back, and when the
+agent asks (`hello`, every HELLO_S until a vision comes): a token restarted before the router
+saw the old one go is its twin, and nobody is told it came back.
 
 In decentralized mode (`--fleet-mode decentralized`) there are no reports and no commands: the
 rover passes every vision it is sent on to the other rovers (its share, `rover/<i>/share`), takes
@@ -67,6 +69,9 @@ class RoverAgent:
         k = self.keys
         self.obs_key, self.act_key = k.obs(rover), k.act(rover)
         self.obs_pub, self.act_pub = node.publisher(self.obs_key), node.publisher(self.act_key)
+        self.hello_key = k.hello(rover)
+        self.hello_pub = node.publisher(self.hello_key)
+        self._hello_at: float | None = None  # when it last asked for its state (None: not running yet)
         self.stats_pub = node.publisher(k.stats(node.role))
         # its own obs/act never come back (REMOTE); anything else on rover/<i>/* is checked by kind
         self.inbox = node.subscriber(k.rover_inbox(rover), allowed_origin=zenoh.Locality.REMOTE)
@@ -267,6 +272,19 @@ class RoverAgent:
                 awaiting = self.awaiting
             if late:
                 self._hold(f"no command for decision {awaiting} within {self.hold_s:.2f} s")
+            self._ask_for_state()
+
+    def _ask_for_state(self) -> None:
+        """Unsynced (no vision from the world yet): say `hello` every HELLO_S, so the world re-sends it."""
+        now = time.monotonic()
+        if self.decision != wire.NO_DECISION or self._hello_at is None or now - self._hello_at < wire.HELLO_S:
+            return
+        self._hello_at = now
+        try:
+            self.hello_pub.put(wire.encode("hello", wire.NO_DECISION, {"rover": self.i}, self.node.role))
+        except zenoh.ZError:  # the session closed under it: the process is ending
+            return
+        self.counters.sent[self.hello_key] += 1
 
     def _resume(self) -> None:
         with self._lock:
@@ -276,6 +294,7 @@ class RoverAgent:
 
     def run(self, start_timeout: float) -> None:
         self.node.presence.wait_for(self.expect, start_timeout, self.node.role)
+        self._hello_at = time.monotonic() - wire.HELLO_S  # every subscriber is up: ask at once
         while True:
             sample = receive(self.inbox, self.node.spin_s)
             self.on_inbox(str(sample.key_expr), sample.payload.to_bytes())

@@ -103,6 +103,58 @@ def test_a_returning_rovers_vision_is_re_sent_until_the_decision_is_answered():
         server.node.close()
 
 
+def test_a_rover_that_asks_is_re_sent_its_vision_and_a_forged_hello_is_dropped():
+    """A restarted rover whose liveliness token is a twin of its old one (declared before the router saw
+    the old session go) comes back unseen: no presence callback fires. Its `hello` gets it its vision of
+    the pending decision; a hello in its name from another process is counted and answered with nothing."""
+    port = free_port()
+    server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.2, 0.05, 1.0))
+    other = zenoh.open(plain_config(port))
+    try:
+        hello = wire.encode("hello", wire.NO_DECISION, {"rover": 1}, "rover/1")
+        assert server.on_hello(server.keys.hello(1), hello) == "no_episode"  # before any episode: nothing to send
+        server.go(server.begin_episode(0, SEED))
+        sub = other.declare_subscriber(server.keys.vision(1), zenoh.handlers.RingChannel(64))
+        time.sleep(0.5)  # the subscription routed to the world's session
+        forged = wire.encode("hello", wire.NO_DECISION, {"rover": 1}, "rover/0")
+        assert server.on_hello(server.keys.hello(1), forged) == "wrong_sender"
+        assert server.counters.dropped["wrong_sender"] == 1
+        while sub.try_recv() is not None:  # the episode's first visions
+            pass
+        assert server.on_hello(server.keys.hello(1), hello) == "resynced"
+        got = next_copy(sub)
+        assert got is not None and got[1] == server._did and got[4]["rover"] == 1
+    finally:
+        other.close()
+        server.node.close()
+
+
+def test_an_unsynced_rover_says_hello_until_the_world_answers():
+    """A real rover agent, past its start, that has had no vision asks the world for its state every
+    HELLO_S, and stops asking once a vision has come."""
+    from rover_agent.agent import RoverAgent
+    from worldsim.run import limits_of
+    port = free_port()
+    prefix = f"lunar/{fresh_run()}"
+    server = WorldServer(node(prefix, "world", port), CFG, "paper", [], (0.2, 0.05, 1.0))
+    agent = RoverAgent(node(prefix, "rover/1", port), 1, limits_of(CFG), [], 0.5)
+    try:
+        server.go(server.begin_episode(0, SEED))
+        time.sleep(0.3)  # the rover's subscriptions routed; nothing asked yet: it is not running
+        assert server.counters.recv.get("hello", 0) == 0
+        agent._hello_at = time.monotonic() - wire.HELLO_S  # as `run` does once its peers are up
+        wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, "two hellos")
+        assert server.counters.sent["resync:rover"] >= 2
+        agent.decision = server._did  # a vision came
+        time.sleep(2 * wire.HELLO_S)
+        asked = server.counters.recv["hello"]
+        time.sleep(2 * wire.HELLO_S)
+        assert server.counters.recv["hello"] == asked, "a synced rover went on asking"
+    finally:
+        agent.node.close()
+        server.node.close()
+
+
 def finished_result() -> tuple[bytes, World]:
     """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
     w = World.from_seed(CFG, SEED)

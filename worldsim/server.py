@@ -170,6 +170,7 @@ class WorldServer:
         self.act_sub = node.subscriber(k.all_act)
         self._controls: queue.Queue[tuple[wire.Msg, bytes]] = queue.Queue()
         self.control_sub = node.session.declare_subscriber(k.control, self._on_control)
+        self.hello_sub = node.session.declare_subscriber(k.all_hello, self._on_hello)
         # every message is numbered; with a recorder in the run, kept until the recorder says it is on disk
         self._seq_lock = threading.Lock()
         self.seq = 0
@@ -294,11 +295,26 @@ class WorldServer:
             return
         if not alive or not role.startswith("rover/"):
             return
-        j = int(role.split("/")[1])
+        self.resync_rover(int(role.split("/")[1]))
+
+    def _on_hello(self, sample: Any) -> None:
+        self.on_hello(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_hello(self, key: str, data: bytes) -> str:
+        """A rover that has no state yet asks for it: answered as its liveliness coming back is."""
+        msg = wire.receive_from_rover(key, data, "hello", self.keys, self.limits, self.counters)
+        if isinstance(msg, str):
+            return msg
+        return "resynced" if self.resync_rover(msg.body["rover"]) else "no_episode"
+
+    def resync_rover(self, j: int) -> bool:
+        """Re-send rover j (back, or asking) its vision of the pending decision, with the others until the
+        decision is answered (on board, the episode's start and history first); False if none is pending."""
+        role = rover_role(j)
         with self._lock:
             world = self._world
             if world is None or world.done or j >= self.cfg.n_rovers:
-                return
+                return False
             # the pending decision's `updated` (and j, which reports): the coordinator must still wait for
             # the reports of the rovers that changed, not decide on their old states with this one
             data = self._vision_msg(world, j, self._did, sorted(set(self._updated) | {j}), DONE_RUNNING)
@@ -308,8 +324,9 @@ class WorldServer:
                 self._emit(self.pubs["history"], self.keys.history, self._history_msg(world, role))
             self._pending[j] = data  # re-sent with the others until the decision is answered
         self.counters.sent["resync:rover"] += 1
-        log.info("%s is back: re-sent its vision of decision %d", role, self._did)
+        log.info("%s is back or asks: re-sent its vision of decision %d", role, self._did)
         self._send_visions([(j, data)])
+        return True
 
     def _on_control(self, sample: Any) -> None:
         self.on_control(str(sample.key_expr), sample.payload.to_bytes())

@@ -13,6 +13,16 @@ them (Huber error, plus the cross-entropy of the teacher's best action), so that
 expected cost rather than the teacher's most frequent one. The teacher's map never reaches
 the student: it sees only its crop.
 
+DAgger + RL (`--td` > 0): the same network then learns by Q-learning on the return shaped by the
+teacher's value as a potential (Ng et al. 1999: r + V*(s') - V*(s), which leaves the best policy of
+the return unchanged). That shaped reward of the action taken is the teacher's label of it, A*(s, a),
+so the target of the action taken is A*(s, a) + gamma * max Q(s', .) at the fleet's next decision (the
+cycling world is one agent acting in turn): where the student's own continuation is worse than the
+teacher's, Q falls below the teacher's advantage, and the student learns what the full-map choice
+costs a fleet that cannot see the map. The teacher's labels of the other actions and its best action's
+cross-entropy stay beside it with a weight that decays (DQfD, Hester et al. 2018), and a Double-DQN
+target network gives max Q(s', .).
+
 Reads top to bottom: `FleetConfig`; `setup` (worlds, teachers, trackers, network);
 the loop's phases `collect` (act, label, store, step), `learn`, `evaluate_and_checkpoint`
 (the selection suites of `paper` and `paper3`, never validation); `train`.
@@ -20,6 +30,7 @@ the loop's phases `collect` (act, label, store, step), `learn`, `evaluate_and_ch
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import sys
@@ -135,6 +146,20 @@ class FleetConfig:
     init: str = ""
     """start from this checkpoint's weights (a further DAgger round: set --beta0 0 so the student drives from the
     start); empty: fresh weights"""
+    td: float = 0.0
+    """DAgger + RL: weight of the Q-learning error of the action taken (target: its teacher label + gamma * the
+    student's best value at the next decision); 0: DAgger alone"""
+    gamma: float = 0.97
+    """RL: discount per decision of the fleet"""
+    demo_weight_end: float = 0.1
+    """RL: the weight of the teacher's labels of the other actions and of its best action's cross-entropy decays
+    from 1 to this"""
+    demo_decisions: int = 100_000
+    """RL: decisions over which that weight decays"""
+    epsilon: float = 0.0
+    """RL: share of the student's decisions taken at random (exploration)"""
+    target_every: int = 250
+    """RL: updates between copies of the network into the target network"""
 
     def __post_init__(self) -> None:
         if not len(self.worlds) == len(self.envs) == len(self.maps):
@@ -147,6 +172,8 @@ class FleetConfig:
             raise ValueError(f"--teacher {self.teacher!r}: choose among {', '.join(TEACHERS)}")
         if min(self.envs) < 1 or min(self.maps) < 1 or self.total_decisions < 1 or self.batch_size < 1:
             raise ValueError("envs, maps, total_decisions and batch_size must be >= 1")
+        if self.td < 0 or not 0 <= self.gamma <= 1 or not 0 <= self.epsilon <= 1 or self.target_every < 1:
+            raise ValueError("td must be >= 0, gamma and epsilon in [0, 1], target_every >= 1")
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -178,12 +205,18 @@ class Run:
     support: torch.Tensor
     feats: np.ndarray  # (dataset, obs_size) float16: the aggregate dataset
     values: np.ndarray  # (dataset, 7) float16: the teacher's advantage of each action
+    taken: np.ndarray  # (dataset,) int8: the action the driver took there
+    next_at: np.ndarray  # (dataset,) int64: where the env's next decision was stored (a count); NEXT_NONE, NEXT_END
+    target: RainbowNet  # RL: the target network (the network itself while td is 0)
     rng: np.random.Generator
     log_file: TextIO
     log: Any
     bar: tqdm
     t0: float
     source: dict
+
+
+NEXT_NONE, NEXT_END = -1, -2  # no next decision stored yet; the episode ended there
 
 
 @dataclass
@@ -198,6 +231,7 @@ class LoopState:
     episodes: dict = field(default_factory=dict)  # world name -> [episodes, successes]
     best_key: tuple | None = None
     history: list = field(default_factory=list)
+    last_at: dict = field(default_factory=dict)  # world name -> (envs,) where each env's last decision was stored
 
 
 def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopState]:
@@ -223,11 +257,13 @@ def setup(cfg: FleetConfig, out_dir: Path, progress: bool) -> tuple[Run, LoopSta
     log.writerow(["decisions", "wall_s", "beta", "loss", "rollout_agreement", "updates"]
                  + [f"{w}_{m}" for w in SELECTION_WORLDS for m in ("success", "path", "small", "near_large", "waits")])
     bar = tqdm(total=cfg.total_decisions, unit="dec", disable=not progress, smoothing=0.05, dynamic_ncols=True)
+    target = copy.deepcopy(net) if cfg.td else net
     run = Run(cfg, out_dir, kinds, net, optim, torch.linspace(cfg.v_min, cfg.v_max, cfg.atoms),
-              np.zeros((cfg.dataset, size), np.float16), np.zeros((cfg.dataset, N_ACTIONS), np.float16), rng, log_file,
-              log, bar,
-              time.perf_counter(), source_commit())
-    return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds})
+              np.zeros((cfg.dataset, size), np.float16), np.zeros((cfg.dataset, N_ACTIONS), np.float16),
+              np.zeros(cfg.dataset, np.int8), np.full(cfg.dataset, NEXT_NONE, np.int64), target, rng, log_file,
+              log, bar, time.perf_counter(), source_commit())
+    return run, LoopState(next_eval=cfg.eval_every, episodes={k.name: [0, 0] for k in kinds},
+                          last_at={k.name: np.full(k.world.n_envs, NEXT_NONE, np.int64) for k in kinds})
 
 
 def initial_weights(cfg: FleetConfig, size: int) -> dict[str, torch.Tensor]:
@@ -285,13 +321,20 @@ def collect(run: Run, s: LoopState) -> None:
         student = student_actions(run, feats) if s.updates else labels
         agree.append(student == labels)
         drive = run.rng.random(w.n_envs) < beta(run.cfg, s.decisions, kind.beta_end)
-        actions = np.where(drive, labels, student)
+        actions = np.where(drive, labels, explore(run, student))
         kind.tracker.record_actions(obs, actions)
-        idx = (s.stored + np.arange(w.n_envs)) % run.cfg.dataset
-        run.feats[idx], run.values[idx] = feats, values
+        at = s.stored + np.arange(w.n_envs)
+        idx = at % run.cfg.dataset
+        run.feats[idx], run.values[idx], run.taken[idx], run.next_at[idx] = feats, values, actions, NEXT_NONE
+        last = s.last_at[kind.name]
+        linked = last >= 0
+        run.next_at[last[linked] % run.cfg.dataset] = at[linked]
         s.stored += w.n_envs
         _, _, _, info = w.step(actions)
+        last[:] = at
         if len(info["env_ids"]):
+            run.next_at[idx[info["env_ids"]]] = NEXT_END
+            last[info["env_ids"]] = NEXT_NONE
             kind.tracker.reset(info["env_ids"])
             s.episodes[kind.name][0] += len(info["env_ids"])
             s.episodes[kind.name][1] += int(info["metrics"]["success"].sum())
@@ -300,27 +343,72 @@ def collect(run: Run, s: LoopState) -> None:
         s.agree = float(np.concatenate(agree).mean())
 
 
+def explore(run: Run, student: np.ndarray) -> np.ndarray:
+    """The student's actions, each replaced by a random one with probability epsilon (RL's exploration)."""
+    if not run.cfg.epsilon:
+        return student
+    rand = run.rng.random(len(student)) < run.cfg.epsilon
+    return np.where(rand, run.rng.integers(N_ACTIONS, size=len(student)), student)
+
+
+def demo_weight(cfg: FleetConfig, decisions: int) -> float:
+    """The weight of the teacher's labels: 1 in DAgger; decaying to demo_weight_end over RL's first decisions."""
+    if not cfg.td:
+        return 1.0
+    return 1.0 + min(1.0, decisions / cfg.demo_decisions) * (cfg.demo_weight_end - 1.0)
+
+
+@torch.no_grad()
+def td_targets(run: Run, s: LoopState, idx: np.ndarray, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """RL: the target of each sampled state's action taken (its teacher label plus gamma times the student's
+    value of the fleet's next decision, Double DQN; the label alone where the episode ended there) and
+    whether it has one (its next decision is stored and still in the ring)."""
+    cfg = run.cfg
+    nxt = run.next_at[idx]
+    ended = nxt == NEXT_END
+    has = ended | ((nxt >= 0) & (nxt > s.stored - cfg.dataset))
+    rows = np.flatnonzero(has & ~ended)
+    boot = torch.zeros(len(idx))
+    if len(rows):
+        x = torch.from_numpy(run.feats[nxt[rows] % cfg.dataset].astype(np.float32))
+        best = expected_q(run.net(x), run.support).argmax(1, keepdim=True)
+        boot[rows] = expected_q(run.target(x), run.support).gather(1, best).squeeze(1)
+    label = values[torch.arange(len(idx)), torch.from_numpy(run.taken[idx].astype(np.int64))]
+    return (label + cfg.gamma * boot).clamp(cfg.v_min, cfg.v_max), torch.from_numpy(has)
+
+
 def learn(run: Run, s: LoopState, new_decisions: int) -> None:
     """Huber error of the expected action values against the teacher's advantages plus the cross-entropy
-    of its best action under their softmax, `replay_ratio` states per decision collected."""
+    of its best action under their softmax, `replay_ratio` states per decision collected. With `td`, the
+    action taken regresses its RL target instead (weight td), and the teacher's terms decay."""
     cfg = run.cfg
     if s.decisions < cfg.learning_starts:
         return
     s.update_credit += new_decisions * cfg.replay_ratio / cfg.batch_size
     size = min(s.stored, cfg.dataset)
+    w_demo = demo_weight(cfg, s.decisions)
     while s.update_credit >= 1.0:
         s.update_credit -= 1.0
         idx = run.rng.integers(size, size=cfg.batch_size)
         x = torch.from_numpy(run.feats[idx].astype(np.float32))
         q = expected_q(run.net(x), run.support)
         values = torch.from_numpy(run.values[idx].astype(np.float32))
-        loss = F.smooth_l1_loss(q, values) + cfg.label_weight * F.cross_entropy(q, values.argmax(1))
+        target, weight = values, torch.full_like(values, w_demo)
+        if cfg.td:
+            y, has = td_targets(run, s, idx, values)
+            rows, taken = torch.nonzero(has).squeeze(1), torch.from_numpy(run.taken[idx].astype(np.int64))[has]
+            target = values.clone()
+            target[rows, taken], weight[rows, taken] = y[has], cfg.td
+        loss = ((weight * F.smooth_l1_loss(q, target, reduction="none")).mean()
+                + w_demo * cfg.label_weight * F.cross_entropy(q, values.argmax(1)))
         run.optim.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(run.net.parameters(), cfg.grad_clip)
         run.optim.step()
         s.updates += 1
         s.loss = float(loss.detach())
+        if cfg.td and s.updates % cfg.target_every == 0:
+            run.target.load_state_dict(run.net.state_dict())
 
 
 @torch.no_grad()
@@ -350,7 +438,7 @@ def save(run: Run, s: LoopState, name: str, ev: dict) -> None:
     checkpoint.save(run.out_dir / name, {
         "world_config": preset("paper").to_dict(), "rainbow_config": cfg.rainbow_fields(), "fleet_config": cfg.to_dict(),
         "obs_size": ego_size(EGO_RADIUS, cfg.layout), "n_actions": N_ACTIONS, "state_dict": run.net.state_dict(),
-        "train": {"method": "dagger", "decisions": s.decisions, "updates": s.updates, "seed": cfg.seed,
+        "train": {"method": "dagger+rl" if cfg.td else "dagger", "decisions": s.decisions, "updates": s.updates, "seed": cfg.seed,
                   "command": " ".join(sys.argv), "wall_s": round(time.perf_counter() - run.t0, 1), "selection": ev,
                   **run.source}})
 

@@ -58,6 +58,7 @@ from .onboard import Onboard
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
+RESHARES = 2  # decentralized mode: how often a rover shares a decision's state again on its re-sent vision
 BELIEF_PERIOD_S = 0.5  # decentralized mode: how often a rover shows the live view what it knows of the map
 
 
@@ -91,7 +92,7 @@ class RoverAgent:
         self.onboard: Onboard | None = None  # decentralized mode: the policy on board (`decide_on_board`)
         self._seen: set[str] = set()  # rovers whose liveliness came up once: a second time is a restart
         self.last_share = b""
-        self._reshared = wire.NO_DECISION  # the newest decision whose re-sent vision was shared again
+        self._reshared = (wire.NO_DECISION, 0)  # the newest decision whose re-sent vision was shared again, how often
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
 
     def decide_on_board(self, onboard: Onboard) -> None:
@@ -358,11 +359,15 @@ class RoverAgent:
         the rest to the policy on board. A re-sent vision is shared again once per decision: the world
         re-sends every vision of a decision until its act comes, and at a slow turn (the first round
         plan on large64) each re-send re-shared to every rover made 64 x 63 messages a time, which
-        starved the turn (23 s, past the policy timeout); a share lost twice leaves that decision stale."""
+        starved the turn (23 s, past the policy timeout). So a re-sent vision is shared again at most
+        RESHARES times per decision: a share lost that many times and once more leaves the decision stale
+        (under 10% loss, once in 10^RESHARES+1 needed shares)."""
         again = outcome == "duplicate"
-        if (self.i in msg.body["updated"] and not (again and self._reshared == msg.did)
+        did, n = self._reshared
+        n = n if did == msg.did else 0
+        if (self.i in msg.body["updated"] and not (again and n >= RESHARES)
                 and self._echo_obs.due(msg.did)):  # else its state is known: unchanged
-            self._reshared = msg.did if again else self._reshared
+            self._reshared = (msg.did, n + 1) if again else self._reshared
             data = wire.encode("share", msg.did, msg.body, self.node.role)
             timeline.mark("share_put", msg.did)
             self.share_pub.put(data)

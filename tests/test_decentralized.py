@@ -221,6 +221,37 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
     assert onboard.on_state(0, 2, time.time_ns(), late[0]) == "late" and counters.recv["late_shares"] == 1
 
 
+def test_a_re_sent_vision_is_shared_again_at_most_reshares_times_per_decision():
+    """A rover agent on board (a real session) shares its changed state once, and again on each re-sent vision
+    of that decision up to RESHARES times: once alone left a share lost twice a stale decision; every time
+    multiplied a slow turn's re-sends by the fleet."""
+    from rover_agent.agent import RESHARES, RoverAgent
+    from tests.fleet_helpers import free_port, fresh_run
+    from tests.test_retention import node
+    from worldsim.run import limits_of
+    cfg = preset("paper")
+    port, prefix = free_port(), f"lunar/{fresh_run()}"
+    hub = node(prefix, "world", port)
+    agent = RoverAgent(node(prefix, "rover/0", port), 0, limits_of(cfg), [], 0.5)
+    try:
+        onboard = Onboard(0, cfg, Counting(), agent.counters, lambda *a: None, lambda line: None, share_wait_s=5.0,
+                          blender_sync=True)
+        onboard.start(0, SEED, 0)
+        agent.decide_on_board(onboard)
+        world = World.from_seed(cfg, SEED)
+        body = dict(visions_of(world, 1, [0, 1]))[0]
+        body["turn"] = 1  # rover 1's decision: rover 0 only shares
+        for k in range(RESHARES + 3):
+            vision = wire.encode("vision", 1, {**body, "try": k}, "world")
+            assert agent.on_inbox(agent.keys.vision(0), vision) == ("reported" if k == 0 else "duplicate")
+        assert agent.counters.sent[agent.share_key] == 1 + RESHARES
+        agent.on_inbox(agent.keys.vision(0), wire.encode("vision", 2, {**body, "try": 0}, "world"))
+        assert agent.counters.sent[agent.share_key] == 2 + RESHARES  # the next decision's share goes out
+    finally:
+        agent.node.close()
+        hub.close()
+
+
 def test_a_round_plan_is_made_once_by_the_rover_whose_turn_starts_it():
     """rainbow-fleet with its shield (4 rovers), 4 on-board rovers on the world's messages alone (no
     processes): the rover whose turn starts a round plans it and sends the plan; the three others take it

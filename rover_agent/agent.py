@@ -251,6 +251,9 @@ class RoverAgent:
             if alive and role in self._seen and self.last_share:
                 self.share_pub.put(self.last_share)  # a restarted rover learns this one's state again
                 self.counters.sent["resync:share"] += 1
+                # and the re-sent visions that follow are shared again anew: the re-shares spent while it
+                # was down reached nobody, so a lost share here would have left its turn stale
+                self._reshared = (wire.NO_DECISION, 0)
             self._seen.add(role)
         if role == COORDINATOR and self.onboard is None:
             self.resender.hold(not alive)

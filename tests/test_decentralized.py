@@ -224,7 +224,8 @@ def test_a_rover_feeds_every_decision_and_counts_a_stale_one():
 def test_a_re_sent_vision_is_shared_again_at_most_reshares_times_per_decision():
     """A rover agent on board (a real session) shares its changed state once, and again on each re-sent vision
     of that decision up to RESHARES times: once alone left a share lost twice a stale decision; every time
-    multiplied a slow turn's re-sends by the fleet."""
+    multiplied a slow turn's re-sends by the fleet. A rover that comes back resets that count: the re-shares
+    spent while it was down reached nobody."""
     from rover_agent.agent import RESHARES, RoverAgent
     from tests.fleet_helpers import free_port, fresh_run
     from tests.test_retention import node
@@ -245,8 +246,14 @@ def test_a_re_sent_vision_is_shared_again_at_most_reshares_times_per_decision():
             vision = wire.encode("vision", 1, {**body, "try": k}, "world")
             assert agent.on_inbox(agent.keys.vision(0), vision) == ("reported" if k == 0 else "duplicate")
         assert agent.counters.sent[agent.share_key] == 1 + RESHARES
+        agent._on_presence("rover/1", True)
+        agent._on_presence("rover/1", True)  # rover 1 restarted: it heard none of those re-shares
+        assert agent.counters.sent["resync:share"] == 1
+        vision = wire.encode("vision", 1, {**body, "try": RESHARES + 3}, "world")
+        assert agent.on_inbox(agent.keys.vision(0), vision) == "duplicate"
+        assert agent.counters.sent[agent.share_key] == 2 + RESHARES, "a re-sent vision after a restart not re-shared"
         agent.on_inbox(agent.keys.vision(0), wire.encode("vision", 2, {**body, "try": 0}, "world"))
-        assert agent.counters.sent[agent.share_key] == 2 + RESHARES  # the next decision's share goes out
+        assert agent.counters.sent[agent.share_key] == 3 + RESHARES  # the next decision's share goes out
     finally:
         agent.node.close()
         hub.close()

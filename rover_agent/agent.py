@@ -58,7 +58,7 @@ from .onboard import Onboard
 
 log = logging.getLogger("lunarfleet.rover")
 COORDINATOR = "coordinator"
-RESHARES = 2  # decentralized mode: how often a rover shares a decision's state again on its re-sent vision
+RESHARES = 3  # decentralized mode: how often a rover shares a decision's state again on its re-sent vision
 BELIEF_PERIOD_S = 0.5  # decentralized mode: how often a rover shows the live view what it knows of the map
 
 

@@ -42,7 +42,8 @@ def test_each_state_links_to_its_worlds_next_decision_and_the_target_adds_its_va
     with torch.no_grad():
         boot = expected_q(run.target(x), run.support).max(1).values  # target = online at the start: Double = max
     label = values[torch.arange(64), torch.from_numpy(run.taken[idx].astype(np.int64))]
-    torch.testing.assert_close(y, (label + run.cfg.gamma * boot).clamp(run.cfg.v_min, run.cfg.v_max))
+    torch.testing.assert_close(y, (label + run.cfg.gamma * boot).clamp(run.cfg.v_min, 0.0))
+    assert (y <= 0).all()
     run.log_file.close()
 
 

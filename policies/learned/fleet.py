@@ -361,8 +361,8 @@ def demo_weight(cfg: FleetConfig, decisions: int) -> float:
 @torch.no_grad()
 def td_targets(run: Run, s: LoopState, idx: np.ndarray, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """RL: the target of each sampled state's action taken (its teacher label plus gamma times the student's
-    value of the fleet's next decision, Double DQN; the label alone where the episode ended there) and
-    whether it has one (its next decision is stored and still in the ring)."""
+    value of the fleet's next decision, Double DQN; the label alone where the episode ended there; at most
+    0) and whether it has one (its next decision is stored and still in the ring)."""
     cfg = run.cfg
     nxt = run.next_at[idx]
     ended = nxt == NEXT_END
@@ -374,7 +374,9 @@ def td_targets(run: Run, s: LoopState, idx: np.ndarray, values: torch.Tensor) ->
         best = expected_q(run.net(x), run.support).argmax(1, keepdim=True)
         boot[rows] = expected_q(run.target(x), run.support).gather(1, best).squeeze(1)
     label = values[torch.arange(len(idx)), torch.from_numpy(run.taken[idx].astype(np.int64))]
-    return (label + cfg.gamma * boot).clamp(cfg.v_min, cfg.v_max), torch.from_numpy(has)
+    # every shaped reward is a teacher advantage, <= 0, so no policy's value is above 0: a target above it is
+    # the max over noisy estimates (Q-learning's overestimation), which made waiting in a stand-off look good
+    return (label + cfg.gamma * boot).clamp(cfg.v_min, 0.0), torch.from_numpy(has)
 
 
 def learn(run: Run, s: LoopState, new_decisions: int) -> None:

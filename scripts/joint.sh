@@ -6,11 +6,14 @@
 #      their weights at 0), the teacher driving half the decisions at first, annealed to none;
 #   2. the student driving: a joint state it repeats (a whole round without a move) labels the actions that change
 #      nothing the worst where the teacher's best moves;
-#   3. the same on twice the maps, with three times the replay and twice the weight on the teacher's best action.
-# Each seed's round-3 best selection checkpoint is exported and evaluated on the validation suite and 200 fresh
-# maps beside the rules, with agreement rates. Resumable: a round whose best.pt exists is not run again.
+#   3. the same on twice the maps, with three times the replay and twice the weight on the teacher's best action;
+#   4. DAgger + RL (--td): Q-learning on the return shaped by the teacher's value, from round 3's best, the
+#      teacher's labels of the other actions decaying beside it (policies/learned/fleet.py).
+# Each seed's round-3 and round-4 best selection checkpoints are exported and evaluated on the validation suite
+# and 200 fresh maps beside the rules, with agreement rates (rows: scripts/joint_table.py). Resumable: a round
+# whose best.pt exists is not run again.
 #
-#   scripts/joint.sh                  # rows (~4 min) + per seed ~8 + 6 + 8 min of training on 2 cores + evals
+#   scripts/joint.sh                  # rows (~4 min) + per seed ~6 + 5 + 6 + 12 min of training on 2 cores + evals
 #   SEEDS="1 2 3" scripts/joint.sh    # three seeds (the default: 1)
 #   SKIP_ROWS=1 scripts/joint.sh      # leave the teacher's rows as committed
 set -euo pipefail
@@ -39,11 +42,18 @@ for seed in ${SEEDS:-1}; do
   round "joint_s${seed}_r3" --seed $((seed + 20)) --maps 2000 --eval-every 150000 --init "${r}_r2/best.pt" \
     --stalled-after 2 --beta0 0.1 --beta-end 0 --beta-decisions 100000 --total-decisions 150000 \
     --replay-ratio 12 --label-weight 2 --lr 3e-4 --learning-starts 20000
-  for k in "" _r2 _r3; do cp "$r$k/train_log.csv" "$OUT/train_s$seed${k:-_r1}.csv"; done
-  $LF export-policy "${r}_r3/best.pt" "${r}_r3/joint.npz"
-  for suite in validation:1000:1200 fresh:11000:11200; do
-    IFS=: read -r name a b <<< "$suite"
-    $LF eval --policy "${r}_r3/joint.npz" --seeds "$a:$b" --no-progress \
-      --agree-with belief-greedy,astar,joint-priced --json "$OUT/rainbow-joint_s${seed}_$name.json" > /dev/null
+  round "joint_s${seed}_rl" --seed $((seed + 30)) --maps 2000 --eval-every 50000 --init "${r}_r3/best.pt" \
+    --stalled-after 2 --beta0 0 --beta-end 0 --total-decisions 300000 --replay-ratio 8 --label-weight 2 --lr 1e-4 \
+    --learning-starts 20000 --td 1 --gamma 0.97 --demo-weight-end 0.1 --demo-decisions 100000 --epsilon 0.02 \
+    --target-every 250
+  for k in "" _r2 _r3 _rl; do cp "$r$k/train_log.csv" "$OUT/train_s$seed${k:-_r1}.csv"; done
+  for stage in r3:rainbow-joint rl:rainbow-joint-rl; do
+    IFS=: read -r k row <<< "$stage"
+    $LF export-policy "${r}_$k/best.pt" "${r}_$k/$row.npz"
+    for suite in validation:1000:1200 fresh:11000:11200; do
+      IFS=: read -r name a b <<< "$suite"
+      $LF eval --policy "${r}_$k/$row.npz" --seeds "$a:$b" --no-progress \
+        --agree-with belief-greedy,astar,joint-priced --json "$OUT/${row}_s${seed}_$name.json" > /dev/null
+    done
   done
 done

@@ -92,7 +92,8 @@ class RoverAgent:
         self.onboard: Onboard | None = None  # decentralized mode: the policy on board (`decide_on_board`)
         self._seen: set[str] = set()  # rovers whose liveliness came up once: a second time is a restart
         self.last_share = b""
-        self._reshared = (wire.NO_DECISION, 0)  # the newest decision whose re-sent vision was shared again, how often
+        self._reshared: OrderedDict[int, int] = OrderedDict()  # recent decisions: how often each was shared again
+        self._shared = wire.NO_DECISION  # the newest decision it shared (last_share's)
         threading.Thread(target=self._watchdog, name="hold", daemon=True).start()
 
     def decide_on_board(self, onboard: Onboard) -> None:
@@ -253,7 +254,7 @@ class RoverAgent:
                 self.counters.sent["resync:share"] += 1
                 # and the re-sent visions that follow are shared again anew: the re-shares spent while it
                 # was down reached nobody, so a lost share here would have left its turn stale
-                self._reshared = (wire.NO_DECISION, 0)
+                self._reshared.clear()
             self._seen.add(role)
         if role == COORDINATOR and self.onboard is None:
             self.resender.hold(not alive)
@@ -363,19 +364,23 @@ class RoverAgent:
         re-sends every vision of a decision until its act comes, and at a slow turn (the first round
         plan on large64) each re-send re-shared to every rover made 64 x 63 messages a time, which
         starved the turn (23 s, past the policy timeout). So a re-sent vision is shared again at most
-        RESHARES times per decision: a share lost that many times and once more leaves the decision stale
-        (under 10% loss, once in 10^RESHARES+1 needed shares)."""
+        RESHARES times per decision (the world re-sends the decision before's with the pending one's, so
+        two decisions' counts are live at once): a share lost that many times and once more leaves the
+        decision stale (under 10% loss, once in 10^RESHARES+1 needed shares)."""
         again = outcome == "duplicate"
-        did, n = self._reshared
-        n = n if did == msg.did else 0
+        n = self._reshared.get(msg.did, 0)
         if (self.i in msg.body["updated"] and not (again and n >= RESHARES)
                 and self._echo_obs.due(msg.did)):  # else its state is known: unchanged
-            self._reshared = (msg.did, n + 1) if again else self._reshared
+            if again:
+                self._reshared[msg.did] = n + 1
+                while len(self._reshared) > 4:
+                    self._reshared.popitem(last=False)
             data = wire.encode("share", msg.did, msg.body, self.node.role)
             timeline.mark("share_put", msg.did)
             self.share_pub.put(data)
             self.counters.sent[self.share_key] += 1
-            self.last_share = data
+            if msg.did >= self._shared:
+                self._shared, self.last_share = msg.did, data
         if msg.did in self.acts:
             if self._echo_act.due(msg.did):
                 self.act_pub.put(self.acts[msg.did])

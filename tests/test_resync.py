@@ -155,6 +155,38 @@ def test_an_unsynced_rover_says_hello_until_the_world_answers():
         server.node.close()
 
 
+def test_on_board_a_late_decision_re_sends_the_decision_befores_visions_too():
+    """On board, the rover whose turn a decision was acts at once, so that decision's visions are never
+    re-sent, and a share of it lost is never made again: the next turn rover waited its share wait out and
+    decided stale (a lossy soak's changed episodes). The next decision's re-sends now carry them too; a
+    centralized world re-sends only the pending decision's."""
+    for on_board in (True, False):
+        port = free_port()
+        server = WorldServer(node(f"lunar/{fresh_run()}", "world", port), CFG, "paper", [], (0.05, 0.02, 0.2),
+                             on_board=on_board)
+        other = zenoh.open(plain_config(port))
+        try:
+            subs = [other.declare_subscriber(server.keys.vision(j), zenoh.handlers.RingChannel(256))
+                    for j in range(CFG.n_rovers)]
+            time.sleep(0.5)  # the subscriptions routed to the world's session
+            server.go(server.begin_episode(0, SEED))
+            i = server._world.turn
+            body = {"rover": i, "action": mover_action(), "policy_us": 0, "coord_us": 0, "rover_us": 0,
+                    "guard": False, "report_ns": 0, "report_us": 0, "cmd_us": 0}
+            assert server.on_act(server.keys.act(i), wire.encode("act", 0, body, rover_role(i))) == "applied"
+            time.sleep(0.5)  # decision 1 unanswered: re-sent
+            seen = set()
+            for sub in subs:
+                while (sample := sub.try_recv()) is not None:
+                    h = wire.decode_header(sample.payload.to_bytes())
+                    seen.add((h[1], h[4]["try"] > 0))
+            assert (1, True) in seen, seen
+            assert ((0, True) in seen) == on_board, (on_board, seen)
+        finally:
+            other.close()
+            server.node.close()
+
+
 def finished_result() -> tuple[bytes, World]:
     """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
     w = World.from_seed(CFG, SEED)

@@ -202,6 +202,7 @@ class WorldServer:
         self._answers = 0  # the send number of the command whose act was applied last (the visions echo it)
         self._recent: OrderedDict[int, int] = OrderedDict()  # the last decisions applied (any episode): id -> action
         self._pending: dict[int, bytes] = {}  # the visions the resender re-sends (guarded by _lock)
+        self._pending_did = wire.NO_DECISION  # ... of this decision
 
     # ---- publishing ----------------------------------------------------------------------
     def _emit(self, pub: Any, key: str, data: bytes, journal: bool = False) -> None:
@@ -277,12 +278,18 @@ class WorldServer:
     def _arm_visions(self, did: int, out: list[tuple[int, bytes]], then: tuple[bytes, int] | None = None) -> None:
         """Re-send decision `did`'s visions `out` (and `then`, a result and its number) until answered. The
         re-sends read `self._pending`, to which `on_presence` adds a returning rover's vision: its one send
-        may be lost, and a rover that never hears from the world drops every command as unsynced."""
+        may be lost, and a rover that never hears from the world drops every command as unsynced.
+
+        On board the decision before's visions go with them: the rover whose turn that was acted at once, so
+        they were never re-sent, and its share of that state, if lost, would never be made again; the turn
+        rover now, which must feed its policy that decision first, would wait it out and decide stale."""
+        before = self._pending if self.on_board and did == self._pending_did + 1 else {}
         pending = self._pending = dict(out)
+        self._pending_did = did
 
         def resend(k: int) -> None:
             with self._lock:
-                items = list(pending.items())
+                items = list(pending.items()) + list(before.items())
             self._send_visions([(j, wire.resent(data, **{"try": k})) for j, data in items])
             if then is not None:
                 self._send(self.pubs["result"], self.keys.result, *then)
@@ -417,6 +424,7 @@ class WorldServer:
         self._t_go_ns = time.time_ns()
         with self._lock:
             self._world = world
+            self._pending = {}  # the last episode's final visions are not re-sent with this one's first
             self._t_pub = self._publish_visions(world, list(range(self.cfg.n_rovers)), self._did, DONE_RUNNING)
 
     def run_episode(self, episode: int, seed: int) -> None:

@@ -14,6 +14,8 @@ its load around each launch; a launch that fails is a row with its error (counte
         --out benchmarks/results/large_fleet_loss.json          # 64 rover processes, 10% loss on every link
     python benchmarks/bench_large_fleet.py --presets large64 --episodes 1 --loss 0.1 --max-decisions 3000 \
         --rto-min-ms 50,5 --out benchmarks/results/large_fleet_loss_floor.json   # the re-send timeout's floor
+    python benchmarks/bench_large_fleet.py --presets large64 --episodes 1 --loss 0.1 --max-decisions 3000 \
+        --seeds 1000,2000,3000 --out benchmarks/results/large_fleet_loss_maps.json  # three maps, their medians
 """
 from __future__ import annotations
 
@@ -91,6 +93,7 @@ def main() -> int:
     p.add_argument("--presets", default="large16,large64")
     p.add_argument("--episodes", type=int, default=2, help="episodes per preset (maps SEED, SEED+1, ...)")
     p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seeds", help="comma-separated first maps, one launch each (overrides --seed; medians over them)")
     p.add_argument("--timeout", type=float, default=1800.0, help="per launch, seconds")
     p.add_argument("--modes", help="comma-separated launch --mode values, each run per preset (default: launch's)")
     p.add_argument("--policy", help="launch --policy (default: each preset's)")
@@ -107,8 +110,10 @@ def main() -> int:
     before = os.getloadavg()
     loss = (["--loss", a.loss] if a.loss else []) + (["--topology", a.topology] if a.topology else [])
     floors = [["--rto-min-ms", f] for f in a.rto_min_ms.split(",")] if a.rto_min_ms else [[]]
-    runs = [run(x, a.episodes, a.seed, a.timeout, m, a.policy, a.max_decisions, loss + floor)
-            for _ in range(a.repeats) for x in a.presets.split(",") for m in modes for floor in floors]
+    seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else [a.seed]
+    runs = [run(x, a.episodes, seed, a.timeout, m, a.policy, a.max_decisions, loss + floor)
+            for _ in range(a.repeats) for seed in seeds for x in a.presets.split(",") for m in modes
+            for floor in floors]
     res = {"command": "python benchmarks/bench_large_fleet.py " + " ".join(sys.argv[1:]),
            "machine": {**machine(), "loadavg_1_5_15_before": [round(x, 2) for x in before],
                                     "loadavg_1_5_15_after": [round(x, 2) for x in os.getloadavg()]}, "cpus": os.cpu_count(),

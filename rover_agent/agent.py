@@ -261,6 +261,9 @@ class RoverAgent:
             if not alive:
                 self._hold("the coordinator's liveliness is gone")
 
+    def _unsynced(self) -> bool:
+        return self.decision == wire.NO_DECISION or (self.onboard is not None and self.onboard.needs_start())
+
     def _hold(self, why: str) -> None:
         with self._lock:
             if self.holding:
@@ -280,9 +283,10 @@ class RoverAgent:
             self._ask_for_state()
 
     def _ask_for_state(self) -> None:
-        """Unsynced (no vision from the world yet): say `hello` every HELLO_S, so the world re-sends it."""
+        """Unsynced (no vision from the world yet; on board, states of an episode whose start it lacks): say
+        `hello` every HELLO_S, so the world re-sends them (on board, the episode's start and history too)."""
         now = time.monotonic()
-        if self.decision != wire.NO_DECISION or self._hello_at is None or now - self._hello_at < wire.HELLO_S:
+        if self._hello_at is None or now - self._hello_at < wire.HELLO_S or not self._unsynced():
             return
         self._hello_at = now
         try:

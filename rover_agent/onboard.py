@@ -105,6 +105,12 @@ class Onboard:
             self._unfolded.clear()
             return {"rover": self.i, "episode": self.episode, "fed": self.fed, "grid": self.known.cells()}
 
+    def needs_start(self) -> bool:
+        """Whether it holds states of an episode it was never told the start of (restarted while the world
+        was down, say: the world's re-sent visions reach it, its `start` and history did not)."""
+        with self._cond:
+            return bool(self.early)
+
     def presence(self, rover: int, alive: bool) -> None:
         """Rover `rover`'s liveliness came or went (the agent's presence callback)."""
         with self._cond:

@@ -187,6 +187,39 @@ def test_on_board_a_late_decision_re_sends_the_decision_befores_visions_too():
             server.node.close()
 
 
+def test_an_on_board_rover_with_visions_but_no_start_asks_until_the_start_comes():
+    """A rover restarted while the world was down (a soak's hang): the restarted world's re-sent visions reach
+    it, but its start and history went out before the world knew the episode it rebuilt, so its policy on
+    board never starts that episode and the fleet waits for ever. A vision alone is not a sync: it asks
+    until the start has come."""
+    from rover_agent.agent import RoverAgent
+    from rover_agent.onboard import Onboard
+    from tests.test_decentralized import Counting, visions_of
+    from worldsim.run import limits_of
+    port, prefix = free_port(), f"lunar/{fresh_run()}"
+    server = WorldServer(node(prefix, "world", port), CFG, "paper", [], (0.2, 0.05, 1.0), on_board=True)
+    agent = RoverAgent(node(prefix, "rover/1", port), 1, limits_of(CFG), [], 0.5)
+    try:
+        onboard = Onboard(1, CFG, Counting(), agent.counters, lambda *a: None, lambda line: None, share_wait_s=5.0,
+                          blender_sync=True)
+        agent.decide_on_board(onboard)
+        world = World.from_seed(CFG, SEED)
+        body = dict(visions_of(world, 0, [0, 1]))[1]
+        assert agent.on_inbox(agent.keys.vision(1), wire.encode("vision", 0, {**body, "try": 0}, "world")) == "reported"
+        assert onboard.needs_start() and agent.decision == 0
+        agent._hello_at = time.monotonic() - wire.HELLO_S  # as `run` does once its peers are up
+        wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, "two hellos from a rover with a vision")
+        onboard.start(0, SEED, 0)  # the world's answer: the episode's start
+        assert not onboard.needs_start()
+        time.sleep(2 * wire.HELLO_S)
+        asked = server.counters.recv["hello"]
+        time.sleep(2 * wire.HELLO_S)
+        assert server.counters.recv["hello"] == asked, "a started rover went on asking"
+    finally:
+        agent.node.close()
+        server.node.close()
+
+
 def finished_result() -> tuple[bytes, World]:
     """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
     w = World.from_seed(CFG, SEED)

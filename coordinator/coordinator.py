@@ -175,11 +175,13 @@ class Coordinator:
     def sync(self, done: EpisodeLog) -> dict[str, Any]:
         """Ask the world where the run stands: its sync body, the finished episodes' results into
         `done`. A fresh run answers episode 0, not running; a restarted coordinator learns what its
-        predecessor did."""
+        predecessor did. Each request is re-sent until answered: one sent as the world died (a soak's
+        kills) reached nobody, and the restarted coordinator waited for its answer for ever."""
         first = 0
         while True:  # a page of results a request: a long run's would overflow the result ring at once
-            self._control("sync", first)
+            self._control("sync", first, resend=True)
             sync = self._recv(self.sync_sub, "sync", None).body
+            self.control_resender.answered(("sync", first))
             last = min(sync["completed"], first + wire.SYNC_PAGE)
             while len(done) < last:  # re-sent before the sync answer: already here
                 done.add(self._episode_summary(self._recv(self.result_sub, "result", None).body))

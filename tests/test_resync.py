@@ -220,6 +220,43 @@ def test_an_on_board_rover_with_visions_but_no_start_asks_until_the_start_comes(
         server.node.close()
 
 
+def test_a_coordinators_sync_is_re_sent_until_the_world_answers():
+    """A restarted coordinator's `sync` went out as the world died (a soak's kills): nobody answered, and it
+    waited for ever while the restarted world re-sent the pending decision's visions. It re-sends the request
+    until an answer comes; here the first one is ignored, as if lost."""
+    from coordinator.coordinator import Coordinator
+    from tests.fleet_helpers import ObsOnlyPolicy
+    from worldsim.run import EpisodeLog
+    port, prefix = free_port(), f"lunar/{fresh_run()}"
+    hub = node(prefix, "world", port)
+    coord = Coordinator(node(prefix, "coordinator", port), CFG.n_rovers, ObsOnlyPolicy(), [], True)
+    asks: list[int] = []
+
+    def on_control(sample: zenoh.Sample) -> None:
+        msg = wire.decode(sample.payload.to_bytes(), "control")
+        if msg.body["op"] != "sync":
+            return
+        asks.append(msg.body["episode"])
+        if len(asks) == 2:  # the first is lost
+            body = {"episode": 0, "seed": 0, "running": False, "did0": 0, "pending": 0, "completed": 0}
+            hub.session.put(hub.keys.sync, wire.encode("sync", wire.NO_DECISION, body, "world"))
+    sub = hub.session.declare_subscriber(hub.keys.control, on_control)
+    got: list[dict] = []
+    try:
+        time.sleep(0.5)  # the subscriptions routed
+        t = threading.Thread(target=lambda: got.append(coord.sync(EpisodeLog(None))), daemon=True)
+        t.start()
+        t.join(15)
+        assert got and got[0]["completed"] == 0 and not got[0]["running"], (asks, got)
+        assert asks[:2] == [0, 0]
+        time.sleep(2.5)  # past the control re-send timeout's ceiling: answered, it stops asking
+        assert len(asks) == 2, asks
+    finally:
+        sub.undeclare()
+        coord.node.close()
+        hub.close()
+
+
 def finished_result() -> tuple[bytes, World]:
     """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
     w = World.from_seed(CFG, SEED)

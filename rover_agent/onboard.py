@@ -41,6 +41,7 @@ from worldsim.config import WorldConfig
 from worldsim.knowledge import KnownMap, ObsAssembler, blender_guard, history_states
 
 log = logging.getLogger("lunarfleet.rover")
+START_GRACE_S = 0.25  # states of an episode whose start has not come for this long: ask the world for it
 # (decision, action, policy_us, onboard_us, guarded, report_ns, report_us): what the agent puts as the act
 SendAct = Callable[[int, int, int, int, bool, int, int], None]
 SendPlan = Callable[[int, dict[str, Any]], None]  # (decision, `plan` body): what the agent puts as the round plan
@@ -106,10 +107,11 @@ class Onboard:
             return {"rover": self.i, "episode": self.episode, "fed": self.fed, "grid": self.known.cells()}
 
     def needs_start(self) -> bool:
-        """Whether it holds states of an episode it was never told the start of (restarted while the world
-        was down, say: the world's re-sent visions reach it, its `start` and history did not)."""
+        """Whether it has held states of an episode it was never told the start of for START_GRACE_S (restarted
+        while the world was down, say: the world's re-sent visions reach it, its `start` and history did not;
+        at an episode's start a share may come a moment before the start itself)."""
         with self._cond:
-            return bool(self.early)
+            return bool(self.early) and time.time_ns() - self.early[0][3] > START_GRACE_S * 1e9
 
     def presence(self, rover: int, alive: bool) -> None:
         """Rover `rover`'s liveliness came or went (the agent's presence callback)."""

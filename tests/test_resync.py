@@ -193,7 +193,7 @@ def test_an_on_board_rover_with_visions_but_no_start_asks_until_the_start_comes(
     board never starts that episode and the fleet waits for ever. A vision alone is not a sync: it asks
     until the start has come."""
     from rover_agent.agent import RoverAgent
-    from rover_agent.onboard import Onboard
+    from rover_agent.onboard import START_GRACE_S, Onboard
     from tests.test_decentralized import Counting, visions_of
     from worldsim.run import limits_of
     port, prefix = free_port(), f"lunar/{fresh_run()}"
@@ -206,7 +206,9 @@ def test_an_on_board_rover_with_visions_but_no_start_asks_until_the_start_comes(
         world = World.from_seed(CFG, SEED)
         body = dict(visions_of(world, 0, [0, 1]))[1]
         assert agent.on_inbox(agent.keys.vision(1), wire.encode("vision", 0, {**body, "try": 0}, "world")) == "reported"
-        assert onboard.needs_start() and agent.decision == 0
+        assert not onboard.needs_start() and agent.decision == 0  # a start may be a moment behind
+        time.sleep(START_GRACE_S + 0.05)
+        assert onboard.needs_start()
         agent._hello_at = time.monotonic() - wire.HELLO_S  # as `run` does once its peers are up
         wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, "two hellos from a rover with a vision")
         onboard.start(0, SEED, 0)  # the world's answer: the episode's start

@@ -18,8 +18,9 @@ its log and counters, and re-sends its report until a command comes.
 
 A restarted agent knows nothing: it takes no command before the world has re-sent
 its vision. The world does so when it sees the agent's liveliness come back, and when the
-agent asks (`hello`, every HELLO_S until a vision comes): a token restarted before the router
-saw the old one go is its twin, and nobody is told it came back.
+agent asks (`hello`, every HELLO_S until a vision comes and, on board, the start of the episode
+it is in): a token restarted before the router saw the old one go is its twin, and nobody is
+told it came back.
 
 In decentralized mode (`--fleet-mode decentralized`) there are no reports and no commands: the
 rover passes every vision it is sent on to the other rovers (its share, `rover/<i>/share`), takes
@@ -364,10 +365,10 @@ class RoverAgent:
     def _share(self, msg: wire.Msg, outcome: str) -> str:
         """Decentralized mode: pass the vision on to the fleet (where it changed: the others wait
         for those), answer a re-sent vision of a decision decided already with its act again, hand
-        the rest to the policy on board. A re-sent vision is shared again once per decision: the world
-        re-sends every vision of a decision until its act comes, and at a slow turn (the first round
-        plan on large64) each re-send re-shared to every rover made 64 x 63 messages a time, which
-        starved the turn (23 s, past the policy timeout). So a re-sent vision is shared again at most
+        the rest to the policy on board. Not every re-sent vision is shared again: the world re-sends
+        every vision of a decision until its act comes, and at a slow turn (the first round plan on
+        large64) each re-send re-shared to every rover made 64 x 63 messages a time, which starved the
+        turn (23 s, past the policy timeout). So a re-sent vision is shared again at most
         RESHARES times per decision (the world re-sends the decision before's with the pending one's, so
         two decisions' counts are live at once): a share lost that many times and once more leaves the
         decision stale (under 10% loss, once in 10^RESHARES+1 needed shares)."""

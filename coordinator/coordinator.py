@@ -51,6 +51,7 @@ ROLE = "coordinator"
 # slot (~256 B, kept) with every message however soon it is read, so the default ring (8,192) on such a
 # key grew the coordinator by ~8 MiB (start and map) over a run's first 8,192 episodes (benchmarks/bench_memory.py)
 ANNOUNCE_RING = 16
+SYNC_RESULT_WAIT_S = 2.0  # a sync page's results: none for this long, and the page is asked for again
 log = logging.getLogger("lunarfleet.coordinator")
 
 
@@ -149,10 +150,18 @@ class Coordinator:
         if resend:
             self.control_resender.arm((op, episode), lambda _k: send())
 
-    def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int | None, limits: Limits = Limits()) -> Msg:
-        """The next valid `kind` message (of this episode, unless None); others are counted and dropped."""
+    def _recv(self, sub: zenoh.Subscriber, kind: str, episode: int | None, limits: Limits = Limits(),
+              timeout: float | None = None) -> Msg | None:
+        """The next valid `kind` message (of this episode, unless None); others are counted and dropped.
+        With `timeout`, None once that long passes without one."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            sample = sub.recv()
+            sample = sub.recv() if deadline is None else sub.try_recv()
+            if sample is None:
+                if time.monotonic() > deadline:
+                    return None
+                time.sleep(0.005)
+                continue
             key = str(sample.key_expr)
             msg = wire.receive_from(key, sample.payload.to_bytes(), kind, "world", self.counters, limits)
             if isinstance(msg, str):
@@ -176,7 +185,8 @@ class Coordinator:
         """Ask the world where the run stands: its sync body, the finished episodes' results into
         `done`. A fresh run answers episode 0, not running; a restarted coordinator learns what its
         predecessor did. Each request is re-sent until answered: one sent as the world died (a soak's
-        kills) reached nobody, and the restarted coordinator waited for its answer for ever."""
+        kills) reached nobody, and the restarted coordinator waited for its answer for ever. A page whose
+        results stop coming short of its count (a burst of them dropped on the way) is asked for again."""
         first = 0
         while True:  # a page of results a request: a long run's would overflow the result ring at once
             self._control("sync", first, resend=True)
@@ -184,10 +194,15 @@ class Coordinator:
             self.control_resender.answered(("sync", first))
             last = min(sync["completed"], first + wire.SYNC_PAGE)
             while len(done) < last:  # re-sent before the sync answer: already here
-                done.add(self._episode_summary(self._recv(self.result_sub, "result", None).body))
-            if last == sync["completed"]:
-                return sync
-            first = last
+                msg = self._recv(self.result_sub, "result", None, timeout=SYNC_RESULT_WAIT_S)
+                if msg is None:
+                    log.warning("sync: %d of %d finished results came; asking again", len(done), last)
+                    break
+                done.add(self._episode_summary(msg.body))
+            else:
+                if last == sync["completed"]:
+                    return sync
+                first = last
 
     def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
         """One episode; with `resume` (a sync body), take over the running one from its pending decision."""

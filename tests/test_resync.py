@@ -259,6 +259,48 @@ def test_a_coordinators_sync_is_re_sent_until_the_world_answers():
         hub.close()
 
 
+def test_a_sync_page_whose_results_stop_short_is_asked_for_again():
+    """A restarted coordinator 131 episodes into a soak run was sent the page of their results in one burst,
+    and got 100: it waited for the other 31 for ever. A page whose results stop coming short of its count is
+    asked for again; here the first answer carries 2 of its 3 results."""
+    from coordinator.coordinator import Coordinator
+    from tests.fleet_helpers import ObsOnlyPolicy
+    from worldsim.run import EpisodeLog
+    port, prefix = free_port(), f"lunar/{fresh_run()}"
+    hub = node(prefix, "world", port)
+    coord = Coordinator(node(prefix, "coordinator", port), CFG.n_rovers, ObsOnlyPolicy(), [], True)
+    asks: list[int] = []
+
+    finished = wire.decode(finished_result()[0], "result").body
+
+    def result(k: int) -> bytes:
+        return wire.encode("result", wire.NO_DECISION, {**finished, "episode": k, "response": {"summary": {}, "response_us": [], "coord_us": []}},
+                           "world")
+
+    def on_control(sample: zenoh.Sample) -> None:
+        msg = wire.decode(sample.payload.to_bytes(), "control")
+        if msg.body["op"] != "sync":
+            return
+        asks.append(msg.body["episode"])
+        for k in range(2 if len(asks) == 1 else 3):
+            hub.session.put(hub.keys.result, result(k))
+        body = {"episode": 3, "seed": 0, "running": False, "did0": 0, "pending": 0, "completed": 3}
+        hub.session.put(hub.keys.sync, wire.encode("sync", wire.NO_DECISION, body, "world"))
+    sub = hub.session.declare_subscriber(hub.keys.control, on_control)
+    done, got = EpisodeLog(None), []
+    try:
+        time.sleep(0.5)  # the subscriptions routed
+        t = threading.Thread(target=lambda: got.append(coord.sync(done)), daemon=True)
+        t.start()
+        t.join(20)
+        assert got and got[0]["completed"] == 3 and len(done) == 3, (asks, got, len(done))
+        assert asks[:2] == [0, 0]
+    finally:
+        sub.undeclare()
+        coord.node.close()
+        hub.close()
+
+
 def finished_result() -> tuple[bytes, World]:
     """A finished episode's result message (rover 0 waiting at every turn until truncation) and its world."""
     w = World.from_seed(CFG, SEED)

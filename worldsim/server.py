@@ -164,7 +164,8 @@ class WorldServer:
         self.limits = limits_of(cfg)
         k = self.keys
         self.vision_pubs = [node.publisher(k.vision(i)) for i in range(cfg.n_rovers)]
-        self.pubs = {name: node.publisher(key) for name, key in
+        # results wait for room rather than being dropped: a restarted coordinator is sent a page of them at once
+        self.pubs = {name: node.publisher(key, block=name == "result") for name, key in
                      (("start", k.start), ("map", k.map), ("event", k.event), ("result", k.result),
                       ("sync", k.sync), ("history", k.history), ("stats", k.stats(ROLE)))}
         self.act_sub = node.subscriber(k.all_act)

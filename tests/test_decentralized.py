@@ -122,7 +122,9 @@ def test_each_rovers_belief_is_its_own_foxglove_channel_and_true_to_the_map(tmp_
                "--seed", str(SEED + 30), "--delay", "5ms", "--record", str(mcap))
     assert s["success_rate"] == 1.0 and s["recording"]["ok"]
     rec = read_recording(mcap)
-    (_, m), = rec.by_kind("map")
+    maps = rec.by_kind("map")  # the episode's, and its copies re-sent to a rover that asked for its start
+    assert len({m.body["hash"] for _, m in maps}) == 1
+    m = maps[0][1]
     truth = np.frombuffer(m.body["grid"], np.int8).reshape(m.body["height"], m.body["width"])
     beliefs = rec.by_kind("belief")
     assert {b.body["rover"] for _, b in beliefs} == {0, 1}

@@ -193,16 +193,22 @@ class Coordinator:
             sync = self._recv(self.sync_sub, "sync", None).body
             self.control_resender.answered(("sync", first))
             last = min(sync["completed"], first + wire.SYNC_PAGE)
-            while len(done) < last:  # re-sent before the sync answer: already here
-                msg = self._recv(self.result_sub, "result", None, timeout=SYNC_RESULT_WAIT_S)
-                if msg is None:
-                    log.warning("sync: %d of %d finished results came; asking again", len(done), last)
-                    break
-                done.add(self._episode_summary(msg.body))
-            else:
-                if last == sync["completed"]:
-                    return sync
-                first = last
+            if not self._take_results(done, last):
+                continue  # the same page again
+            if last == sync["completed"]:
+                return sync
+            first = last
+
+    def _take_results(self, done: EpisodeLog, last: int) -> bool:
+        """A sync page's results into `done` until it holds `last` (re-sent before the sync answer: already
+        here); False if they stop coming short of it."""
+        while len(done) < last:
+            msg = self._recv(self.result_sub, "result", None, timeout=SYNC_RESULT_WAIT_S)
+            if msg is None:
+                log.warning("sync: %d of %d finished results came; asking again", len(done), last)
+                return False
+            done.add(self._episode_summary(msg.body))
+        return True
 
     def run_episode(self, episode: int, seed: int, resume: dict[str, Any] | None = None) -> dict[str, Any]:
         """One episode; with `resume` (a sync body), take over the running one from its pending decision."""

@@ -129,6 +129,20 @@ def test_a_rover_that_asks_is_re_sent_its_vision_and_a_forged_hello_is_dropped()
         server.node.close()
 
 
+def asks_twice(agent, server: WorldServer, what: str) -> None:
+    """Let a rover agent ask for its state, as `run` does once its peers are up, until the world heard it twice."""
+    agent._hello_at = time.monotonic() - wire.HELLO_S
+    wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, what)
+
+
+def asks_no_more(server: WorldServer, why: str) -> None:
+    """No hello reaches the world for two periods, once one in flight has come."""
+    time.sleep(2 * wire.HELLO_S)
+    asked = server.counters.recv["hello"]
+    time.sleep(2 * wire.HELLO_S)
+    assert server.counters.recv["hello"] == asked, why
+
+
 def test_an_unsynced_rover_says_hello_until_the_world_answers():
     """A real rover agent, past its start, that has had no vision asks the world for its state every
     HELLO_S, and stops asking once a vision has come."""
@@ -142,14 +156,10 @@ def test_an_unsynced_rover_says_hello_until_the_world_answers():
         server.go(server.begin_episode(0, SEED))
         time.sleep(0.3)  # the rover's subscriptions routed; nothing asked yet: it is not running
         assert server.counters.recv.get("hello", 0) == 0
-        agent._hello_at = time.monotonic() - wire.HELLO_S  # as `run` does once its peers are up
-        wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, "two hellos")
+        asks_twice(agent, server, "two hellos")
         assert server.counters.sent["resync:rover"] >= 2
         agent.decision = server._did  # a vision came
-        time.sleep(2 * wire.HELLO_S)
-        asked = server.counters.recv["hello"]
-        time.sleep(2 * wire.HELLO_S)
-        assert server.counters.recv["hello"] == asked, "a synced rover went on asking"
+        asks_no_more(server, "a synced rover went on asking")
     finally:
         agent.node.close()
         server.node.close()
@@ -209,14 +219,10 @@ def test_an_on_board_rover_with_visions_but_no_start_asks_until_the_start_comes(
         assert not onboard.needs_start() and agent.decision == 0  # a start may be a moment behind
         time.sleep(START_GRACE_S + 0.05)
         assert onboard.needs_start()
-        agent._hello_at = time.monotonic() - wire.HELLO_S  # as `run` does once its peers are up
-        wait_for(lambda: server.counters.recv.get("hello", 0) >= 2, 10, "two hellos from a rover with a vision")
+        asks_twice(agent, server, "two hellos from a rover with a vision")
         onboard.start(0, SEED, 0)  # the world's answer: the episode's start
         assert not onboard.needs_start()
-        time.sleep(2 * wire.HELLO_S)
-        asked = server.counters.recv["hello"]
-        time.sleep(2 * wire.HELLO_S)
-        assert server.counters.recv["hello"] == asked, "a started rover went on asking"
+        asks_no_more(server, "a started rover went on asking")
     finally:
         agent.node.close()
         server.node.close()
